@@ -1,0 +1,304 @@
+//! Configuration: `config.toml` parsed in two stages (ripgrep style). [`RawConfig`] mirrors
+//! the file exactly (`deny_unknown_fields`, every key optional with the shipped default);
+//! [`Config::from_raw`] validates it into typed values. Every error names the file and the
+//! key (`sensors.sigma_beta_o_rad`).
+
+use crate::catenary::{SensorSigmas, SolveOptions};
+use crate::frames::BaseFrame;
+use crate::pipeline::{HealthLimits, PipelineParams};
+use nalgebra::Vector3;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// A configuration error: which file, which key, what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: {source}")]
+    Io {
+        /// Path of the file.
+        file: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed, or a key is unknown or of the wrong type.
+    #[error("{file}: {message}")]
+    Parse {
+        /// Path of the file.
+        file: PathBuf,
+        /// The parser's message (names the key, line and column).
+        message: String,
+    },
+    /// A value is out of its valid range.
+    #[error("{file}: key `{key}`: {message}")]
+    Invalid {
+        /// Path of the file.
+        file: PathBuf,
+        /// Dotted key.
+        key: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// `[sensors]`: measurement noise (std-devs), defaults from the paper's Table II.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawSensors {
+    /// σ of the base azimuth (rad).
+    pub sigma_alpha_o_rad: f64,
+    /// σ of the base elevation (rad).
+    pub sigma_beta_o_rad: f64,
+    /// σ of the drone-side elevation (rad).
+    pub sigma_beta_d_rad: f64,
+    /// σ of the tether length (m).
+    pub sigma_length_m: f64,
+}
+
+impl Default for RawSensors {
+    fn default() -> Self {
+        let s = SensorSigmas::TABLE_II;
+        Self {
+            sigma_alpha_o_rad: s.alpha_o_rad,
+            sigma_beta_o_rad: s.beta_o_rad,
+            sigma_beta_d_rad: s.beta_d_rad,
+            sigma_length_m: s.length_m,
+        }
+    }
+}
+
+/// `[estimator]`: validity rule and health limits.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawEstimator {
+    /// Mahalanobis distance (σ) from any hanging chain beyond which angles are impossible.
+    pub impossible_sigma: f64,
+    /// Tension below which the tether counts as slack (N).
+    pub min_tension_n: f64,
+    /// Maximum out-of-plane component of the drone-side unit tangent (0..1).
+    pub max_out_of_plane: f64,
+}
+
+impl Default for RawEstimator {
+    fn default() -> Self {
+        let h = HealthLimits::default();
+        Self {
+            impossible_sigma: SolveOptions::default().impossible_sigma,
+            min_tension_n: h.min_tension_n,
+            max_out_of_plane: h.max_out_of_plane,
+        }
+    }
+}
+
+/// `[frame]`: where the base frame sits in PX4's local NED frame.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawFrame {
+    /// Compass bearing of the base x axis, degrees clockwise from North.
+    pub base_bearing_deg: f64,
+    /// Base origin in local NED (m): `[north, east, down]`.
+    pub base_offset_ned_m: [f64; 3],
+}
+
+/// The whole file, as written.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawConfig {
+    /// `[sensors]`
+    pub sensors: RawSensors,
+    /// `[estimator]`
+    pub estimator: RawEstimator,
+    /// `[frame]`
+    pub frame: RawFrame,
+}
+
+/// The validated configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Where it came from (for messages), `None` for built-in defaults.
+    pub source: Option<PathBuf>,
+    /// Pipeline parameters.
+    pub pipeline: PipelineParams,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self::from_raw(RawConfig::default(), Path::new("<defaults>"))
+            .expect("built-in defaults are valid")
+    }
+}
+
+impl Config {
+    /// Reads and validates a file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        let mut cfg = Self::parse(&text, path)?;
+        cfg.source = Some(path.to_path_buf());
+        Ok(cfg)
+    }
+
+    /// Parses and validates TOML text; `path` is used in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        Self::from_raw(raw, path)
+    }
+
+    /// Validates raw values.
+    pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
+        let v = Validator { file: path };
+        let s = &raw.sensors;
+        let sigmas = SensorSigmas {
+            alpha_o_rad: v.positive("sensors.sigma_alpha_o_rad", s.sigma_alpha_o_rad)?,
+            beta_o_rad: v.positive("sensors.sigma_beta_o_rad", s.sigma_beta_o_rad)?,
+            beta_d_rad: v.positive("sensors.sigma_beta_d_rad", s.sigma_beta_d_rad)?,
+            length_m: v.positive("sensors.sigma_length_m", s.sigma_length_m)?,
+        };
+        let e = &raw.estimator;
+        let solve = SolveOptions {
+            impossible_sigma: v.positive("estimator.impossible_sigma", e.impossible_sigma)?,
+        };
+        let health = HealthLimits {
+            min_tension_n: v.range("estimator.min_tension_n", e.min_tension_n, 0.0, 1e3)?,
+            max_out_of_plane: v.range(
+                "estimator.max_out_of_plane",
+                e.max_out_of_plane,
+                0.0,
+                1.0,
+            )?,
+        };
+        let f = &raw.frame;
+        let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
+        for (i, c) in f.base_offset_ned_m.iter().enumerate() {
+            v.finite(&format!("frame.base_offset_ned_m[{i}]"), *c)?;
+        }
+        let frame = BaseFrame {
+            psi_rad: psi.to_radians(),
+            offset_ned_m: Vector3::from(f.base_offset_ned_m),
+        };
+        Ok(Config {
+            source: None,
+            pipeline: PipelineParams {
+                sigmas,
+                solve,
+                health,
+                frame,
+            },
+        })
+    }
+}
+
+/// Range checks that name the file and key.
+struct Validator<'a> {
+    file: &'a Path,
+}
+
+impl Validator<'_> {
+    fn invalid(&self, key: &str, message: String) -> ConfigError {
+        ConfigError::Invalid {
+            file: self.file.to_path_buf(),
+            key: key.to_string(),
+            message,
+        }
+    }
+    fn finite(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
+        if x.is_finite() {
+            Ok(x)
+        } else {
+            Err(self.invalid(key, format!("must be a finite number, got {x}")))
+        }
+    }
+    fn positive(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
+        if self.finite(key, x)? > 0.0 {
+            Ok(x)
+        } else {
+            Err(self.invalid(key, format!("must be > 0, got {x}")))
+        }
+    }
+    fn range(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if (lo..=hi).contains(&self.finite(key, x)?) {
+            Ok(x)
+        } else {
+            Err(self.invalid(key, format!("must be within [{lo}, {hi}], got {x}")))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Config, ConfigError> {
+        Config::parse(text, Path::new("cfg.toml"))
+    }
+
+    #[test]
+    fn shipped_config_parses_and_equals_defaults() {
+        let text = include_str!("../config.toml");
+        let cfg = parse(text).unwrap();
+        assert_eq!(cfg.pipeline, Config::default().pipeline);
+    }
+
+    #[test]
+    fn empty_file_gives_defaults() {
+        assert_eq!(parse("").unwrap().pipeline.sigmas, SensorSigmas::TABLE_II);
+    }
+
+    #[test]
+    fn typo_names_the_key_and_file() {
+        let e = parse("[sensors]\nsigma_beta_0_rad = 0.01\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("cfg.toml: "), "{e}");
+        assert!(e.contains("sigma_beta_0_rad"), "{e}");
+        let e = parse("[sensorz]\n").unwrap_err().to_string();
+        assert!(e.contains("sensorz"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_and_bad_values_name_the_key() {
+        let e = parse("[frame]\nbase_bearing_deg = \"north\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("base_bearing_deg"), "{e}");
+        let e = parse("[sensors]\nsigma_length_m = -0.1\n")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "cfg.toml: key `sensors.sigma_length_m`: must be > 0, got -0.1"
+        );
+        let e = parse("[sensors]\nsigma_length_m = nan\n")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "cfg.toml: key `sensors.sigma_length_m`: must be a finite number, got NaN"
+        );
+        let e = parse("[estimator]\nmax_out_of_plane = 2.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.max_out_of_plane"), "{e}");
+    }
+
+    #[test]
+    fn bearing_is_converted_to_radians() {
+        let cfg =
+            parse("[frame]\nbase_bearing_deg = 90\nbase_offset_ned_m = [1.0, 2.0, 0.5]\n").unwrap();
+        assert!((cfg.pipeline.frame.psi_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+        assert_eq!(cfg.pipeline.frame.offset_ned_m, Vector3::new(1.0, 2.0, 0.5));
+    }
+
+    #[test]
+    fn missing_file_names_it() {
+        let e = Config::load(Path::new("/nonexistent/tetherloc.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("/nonexistent/tetherloc.toml: "), "{e}");
+    }
+}

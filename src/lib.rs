@@ -1,0 +1,13 @@
+//! tetherloc: localisation of a tethered drone from its tether (closed-form catenary,
+//! analytic covariance, variance-gated sparse-GP residual correction) for PX4's EKF2.
+//!
+//! Pure math modules (`catenary`, `frames`, `pipeline`, `eval`) do no I/O and read no
+//! clock; `log` and `config` parse files; `cli` holds the offline subcommands.
+
+pub mod catenary;
+pub mod cli;
+pub mod config;
+pub mod eval;
+pub mod frames;
+pub mod log;
+pub mod pipeline;

@@ -1,0 +1,64 @@
+//! The `tetherloc` binary: parses the command line, sets up tracing, loads the
+//! configuration and hands over to the library. Errors are printed once, as one line.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use tetherloc::cli;
+use tetherloc::config::Config;
+use tetherloc::pipeline::Pipeline;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "tetherloc",
+    version,
+    about = "Tether-based localisation of a tethered drone for PX4"
+)]
+struct Cli {
+    /// Configuration file (default: built-in defaults, identical to the shipped config.toml).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Solve one measurement: position and covariance in the base frame.
+    Solve(cli::SolveArgs),
+    /// Run the pipeline over a flight log, one output row per sample.
+    Replay(cli::ReplayArgs),
+    /// Accuracy and covariance consistency against ground truth.
+    Evaluate(cli::EvaluateArgs),
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let cfg = match &cli.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    match &cli.command {
+        Command::Solve(a) => cli::solve(a, &cfg, &mut out),
+        Command::Replay(a) => cli::replay(a, &Pipeline::new(cfg.pipeline), &mut out),
+        Command::Evaluate(a) => cli::evaluate(a, &Pipeline::new(cfg.pipeline), &mut out),
+    }
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("tetherloc: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,384 @@
+//! The estimation pipeline, shared unchanged by replay, evaluate, the simulator demo and
+//! the daemon: a [`Sample`] (time is data, stamped by its source) goes through the
+//! drone-side attitude compensation, the health checks, the catenary with its covariance,
+//! an optional residual corrector (the sparse GP of `gp.rs`) and the base → NED frame
+//! change. Pure: no I/O, no clock.
+
+use crate::catenary::{
+    self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
+};
+use crate::frames::{self, BaseFrame};
+use crate::log::{Gimbal, LogRow};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+/// How the drone-side elevation was measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DroneSide {
+    /// `beta_d` w.r.t. the horizon, already attitude-compensated (rad).
+    Elevation {
+        /// Drone-side elevation (rad).
+        beta_d_rad: f64,
+    },
+    /// Raw gimbal angles in the body frame plus the attitude (body FLU → base).
+    Gimbal {
+        /// Gimbal reading.
+        gimbal: Gimbal,
+        /// Attitude quaternion `(w, x, y, z)`.
+        q_wxyz: [f64; 4],
+    },
+    /// Both: `beta_d` is used, the gimbal serves the planarity check (DESIGN.md).
+    Both {
+        /// Drone-side elevation (rad).
+        beta_d_rad: f64,
+        /// Gimbal reading.
+        gimbal: Gimbal,
+        /// Attitude quaternion `(w, x, y, z)`.
+        q_wxyz: [f64; 4],
+    },
+}
+
+/// One time-stamped set of tether measurements.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Time of the measurement (s, the source's clock).
+    pub t_s: f64,
+    /// Base azimuth (rad).
+    pub alpha_o_rad: f64,
+    /// Base elevation (rad).
+    pub beta_o_rad: f64,
+    /// Drone-side angle.
+    pub drone: DroneSide,
+    /// Free tether length (m).
+    pub length_m: f64,
+    /// Tether tension (N), if measured.
+    pub tension_n: Option<f64>,
+}
+
+impl Sample {
+    /// The sample of a log row (`None` if the row has neither `beta_d` nor gimbal +
+    /// attitude, which the log reader already rejects).
+    pub fn from_log_row(row: &LogRow) -> Option<Sample> {
+        let drone = match (row.beta_d_rad, row.gimbal, row.q_wxyz) {
+            (Some(beta_d_rad), Some(gimbal), Some(q_wxyz)) => DroneSide::Both {
+                beta_d_rad,
+                gimbal,
+                q_wxyz,
+            },
+            (Some(beta_d_rad), _, _) => DroneSide::Elevation { beta_d_rad },
+            (None, Some(gimbal), Some(q_wxyz)) => DroneSide::Gimbal { gimbal, q_wxyz },
+            _ => return None,
+        };
+        Some(Sample {
+            t_s: row.t_s,
+            alpha_o_rad: row.alpha_o_rad,
+            beta_o_rad: row.beta_o_rad,
+            drone,
+            length_m: row.length_m,
+            tension_n: row.tension_n,
+        })
+    }
+}
+
+/// Why a sample produced no estimate.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    /// The catenary refused the measurement (non-finite, `L ≤ 0`, impossible angles).
+    #[error(transparent)]
+    Catenary(#[from] CatenaryError),
+    /// The attitude quaternion was degenerate or non-finite.
+    #[error("degenerate attitude quaternion")]
+    BadAttitude,
+    /// Tension below the configured threshold: the tether may be slack.
+    #[error("slack tether: tension {tension_n:.2} N below {min_n:.2} N")]
+    Slack {
+        /// Measured tension (N).
+        tension_n: f64,
+        /// Threshold (N).
+        min_n: f64,
+    },
+    /// The drone-side tangent leaves the base's vertical plane by more than allowed.
+    #[error("non-planar tether: out-of-plane component {out_of_plane:.3} beyond {max:.3}")]
+    NonPlanar {
+        /// `t · n` of the unit tangent (sine of the out-of-plane angle).
+        out_of_plane: f64,
+        /// Threshold.
+        max: f64,
+    },
+}
+
+impl Rejection {
+    /// Short machine-readable reason, used in status columns and counters.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Rejection::Catenary(CatenaryError::NonFinite { .. }) => "non_finite",
+            Rejection::Catenary(CatenaryError::NonPositiveLength { .. }) => "bad_length",
+            Rejection::Catenary(CatenaryError::Impossible { .. }) => "impossible",
+            Rejection::BadAttitude => "bad_attitude",
+            Rejection::Slack { .. } => "slack",
+            Rejection::NonPlanar { .. } => "non_planar",
+        }
+    }
+}
+
+/// What a residual corrector is given for one sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CorrectionInput {
+    /// The catenary position in the base frame (m).
+    pub position_m: Vector3<f64>,
+    /// The measurement it came from (after attitude compensation / clamping as used).
+    pub measurement: TetherMeasurement,
+}
+
+/// A residual correction in the base frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correction {
+    /// Correction added to the catenary position (m), already scaled by the gate.
+    pub delta_m: Vector3<f64>,
+    /// Covariance added to the catenary covariance for the correction (m²).
+    pub added_cov_m2: Matrix3<f64>,
+    /// Gate `λ ∈ [0, 1]` that was applied.
+    pub lambda: f64,
+}
+
+/// A learned correction of the catenary's systematic error (implemented by the GP).
+pub trait ResidualCorrector: Send + Sync {
+    /// The correction for one sample; `None` when the corrector declines (then the
+    /// catenary estimate is used unchanged).
+    fn correct(&self, input: &CorrectionInput) -> Option<Correction>;
+}
+
+/// Health thresholds of the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HealthLimits {
+    /// Minimum tension for a trusted tether shape (N); samples without a tension pass.
+    pub min_tension_n: f64,
+    /// Maximum out-of-plane component of the drone-side unit tangent.
+    pub max_out_of_plane: f64,
+}
+
+impl Default for HealthLimits {
+    fn default() -> Self {
+        Self {
+            min_tension_n: 0.5,
+            max_out_of_plane: 0.2,
+        }
+    }
+}
+
+/// Everything the pipeline needs, validated.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PipelineParams {
+    /// Sensor noise.
+    pub sigmas: SensorSigmas,
+    /// Catenary validity options.
+    pub solve: SolveOptions,
+    /// Health limits.
+    pub health: HealthLimits,
+    /// Base frame placement in local NED.
+    pub frame: BaseFrame,
+}
+
+/// One estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Time of the sample it came from (s).
+    pub t_s: f64,
+    /// Catenary position in the base frame (m), before any correction.
+    pub catenary_m: Vector3<f64>,
+    /// Catenary covariance in the base frame (m²).
+    pub catenary_cov_m2: Matrix3<f64>,
+    /// Final position in the base frame (m) (corrected if a corrector applied).
+    pub position_m: Vector3<f64>,
+    /// Final covariance in the base frame (m²).
+    pub covariance_m2: Matrix3<f64>,
+    /// Final position in local NED (m).
+    pub position_ned_m: Vector3<f64>,
+    /// Final covariance in local NED (m²).
+    pub covariance_ned_m2: Matrix3<f64>,
+    /// Catenary status.
+    pub status: SolveStatus,
+    /// Gate λ of the correction, `None` without a corrector.
+    pub lambda: Option<f64>,
+    /// Drone-side elevation that was used (rad).
+    pub beta_d_rad: f64,
+}
+
+/// The pipeline: parameters plus an optional corrector. Stateless per sample.
+pub struct Pipeline {
+    /// Validated parameters.
+    pub params: PipelineParams,
+    /// Residual corrector (GP), if configured.
+    pub corrector: Option<Box<dyn ResidualCorrector>>,
+}
+
+impl Pipeline {
+    /// A catenary-only pipeline.
+    pub fn new(params: PipelineParams) -> Self {
+        Self {
+            params,
+            corrector: None,
+        }
+    }
+
+    /// Runs one sample through the pipeline.
+    pub fn estimate(&self, s: &Sample) -> Result<Estimate, Rejection> {
+        let p = &self.params;
+        if let Some(tension_n) = s.tension_n {
+            if !tension_n.is_finite() {
+                return Err(CatenaryError::NonFinite {
+                    name: "tension_n",
+                    value: tension_n,
+                }
+                .into());
+            }
+            if tension_n < p.health.min_tension_n {
+                return Err(Rejection::Slack {
+                    tension_n,
+                    min_n: p.health.min_tension_n,
+                });
+            }
+        }
+        let beta_d_rad = match s.drone {
+            DroneSide::Elevation { beta_d_rad } => beta_d_rad,
+            DroneSide::Gimbal { gimbal, q_wxyz } | DroneSide::Both { gimbal, q_wxyz, .. } => {
+                let q = attitude(&q_wxyz)?;
+                for (name, value) in [
+                    ("drone_gimbal_a_rad", gimbal.a_rad),
+                    ("drone_gimbal_b_rad", gimbal.b_rad),
+                ] {
+                    if !value.is_finite() {
+                        return Err(CatenaryError::NonFinite { name, value }.into());
+                    }
+                }
+                let ang = frames::drone_tether_angle(gimbal.a_rad, gimbal.b_rad, &q, s.alpha_o_rad);
+                if ang.out_of_plane.abs() > p.health.max_out_of_plane {
+                    return Err(Rejection::NonPlanar {
+                        out_of_plane: ang.out_of_plane,
+                        max: p.health.max_out_of_plane,
+                    });
+                }
+                match s.drone {
+                    DroneSide::Both { beta_d_rad, .. } => beta_d_rad,
+                    _ => ang.beta_d_rad,
+                }
+            }
+        };
+        let m = TetherMeasurement {
+            alpha_o_rad: s.alpha_o_rad,
+            beta_o_rad: s.beta_o_rad,
+            beta_d_rad,
+            length_m: s.length_m,
+        };
+        let sol = catenary::solve(&m, &p.sigmas, &p.solve)?;
+        let (mut position_m, mut covariance_m2, mut lambda) =
+            (sol.position_m, sol.covariance_m2, None);
+        if let Some(corrector) = &self.corrector {
+            if let Some(c) = corrector.correct(&CorrectionInput {
+                position_m: sol.position_m,
+                measurement: m,
+            }) {
+                position_m += c.delta_m;
+                covariance_m2 += c.added_cov_m2;
+                lambda = Some(c.lambda);
+            } else {
+                lambda = Some(0.0);
+            }
+        }
+        Ok(Estimate {
+            t_s: s.t_s,
+            catenary_m: sol.position_m,
+            catenary_cov_m2: sol.covariance_m2,
+            position_m,
+            covariance_m2,
+            position_ned_m: p.frame.point_to_ned(&position_m),
+            covariance_ned_m2: p.frame.covariance_to_ned(&covariance_m2),
+            status: sol.status,
+            lambda,
+            beta_d_rad,
+        })
+    }
+}
+
+fn attitude(q: &[f64; 4]) -> Result<UnitQuaternion<f64>, Rejection> {
+    for (name, value) in ["qw", "qx", "qy", "qz"].into_iter().zip(q.iter().copied()) {
+        if !value.is_finite() {
+            return Err(CatenaryError::NonFinite { name, value }.into());
+        }
+    }
+    frames::quaternion_wxyz(q[0], q[1], q[2], q[3]).ok_or(Rejection::BadAttitude)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frames::{gimbal_from_tangent, tangent_from_angles};
+
+    fn sample(drone: DroneSide) -> Sample {
+        Sample {
+            t_s: 1.0,
+            alpha_o_rad: 1.774,
+            beta_o_rad: 0.841,
+            drone,
+            length_m: 4.284,
+            tension_n: Some(3.5),
+        }
+    }
+
+    #[test]
+    fn gimbal_path_equals_direct_elevation() {
+        let pipe = Pipeline::new(PipelineParams::default());
+        let q = UnitQuaternion::from_euler_angles(0.1, -0.2, 2.0);
+        let t = tangent_from_angles(1.774, 1.117);
+        let (a, b) = gimbal_from_tangent(&t, &q);
+        let qv = [q.w, q.i, q.j, q.k];
+        let direct = pipe
+            .estimate(&sample(DroneSide::Elevation { beta_d_rad: 1.117 }))
+            .unwrap();
+        let via = pipe
+            .estimate(&sample(DroneSide::Gimbal {
+                gimbal: Gimbal { a_rad: a, b_rad: b },
+                q_wxyz: qv,
+            }))
+            .unwrap();
+        assert!((direct.position_m - via.position_m).norm() < 1e-9);
+    }
+
+    #[test]
+    fn health_checks_reject_with_reasons() {
+        let pipe = Pipeline::new(PipelineParams::default());
+        let mut s = sample(DroneSide::Elevation { beta_d_rad: 1.117 });
+        s.tension_n = Some(0.1);
+        assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "slack");
+        s.tension_n = Some(f64::NAN);
+        assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "non_finite");
+        // Drone tangent 30° out of the base plane.
+        let q = UnitQuaternion::identity();
+        let t = tangent_from_angles(1.774 + 0.6, 1.117);
+        let (a, b) = gimbal_from_tangent(&t, &q);
+        let s = sample(DroneSide::Gimbal {
+            gimbal: Gimbal { a_rad: a, b_rad: b },
+            q_wxyz: [1.0, 0.0, 0.0, 0.0],
+        });
+        assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "non_planar");
+        let s = sample(DroneSide::Gimbal {
+            gimbal: Gimbal {
+                a_rad: 0.0,
+                b_rad: 0.0,
+            },
+            q_wxyz: [0.0; 4],
+        });
+        assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "bad_attitude");
+    }
+
+    #[test]
+    fn ned_output_uses_the_frame() {
+        let mut params = PipelineParams::default();
+        params.frame.psi_rad = std::f64::consts::FRAC_PI_2;
+        let e = Pipeline::new(params)
+            .estimate(&sample(DroneSide::Elevation { beta_d_rad: 1.117 }))
+            .unwrap();
+        let p = e.position_m;
+        assert!((e.position_ned_m - Vector3::new(p.y, p.x, -p.z)).norm() < 1e-12);
+        assert!((e.covariance_ned_m2[(0, 0)] - e.covariance_m2[(1, 1)]).abs() < 1e-15);
+    }
+}
