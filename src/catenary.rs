@@ -40,7 +40,10 @@
 //!   the estimate and the formula at the measured pair: it covers both readings.
 //! * `k > impossible_sigma`, `L ≤ 0`, or any non-finite input: a typed [`CatenaryError`].
 //!
-//! Every position variance is capped at `L²` (the drone cannot be farther than `L` from the
+//! Where an end of the tether is within ~17° of vertical the position is strongly
+//! non-linear in the elevations, so the elevations' share of the covariance is propagated
+//! to second order there (divided differences, see [`solve`]'s helpers) instead of by the
+//! Jacobian alone. Every position variance is capped at `L²` (the drone cannot be farther than `L` from the
 //! base), so no estimate carries a wild covariance either.
 
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
@@ -412,20 +415,7 @@ pub fn solve(
         });
     }
     let (pos, jac) = position_and_jacobian(m);
-    let input_cov = sigmas.covariance();
     let ((bo, bd), k) = nearest_possible(m.beta_o_rad, m.beta_d_rad, sigmas);
-    let limit = m.length_m * m.length_m;
-    if k == 0.0 {
-        let mut cov = propagate(&jac, &input_cov);
-        cap_variances(&mut cov, limit);
-        return Ok(Solution {
-            position_m: pos,
-            covariance_m2: cov,
-            jacobian: jac,
-            params: params(m),
-            status: SolveStatus::Ok,
-        });
-    }
     if k > opts.impossible_sigma {
         return Err(CatenaryError::Impossible {
             beta_o_rad: m.beta_o_rad,
@@ -434,25 +424,97 @@ pub fn solve(
             limit_sigma: opts.impossible_sigma,
         });
     }
-    let clamped = TetherMeasurement {
-        beta_o_rad: bo,
-        beta_d_rad: bd,
-        ..*m
+    // Clamped measurements get their angle noise inflated by 1 + k².
+    let mut sig = *sigmas;
+    if k > 0.0 {
+        let f = (1.0 + k * k).sqrt();
+        sig.beta_o_rad *= f;
+        sig.beta_d_rad *= f;
+    }
+    let mut cov = if is_steep(m) {
+        second_order_covariance(m, &pos, &jac, &sig)
+    } else {
+        propagate(&jac, &sig.covariance())
     };
-    let est = position(&clamped);
-    let d = pos - est;
-    let mut inflated = input_cov;
-    inflated[(1, 1)] *= 1.0 + k * k;
-    inflated[(2, 2)] *= 1.0 + k * k;
-    let mut cov = propagate(&jac, &inflated) + d * d.transpose();
-    cap_variances(&mut cov, limit);
+    // Second-order azimuth × radius term: the across-track error is r·δα with r itself
+    // uncertain, so its variance is σα²(r² + σr²); the Jacobian only has σα² r². It matters
+    // when the estimated r is small against its uncertainty (steep tether).
+    let (sa, ca) = m.alpha_o_rad.sin_cos();
+    let radial = Vector3::new(ca, sa, 0.0);
+    let across = Vector3::new(-sa, ca, 0.0);
+    let var_r = (radial.transpose() * cov * radial)[0];
+    cov += across * across.transpose() * (sig.alpha_o_rad * sig.alpha_o_rad * var_r);
+    let (position_m, params, status) = if k == 0.0 {
+        (pos, params(m), SolveStatus::Ok)
+    } else {
+        let clamped = TetherMeasurement {
+            beta_o_rad: bo,
+            beta_d_rad: bd,
+            ..*m
+        };
+        let est = position(&clamped);
+        let d = pos - est;
+        cov += d * d.transpose();
+        (
+            est,
+            params(&clamped),
+            SolveStatus::Clamped { violation_sigma: k },
+        )
+    };
+    cap_variances(&mut cov, m.length_m * m.length_m);
     Ok(Solution {
-        position_m: est,
+        position_m,
         covariance_m2: cov,
         jacobian: jac,
-        params: params(&clamped),
-        status: SolveStatus::Clamped { violation_sigma: k },
+        params,
+        status,
     })
+}
+
+/// `|cos β|` below which an end of the tether counts as steep (within ~17° of vertical).
+pub const STEEP_COS: f64 = 0.3;
+
+/// Whether either end of the tether is steep: there the position is strongly non-linear
+/// in the elevations (`z ≈ L(1 − ε²/2)`, and `r` has a logarithmic kink at the vertical),
+/// and first-order propagation underestimates the error.
+#[inline]
+fn is_steep(m: &TetherMeasurement) -> bool {
+    m.beta_o_rad.cos().abs() < STEEP_COS || m.beta_d_rad.cos().abs() < STEEP_COS
+}
+
+/// Second-order covariance for steep tethers: the elevations' contribution by central
+/// divided differences over `±√3 σ` (the second-order divided-difference filter of
+/// Nørgaard, Poulsen & Ravn, 2000: `S1 S1ᵀ + S2 S2ᵀ`) plus the square of the second-order
+/// bias that the (uncorrected) estimate carries; azimuth and length, in which the position
+/// is (nearly) linear, through the analytic Jacobian.
+fn second_order_covariance(
+    m: &TetherMeasurement,
+    f0: &Vector3<f64>,
+    jac: &Matrix3x4<f64>,
+    sig: &SensorSigmas,
+) -> Matrix3<f64> {
+    const H: f64 = 1.732_050_807_568_877_2; // √3, optimal for Gaussian inputs
+    let mut cov = jac.column(0) * jac.column(0).transpose() * (sig.alpha_o_rad * sig.alpha_o_rad)
+        + jac.column(3) * jac.column(3).transpose() * (sig.length_m * sig.length_m);
+    let mut bias = Vector3::zeros();
+    for (k, s) in [(1usize, sig.beta_o_rad), (2, sig.beta_d_rad)] {
+        let step = |sign: f64| {
+            let mut x = *m;
+            if k == 1 {
+                x.beta_o_rad += sign * H * s;
+            } else {
+                x.beta_d_rad += sign * H * s;
+            }
+            position(&x)
+        };
+        let (fp, fm) = (step(1.0), step(-1.0));
+        let s1 = (fp - fm) / (2.0 * H);
+        let curv = fp + fm - 2.0 * f0;
+        let s2 = curv * ((H * H - 1.0).sqrt() / (2.0 * H * H));
+        cov += s1 * s1.transpose() + s2 * s2.transpose();
+        bias += curv / (2.0 * H * H);
+    }
+    cov + bias * bias.transpose()
 }
 
 #[cfg(test)]

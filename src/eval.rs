@@ -199,9 +199,9 @@ mod tests {
         assert!((s.mean_m - 0.25).abs() < 1e-12);
         assert_eq!(s.max_m, 0.4);
         assert_eq!(s.p95_m, 0.4);
-        // NEES = e²/0.01: 1, 4, 9, 16 → mean 7.5, inside 7.81: 3 of 4.
+        // NEES = e²/0.01: 1, 4, 9, 16 → mean 7.5, inside 7.81: 2 of 4.
         assert!((s.nees_mean - 7.5).abs() < 1e-9);
-        assert_eq!(s.nees_in95, 0.75);
+        assert_eq!(s.nees_in95, 0.5);
     }
 
     #[test]

@@ -173,7 +173,7 @@ mod tests {
     #[test]
     fn ned_matches_bearing_formula() {
         // N = r cos(psi − αo), E = r sin(psi − αo), D = −z.
-        let (r, alpha, z, psi) = (2.5, 0.7, 1.2, 1.9);
+        let (r, alpha, z, psi): (f64, f64, f64, f64) = (2.5, 0.7, 1.2, 1.9);
         let p = Vector3::new(r * alpha.cos(), r * alpha.sin(), z);
         let n = BaseFrame {
             psi_rad: psi,
