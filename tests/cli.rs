@@ -1,0 +1,185 @@
+//! The offline subcommands driven through the real binary: output formats, exit codes and
+//! one-line error messages for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use tetherloc::catenary::{position, TetherMeasurement};
+use tetherloc::log::{LogRow, LogWriter};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tetherloc"))
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("binary runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A fresh directory under the target dir for one test.
+fn scratch(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("cli-{name}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A log whose ground truth is the catenary position plus a known offset, so evaluate's
+/// RMSE must come out as the offset's norm. Every 10th row has no ground truth.
+fn write_offset_log(path: &Path, n: usize, offset: [f64; 3]) {
+    let mut w = LogWriter::new(std::fs::File::create(path).unwrap()).unwrap();
+    for i in 0..n {
+        let m = TetherMeasurement {
+            alpha_o_rad: 0.01 * i as f64,
+            beta_o_rad: 0.5,
+            beta_d_rad: 0.9,
+            length_m: 3.0,
+        };
+        let p = position(&m);
+        let gt = (i % 10 != 9).then(|| [p.x + offset[0], p.y + offset[1], p.z + offset[2]]);
+        w.write(&LogRow {
+            t_s: 0.02 * i as f64,
+            alpha_o_rad: m.alpha_o_rad,
+            beta_o_rad: m.beta_o_rad,
+            beta_d_rad: Some(m.beta_d_rad),
+            gimbal: None,
+            q_wxyz: None,
+            length_m: m.length_m,
+            tension_n: Some(3.5),
+            gt_m: gt,
+        })
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn solve_json_on_the_table_ii_sample() {
+    let o = run(&["solve", "--alpha-o", "1.774", "--beta-o", "0.841", "--beta-d", "1.117", "--length", "4.284", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert!((v["x_m"].as_f64().unwrap() + 0.46693).abs() < 1e-5);
+    assert!((v["y_m"].as_f64().unwrap() - 2.26614).abs() < 1e-5);
+    assert!((v["z_m"].as_f64().unwrap() - 3.58959).abs() < 1e-5);
+    assert_eq!(v["status"], "ok");
+    let cov = v["cov_m2"].as_array().unwrap();
+    assert_eq!(cov.len(), 3);
+    assert!((cov[1][1].as_f64().unwrap().sqrt() - 0.0632).abs() < 5e-4);
+}
+
+#[test]
+fn solve_impossible_input_fails_with_one_line() {
+    for args in [
+        ["--alpha-o", "0", "--beta-o", "1.0", "--beta-d", "0.2", "--length", "3"],
+        ["--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "-1"],
+        ["--alpha-o", "nan", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"],
+    ] {
+        let mut all = vec!["solve"];
+        all.extend_from_slice(&args);
+        let o = run(&all);
+        assert!(!o.status.success());
+        let err = stderr(&o);
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.starts_with("tetherloc: error: "), "{err}");
+    }
+}
+
+#[test]
+fn replay_writes_one_row_per_sample() {
+    let dir = scratch("replay");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 50, [0.0; 3]);
+    let out = dir.join("out.csv");
+    let o = run(&["replay", log.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status");
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 50);
+    let cells: Vec<&str> = rows[3].split(',').collect();
+    assert_eq!(cells.len(), 11);
+    assert_eq!(cells[10], "ok");
+    assert!((cells[0].parse::<f64>().unwrap() - 0.06).abs() < 1e-12);
+    // Same to stdout.
+    let o = run(&["replay", log.to_str().unwrap()]);
+    assert_eq!(stdout(&o), text);
+}
+
+#[test]
+fn evaluate_reports_known_error_and_skips_rows_without_truth() {
+    let dir = scratch("evaluate");
+    let (a, b) = (dir.join("a.csv"), dir.join("b.csv"));
+    write_offset_log(&a, 100, [0.03, 0.0, -0.04]); // |offset| = 0.05
+    write_offset_log(&b, 40, [0.0, 0.1, 0.0]);
+    let o = run(&["evaluate", a.to_str().unwrap(), b.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    let f = &v["flights"];
+    assert_eq!(f[0]["samples"], 100);
+    assert_eq!(f[0]["skipped_no_gt"], 10);
+    assert!((f[0]["rmse_m"].as_f64().unwrap() - 0.05).abs() < 1e-9);
+    assert!((f[0]["duration_s"].as_f64().unwrap() - 1.98).abs() < 1e-9);
+    assert!((f[1]["rmse_m"].as_f64().unwrap() - 0.1).abs() < 1e-9);
+    assert!(f[0]["nees_mean"].as_f64().unwrap() > 0.0);
+    assert!(f[0]["nees_in95"].as_f64().unwrap() <= 1.0);
+    let ov = &v["overall"];
+    // Pooled: 90 samples at 0.05 and 36 at 0.1.
+    let pooled = ((90.0 * 0.0025 + 36.0 * 0.01) / 126.0f64).sqrt();
+    assert!((ov["rmse_m"].as_f64().unwrap() - pooled).abs() < 1e-9);
+    assert!((ov["mean_flight_rmse_m"].as_f64().unwrap() - 0.075).abs() < 1e-9);
+    assert_eq!(ov["skipped_no_gt"], 14);
+    // The text table names both flights and the overall row.
+    let o = run(&["evaluate", a.to_str().unwrap(), b.to_str().unwrap()]);
+    let t = stdout(&o);
+    assert!(t.contains("a.csv") && t.contains("b.csv") && t.contains("overall"), "{t}");
+}
+
+#[test]
+fn bad_logs_fail_with_file_line_and_column() {
+    let dir = scratch("bad");
+    let h = "t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,gt_x_m,gt_y_m,gt_z_m\n";
+    let good = "0,1,0.5,0.9,3,0,0,1\n";
+    let cases = [
+        ("truncated", format!("{h}{good}0.1,1,0.5\n"), ":3: column `beta_d_rad`: truncated row"),
+        ("text", format!("{h}{good}0.1,1,high,0.9,3,0,0,1\n"), ":3: column `beta_o_rad`: not a number"),
+        ("nan", format!("{h}{good}0.1,NaN,0.5,0.9,3,0,0,1\n"), ":3: column `alpha_o_rad`: non-finite value NaN"),
+        ("missing", "t_s,alpha_o_rad,beta_d_rad,length_m\n0,1,0.9,3\n".to_string(), ":1: column `beta_o_rad`: required column is missing"),
+    ];
+    for (name, text, want) in cases {
+        let path = dir.join(format!("{name}.csv"));
+        std::fs::write(&path, text).unwrap();
+        for cmd in ["replay", "evaluate"] {
+            let o = run(&[cmd, path.to_str().unwrap()]);
+            assert!(!o.status.success(), "{cmd} {name}");
+            let err = stderr(&o);
+            assert!(err.contains(&format!("{}{want}", path.display())), "{cmd} {name}: {err}");
+            assert_eq!(err.trim().lines().count(), 1, "{err}");
+            assert!(!err.contains("panicked"), "{err}");
+        }
+    }
+    let o = run(&["evaluate", dir.join("absent.csv").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("absent.csv"));
+}
+
+#[test]
+fn config_typo_names_key_and_file() {
+    let dir = scratch("config");
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[sensors]\nsigma_beta_0_rad = 0.01\n").unwrap();
+    let o = run(&["--config", cfg.to_str().unwrap(), "solve", "--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(err.contains("bad.toml") && err.contains("sigma_beta_0_rad"), "{err}");
+    // The shipped config works.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/config.toml");
+    let o = run(&["--config", shipped, "solve", "--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
