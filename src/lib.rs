@@ -9,5 +9,7 @@ pub mod cli;
 pub mod config;
 pub mod eval;
 pub mod frames;
+pub mod gp;
+pub mod gp_train;
 pub mod log;
 pub mod pipeline;

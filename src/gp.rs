@@ -1,0 +1,1158 @@
+//! Sparse-GP residual correction (paper section III-C), prediction side. Pure: no clock,
+//! and no file I/O except [`load_model`], the one entry point that reads a model file.
+//!
+//! A model predicts the catenary's residual `gt − catenary` (base frame, m) from the
+//! input `[x, y, z, alpha_o, beta_o, beta_d, L]` with three independent sparse
+//! variational GPs (one per axis), each with its own ARD kernel (squared exponential or
+//! Matérn 5/2), constant mean, inducing points and whitened variational distribution
+//! `q(v) = N(m, S)`, `S = L_S L_Sᵀ`, `u = L v`, `L = chol(K_uu + jitter·I)` (GPyTorch's
+//! convention). In normalised units (`x_n = (x − input_mean)/input_scale`,
+//! `y = output_mean + output_scale·f`), for a test input with `k = k(Z, x_n)`:
+//!
+//! * mean `c + kᵀ L⁻ᵀ m`,
+//! * latent variance `k(x, x) + predictive_jitter − kᵀ Q k` with `Q = L⁻ᵀ (I − S) L⁻¹`.
+//!
+//! `L⁻ᵀ m` and `Q` are computed once at load ([`GpModel::from_file`]), so a prediction is
+//! one kernel vector and one packed quadratic form per axis ([`GpModel::predict`]); the
+//! textbook per-sample triangular solve is kept as [`GpModel::predict_naive`] for tests
+//! and the benchmark.
+//!
+//! ## Gate and honest covariance
+//!
+//! `σ_GP = sqrt(v_x + v_y + v_z)`: the 3-D latent predictive standard deviation in metres
+//! (observation noise excluded), comparable with the 3-D error percentiles that define
+//! the paper's `s_min`, `s_max`. The paper's gate `λ_σ = 1 − (clamp(σ_GP, s_min, s_max) −
+//! s_min)/(s_max − s_min)` is multiplied by an input-space coverage gate `λ_cov`
+//! (below): `λ = λ_σ · λ_cov`. The applied correction is `λ·μ`, with `μ` the predicted
+//! residual clamped per axis to the largest residual seen in training.
+//!
+//! With the residual modelled as `e = f + η` (`f` the GP latent, `η` the sensor-noise part
+//! that the catenary covariance already describes), the corrected error is
+//! `(x_cat + λμ) − gt = −(f − μ) − (1 − λ)μ − η`, hence the covariance added to the
+//! catenary's is `diag(v) + (1 − λ)² μ μᵀ`: the GP's own latent variance plus the
+//! systematic error the gate withheld.
+//!
+//! ## Coverage (no harm out of the training regime)
+//!
+//! A GP with long fitted length-scales can extrapolate a confident, wrong residual far
+//! from its data. The model file therefore carries a coverage map of the training
+//! inputs: k-means centres `c_j` in normalised input space with radius `r_j` (the
+//! largest distance of a training input assigned to the centre). The coverage distance
+//! is `ρ = min_j ‖x_n − c_j‖ / r_j` (≤ 1 inside the training cloud), and `λ_cov` ramps
+//! linearly from 1 at `ρ = 1` to 0 at `ρ = 1 + coverage_margin`.
+
+use crate::config::ConfigError;
+use crate::pipeline::{Correction, CorrectionInput, ResidualCorrector};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Number of GP inputs: `[x, y, z, alpha_o, beta_o, beta_d, L]`.
+pub const INPUT_DIM: usize = 7;
+/// Number of outputs (residual along base x, y, z).
+pub const OUTPUT_DIM: usize = 3;
+/// The `format` string of a model file.
+pub const FORMAT: &str = "tetherloc-gp";
+/// The model-file version this build reads and writes.
+pub const VERSION: u32 = 1;
+/// Names of the inputs, in order (stored in the file and checked at load).
+pub const INPUT_NAMES: [&str; INPUT_DIM] = [
+    "x_m",
+    "y_m",
+    "z_m",
+    "alpha_o_rad",
+    "beta_o_rad",
+    "beta_d_rad",
+    "length_m",
+];
+
+/// Why a model could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum GpError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The model file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid JSON or does not match the documented layout.
+    #[error("{name}: not a tetherloc GP model: {message}")]
+    Parse {
+        /// File name (or `<memory>`).
+        name: String,
+        /// What the parser said.
+        message: String,
+    },
+    /// The file's version is not the one this build reads.
+    #[error("{name}: model format version {found} is not supported (this build reads version {supported}); retrain with this tetherloc")]
+    Version {
+        /// File name.
+        name: String,
+        /// Version in the file.
+        found: u32,
+        /// Version this build reads.
+        supported: u32,
+    },
+    /// The model's input dimension does not match the pipeline's.
+    #[error("{name}: model has {found} inputs, tetherloc needs {expected} ({names})", names = INPUT_NAMES.join(", "))]
+    InputDim {
+        /// File name.
+        name: String,
+        /// Input dimension in the file.
+        found: usize,
+        /// Required input dimension.
+        expected: usize,
+    },
+    /// A field has the wrong size, a non-finite or out-of-range value.
+    #[error("{name}: field `{field}`: {message}")]
+    Invalid {
+        /// File name.
+        name: String,
+        /// Dotted path of the field (`outputs[1].lengthscales[3]`).
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A matrix that must be positive definite is not.
+    #[error("{name}: {what} is not positive definite")]
+    NotPositiveDefinite {
+        /// File name.
+        name: String,
+        /// Which matrix (`outputs[0]: K_uu + jitter I`).
+        what: String,
+    },
+}
+
+/// Kernel family of one output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KernelKind {
+    /// ARD squared exponential `s² exp(−u/2)`, `u = Σ_d (Δ_d/ℓ_d)²`.
+    Se,
+    /// ARD Matérn 5/2 `s² (1 + r + r²/3) exp(−r)`, `r = sqrt(5u)`.
+    Matern52,
+}
+
+impl KernelKind {
+    /// `f(u)` with `k = s² f(u)`.
+    #[inline(always)]
+    pub fn f(self, u: f64) -> f64 {
+        match self {
+            KernelKind::Se => (-0.5 * u).exp(),
+            KernelKind::Matern52 => {
+                let r = (5.0 * u).sqrt();
+                (1.0 + r + r * r / 3.0) * (-r).exp()
+            }
+        }
+    }
+
+    /// `f'(u)` (derivative with respect to the squared scaled distance; finite at 0).
+    #[inline(always)]
+    pub fn df(self, u: f64) -> f64 {
+        match self {
+            KernelKind::Se => -0.5 * (-0.5 * u).exp(),
+            KernelKind::Matern52 => {
+                let r = (5.0 * u).sqrt();
+                -5.0 / 6.0 * (1.0 + r) * (-r).exp()
+            }
+        }
+    }
+}
+
+/// One output's GP as stored in the model file (normalised units).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputFile {
+    /// Which residual axis (`"x"`, `"y"`, `"z"`).
+    pub name: String,
+    /// Output normalisation: residual (m) = `output_mean + output_scale · f`.
+    pub output_mean: f64,
+    /// See `output_mean` (m, > 0).
+    pub output_scale: f64,
+    /// Kernel family.
+    pub kernel: KernelKind,
+    /// Kernel signal variance `s²` (normalised units², > 0).
+    pub variance: f64,
+    /// ARD length-scales over the normalised inputs (7, > 0).
+    pub lengthscales: Vec<f64>,
+    /// Constant prior mean `c` (normalised units).
+    pub mean_constant: f64,
+    /// Gaussian observation-noise variance (normalised units², ≥ 0); not part of the
+    /// latent variance the gate uses, kept for evaluation and the metadata.
+    pub noise_variance: f64,
+    /// Jitter added to the diagonal of `K_uu` before its Cholesky factor (≥ 0).
+    pub jitter: f64,
+    /// Jitter added to the prior variance `k(x, x)` at prediction (GPyTorch adds its
+    /// jitter there too; GPy and our trainer use 0).
+    pub predictive_jitter: f64,
+    /// Inducing inputs `Z`, `m` rows of 7 normalised inputs.
+    pub inducing: Vec<Vec<f64>>,
+    /// Whitened variational mean `m` (length `m`).
+    pub q_mean: Vec<f64>,
+    /// Lower Cholesky factor `L_S` of the whitened variational covariance, row by row:
+    /// row `i` holds its `i + 1` entries `L_S[i][0..=i]`; diagonal > 0.
+    pub q_chol: Vec<Vec<f64>>,
+    /// Largest |residual| along this axis in the training data (m); the predicted mean is
+    /// clamped to ±this before it is applied (bounded correction). `None`: no clamp.
+    pub max_abs_residual_m: Option<f64>,
+}
+
+/// Coverage map of the training inputs (module docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoverageFile {
+    /// k-means centres in normalised input space (rows of 7).
+    pub centres: Vec<Vec<f64>>,
+    /// Radius of each centre's cluster (normalised units, > 0).
+    pub radii: Vec<f64>,
+}
+
+/// How the model was trained (metadata, not used for prediction).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingMeta {
+    /// Hex FNV-1a 64 hash of the training inputs and targets (as f64 bit patterns).
+    pub data_hash: String,
+    /// Training samples used.
+    pub samples: usize,
+    /// Inducing points per output.
+    pub inducing: usize,
+    /// Adam steps (each a full pass over the hyper-parameter subsample).
+    pub epochs: usize,
+    /// Subsample size used for the hyper-parameter optimisation.
+    pub batch: usize,
+    /// RNG seed.
+    pub seed: u64,
+    /// Final collapsed ELBO on all training data, summed over the three outputs (nats,
+    /// normalised units).
+    pub final_elbo: f64,
+    /// Training date as given by the caller (UTC, ISO 8601); never read inside pure code.
+    pub date: String,
+    /// Objective and optimiser, free text (`"collapsed Titsias bound, Adam"`, or the
+    /// library that produced a fixture).
+    pub objective: String,
+    /// Training logs (file names).
+    pub sources: Vec<String>,
+}
+
+/// The model file (JSON). Versioned: [`FORMAT`], [`VERSION`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelFile {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`] for files this build writes.
+    pub version: u32,
+    /// Input names, must equal [`INPUT_NAMES`].
+    pub input_names: Vec<String>,
+    /// Input normalisation: `x_n = (x − input_mean) / input_scale` (7 each).
+    pub input_mean: Vec<f64>,
+    /// See `input_mean` (> 0).
+    pub input_scale: Vec<f64>,
+    /// The three outputs, x, y, z.
+    pub outputs: Vec<OutputFile>,
+    /// Coverage map; `None` disables the coverage gate (`λ_cov = 1`).
+    pub coverage: Option<CoverageFile>,
+    /// Training metadata.
+    pub training: TrainingMeta,
+}
+
+/// Just enough of a file to check the format and version before the full parse.
+#[derive(Deserialize)]
+struct Header {
+    format: Option<String>,
+    version: Option<u32>,
+    input_names: Option<Vec<String>>,
+}
+
+/// One output, ready to predict.
+#[derive(Debug, Clone)]
+struct OutputModel {
+    kind: KernelKind,
+    variance: f64,
+    /// `1/ℓ_d`.
+    inv_ls: [f64; INPUT_DIM],
+    /// `Z/ℓ`, row-major `m × 7`.
+    z_scaled: Vec<f64>,
+    /// `L⁻ᵀ m`.
+    alpha: Vec<f64>,
+    /// `Q` packed upper triangle by rows, diagonal halved (so `kᵀQk = 2 Σ_i k_i row_i·k[i..]`).
+    q_packed: Vec<f64>,
+    /// `k(x, x) + predictive_jitter`.
+    prior_var: f64,
+    mean_constant: f64,
+    output_mean: f64,
+    output_scale: f64,
+    noise_variance: f64,
+    max_abs_residual_m: Option<f64>,
+    /// For the naive path: `L`, `m`, `L_S`.
+    chol_kuu: DMatrix<f64>,
+    q_mean: DVector<f64>,
+    q_chol: DMatrix<f64>,
+}
+
+/// A loaded, validated model with its factorisations.
+#[derive(Debug, Clone)]
+pub struct GpModel {
+    input_mean: [f64; INPUT_DIM],
+    input_inv_scale: [f64; INPUT_DIM],
+    outputs: Vec<OutputModel>,
+    coverage: Option<(Vec<f64>, Vec<f64>)>,
+    /// The file it came from (metadata kept for status reports).
+    pub file: ModelFile,
+}
+
+/// One prediction in metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Predicted residual `gt − catenary` (m, base frame), before clamping.
+    pub mean_m: Vector3<f64>,
+    /// Latent predictive variance per axis (m²).
+    pub var_m2: Vector3<f64>,
+    /// Coverage distance `ρ` (≤ 1 inside the training cloud; 0 without a coverage map).
+    pub coverage: f64,
+}
+
+/// The GP input vector of a catenary estimate.
+pub fn gp_input(input: &CorrectionInput) -> [f64; INPUT_DIM] {
+    let p = input.position_m;
+    let m = &input.measurement;
+    [
+        p.x,
+        p.y,
+        p.z,
+        m.alpha_o_rad,
+        m.beta_o_rad,
+        m.beta_d_rad,
+        m.length_m,
+    ]
+}
+
+/// Reads, validates and factorises a model file.
+pub fn load_model(path: &Path) -> Result<GpModel, GpError> {
+    let text = std::fs::read_to_string(path).map_err(|source| GpError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    GpModel::from_json(&text, &path.display().to_string())
+}
+
+struct Check<'a> {
+    name: &'a str,
+}
+
+impl Check<'_> {
+    fn invalid(&self, field: impl Into<String>, message: impl Into<String>) -> GpError {
+        GpError::Invalid {
+            name: self.name.to_string(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+    fn finite(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if x.is_finite() {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be finite, got {x}")))
+        }
+    }
+    fn positive(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if self.finite(field, x)? > 0.0 {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be > 0, got {x}")))
+        }
+    }
+    fn nonneg(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if self.finite(field, x)? >= 0.0 {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be >= 0, got {x}")))
+        }
+    }
+    fn vector(&self, field: &str, v: &[f64], len: usize) -> Result<(), GpError> {
+        if v.len() != len {
+            return Err(self.invalid(field, format!("has {} entries, expected {len}", v.len())));
+        }
+        for (i, x) in v.iter().enumerate() {
+            self.finite(&format!("{field}[{i}]"), *x)?;
+        }
+        Ok(())
+    }
+    fn rows(&self, field: &str, rows: &[Vec<f64>], width: usize) -> Result<Vec<f64>, GpError> {
+        let mut flat = Vec::with_capacity(rows.len() * width);
+        for (i, r) in rows.iter().enumerate() {
+            self.vector(&format!("{field}[{i}]"), r, width)?;
+            flat.extend_from_slice(r);
+        }
+        Ok(flat)
+    }
+}
+
+impl GpModel {
+    /// Parses and validates a model from JSON text; `name` is used in messages.
+    pub fn from_json(text: &str, name: &str) -> Result<GpModel, GpError> {
+        let parse_err = |e: serde_json::Error| GpError::Parse {
+            name: name.to_string(),
+            message: e.to_string(),
+        };
+        let h: Header = serde_json::from_str(text).map_err(parse_err)?;
+        if h.format.as_deref() != Some(FORMAT) {
+            return Err(GpError::Parse {
+                name: name.to_string(),
+                message: format!("`format` must be \"{FORMAT}\", got {:?}", h.format),
+            });
+        }
+        match h.version {
+            Some(VERSION) => {}
+            Some(found) => {
+                return Err(GpError::Version {
+                    name: name.to_string(),
+                    found,
+                    supported: VERSION,
+                })
+            }
+            None => {
+                return Err(GpError::Parse {
+                    name: name.to_string(),
+                    message: "missing `version`".into(),
+                })
+            }
+        }
+        if let Some(names) = &h.input_names {
+            if names.len() != INPUT_DIM {
+                return Err(GpError::InputDim {
+                    name: name.to_string(),
+                    found: names.len(),
+                    expected: INPUT_DIM,
+                });
+            }
+        }
+        let file: ModelFile = serde_json::from_str(text).map_err(parse_err)?;
+        Self::from_file(file, name)
+    }
+
+    /// Validates a parsed model file and computes the prediction factors.
+    pub fn from_file(file: ModelFile, name: &str) -> Result<GpModel, GpError> {
+        let c = Check { name };
+        if file.format != FORMAT {
+            return Err(c.invalid("format", format!("must be \"{FORMAT}\"")));
+        }
+        if file.version != VERSION {
+            return Err(GpError::Version {
+                name: name.to_string(),
+                found: file.version,
+                supported: VERSION,
+            });
+        }
+        if file.input_names.len() != INPUT_DIM
+            || file.input_mean.len() != INPUT_DIM
+            || file.input_scale.len() != INPUT_DIM
+        {
+            let found = [
+                file.input_names.len(),
+                file.input_mean.len(),
+                file.input_scale.len(),
+            ]
+            .into_iter()
+            .find(|n| *n != INPUT_DIM)
+            .unwrap_or(INPUT_DIM);
+            return Err(GpError::InputDim {
+                name: name.to_string(),
+                found,
+                expected: INPUT_DIM,
+            });
+        }
+        for (i, (got, want)) in file.input_names.iter().zip(INPUT_NAMES).enumerate() {
+            if got != want {
+                return Err(c.invalid(
+                    format!("input_names[{i}]"),
+                    format!("is \"{got}\", expected \"{want}\""),
+                ));
+            }
+        }
+        let mut input_mean = [0.0; INPUT_DIM];
+        let mut input_inv_scale = [0.0; INPUT_DIM];
+        for d in 0..INPUT_DIM {
+            input_mean[d] = c.finite(&format!("input_mean[{d}]"), file.input_mean[d])?;
+            input_inv_scale[d] =
+                1.0 / c.positive(&format!("input_scale[{d}]"), file.input_scale[d])?;
+        }
+        if file.outputs.len() != OUTPUT_DIM {
+            return Err(c.invalid(
+                "outputs",
+                format!("has {} outputs, expected {OUTPUT_DIM}", file.outputs.len()),
+            ));
+        }
+        let outputs = file
+            .outputs
+            .iter()
+            .enumerate()
+            .map(|(j, o)| OutputModel::new(o, &format!("outputs[{j}]"), &c))
+            .collect::<Result<Vec<_>, _>>()?;
+        let coverage = match &file.coverage {
+            None => None,
+            Some(cov) => {
+                let centres = c.rows("coverage.centres", &cov.centres, INPUT_DIM)?;
+                if cov.radii.len() != cov.centres.len() || cov.radii.is_empty() {
+                    return Err(c.invalid(
+                        "coverage.radii",
+                        format!(
+                            "has {} entries for {} centres (need ≥ 1, one per centre)",
+                            cov.radii.len(),
+                            cov.centres.len()
+                        ),
+                    ));
+                }
+                let mut inv_r = Vec::with_capacity(cov.radii.len());
+                for (i, r) in cov.radii.iter().enumerate() {
+                    inv_r.push(1.0 / c.positive(&format!("coverage.radii[{i}]"), *r)?);
+                }
+                Some((centres, inv_r))
+            }
+        };
+        Ok(GpModel {
+            input_mean,
+            input_inv_scale,
+            outputs,
+            coverage,
+            file,
+        })
+    }
+
+    /// Number of inducing points of output `j`.
+    pub fn inducing(&self, j: usize) -> usize {
+        self.outputs[j].alpha.len()
+    }
+
+    /// Observation-noise variance per axis (m²).
+    pub fn noise_var_m2(&self) -> Vector3<f64> {
+        Vector3::from_fn(|j, _| {
+            let o = &self.outputs[j];
+            o.noise_variance * o.output_scale * o.output_scale
+        })
+    }
+
+    /// Largest |residual| per axis seen in training (m), `∞` where not stored.
+    pub fn max_abs_residual_m(&self) -> Vector3<f64> {
+        Vector3::from_fn(|j, _| self.outputs[j].max_abs_residual_m.unwrap_or(f64::INFINITY))
+    }
+
+    fn normalise(&self, x: &[f64; INPUT_DIM]) -> [f64; INPUT_DIM] {
+        std::array::from_fn(|d| (x[d] - self.input_mean[d]) * self.input_inv_scale[d])
+    }
+
+    /// Coverage distance `ρ` of a normalised input (module docs); 0 without a map.
+    fn coverage_of(&self, xn: &[f64; INPUT_DIM]) -> f64 {
+        let Some((centres, inv_r)) = &self.coverage else {
+            return 0.0;
+        };
+        let mut best = f64::INFINITY;
+        for (cj, ir) in centres.chunks_exact(INPUT_DIM).zip(inv_r) {
+            let mut d2 = 0.0;
+            for d in 0..INPUT_DIM {
+                let t = xn[d] - cj[d];
+                d2 += t * t;
+            }
+            best = best.min(d2 * ir * ir);
+        }
+        best.sqrt()
+    }
+
+    /// Predictive mean and latent variance (m, m²) with the precomputed factors.
+    pub fn predict(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        let xn = self.normalise(x);
+        let mut mean_m = Vector3::zeros();
+        let mut var_m2 = Vector3::zeros();
+        let mut k = Vec::new();
+        for (j, o) in self.outputs.iter().enumerate() {
+            let (mu, var) = o.predict(&xn, &mut k);
+            mean_m[j] = o.output_mean + o.output_scale * mu;
+            var_m2[j] = o.output_scale * o.output_scale * var;
+        }
+        Prediction {
+            mean_m,
+            var_m2,
+            coverage: self.coverage_of(&xn),
+        }
+    }
+
+    /// The same prediction the textbook way (per-sample triangular solves, DESIGN.md's
+    /// whitened formula); for tests and the benchmark baseline.
+    pub fn predict_naive(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        let xn = self.normalise(x);
+        let mut mean_m = Vector3::zeros();
+        let mut var_m2 = Vector3::zeros();
+        for (j, o) in self.outputs.iter().enumerate() {
+            let m = o.alpha.len();
+            let k = DVector::from_fn(m, |i, _| {
+                let z = &o.z_scaled[i * INPUT_DIM..(i + 1) * INPUT_DIM];
+                let u: f64 = (0..INPUT_DIM)
+                    .map(|d| (z[d] - xn[d] * o.inv_ls[d]).powi(2))
+                    .sum();
+                o.variance * o.kind.f(u)
+            });
+            let a = o
+                .chol_kuu
+                .solve_lower_triangular(&k)
+                .expect("factor checked at load");
+            let mu = o.mean_constant + a.dot(&o.q_mean);
+            let sa = o.q_chol.tr_mul(&a);
+            let var = o.prior_var - a.dot(&a) + sa.dot(&sa);
+            mean_m[j] = o.output_mean + o.output_scale * mu;
+            var_m2[j] = o.output_scale * o.output_scale * var.max(0.0);
+        }
+        Prediction {
+            mean_m,
+            var_m2,
+            coverage: self.coverage_of(&xn),
+        }
+    }
+}
+
+impl OutputModel {
+    fn new(o: &OutputFile, at: &str, c: &Check) -> Result<OutputModel, GpError> {
+        let f = |s: &str| format!("{at}.{s}");
+        c.finite(&f("output_mean"), o.output_mean)?;
+        c.positive(&f("output_scale"), o.output_scale)?;
+        c.positive(&f("variance"), o.variance)?;
+        c.vector(&f("lengthscales"), &o.lengthscales, INPUT_DIM)?;
+        let mut inv_ls = [0.0; INPUT_DIM];
+        for d in 0..INPUT_DIM {
+            inv_ls[d] = 1.0 / c.positive(&f(&format!("lengthscales[{d}]")), o.lengthscales[d])?;
+        }
+        c.finite(&f("mean_constant"), o.mean_constant)?;
+        c.nonneg(&f("noise_variance"), o.noise_variance)?;
+        c.nonneg(&f("jitter"), o.jitter)?;
+        c.nonneg(&f("predictive_jitter"), o.predictive_jitter)?;
+        if let Some(r) = o.max_abs_residual_m {
+            c.positive(&f("max_abs_residual_m"), r)?;
+        }
+        let m = o.inducing.len();
+        if m == 0 {
+            return Err(c.invalid(f("inducing"), "no inducing points"));
+        }
+        let z = c.rows(&f("inducing"), &o.inducing, INPUT_DIM)?;
+        c.vector(&f("q_mean"), &o.q_mean, m)?;
+        if o.q_chol.len() != m {
+            return Err(c.invalid(
+                f("q_chol"),
+                format!("has {} rows, expected {m} (one per inducing point)", o.q_chol.len()),
+            ));
+        }
+        let mut q_chol = DMatrix::zeros(m, m);
+        for (i, row) in o.q_chol.iter().enumerate() {
+            c.vector(&f(&format!("q_chol[{i}]")), row, i + 1)?;
+            if row[i] <= 0.0 {
+                return Err(GpError::NotPositiveDefinite {
+                    name: c.name.to_string(),
+                    what: format!("{at}: variational covariance (q_chol[{i}][{i}] = {} ≤ 0)", row[i]),
+                });
+            }
+            for (jj, v) in row.iter().enumerate() {
+                q_chol[(i, jj)] = *v;
+            }
+        }
+        let z_scaled: Vec<f64> = z
+            .chunks_exact(INPUT_DIM)
+            .flat_map(|r| (0..INPUT_DIM).map(move |d| r[d] * inv_ls[d]))
+            .collect();
+        let kind = o.kernel;
+        let kuu = DMatrix::from_fn(m, m, |a, b| {
+            let za = &z_scaled[a * INPUT_DIM..(a + 1) * INPUT_DIM];
+            let zb = &z_scaled[b * INPUT_DIM..(b + 1) * INPUT_DIM];
+            let u: f64 = (0..INPUT_DIM).map(|d| (za[d] - zb[d]).powi(2)).sum();
+            o.variance * kind.f(u) + if a == b { o.jitter } else { 0.0 }
+        });
+        let chol = kuu.cholesky().ok_or_else(|| GpError::NotPositiveDefinite {
+            name: c.name.to_string(),
+            what: format!("{at}: K_uu + jitter·I (duplicate inducing points or too little jitter)"),
+        })?;
+        let l = chol.l();
+        // A pivot this small is a numerically singular K_uu: the factor would amplify
+        // rounding into the prediction by ~1/pivot.
+        let min_pivot2 = (0..m).map(|i| l[(i, i)] * l[(i, i)]).fold(f64::INFINITY, f64::min);
+        if min_pivot2 < 1e-12 * (o.variance + o.jitter) {
+            return Err(GpError::NotPositiveDefinite {
+                name: c.name.to_string(),
+                what: format!(
+                    "{at}: K_uu + jitter·I (numerically singular: smallest pivot² {min_pivot2:.1e}; duplicate inducing points or too little jitter)"
+                ),
+            });
+        }
+        let linv = l
+            .solve_lower_triangular(&DMatrix::identity(m, m))
+            .ok_or_else(|| GpError::NotPositiveDefinite {
+                name: c.name.to_string(),
+                what: format!("{at}: chol(K_uu)"),
+            })?;
+        let q_mean = DVector::from_column_slice(&o.q_mean);
+        let alpha = linv.tr_mul(&q_mean);
+        // Q = L⁻ᵀ (I − L_S L_Sᵀ) L⁻¹ = L⁻ᵀL⁻¹ − TᵀT with T = L_Sᵀ L⁻¹.
+        let t = q_chol.tr_mul(&linv);
+        let q = linv.tr_mul(&linv) - t.tr_mul(&t);
+        let mut q_packed = Vec::with_capacity(m * (m + 1) / 2);
+        for i in 0..m {
+            q_packed.push(0.5 * q[(i, i)]);
+            for jj in i + 1..m {
+                q_packed.push(0.5 * (q[(i, jj)] + q[(jj, i)]));
+            }
+        }
+        Ok(OutputModel {
+            kind,
+            variance: o.variance,
+            inv_ls,
+            z_scaled,
+            alpha: alpha.as_slice().to_vec(),
+            q_packed,
+            prior_var: o.variance + o.predictive_jitter,
+            mean_constant: o.mean_constant,
+            output_mean: o.output_mean,
+            output_scale: o.output_scale,
+            noise_variance: o.noise_variance,
+            max_abs_residual_m: o.max_abs_residual_m,
+            chol_kuu: l,
+            q_mean,
+            q_chol,
+        })
+    }
+
+    /// Normalised mean and latent variance; `k` is scratch space.
+    fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) -> (f64, f64) {
+        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.inv_ls[d]);
+        let m = self.alpha.len();
+        k.clear();
+        k.reserve(m);
+        for z in self.z_scaled.chunks_exact(INPUT_DIM) {
+            let mut u = 0.0;
+            for d in 0..INPUT_DIM {
+                let t = z[d] - xs[d];
+                u += t * t;
+            }
+            k.push(self.variance * self.kind.f(u));
+        }
+        let mean = self.mean_constant + dot(k, &self.alpha);
+        let quad = packed_quad(&self.q_packed, k);
+        (mean, (self.prior_var - quad).max(0.0))
+    }
+}
+
+#[inline(always)]
+fn dot_generic(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 8];
+    let chunks = n / 8;
+    for c in 0..chunks {
+        let (x, y) = (&a[c * 8..c * 8 + 8], &b[c * 8..c * 8 + 8]);
+        for l in 0..8 {
+            acc[l] = x[l].mul_add(y[l], acc[l]);
+        }
+    }
+    let mut s = 0.0;
+    for i in chunks * 8..n {
+        s += a[i] * b[i];
+    }
+    s + ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+#[inline(always)]
+fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
+    let m = k.len();
+    let mut off = 0;
+    let mut acc = 0.0;
+    for i in 0..m {
+        let len = m - i;
+        acc += k[i] * dot_generic(&q[off..off + len], &k[i..]);
+        off += len;
+    }
+    2.0 * acc
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn packed_quad_avx2(q: &[f64], k: &[f64]) -> f64 {
+    packed_quad_generic(q, k)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_avx2(a: &[f64], b: &[f64]) -> f64 {
+    dot_generic(a, b)
+}
+
+/// `kᵀ Q k` for `Q` packed as in `OutputModel::q_packed`; AVX2/FMA when the CPU has it.
+fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { packed_quad_avx2(q, k) };
+    }
+    packed_quad_generic(q, k)
+}
+
+/// Dot product; AVX2/FMA when the CPU has it.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { dot_avx2(a, b) };
+    }
+    dot_generic(a, b)
+}
+
+/// The paper's variance gate (eq. in section III-C).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gate {
+    /// Below this `σ_GP` the correction is fully applied (m).
+    pub s_min_m: f64,
+    /// Above this `σ_GP` the correction is withheld (m).
+    pub s_max_m: f64,
+    /// Width of the coverage ramp: `λ_cov` falls from 1 at `ρ = 1` to 0 at `ρ = 1 + margin`.
+    pub coverage_margin: f64,
+}
+
+impl Default for Gate {
+    fn default() -> Self {
+        Self {
+            s_min_m: 0.015,
+            s_max_m: 0.065,
+            coverage_margin: 0.5,
+        }
+    }
+}
+
+impl Gate {
+    /// `λ_σ = 1 − (clamp(σ, s_min, s_max) − s_min)/(s_max − s_min)`.
+    pub fn lambda_sigma(&self, sigma_m: f64) -> f64 {
+        if !sigma_m.is_finite() {
+            return 0.0;
+        }
+        1.0 - (sigma_m.clamp(self.s_min_m, self.s_max_m) - self.s_min_m)
+            / (self.s_max_m - self.s_min_m)
+    }
+
+    /// `λ_cov` for a coverage distance `ρ`.
+    pub fn lambda_coverage(&self, rho: f64) -> f64 {
+        if !rho.is_finite() {
+            return 0.0;
+        }
+        (1.0 - (rho - 1.0) / self.coverage_margin).clamp(0.0, 1.0)
+    }
+
+    /// The correction for one prediction: `λ = λ_σ·λ_cov`, `delta = λ·μ_clamped`,
+    /// added covariance `diag(v) + (1 − λ)² μ μᵀ` (module docs).
+    pub fn apply(&self, p: &Prediction, max_abs_m: &Vector3<f64>) -> Correction {
+        let sigma = p.var_m2.sum().sqrt();
+        let lambda = self.lambda_sigma(sigma) * self.lambda_coverage(p.coverage);
+        let mu = Vector3::from_fn(|j, _| p.mean_m[j].clamp(-max_abs_m[j], max_abs_m[j]));
+        let w = 1.0 - lambda;
+        Correction {
+            delta_m: mu * lambda,
+            added_cov_m2: Matrix3::from_diagonal(&p.var_m2) + mu * mu.transpose() * (w * w),
+            lambda,
+        }
+    }
+}
+
+/// What to do when the configured model cannot be loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// Run catenary-only and say so (log + every estimate's status).
+    CatenaryOnly,
+    /// Refuse to start.
+    Fail,
+}
+
+/// `[gp]` as written in `config.toml`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawGp {
+    /// Model file; relative paths are relative to the config file. Empty/absent: no GP.
+    pub model: Option<String>,
+    /// Gate lower threshold (m).
+    pub s_min_m: f64,
+    /// Gate upper threshold (m).
+    pub s_max_m: f64,
+    /// Coverage ramp width (normalised coverage distance).
+    pub coverage_margin: f64,
+    /// `"catenary_only"` or `"fail"`.
+    pub fallback: Fallback,
+}
+
+impl Default for RawGp {
+    fn default() -> Self {
+        let g = Gate::default();
+        Self {
+            model: None,
+            s_min_m: g.s_min_m,
+            s_max_m: g.s_max_m,
+            coverage_margin: g.coverage_margin,
+            fallback: Fallback::CatenaryOnly,
+        }
+    }
+}
+
+/// The validated `[gp]` section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GpConfig {
+    /// Model file (resolved against the config file's directory), if any.
+    pub model: Option<PathBuf>,
+    /// Gate thresholds.
+    pub gate: Gate,
+    /// Behaviour when the model is missing or refused.
+    pub fallback: Fallback,
+}
+
+impl Default for GpConfig {
+    fn default() -> Self {
+        Self::from_raw(RawGp::default(), Path::new("<defaults>")).expect("defaults are valid")
+    }
+}
+
+impl GpConfig {
+    /// Validates `[gp]`; `file` is the config file (for messages and relative paths).
+    pub fn from_raw(raw: RawGp, file: &Path) -> Result<GpConfig, ConfigError> {
+        let invalid = |key: &str, message: String| ConfigError::Invalid {
+            file: file.to_path_buf(),
+            key: format!("gp.{key}"),
+            message,
+        };
+        for (key, v) in [
+            ("s_min_m", raw.s_min_m),
+            ("s_max_m", raw.s_max_m),
+            ("coverage_margin", raw.coverage_margin),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(key, format!("must be a finite number > 0, got {v}")));
+            }
+        }
+        if raw.s_max_m <= raw.s_min_m {
+            return Err(invalid(
+                "s_max_m",
+                format!("must be > s_min_m ({}), got {}", raw.s_min_m, raw.s_max_m),
+            ));
+        }
+        let model = raw.model.filter(|s| !s.is_empty()).map(|s| {
+            let p = PathBuf::from(s);
+            match file.parent() {
+                Some(dir) if p.is_relative() && file.is_file() => dir.join(p),
+                _ => p,
+            }
+        });
+        Ok(GpConfig {
+            model,
+            gate: Gate {
+                s_min_m: raw.s_min_m,
+                s_max_m: raw.s_max_m,
+                coverage_margin: raw.coverage_margin,
+            },
+            fallback: raw.fallback,
+        })
+    }
+}
+
+/// The GP as the pipeline's [`ResidualCorrector`].
+#[derive(Debug, Clone)]
+pub struct GpCorrector {
+    /// The loaded model.
+    pub model: GpModel,
+    /// The gate.
+    pub gate: Gate,
+}
+
+impl GpCorrector {
+    /// Loads `path` and wraps it with `gate`.
+    pub fn load(path: &Path, gate: Gate) -> Result<GpCorrector, GpError> {
+        Ok(GpCorrector {
+            model: load_model(path)?,
+            gate,
+        })
+    }
+}
+
+impl ResidualCorrector for GpCorrector {
+    fn correct(&self, input: &CorrectionInput) -> Option<Correction> {
+        let x = gp_input(input);
+        if x.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let p = self.model.predict(&x);
+        if !(p.mean_m.iter().all(|v| v.is_finite()) && p.var_m2.iter().all(|v| v.is_finite())) {
+            return None;
+        }
+        Some(self.gate.apply(&p, &self.model.max_abs_residual_m()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A random but valid model with `m` inducing points.
+    pub(crate) fn random_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let outputs = ["x", "y", "z"]
+            .iter()
+            .map(|name| OutputFile {
+                name: name.to_string(),
+                output_mean: rng.random_range(-0.05..0.05),
+                output_scale: rng.random_range(0.01..0.1),
+                kernel: kind,
+                variance: rng.random_range(0.5..2.0),
+                lengthscales: (0..INPUT_DIM).map(|_| rng.random_range(0.5..3.0)).collect(),
+                mean_constant: rng.random_range(-0.1..0.1),
+                noise_variance: 0.01,
+                jitter: 1e-6,
+                predictive_jitter: 0.0,
+                inducing: (0..m)
+                    .map(|_| (0..INPUT_DIM).map(|_| rng.random_range(-2.0..2.0)).collect())
+                    .collect(),
+                q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                q_chol: (0..m)
+                    .map(|i| {
+                        (0..=i)
+                            .map(|j| {
+                                if i == j {
+                                    rng.random_range(0.05..0.3)
+                                } else {
+                                    rng.random_range(-0.02..0.02)
+                                }
+                            })
+                            .collect()
+                    })
+                    .collect(),
+                max_abs_residual_m: Some(0.3),
+            })
+            .collect();
+        ModelFile {
+            format: FORMAT.into(),
+            version: VERSION,
+            input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
+            input_mean: vec![0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0],
+            input_scale: vec![2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0],
+            outputs,
+            coverage: Some(CoverageFile {
+                centres: vec![vec![0.0; INPUT_DIM]],
+                radii: vec![3.0],
+            }),
+            training: TrainingMeta::default(),
+        }
+    }
+
+    #[test]
+    fn fast_prediction_equals_naive() {
+        for kind in [KernelKind::Se, KernelKind::Matern52] {
+            let model = GpModel::from_file(random_model(40, 1, kind), "t").unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            for _ in 0..50 {
+                let x: [f64; 7] = std::array::from_fn(|d| {
+                    model.input_mean[d] + rng.random_range(-3.0..3.0) / model.input_inv_scale[d]
+                });
+                let a = model.predict(&x);
+                let b = model.predict_naive(&x);
+                for j in 0..3 {
+                    assert!((a.mean_m[j] - b.mean_m[j]).abs() <= 1e-10 * (1.0 + b.mean_m[j].abs()));
+                    assert!((a.var_m2[j] - b.var_m2[j]).abs() <= 1e-9 * b.var_m2[j].max(1e-8));
+                }
+                assert_eq!(a.coverage, b.coverage);
+            }
+        }
+    }
+
+    #[test]
+    fn far_from_data_reverts_to_prior() {
+        let model = GpModel::from_file(random_model(20, 2, KernelKind::Se), "t").unwrap();
+        let p = model.predict(&[1e3; 7]);
+        for (j, o) in model.outputs.iter().enumerate() {
+            let mean = o.output_mean + o.output_scale * o.mean_constant;
+            assert!((p.mean_m[j] - mean).abs() < 1e-12);
+            assert!((p.var_m2[j] - o.output_scale.powi(2) * o.variance).abs() < 1e-12);
+        }
+        assert!(p.coverage > 100.0);
+    }
+
+    #[test]
+    fn gate_matches_the_paper_and_covariance_accounts_for_withheld_part() {
+        let g = Gate::default();
+        assert_eq!(g.lambda_sigma(0.01), 1.0);
+        assert_eq!(g.lambda_sigma(0.1), 0.0);
+        assert!((g.lambda_sigma(0.04) - 0.5).abs() < 1e-12);
+        assert_eq!(g.lambda_sigma(f64::NAN), 0.0);
+        assert_eq!(g.lambda_coverage(0.5), 1.0);
+        assert!((g.lambda_coverage(1.25) - 0.5).abs() < 1e-12);
+        assert_eq!(g.lambda_coverage(2.0), 0.0);
+        // σ_GP = sqrt(3·(0.04²/3)) = 0.04 → λ = 0.5.
+        let p = Prediction {
+            mean_m: Vector3::new(0.1, -0.2, 0.05),
+            var_m2: Vector3::repeat(0.04f64.powi(2) / 3.0),
+            coverage: 0.0,
+        };
+        let c = g.apply(&p, &Vector3::new(1.0, 0.1, 1.0));
+        assert!((c.lambda - 0.5).abs() < 1e-12);
+        let mu = Vector3::new(0.1, -0.1, 0.05); // y clamped to ±0.1
+        assert!((c.delta_m - mu * 0.5).norm() < 1e-15);
+        let want = Matrix3::from_diagonal(&p.var_m2) + mu * mu.transpose() * 0.25;
+        assert!((c.added_cov_m2 - want).norm() < 1e-15);
+    }
+
+    #[test]
+    fn loading_names_what_is_wrong() {
+        let good = random_model(5, 3, KernelKind::Matern52);
+        let text = serde_json::to_string(&good).unwrap();
+        assert!(GpModel::from_json(&text, "m.json").is_ok());
+
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["version"] = 2.into();
+        let e = GpModel::from_json(&v.to_string(), "m.json").unwrap_err().to_string();
+        assert!(e.contains("version 2 is not supported"), "{e}");
+
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["input_names"].as_array_mut().unwrap().pop();
+        let e = GpModel::from_json(&v.to_string(), "m.json").unwrap_err().to_string();
+        assert!(e.contains("model has 6 inputs, tetherloc needs 7"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[1].lengthscales[3] = f64::NAN;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("outputs[1].lengthscales[3]"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[2].inducing[4].push(0.0);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("outputs[2].inducing[4]") && e.contains("expected 7"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[0].inducing[1] = bad.outputs[0].inducing[0].clone();
+        bad.outputs[0].jitter = 0.0;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("not positive definite") && e.contains("K_uu"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[0].q_chol[2][2] = -1.0;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("variational covariance"), "{e}");
+
+        let e = GpModel::from_json("{\"format\":\"x\"}", "m.json").unwrap_err().to_string();
+        assert!(e.contains("not a tetherloc GP model"), "{e}");
+    }
+
+    #[test]
+    fn gp_config_validates_and_resolves() {
+        let p = Path::new("cfg.toml");
+        assert_eq!(GpConfig::from_raw(RawGp::default(), p).unwrap().model, None);
+        let raw = RawGp {
+            s_max_m: 0.01,
+            ..RawGp::default()
+        };
+        let e = GpConfig::from_raw(raw, p).unwrap_err().to_string();
+        assert!(e.contains("gp.s_max_m"), "{e}");
+    }
+}
