@@ -152,6 +152,13 @@ impl SolveStatus {
     }
 }
 
+impl Solution {
+    /// Catenary parameters of the estimate, `None` for a straight (exactly taut) tether.
+    pub fn params(&self) -> Option<CatenaryParams> {
+        params(&self.used)
+    }
+}
+
 /// Result of [`solve`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Solution {
@@ -161,8 +168,9 @@ pub struct Solution {
     pub covariance_m2: Matrix3<f64>,
     /// ∂position/∂(αo, βo, βd, L) at the measured angles.
     pub jacobian: Matrix3x4<f64>,
-    /// Catenary parameters, `None` for a straight (exactly taut, `D = 0`) tether.
-    pub params: Option<CatenaryParams>,
+    /// The measurement the estimate was computed from (the nearest possible one when
+    /// clamped).
+    pub used: TetherMeasurement,
     /// Whether the measurement was used as is or clamped.
     pub status: SolveStatus,
 }
@@ -215,17 +223,61 @@ pub fn asinhc(x: f64) -> f64 {
     }
 }
 
-/// `d/dx asinhc(x)`, accurate for all `x`.
+/// `(asinhc(x), d/dx asinhc(x))`, accurate for all `x`, with one `asinh`.
 #[inline]
-fn asinhc_prime(x: f64) -> f64 {
+fn asinhc_and_prime(x: f64) -> (f64, f64) {
     let ax = x.abs();
     if ax < 1e-3 {
         let x2 = x * x;
-        x * (-1.0 / 3.0 + 0.3 * x2 - (45.0 / 168.0) * x2 * x2)
-    } else if ax.is_finite() {
-        (x / (1.0 + x * x).sqrt() - x.asinh()) / (x * x)
+        let g = 1.0 - x2 / 6.0 + 0.075 * x2 * x2 - (15.0 / 336.0) * x2 * x2 * x2;
+        (g, x * (-1.0 / 3.0 + 0.3 * x2 - (45.0 / 168.0) * x2 * x2))
+    } else if ax < 1e150 {
+        // asinh|x| = ln(|x| + √(1+x²)); √(1+x²) is needed for the derivative anyway.
+        let root = (1.0 + ax * ax).sqrt();
+        let ash = if ax < 0.5 {
+            (ax + ax * ax / (1.0 + root)).ln_1p()
+        } else {
+            (ax + root).ln()
+        };
+        (ash / ax, (ax / root - ash) / (ax * ax) * x.signum())
     } else {
-        0.0
+        (0.0, 0.0)
+    }
+}
+
+/// Sines and cosines of both elevations and of their half-sum and half-difference, from
+/// three `sin_cos` calls (angle-addition identities).
+#[derive(Clone, Copy)]
+struct Trig {
+    so: f64,
+    co: f64,
+    sd: f64,
+    cd: f64,
+    sm: f64,
+    cm: f64,
+    sh: f64,
+    ch: f64,
+    sa: f64,
+    ca: f64,
+}
+
+#[inline]
+fn trig(m: &TetherMeasurement) -> Trig {
+    let (sm, cm) = (0.5 * (m.beta_d_rad + m.beta_o_rad)).sin_cos();
+    let (sh, ch) = (0.5 * (m.beta_d_rad - m.beta_o_rad)).sin_cos();
+    let (sa, ca) = m.alpha_o_rad.sin_cos();
+    Trig {
+        // βo = m − h, βd = m + h
+        so: sm * ch - cm * sh,
+        co: cm * ch + sm * sh,
+        sd: sm * ch + cm * sh,
+        cd: cm * ch - sm * sh,
+        sm,
+        cm,
+        sh,
+        ch,
+        sa,
+        ca,
     }
 }
 
@@ -234,21 +286,37 @@ fn asinhc_prime(x: f64) -> f64 {
 /// except on the lines `cos β = 0`, where it stays continuous; no validity check.
 #[inline]
 pub fn position(m: &TetherMeasurement) -> Vector3<f64> {
-    position_and_jacobian(m).0
+    let t = trig(m);
+    let sec_h = 1.0 / t.ch;
+    let r = m.length_m * t.cm * sec_h * asinhc(2.0 * t.cm * t.sh / (t.co * t.cd));
+    Vector3::new(r * t.ca, r * t.sa, m.length_m * t.sm * sec_h)
 }
 
 /// [`position`] and its Jacobian ∂(x, y, z)/∂(αo, βo, βd, L).
 pub fn position_and_jacobian(m: &TetherMeasurement) -> (Vector3<f64>, Matrix3x4<f64>) {
+    let (pos, jac, _) = evaluate(m);
+    (pos, jac)
+}
+
+/// Position, Jacobian and the elevations' trigonometry.
+#[inline]
+fn evaluate(m: &TetherMeasurement) -> (Vector3<f64>, Matrix3x4<f64>, Trig) {
     let l = m.length_m;
-    let (so, co) = m.beta_o_rad.sin_cos();
-    let (sd, cd) = m.beta_d_rad.sin_cos();
-    let half = 0.5 * (m.beta_d_rad - m.beta_o_rad);
-    let mid = 0.5 * (m.beta_d_rad + m.beta_o_rad);
-    let (sh, ch) = half.sin_cos();
-    let (sm, cm) = mid.sin_cos();
+    let t = trig(m);
+    let Trig {
+        so,
+        co,
+        sd,
+        cd,
+        sm,
+        cm,
+        sh,
+        ch,
+        sa,
+        ca,
+    } = t;
     let sec_h = 1.0 / ch;
     let sec2_h = sec_h * sec_h;
-    let (sa, ca) = m.alpha_o_rad.sin_cos();
 
     // z = L sin m / cos(δ/2) and its derivatives (∂/∂βo = L/2 sec²(δ/2) cos βd, ...).
     let z = l * sm * sec_h;
@@ -261,9 +329,8 @@ pub fn position_and_jacobian(m: &TetherMeasurement) -> (Vector3<f64>, Matrix3x4<
     let dq_dbd = -0.5 * l * sec2_h * so;
     let cc = co * cd;
     let x_arg = 2.0 * cm * sh / cc;
-    let g = asinhc(x_arg);
+    let (g, gp) = asinhc_and_prime(x_arg);
     let (dr_dbo, dr_dbd) = if x_arg.is_finite() {
-        let gp = asinhc_prime(x_arg);
         let one_m_ss = 1.0 - so * sd;
         // ∂X/∂βo = (sin βo sin βd − 1)/(cos²βo cos βd), ∂X/∂βd = (1 − sin βo sin βd)/(cos²βd cos βo)
         let dx_dbo = -one_m_ss / (co * cc);
@@ -275,24 +342,33 @@ pub fn position_and_jacobian(m: &TetherMeasurement) -> (Vector3<f64>, Matrix3x4<
     let r = q * g;
 
     let pos = Vector3::new(r * ca, r * sa, z);
-    let (dr_dl, dz_dl) = if l != 0.0 {
-        (r / l, z / l)
-    } else {
-        (cm * sec_h * g, sm * sec_h)
-    };
+    let (dr_dl, dz_dl) = (cm * sec_h * g, sm * sec_h);
     #[rustfmt::skip]
     let jac = Matrix3x4::new(
         -r * sa, dr_dbo * ca, dr_dbd * ca, dr_dl * ca,
          r * ca, dr_dbo * sa, dr_dbd * sa, dr_dl * sa,
          0.0,    dz_dbo,      dz_dbd,      dz_dl,
     );
-    (pos, jac)
+    (pos, jac, t)
 }
 
 /// First-order output covariance `J Σ_in Jᵀ` (paper section III-B).
 #[inline]
 pub fn propagate(jac: &Matrix3x4<f64>, input_cov: &Matrix4<f64>) -> Matrix3<f64> {
     jac * input_cov * jac.transpose()
+}
+
+/// [`propagate`] for independent inputs with std-devs `sig` (Table II): `(J S)(J S)ᵀ`.
+#[inline]
+fn propagate_diagonal(jac: &Matrix3x4<f64>, sig: &SensorSigmas) -> Matrix3<f64> {
+    let js = jac
+        * Matrix4::from_diagonal(&nalgebra::Vector4::new(
+            sig.alpha_o_rad,
+            sig.beta_o_rad,
+            sig.beta_d_rad,
+            sig.length_m,
+        ));
+    js * js.transpose()
 }
 
 /// Catenary parameters `a, b, c` (paper eqs. 6–7), `None` when `D = 0` (straight tether).
@@ -414,7 +490,7 @@ pub fn solve(
             length_m: m.length_m,
         });
     }
-    let (pos, jac) = position_and_jacobian(m);
+    let (pos, jac, t) = evaluate(m);
     let ((bo, bd), k) = nearest_possible(m.beta_o_rad, m.beta_d_rad, sigmas);
     if k > opts.impossible_sigma {
         return Err(CatenaryError::Impossible {
@@ -431,21 +507,21 @@ pub fn solve(
         sig.beta_o_rad *= f;
         sig.beta_d_rad *= f;
     }
-    let mut cov = if is_steep(m) {
-        second_order_covariance(m, &pos, &jac, &sig)
+    let steep = t.co.abs() < STEEP_COS || t.cd.abs() < STEEP_COS;
+    let mut cov = if steep {
+        second_order_covariance(m, &pos, &jac, &sig, (t.sa, t.ca))
     } else {
-        propagate(&jac, &sig.covariance())
+        propagate_diagonal(&jac, &sig)
     };
     // Second-order azimuth × radius term: the across-track error is r·δα with r itself
     // uncertain, so its variance is σα²(r² + σr²); the Jacobian only has σα² r². It matters
     // when the estimated r is small against its uncertainty (steep tether).
-    let (sa, ca) = m.alpha_o_rad.sin_cos();
-    let radial = Vector3::new(ca, sa, 0.0);
-    let across = Vector3::new(-sa, ca, 0.0);
+    let radial = Vector3::new(t.ca, t.sa, 0.0);
+    let across = Vector3::new(-t.sa, t.ca, 0.0);
     let var_r = (radial.transpose() * cov * radial)[0];
     cov += across * across.transpose() * (sig.alpha_o_rad * sig.alpha_o_rad * var_r);
-    let (position_m, params, status) = if k == 0.0 {
-        (pos, params(m), SolveStatus::Ok)
+    let (position_m, used, status) = if k == 0.0 {
+        (pos, *m, SolveStatus::Ok)
     } else {
         let clamped = TetherMeasurement {
             beta_o_rad: bo,
@@ -455,32 +531,23 @@ pub fn solve(
         let est = position(&clamped);
         let d = pos - est;
         cov += d * d.transpose();
-        (
-            est,
-            params(&clamped),
-            SolveStatus::Clamped { violation_sigma: k },
-        )
+        (est, clamped, SolveStatus::Clamped { violation_sigma: k })
     };
     cap_variances(&mut cov, m.length_m * m.length_m);
     Ok(Solution {
         position_m,
         covariance_m2: cov,
         jacobian: jac,
-        params,
+        used,
         status,
     })
 }
 
-/// `|cos β|` below which an end of the tether counts as steep (within ~17° of vertical).
+/// `|cos β|` below which an end of the tether counts as steep (within ~17° of vertical):
+/// there the position is strongly non-linear in the elevations (`z ≈ L(1 − ε²/2)`, and
+/// `r` has a logarithmic kink at the vertical), and first-order propagation underestimates
+/// the error.
 pub const STEEP_COS: f64 = 0.3;
-
-/// Whether either end of the tether is steep: there the position is strongly non-linear
-/// in the elevations (`z ≈ L(1 − ε²/2)`, and `r` has a logarithmic kink at the vertical),
-/// and first-order propagation underestimates the error.
-#[inline]
-fn is_steep(m: &TetherMeasurement) -> bool {
-    m.beta_o_rad.cos().abs() < STEEP_COS || m.beta_d_rad.cos().abs() < STEEP_COS
-}
 
 /// Second-order covariance for steep tethers: the elevations' contribution by central
 /// divided differences over `±√3 σ` (the second-order divided-difference filter of
@@ -492,28 +559,33 @@ fn second_order_covariance(
     f0: &Vector3<f64>,
     jac: &Matrix3x4<f64>,
     sig: &SensorSigmas,
+    (sa, ca): (f64, f64),
 ) -> Matrix3<f64> {
     const H: f64 = 1.732_050_807_568_877_2; // √3, optimal for Gaussian inputs
     let mut cov = jac.column(0) * jac.column(0).transpose() * (sig.alpha_o_rad * sig.alpha_o_rad)
         + jac.column(3) * jac.column(3).transpose() * (sig.length_m * sig.length_m);
-    let mut bias = Vector3::zeros();
-    for (k, s) in [(1usize, sig.beta_o_rad), (2, sig.beta_d_rad)] {
-        let step = |sign: f64| {
-            let mut x = *m;
-            if k == 1 {
-                x.beta_o_rad += sign * H * s;
-            } else {
-                x.beta_d_rad += sign * H * s;
-            }
-            position(&x)
-        };
-        let (fp, fm) = (step(1.0), step(-1.0));
-        let s1 = (fp - fm) / (2.0 * H);
-        let curv = fp + fm - 2.0 * f0;
-        let s2 = curv * ((H * H - 1.0).sqrt() / (2.0 * H * H));
+    // The elevations move the drone within the vertical plane at αo: work in (r, z).
+    let r0 = f0.x * ca + f0.y * sa;
+    let plane = |bo: f64, bd: f64| -> nalgebra::Vector2<f64> {
+        let (sm, cm) = (0.5 * (bd + bo)).sin_cos();
+        let (sh, ch) = (0.5 * (bd - bo)).sin_cos();
+        let (co, cd) = (cm * ch + sm * sh, cm * ch - sm * sh);
+        let sec_h = m.length_m / ch;
+        nalgebra::Vector2::new(sec_h * cm * asinhc(2.0 * cm * sh / (co * cd)), sec_h * sm)
+    };
+    let p0 = nalgebra::Vector2::new(r0, f0.z);
+    let lift = |v: nalgebra::Vector2<f64>| Vector3::new(v.x * ca, v.x * sa, v.y);
+    let mut bias = nalgebra::Vector2::zeros();
+    for (db_o, db_d) in [(H * sig.beta_o_rad, 0.0), (0.0, H * sig.beta_d_rad)] {
+        let fp = plane(m.beta_o_rad + db_o, m.beta_d_rad + db_d);
+        let fm = plane(m.beta_o_rad - db_o, m.beta_d_rad - db_d);
+        let s1 = lift((fp - fm) / (2.0 * H));
+        let curv = fp + fm - 2.0 * p0;
+        let s2 = lift(curv * ((H * H - 1.0).sqrt() / (2.0 * H * H)));
         cov += s1 * s1.transpose() + s2 * s2.transpose();
         bias += curv / (2.0 * H * H);
     }
+    let bias = lift(bias);
     cov + bias * bias.transpose()
 }
 
@@ -695,8 +767,8 @@ mod tests {
             let lo = asinhc(x * (1.0 - 1e-9));
             let hi = asinhc(x * (1.0 + 1e-9));
             assert!((lo - hi).abs() < 1e-12);
-            let lo = asinhc_prime(x * (1.0 - 1e-9));
-            let hi = asinhc_prime(x * (1.0 + 1e-9));
+            let lo = asinhc_and_prime(x * (1.0 - 1e-9)).1;
+            let hi = asinhc_and_prime(x * (1.0 + 1e-9)).1;
             assert!((lo - hi).abs() < 1e-9, "{lo} {hi}");
         }
         assert_eq!(asinhc(0.0), 1.0);

@@ -74,7 +74,7 @@ pub fn solve(args: &SolveArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
                 c[(i, 2)]
             )?;
         }
-        match s.params {
+        match s.params() {
             Some(pr) => writeln!(
                 out,
                 "catenary: a = {:.5} m  b = {:.5} m  c = {:.5} m",

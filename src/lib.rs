@@ -4,6 +4,7 @@
 //! Pure math modules (`catenary`, `frames`, `pipeline`, `eval`) do no I/O and read no
 //! clock; `log` and `config` parse files; `cli` holds the offline subcommands.
 
+pub mod bench;
 pub mod catenary;
 pub mod cli;
 pub mod config;

@@ -31,6 +31,8 @@ enum Command {
     Replay(cli::ReplayArgs),
     /// Accuracy and covariance consistency against ground truth.
     Evaluate(cli::EvaluateArgs),
+    /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
+    Bench(tetherloc::bench::BenchArgs),
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -44,6 +46,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Solve(a) => cli::solve(a, &cfg, &mut out),
         Command::Replay(a) => cli::replay(a, &Pipeline::new(cfg.pipeline), &mut out),
         Command::Evaluate(a) => cli::evaluate(a, &Pipeline::new(cfg.pipeline), &mut out),
+        Command::Bench(a) => tetherloc::bench::run(a, &mut out),
     }
 }
 

@@ -45,7 +45,7 @@ fn matches_high_precision_reference_through_the_taut_limit() {
         );
         assert_eq!(s.status, SolveStatus::Ok);
         // Exactly taut has no finite catenary parameters; every other row does.
-        assert_eq!(s.params.is_none(), v[4] == 0.0, "{line}");
+        assert_eq!(s.params().is_none(), v[4] == 0.0, "{line}");
         d_values.push(v[4]);
         n += 1;
     }
