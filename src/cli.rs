@@ -95,6 +95,9 @@ pub struct ReplayArgs {
     /// Output CSV (default: standard output).
     #[arg(short, long)]
     pub output: Option<PathBuf>,
+    /// GP model for the residual correction (overrides `[gp] model`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
 }
 
 /// Header of replay's output.
@@ -180,6 +183,10 @@ pub struct EvaluateArgs {
     /// Print JSON instead of a text table.
     #[arg(long)]
     pub json: bool,
+    /// GP model for the residual correction (overrides `[gp] model`); adds the
+    /// corrected columns.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
 }
 
 /// Evaluates one log.

@@ -110,6 +110,8 @@ pub struct RawConfig {
     pub estimator: RawEstimator,
     /// `[frame]`
     pub frame: RawFrame,
+    /// `[gp]` (see `gp::RawGp`)
+    pub gp: crate::gp::RawGp,
 }
 
 /// The validated configuration.
@@ -119,6 +121,8 @@ pub struct Config {
     pub source: Option<PathBuf>,
     /// Pipeline parameters.
     pub pipeline: PipelineParams,
+    /// The residual GP's `[gp]` section.
+    pub gp: crate::gp::GpConfig,
 }
 
 impl Default for Config {
@@ -152,6 +156,7 @@ impl Config {
     /// Validates raw values.
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator { file: path };
+        let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive("sensors.sigma_alpha_o_rad", s.sigma_alpha_o_rad)?,
@@ -183,6 +188,7 @@ impl Config {
         };
         Ok(Config {
             source: None,
+            gp,
             pipeline: PipelineParams {
                 sigmas,
                 solve,

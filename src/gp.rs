@@ -44,6 +44,8 @@
 use crate::config::ConfigError;
 use crate::pipeline::{Correction, CorrectionInput, ResidualCorrector};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -990,61 +992,65 @@ impl ResidualCorrector for GpCorrector {
     }
 }
 
+/// A random but valid model with `m` inducing points per output (benchmarks and tests).
+pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let outputs = ["x", "y", "z"]
+        .iter()
+        .map(|name| OutputFile {
+            name: name.to_string(),
+            output_mean: rng.random_range(-0.05..0.05),
+            output_scale: rng.random_range(0.01..0.1),
+            kernel: kind,
+            variance: rng.random_range(0.5..2.0),
+            lengthscales: (0..INPUT_DIM).map(|_| rng.random_range(0.5..3.0)).collect(),
+            mean_constant: rng.random_range(-0.1..0.1),
+            noise_variance: 0.01,
+            jitter: 1e-6,
+            predictive_jitter: 0.0,
+            inducing: (0..m)
+                .map(|_| (0..INPUT_DIM).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect(),
+            q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            q_chol: (0..m)
+                .map(|i| {
+                    (0..=i)
+                        .map(|j| {
+                            if i == j {
+                                rng.random_range(0.05..0.3)
+                            } else {
+                                rng.random_range(-0.02..0.02)
+                            }
+                        })
+                        .collect()
+                })
+                .collect(),
+            max_abs_residual_m: Some(0.3),
+        })
+        .collect();
+    ModelFile {
+        format: FORMAT.into(),
+        version: VERSION,
+        input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
+        input_mean: vec![0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0],
+        input_scale: vec![2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0],
+        outputs,
+        coverage: Some(CoverageFile {
+            centres: vec![vec![0.0; INPUT_DIM]],
+            radii: vec![3.0],
+        }),
+        training: TrainingMeta::default(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// A random but valid model with `m` inducing points.
-    pub(crate) fn random_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let outputs = ["x", "y", "z"]
-            .iter()
-            .map(|name| OutputFile {
-                name: name.to_string(),
-                output_mean: rng.random_range(-0.05..0.05),
-                output_scale: rng.random_range(0.01..0.1),
-                kernel: kind,
-                variance: rng.random_range(0.5..2.0),
-                lengthscales: (0..INPUT_DIM).map(|_| rng.random_range(0.5..3.0)).collect(),
-                mean_constant: rng.random_range(-0.1..0.1),
-                noise_variance: 0.01,
-                jitter: 1e-6,
-                predictive_jitter: 0.0,
-                inducing: (0..m)
-                    .map(|_| (0..INPUT_DIM).map(|_| rng.random_range(-2.0..2.0)).collect())
-                    .collect(),
-                q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
-                q_chol: (0..m)
-                    .map(|i| {
-                        (0..=i)
-                            .map(|j| {
-                                if i == j {
-                                    rng.random_range(0.05..0.3)
-                                } else {
-                                    rng.random_range(-0.02..0.02)
-                                }
-                            })
-                            .collect()
-                    })
-                    .collect(),
-                max_abs_residual_m: Some(0.3),
-            })
-            .collect();
-        ModelFile {
-            format: FORMAT.into(),
-            version: VERSION,
-            input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
-            input_mean: vec![0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0],
-            input_scale: vec![2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0],
-            outputs,
-            coverage: Some(CoverageFile {
-                centres: vec![vec![0.0; INPUT_DIM]],
-                radii: vec![3.0],
-            }),
-            training: TrainingMeta::default(),
-        }
+    fn random_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+        synthetic_model(m, seed, kind)
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub mod config;
 pub mod eval;
 pub mod frames;
 pub mod gp;
+pub mod gp_cli;
 pub mod gp_train;
 pub mod log;
 pub mod pipeline;

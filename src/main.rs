@@ -7,7 +7,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use tetherloc::cli;
 use tetherloc::config::Config;
-use tetherloc::pipeline::Pipeline;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -31,6 +30,10 @@ enum Command {
     Replay(cli::ReplayArgs),
     /// Accuracy and covariance consistency against ground truth.
     Evaluate(cli::EvaluateArgs),
+    /// Train the residual GP on flight logs with ground truth.
+    Train(tetherloc::gp_cli::TrainArgs),
+    /// Time GP prediction (fast vs naive) and model loading.
+    BenchGp(tetherloc::gp_cli::BenchGpArgs),
     /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
     Bench(tetherloc::bench::BenchArgs),
 }
@@ -44,8 +47,18 @@ fn run(cli: Cli) -> Result<()> {
     let mut out = stdout.lock();
     match &cli.command {
         Command::Solve(a) => cli::solve(a, &cfg, &mut out),
-        Command::Replay(a) => cli::replay(a, &Pipeline::new(cfg.pipeline), &mut out),
-        Command::Evaluate(a) => cli::evaluate(a, &Pipeline::new(cfg.pipeline), &mut out),
+        Command::Replay(a) => cli::replay(
+            a,
+            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref())?,
+            &mut out,
+        ),
+        Command::Evaluate(a) => cli::evaluate(
+            a,
+            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref())?,
+            &mut out,
+        ),
+        Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),
+        Command::BenchGp(a) => tetherloc::gp_cli::bench_gp(a, &mut out),
         Command::Bench(a) => tetherloc::bench::run(a, &mut out),
     }
 }
