@@ -187,6 +187,12 @@ pub struct EvaluateArgs {
     /// corrected columns.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Write the figures (SVG: error over time, error map, paths, distributions) here.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
+    /// Also write the summary table as Markdown to this file (`-` for stdout).
+    #[arg(long, value_name = "FILE")]
+    pub markdown: Option<PathBuf>,
 }
 
 /// Evaluates one log.
@@ -253,6 +259,19 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
     } else {
         rmses.iter().sum::<f64>() / rmses.len() as f64
     };
+    if let Some(dir) = &args.plot {
+        let files = crate::report::write_plots(dir, &flights, &overall)
+            .with_context(|| format!("cannot write figures to {}", dir.display()))?;
+        tracing::info!("wrote {} figures to {}", files.len(), dir.display());
+    }
+    if let Some(path) = &args.markdown {
+        let md = crate::report::markdown(&flights, &overall, mean_flight_rmse);
+        if path.as_os_str() == "-" {
+            write!(out, "{md}")?;
+        } else {
+            std::fs::write(path, md).with_context(|| format!("cannot write {}", path.display()))?;
+        }
+    }
     if args.json {
         let fl: Vec<Value> = flights
             .iter()

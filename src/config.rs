@@ -77,6 +77,10 @@ pub struct RawEstimator {
     pub min_tension_n: f64,
     /// Maximum out-of-plane component of the drone-side unit tangent (0..1).
     pub max_out_of_plane: f64,
+    /// Unmodelled-error std-dev per axis added to catenary-only covariances (m).
+    pub model_error_m: f64,
+    /// Its part proportional to the tether length (m per m of tether).
+    pub model_error_per_m: f64,
 }
 
 impl Default for RawEstimator {
@@ -86,6 +90,8 @@ impl Default for RawEstimator {
             impossible_sigma: SolveOptions::default().impossible_sigma,
             min_tension_n: h.min_tension_n,
             max_out_of_plane: h.max_out_of_plane,
+            model_error_m: crate::pipeline::ModelError::default().floor_m,
+            model_error_per_m: crate::pipeline::ModelError::default().per_length,
         }
     }
 }
@@ -168,6 +174,10 @@ impl Config {
         let solve = SolveOptions {
             impossible_sigma: v.positive("estimator.impossible_sigma", e.impossible_sigma)?,
         };
+        let model_error = crate::pipeline::ModelError {
+            floor_m: v.range("estimator.model_error_m", e.model_error_m, 0.0, 10.0)?,
+            per_length: v.range("estimator.model_error_per_m", e.model_error_per_m, 0.0, 1.0)?,
+        };
         let health = HealthLimits {
             min_tension_n: v.range("estimator.min_tension_n", e.min_tension_n, 0.0, 1e3)?,
             max_out_of_plane: v.range(
@@ -193,6 +203,7 @@ impl Config {
                 sigmas,
                 solve,
                 health,
+                model_error,
                 frame,
             },
         })

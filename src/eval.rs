@@ -95,6 +95,21 @@ impl ErrorAccumulator {
     }
 }
 
+/// One evaluated sample, kept for the figures.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TracePoint {
+    /// Sample time (s).
+    pub t_s: f64,
+    /// Ground truth (m, base frame).
+    pub truth_m: Vector3<f64>,
+    /// Catenary estimate (m, base frame).
+    pub catenary_m: Vector3<f64>,
+    /// Catenary std-devs per axis (m).
+    pub catenary_sd_m: Vector3<f64>,
+    /// Corrected estimate (m, base frame), when a corrector ran.
+    pub corrected_m: Option<Vector3<f64>>,
+}
+
 /// Everything evaluate reports about one flight.
 #[derive(Debug, Clone, Default)]
 pub struct FlightEval {
@@ -114,6 +129,8 @@ pub struct FlightEval {
     pub corrected: Option<ErrorAccumulator>,
     /// Sum of the gate λ over corrected samples.
     pub lambda_sum: f64,
+    /// Every evaluated sample, in order (for the figures).
+    pub trace: Vec<TracePoint>,
 }
 
 impl FlightEval {
@@ -141,6 +158,18 @@ impl FlightEval {
                     self.clamped += 1;
                 }
                 self.catenary.push(&(e.catenary_m - gt), &e.catenary_cov_m2);
+                let c = &e.catenary_cov_m2;
+                self.trace.push(TracePoint {
+                    t_s,
+                    truth_m: gt,
+                    catenary_m: e.catenary_m,
+                    catenary_sd_m: Vector3::new(
+                        c[(0, 0)].sqrt(),
+                        c[(1, 1)].sqrt(),
+                        c[(2, 2)].sqrt(),
+                    ),
+                    corrected_m: e.lambda.map(|_| e.position_m),
+                });
                 if let Some(lambda) = e.lambda {
                     self.corrected
                         .get_or_insert_with(ErrorAccumulator::default)
@@ -179,6 +208,7 @@ impl FlightEval {
                 .extend(c);
         }
         self.lambda_sum += other.lambda_sum;
+        self.trace.extend_from_slice(&other.trace);
     }
 }
 

@@ -15,3 +15,4 @@ pub mod gp_cli;
 pub mod gp_train;
 pub mod log;
 pub mod pipeline;
+pub mod report;

@@ -165,6 +165,37 @@ impl Default for HealthLimits {
     }
 }
 
+/// Unmodelled systematic error of the catenary (stiffness, friction, sensor bias, tether
+/// dynamics), added to the sensor-noise covariance of catenary-only estimates as an
+/// isotropic per-axis std-dev `floor_m + per_length · L`. The defaults come from the
+/// paper's real flights (Table III: 5.4–6.0 cm 3-D RMSE at L ≈ 3 m, 7.9–9.3 cm at
+/// L ≈ 4.5 m, i.e. about 3.3 and 5 cm per axis), not from the simulator. A GP correction
+/// replaces this term with its own predictive uncertainty.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelError {
+    /// Length-independent part (m).
+    pub floor_m: f64,
+    /// Part proportional to the tether length (m per m).
+    pub per_length: f64,
+}
+
+impl Default for ModelError {
+    fn default() -> Self {
+        Self {
+            floor_m: 0.005,
+            per_length: 0.010,
+        }
+    }
+}
+
+impl ModelError {
+    /// Per-axis variance for a tether length (m²).
+    pub fn variance_m2(&self, length_m: f64) -> f64 {
+        let s = self.floor_m + self.per_length * length_m.max(0.0);
+        s * s
+    }
+}
+
 /// Everything the pipeline needs, validated.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PipelineParams {
@@ -174,6 +205,8 @@ pub struct PipelineParams {
     pub solve: SolveOptions,
     /// Health limits.
     pub health: HealthLimits,
+    /// Model-error term of catenary-only covariances.
+    pub model_error: ModelError,
     /// Base frame placement in local NED.
     pub frame: BaseFrame,
 }
@@ -185,8 +218,11 @@ pub struct Estimate {
     pub t_s: f64,
     /// Catenary position in the base frame (m), before any correction.
     pub catenary_m: Vector3<f64>,
-    /// Catenary covariance in the base frame (m²).
+    /// Catenary-only covariance in the base frame (m²): sensor noise plus the model-error
+    /// term.
     pub catenary_cov_m2: Matrix3<f64>,
+    /// Sensor-noise part of it alone (`J Σ Jᵀ`, paper section III-B) (m²).
+    pub sensor_cov_m2: Matrix3<f64>,
     /// Final position in the base frame (m) (corrected if a corrector applied).
     pub position_m: Vector3<f64>,
     /// Final covariance in the base frame (m²).
@@ -270,24 +306,29 @@ impl Pipeline {
             length_m: s.length_m,
         };
         let sol = catenary::solve(&m, &p.sigmas, &p.solve)?;
+        let catenary_cov_m2 =
+            sol.covariance_m2 + Matrix3::identity() * p.model_error.variance_m2(m.length_m);
         let (mut position_m, mut covariance_m2, mut lambda) =
-            (sol.position_m, sol.covariance_m2, None);
+            (sol.position_m, catenary_cov_m2, None);
         if let Some(corrector) = &self.corrector {
-            if let Some(c) = corrector.correct(&CorrectionInput {
+            // The corrector's added covariance stands in for the model-error term.
+            match corrector.correct(&CorrectionInput {
                 position_m: sol.position_m,
                 measurement: m,
             }) {
-                position_m += c.delta_m;
-                covariance_m2 += c.added_cov_m2;
-                lambda = Some(c.lambda);
-            } else {
-                lambda = Some(0.0);
+                Some(c) => {
+                    position_m += c.delta_m;
+                    covariance_m2 = sol.covariance_m2 + c.added_cov_m2;
+                    lambda = Some(c.lambda);
+                }
+                None => lambda = Some(0.0),
             }
         }
         Ok(Estimate {
             t_s: s.t_s,
             catenary_m: sol.position_m,
-            catenary_cov_m2: sol.covariance_m2,
+            catenary_cov_m2,
+            sensor_cov_m2: sol.covariance_m2,
             position_m,
             covariance_m2,
             position_ned_m: p.frame.point_to_ned(&position_m),

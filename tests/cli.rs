@@ -61,7 +61,18 @@ fn write_offset_log(path: &Path, n: usize, offset: [f64; 3]) {
 
 #[test]
 fn solve_json_on_the_table_ii_sample() {
-    let o = run(&["solve", "--alpha-o", "1.774", "--beta-o", "0.841", "--beta-d", "1.117", "--length", "4.284", "--json"]);
+    let o = run(&[
+        "solve",
+        "--alpha-o",
+        "1.774",
+        "--beta-o",
+        "0.841",
+        "--beta-d",
+        "1.117",
+        "--length",
+        "4.284",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert!((v["x_m"].as_f64().unwrap() + 0.46693).abs() < 1e-5);
@@ -76,9 +87,36 @@ fn solve_json_on_the_table_ii_sample() {
 #[test]
 fn solve_impossible_input_fails_with_one_line() {
     for args in [
-        ["--alpha-o", "0", "--beta-o", "1.0", "--beta-d", "0.2", "--length", "3"],
-        ["--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "-1"],
-        ["--alpha-o", "nan", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"],
+        [
+            "--alpha-o",
+            "0",
+            "--beta-o",
+            "1.0",
+            "--beta-d",
+            "0.2",
+            "--length",
+            "3",
+        ],
+        [
+            "--alpha-o",
+            "0",
+            "--beta-o",
+            "0.5",
+            "--beta-d",
+            "0.9",
+            "--length",
+            "-1",
+        ],
+        [
+            "--alpha-o",
+            "nan",
+            "--beta-o",
+            "0.5",
+            "--beta-d",
+            "0.9",
+            "--length",
+            "3",
+        ],
     ] {
         let mut all = vec!["solve"];
         all.extend_from_slice(&args);
@@ -100,7 +138,10 @@ fn replay_writes_one_row_per_sample() {
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(&out).unwrap();
     let mut lines = text.lines();
-    assert_eq!(lines.next().unwrap(), "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status");
+    assert_eq!(
+        lines.next().unwrap(),
+        "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status"
+    );
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len(), 50);
     let cells: Vec<&str> = rows[3].split(',').collect();
@@ -118,7 +159,12 @@ fn evaluate_reports_known_error_and_skips_rows_without_truth() {
     let (a, b) = (dir.join("a.csv"), dir.join("b.csv"));
     write_offset_log(&a, 100, [0.03, 0.0, -0.04]); // |offset| = 0.05
     write_offset_log(&b, 40, [0.0, 0.1, 0.0]);
-    let o = run(&["evaluate", a.to_str().unwrap(), b.to_str().unwrap(), "--json"]);
+    let o = run(&[
+        "evaluate",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     let f = &v["flights"];
@@ -138,7 +184,10 @@ fn evaluate_reports_known_error_and_skips_rows_without_truth() {
     // The text table names both flights and the overall row.
     let o = run(&["evaluate", a.to_str().unwrap(), b.to_str().unwrap()]);
     let t = stdout(&o);
-    assert!(t.contains("a.csv") && t.contains("b.csv") && t.contains("overall"), "{t}");
+    assert!(
+        t.contains("a.csv") && t.contains("b.csv") && t.contains("overall"),
+        "{t}"
+    );
 }
 
 #[test]
@@ -147,10 +196,26 @@ fn bad_logs_fail_with_file_line_and_column() {
     let h = "t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,gt_x_m,gt_y_m,gt_z_m\n";
     let good = "0,1,0.5,0.9,3,0,0,1\n";
     let cases = [
-        ("truncated", format!("{h}{good}0.1,1,0.5\n"), ":3: column `beta_d_rad`: truncated row"),
-        ("text", format!("{h}{good}0.1,1,high,0.9,3,0,0,1\n"), ":3: column `beta_o_rad`: not a number"),
-        ("nan", format!("{h}{good}0.1,NaN,0.5,0.9,3,0,0,1\n"), ":3: column `alpha_o_rad`: non-finite value NaN"),
-        ("missing", "t_s,alpha_o_rad,beta_d_rad,length_m\n0,1,0.9,3\n".to_string(), ":1: column `beta_o_rad`: required column is missing"),
+        (
+            "truncated",
+            format!("{h}{good}0.1,1,0.5\n"),
+            ":3: column `beta_d_rad`: truncated row",
+        ),
+        (
+            "text",
+            format!("{h}{good}0.1,1,high,0.9,3,0,0,1\n"),
+            ":3: column `beta_o_rad`: not a number",
+        ),
+        (
+            "nan",
+            format!("{h}{good}0.1,NaN,0.5,0.9,3,0,0,1\n"),
+            ":3: column `alpha_o_rad`: non-finite value NaN",
+        ),
+        (
+            "missing",
+            "t_s,alpha_o_rad,beta_d_rad,length_m\n0,1,0.9,3\n".to_string(),
+            ":1: column `beta_o_rad`: required column is missing",
+        ),
     ];
     for (name, text, want) in cases {
         let path = dir.join(format!("{name}.csv"));
@@ -159,7 +224,10 @@ fn bad_logs_fail_with_file_line_and_column() {
             let o = run(&[cmd, path.to_str().unwrap()]);
             assert!(!o.status.success(), "{cmd} {name}");
             let err = stderr(&o);
-            assert!(err.contains(&format!("{}{want}", path.display())), "{cmd} {name}: {err}");
+            assert!(
+                err.contains(&format!("{}{want}", path.display())),
+                "{cmd} {name}: {err}"
+            );
             assert_eq!(err.trim().lines().count(), 1, "{err}");
             assert!(!err.contains("panicked"), "{err}");
         }
@@ -174,12 +242,39 @@ fn config_typo_names_key_and_file() {
     let dir = scratch("config");
     let cfg = dir.join("bad.toml");
     std::fs::write(&cfg, "[sensors]\nsigma_beta_0_rad = 0.01\n").unwrap();
-    let o = run(&["--config", cfg.to_str().unwrap(), "solve", "--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"]);
+    let o = run(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "solve",
+        "--alpha-o",
+        "0",
+        "--beta-o",
+        "0.5",
+        "--beta-d",
+        "0.9",
+        "--length",
+        "3",
+    ]);
     assert!(!o.status.success());
     let err = stderr(&o);
-    assert!(err.contains("bad.toml") && err.contains("sigma_beta_0_rad"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("sigma_beta_0_rad"),
+        "{err}"
+    );
     // The shipped config works.
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/config.toml");
-    let o = run(&["--config", shipped, "solve", "--alpha-o", "0", "--beta-o", "0.5", "--beta-d", "0.9", "--length", "3"]);
+    let o = run(&[
+        "--config",
+        shipped,
+        "solve",
+        "--alpha-o",
+        "0",
+        "--beta-o",
+        "0.5",
+        "--beta-d",
+        "0.9",
+        "--length",
+        "3",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
