@@ -36,6 +36,8 @@ enum Command {
     BenchGp(tetherloc::gp_cli::BenchGpArgs),
     /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
     Bench(tetherloc::bench::BenchArgs),
+    /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
+    Sim(tetherloc::sim::cli::SimArgs),
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -60,6 +62,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),
         Command::BenchGp(a) => tetherloc::gp_cli::bench_gp(a, &mut out),
         Command::Bench(a) => tetherloc::bench::run(a, &mut out),
+        Command::Sim(a) => tetherloc::sim::cli::run(a, &cfg.sim, &mut out),
     }
 }
 

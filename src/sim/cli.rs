@@ -1,0 +1,307 @@
+//! `tetherloc sim`: one flight to a log v1 file, the paper's campaign to a directory, or
+//! the speed benchmark (`--bench`). The only part of the simulator with I/O and a clock;
+//! progress bars go to stderr.
+
+use super::{simulate, FlightSpec, Shape, SimConfig};
+use crate::log::{LogRow, LogWriter};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `tetherloc sim` arguments.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// Trajectory shape.
+    #[arg(long, value_enum, default_value_t = Shape::Circle)]
+    pub shape: Shape,
+    /// Characteristic size (m): radius (circle, sine), side (triangle), half-width
+    /// (eight), disc radius (waypoints).
+    #[arg(long, default_value_t = 1.5)]
+    pub size: f64,
+    /// Flight height (m).
+    #[arg(long, default_value_t = 2.0)]
+    pub height: f64,
+    /// Shape centre in the base frame (m): X Y.
+    #[arg(long, num_args = 2, value_names = ["X", "Y"], allow_hyphen_values = true)]
+    pub center: Option<Vec<f64>>,
+    /// Speed along the shape (m/s).
+    #[arg(long, default_value_t = 0.2)]
+    pub speed: f64,
+    /// Laps of the shape.
+    #[arg(long, default_value_t = 2.0)]
+    pub laps: f64,
+    /// Gravity (m/s²): Earth 9.81, Mars 3.71, Moon 1.62.
+    #[arg(long, default_value_t = 9.81)]
+    pub gravity: f64,
+    /// Seed of the flight (or of the campaign).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output log file (single flight).
+    #[arg(short = 'o', long, required_unless_present_any = ["campaign", "bench"])]
+    pub output: Option<PathBuf>,
+    /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["output", "bench"])]
+    pub campaign: Option<PathBuf>,
+    /// Time a 3-minute flight and print the speed against real time.
+    #[arg(long)]
+    pub bench: bool,
+}
+
+impl SimArgs {
+    fn spec(&self) -> Result<FlightSpec> {
+        let center = match &self.center {
+            Some(c) if c.len() == 2 => [c[0], c[1]],
+            Some(_) => bail!("--center takes two numbers"),
+            None => [0.0, 0.0],
+        };
+        let spec = FlightSpec {
+            shape: self.shape,
+            size_m: self.size,
+            height_m: self.height,
+            center_m: center,
+            speed_mps: self.speed,
+            laps: self.laps,
+            gravity_mps2: self.gravity,
+            seed: self.seed,
+            ..FlightSpec::default()
+        };
+        check_spec(&spec)?;
+        Ok(spec)
+    }
+}
+
+/// Rejects flights the simulator cannot fly sensibly.
+fn check_spec(s: &FlightSpec) -> Result<()> {
+    let ok = |x: f64, lo: f64, hi: f64| x.is_finite() && x >= lo && x <= hi;
+    if !ok(s.size_m, 0.1, 20.0) {
+        bail!("--size must be within [0.1, 20] m, got {}", s.size_m);
+    }
+    if !ok(s.height_m, 0.8, 20.0) {
+        bail!("--height must be within [0.8, 20] m, got {}", s.height_m);
+    }
+    if !ok(s.speed_mps, 0.01, 3.0) {
+        bail!("--speed must be within [0.01, 3] m/s, got {}", s.speed_mps);
+    }
+    if !ok(s.laps, 0.1, 100.0) {
+        bail!("--laps must be within [0.1, 100], got {}", s.laps);
+    }
+    if !ok(s.gravity_mps2, 0.1, 30.0) {
+        bail!(
+            "--gravity must be within [0.1, 30] m/s², got {}",
+            s.gravity_mps2
+        );
+    }
+    if !s.center_m.iter().all(|c| ok(*c, -50.0, 50.0)) {
+        bail!("--center must be within ±50 m");
+    }
+    Ok(())
+}
+
+/// Runs `tetherloc sim`; messages go to `out`, progress bars to stderr.
+pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
+    if args.bench {
+        return bench(cfg, out);
+    }
+    if let Some(dir) = &args.campaign {
+        return campaign(dir, args.seed, cfg, out);
+    }
+    let spec = args.spec()?;
+    let path = args.output.as_ref().context("-o FLIGHT.csv is required")?;
+    let bar = bar(1, "simulating");
+    let rows = simulate(&spec, cfg, &mut |f| bar.set_position((f * 1000.0) as u64));
+    bar.finish_and_clear();
+    write_log(path, &rows)?;
+    writeln!(
+        out,
+        "{}: {} samples, {:.1} s of flight",
+        path.display(),
+        rows.len(),
+        rows.last().map_or(0.0, |r| r.t_s)
+    )?;
+    Ok(())
+}
+
+fn bar(flights: u64, msg: &str) -> ProgressBar {
+    let bar = ProgressBar::new(1000 * flights);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {percent:>3}% eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(msg.to_string());
+    bar
+}
+
+/// Writes one log v1 file (creating its directory).
+pub fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = LogWriter::new(BufWriter::new(file))
+        .with_context(|| format!("writing {}", path.display()))?;
+    for r in rows {
+        w.write(r)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    w.finish()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// One flight of a campaign: file stem and spec.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CampaignFlight {
+    /// `train/…` or `test/…`, without `.csv`.
+    pub name: String,
+    /// What to fly.
+    pub spec: FlightSpec,
+}
+
+/// The paper's campaign for a seed: 25 training flights (circles, triangles,
+/// figure-eights and sine-altitude circles of mixed sizes, heights, speeds and centre
+/// offsets) and one test flight per Table III configuration. Pure.
+pub fn campaign_flights(seed: u64) -> Vec<CampaignFlight> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xCA4F_A160);
+    let shapes = [
+        Shape::Circle,
+        Shape::Triangle,
+        Shape::Eight,
+        Shape::Circle,
+        Shape::Triangle,
+        Shape::Sine,
+    ];
+    let mut v = Vec::new();
+    for i in 0..25 {
+        let shape = shapes[i % shapes.len()];
+        let size: f64 = rng.random_range(1.0..2.8);
+        let height = (size + rng.random_range(0.3..1.3)).min(4.0);
+        let speed: f64 = rng.random_range(0.15..0.3);
+        let off = rng.random_range(0.0..0.5);
+        let az = rng.random_range(0.0..std::f64::consts::TAU);
+        let center = if i % 3 == 2 {
+            [off * az.cos(), off * az.sin()]
+        } else {
+            [0.0, 0.0]
+        };
+        let spec = FlightSpec {
+            shape,
+            size_m: (size * 10.0).round() / 10.0,
+            height_m: (height * 10.0).round() / 10.0,
+            center_m: center,
+            speed_mps: (speed * 100.0).round() / 100.0,
+            laps: if shape == Shape::Triangle { 2.0 } else { 1.5 },
+            gravity_mps2: 9.81,
+            sine_amplitude_m: 0.4,
+            seed: seed.wrapping_mul(1000).wrapping_add(i as u64 + 1),
+        };
+        v.push(CampaignFlight {
+            name: format!(
+                "train/{:02}_{}_{:.1}m_{:.1}h",
+                i + 1,
+                shape.as_str(),
+                spec.size_m,
+                spec.height_m
+            ),
+            spec,
+        });
+    }
+    let tests = [
+        (Shape::Circle, 1.5, 2.0, 2.0),
+        (Shape::Circle, 2.5, 3.5, 1.5),
+        (Shape::Triangle, 1.5, 2.0, 3.0),
+        (Shape::Triangle, 2.5, 3.5, 2.0),
+        (Shape::Eight, 1.5, 2.0, 1.5),
+        (Shape::Sine, 1.5, 2.0, 2.0),
+    ];
+    for (k, (shape, size, height, laps)) in tests.into_iter().enumerate() {
+        let spec = FlightSpec {
+            shape,
+            size_m: size,
+            height_m: height,
+            center_m: [0.0, 0.0],
+            speed_mps: 0.2,
+            laps,
+            gravity_mps2: 9.81,
+            sine_amplitude_m: 0.4,
+            seed: seed.wrapping_mul(1000).wrapping_add(500 + k as u64),
+        };
+        v.push(CampaignFlight {
+            name: format!("test/{}_{:.1}m_{:.1}h", shape.as_str(), size, height),
+            spec,
+        });
+    }
+    v
+}
+
+fn campaign(dir: &Path, seed: u64, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
+    let flights = campaign_flights(seed);
+    let bar = bar(flights.len() as u64, "campaign");
+    let start = Instant::now();
+    let mut total = 0usize;
+    for (k, f) in flights.iter().enumerate() {
+        bar.set_message(f.name.clone());
+        let base = 1000 * k as u64;
+        let rows = simulate(&f.spec, cfg, &mut |x| {
+            bar.set_position(base + (x * 1000.0) as u64)
+        });
+        let path = dir.join(format!("{}.csv", f.name));
+        write_log(&path, &rows)?;
+        total += rows.len();
+        bar.println(format!("{}: {} samples", path.display(), rows.len()));
+    }
+    bar.finish_and_clear();
+    writeln!(
+        out,
+        "campaign: {} flights ({} train, {} test), {} samples, {:.1} s",
+        flights.len(),
+        flights
+            .iter()
+            .filter(|f| f.name.starts_with("train/"))
+            .count(),
+        flights
+            .iter()
+            .filter(|f| f.name.starts_with("test/"))
+            .count(),
+        total,
+        start.elapsed().as_secs_f64()
+    )?;
+    Ok(())
+}
+
+/// The benchmark: a circle of 2.5 m at 3.5 m height with as many laps as make a
+/// 3-minute flight, timed against real time (the baseline a live source must keep up
+/// with). Prints seconds and the real-time factor; never asserts.
+fn bench(cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
+    let mut spec = FlightSpec {
+        shape: Shape::Circle,
+        size_m: 2.5,
+        height_m: 3.5,
+        laps: 1.0,
+        ..FlightSpec::default()
+    };
+    // Scale the laps so the flight lasts 180 s.
+    let d1 = super::FlightSim::new(&spec, cfg).duration_s();
+    let lap = std::f64::consts::TAU * spec.size_m / spec.speed_mps;
+    spec.laps = (1.0 + (180.0 - d1) / lap).max(0.1);
+    let start = Instant::now();
+    let rows = simulate(&spec, cfg, &mut |_| {});
+    let wall = start.elapsed().as_secs_f64();
+    let flight = rows.last().map_or(0.0, |r| r.t_s);
+    writeln!(
+        out,
+        "bench-sim: {:.1} s flight ({} samples, {} segments) simulated in {:.2} s wall = {:.0}x real time ({:.2} s per simulated minute)",
+        flight,
+        rows.len(),
+        cfg.segments,
+        wall,
+        flight / wall.max(1e-9),
+        wall / flight.max(1e-9) * 60.0
+    )?;
+    Ok(())
+}
