@@ -30,16 +30,12 @@ pub struct BenchArgs {
     pub repeat: usize,
 }
 
-/// The paper's closed form and partial derivatives, literally (section III-A/B).
-fn paper_solve(m: &TetherMeasurement, sig: &SensorSigmas) -> ([f64; 3], Matrix3<f64>) {
+/// The paper's partial derivatives, literally (section III-B, eqs. uncertainty to
+/// uncertaintyend): ∂(x, y, z)/∂(αo, βo, βd, L), valid for |β| < π/2 and `D ≠ 0`.
+pub fn paper_jacobian(m: &TetherMeasurement) -> Matrix3x4<f64> {
     let (l, al, bo, bd) = (m.length_m, m.alpha_o_rad, m.beta_o_rad, m.beta_d_rad);
     let (tbo, tbd) = (bo.tan(), bd.tan());
     let d = tbd - tbo;
-    let a = l / d;
-    let b = -a * tbo.asinh();
-    let c = -a * (b / a).cosh();
-    let r = b + a * tbd.asinh();
-    let z = a * ((r - b) / a).cosh() + c;
     let (sa, ca) = al.sin_cos();
     let (so, sd) = (tbo.asinh(), tbd.asinh());
     let (co, cd) = (bo.cos().abs(), bd.cos().abs());
@@ -56,6 +52,21 @@ fn paper_solve(m: &TetherMeasurement, sig: &SensorSigmas) -> ([f64; 3], Matrix3<
          l * (-(tbd * tbo + 1.0) * cd + 1.0 / co) / (d * d * cd * cd),
          bb / d,
     );
+    j
+}
+
+/// The paper's closed form (section III-A, `a, b, c` and cosh), literally, with its
+/// partial derivatives and `J Σ Jᵀ`: the baseline of the per-sample benchmark.
+fn paper_solve(m: &TetherMeasurement, sig: &SensorSigmas) -> ([f64; 3], Matrix3<f64>) {
+    let (l, al, bo, bd) = (m.length_m, m.alpha_o_rad, m.beta_o_rad, m.beta_d_rad);
+    let (tbo, tbd) = (bo.tan(), bd.tan());
+    let a = l / (tbd - tbo);
+    let b = -a * tbo.asinh();
+    let c = -a * (b / a).cosh();
+    let r = b + a * tbd.asinh();
+    let z = a * ((r - b) / a).cosh() + c;
+    let (sa, ca) = al.sin_cos();
+    let j = paper_jacobian(m);
     ([r * ca, r * sa, z], j * sig.covariance() * j.transpose())
 }
 

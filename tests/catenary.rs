@@ -8,6 +8,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use std::f64::consts::{FRAC_PI_2, PI};
+use tetherloc::bench::paper_jacobian;
 use tetherloc::catenary::{
     position, position_and_jacobian, propagate, solve, SensorSigmas, SolveOptions, SolveStatus,
     TetherMeasurement,
@@ -118,24 +119,7 @@ fn jacobian_equals_the_papers_partial_derivatives() {
         (-0.4, 0.2, 0.9, 2.0),
         (2.5, -0.3, 1.3, 7.0),
     ] {
-        let (tbo, tbd) = (f64::tan(bo), f64::tan(bd));
-        let (so, sd) = (tbo.asinh(), tbd.asinh());
-        let (co, cd) = (f64::cos(bo).abs(), f64::cos(bd).abs());
-        let d = tbd - tbo;
-        let ds = sd - so;
-        let ao = d / co - ds / (co * co);
-        let ad = d / cd + (so - sd) / (cd * cd);
-        let b = 1.0 / cd - 1.0 / co;
-        let (sa, ca) = f64::sin_cos(alpha);
-        #[rustfmt::skip]
-        let paper = Matrix3x4::new(
-            -l * ds * sa / d, -l * ao * ca / (d * d), l * ad * ca / (d * d), ds * ca / d,
-             l * ds * ca / d, -l * ao * sa / (d * d), l * ad * sa / (d * d), ds * sa / d,
-             0.0,
-             l * (-(tbd * tbo + 1.0) * co + 1.0 / cd) / (d * d * co * co),
-             l * (-(tbd * tbo + 1.0) * cd + 1.0 / co) / (d * d * cd * cd),
-             b / d,
-        );
+        let paper = paper_jacobian(&meas(alpha, bo, bd, l));
         let (_, ours) = position_and_jacobian(&meas(alpha, bo, bd, l));
         assert!(
             (ours - paper).abs().max() < 1e-9 * paper.abs().max(),
