@@ -41,6 +41,9 @@
 //! is `ρ = min_j ‖x_n − c_j‖ / r_j` (≤ 1 inside the training cloud), and `λ_cov` ramps
 //! linearly from 1 at `ρ = 1` to 0 at `ρ = 1 + coverage_margin`.
 
+// Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
+#![allow(clippy::needless_range_loop)]
+
 use crate::config::ConfigError;
 use crate::pipeline::{Correction, CorrectionInput, ResidualCorrector};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
@@ -278,9 +281,12 @@ struct OutputModel {
     inv_ls: [f64; INPUT_DIM],
     /// `Z/ℓ`, row-major `m × 7`.
     z_scaled: Vec<f64>,
-    /// `L⁻ᵀ m`.
+    /// `L⁻ᵀ m`, zero-padded to a multiple of 4.
     alpha: Vec<f64>,
-    /// `Q` packed upper triangle by rows, diagonal halved (so `kᵀQk = 2 Σ_i k_i row_i·k[i..]`).
+    /// Inducing points.
+    m: usize,
+    /// Upper triangle of `Q` by rows, diagonal halved, each row padded to whole 4-lane
+    /// vectors (see `OutputModel::new`), so `kᵀQk = 2 Σ_i k_i row_i·k[4⌊i/4⌋..]`.
     q_packed: Vec<f64>,
     /// `k(x, x) + predictive_jitter`.
     prior_var: f64,
@@ -488,12 +494,22 @@ impl GpModel {
                 format!("has {} outputs, expected {OUTPUT_DIM}", file.outputs.len()),
             ));
         }
-        let outputs = file
-            .outputs
-            .iter()
-            .enumerate()
-            .map(|(j, o)| OutputModel::new(o, &format!("outputs[{j}]"), &c))
-            .collect::<Result<Vec<_>, _>>()?;
+        // The three factorisations are independent: one thread each.
+        let outputs = std::thread::scope(|scope| {
+            let handles: Vec<_> = file
+                .outputs
+                .iter()
+                .enumerate()
+                .map(|(j, o)| {
+                    let c = &c;
+                    scope.spawn(move || OutputModel::new(o, &format!("outputs[{j}]"), c))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("factorisation thread panicked"))
+                .collect::<Result<Vec<_>, _>>()
+        })?;
         let coverage = match &file.coverage {
             None => None,
             Some(cov) => {
@@ -526,7 +542,7 @@ impl GpModel {
 
     /// Number of inducing points of output `j`.
     pub fn inducing(&self, j: usize) -> usize {
-        self.outputs[j].alpha.len()
+        self.outputs[j].m
     }
 
     /// Observation-noise variance per axis (m²).
@@ -581,6 +597,18 @@ impl GpModel {
         }
     }
 
+    /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
+    /// variance (the benchmark uses it to split the cost).
+    pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
+        let xn = self.normalise(x);
+        let mut k = Vec::new();
+        Vector3::from_fn(|j, _| {
+            let o = &self.outputs[j];
+            o.kernel_vector(&xn, &mut k);
+            o.output_mean + o.output_scale * (o.mean_constant + dot(&k, &o.alpha))
+        })
+    }
+
     /// The same prediction the textbook way (per-sample triangular solves, DESIGN.md's
     /// whitened formula); for tests and the benchmark baseline.
     pub fn predict_naive(&self, x: &[f64; INPUT_DIM]) -> Prediction {
@@ -588,8 +616,7 @@ impl GpModel {
         let mut mean_m = Vector3::zeros();
         let mut var_m2 = Vector3::zeros();
         for (j, o) in self.outputs.iter().enumerate() {
-            let m = o.alpha.len();
-            let k = DVector::from_fn(m, |i, _| {
+            let k = DVector::from_fn(o.m, |i, _| {
                 let z = &o.z_scaled[i * INPUT_DIM..(i + 1) * INPUT_DIM];
                 let u: f64 = (0..INPUT_DIM)
                     .map(|d| (z[d] - xn[d] * o.inv_ls[d]).powi(2))
@@ -641,7 +668,10 @@ impl OutputModel {
         if o.q_chol.len() != m {
             return Err(c.invalid(
                 f("q_chol"),
-                format!("has {} rows, expected {m} (one per inducing point)", o.q_chol.len()),
+                format!(
+                    "has {} rows, expected {m} (one per inducing point)",
+                    o.q_chol.len()
+                ),
             ));
         }
         let mut q_chol = DMatrix::zeros(m, m);
@@ -650,7 +680,10 @@ impl OutputModel {
             if row[i] <= 0.0 {
                 return Err(GpError::NotPositiveDefinite {
                     name: c.name.to_string(),
-                    what: format!("{at}: variational covariance (q_chol[{i}][{i}] = {} ≤ 0)", row[i]),
+                    what: format!(
+                        "{at}: variational covariance (q_chol[{i}][{i}] = {} ≤ 0)",
+                        row[i]
+                    ),
                 });
             }
             for (jj, v) in row.iter().enumerate() {
@@ -675,7 +708,9 @@ impl OutputModel {
         let l = chol.l();
         // A pivot this small is a numerically singular K_uu: the factor would amplify
         // rounding into the prediction by ~1/pivot.
-        let min_pivot2 = (0..m).map(|i| l[(i, i)] * l[(i, i)]).fold(f64::INFINITY, f64::min);
+        let min_pivot2 = (0..m)
+            .map(|i| l[(i, i)] * l[(i, i)])
+            .fold(f64::INFINITY, f64::min);
         if min_pivot2 < 1e-12 * (o.variance + o.jitter) {
             return Err(GpError::NotPositiveDefinite {
                 name: c.name.to_string(),
@@ -691,23 +726,34 @@ impl OutputModel {
                 what: format!("{at}: chol(K_uu)"),
             })?;
         let q_mean = DVector::from_column_slice(&o.q_mean);
-        let alpha = linv.tr_mul(&q_mean);
-        // Q = L⁻ᵀ (I − L_S L_Sᵀ) L⁻¹ = L⁻ᵀL⁻¹ − TᵀT with T = L_Sᵀ L⁻¹.
-        let t = q_chol.tr_mul(&linv);
-        let q = linv.tr_mul(&linv) - t.tr_mul(&t);
-        let mut q_packed = Vec::with_capacity(m * (m + 1) / 2);
+        let linv_t = linv.transpose();
+        let alpha = &linv_t * &q_mean;
+        // Q = L⁻ᵀ (I − L_S L_Sᵀ) L⁻¹ = L⁻ᵀL⁻¹ − TᵀT with T = L_Sᵀ L⁻¹ (plain products:
+        // they go to the blocked GEMM, the transposed-product helpers do not).
+        let t = q_chol.transpose() * &linv;
+        let q = &linv_t * &linv - t.transpose() * &t;
+        // Row i holds columns 4⌊i/4⌋ .. m_pad (zeros left of the diagonal and past m), so
+        // every row is whole 4-lane vectors starting at an aligned column of `k`.
+        let m_pad = m.div_ceil(4) * 4;
+        let mut q_packed = Vec::with_capacity(m * (m_pad + 4) / 2);
         for i in 0..m {
-            q_packed.push(0.5 * q[(i, i)]);
-            for jj in i + 1..m {
-                q_packed.push(0.5 * (q[(i, jj)] + q[(jj, i)]));
+            for jj in (i & !3)..m_pad {
+                q_packed.push(match jj {
+                    _ if jj < i || jj >= m => 0.0,
+                    _ if jj == i => 0.5 * q[(i, i)],
+                    _ => 0.5 * (q[(i, jj)] + q[(jj, i)]),
+                });
             }
         }
+        let mut alpha = alpha.as_slice().to_vec();
+        alpha.resize(m_pad, 0.0);
         Ok(OutputModel {
             kind,
             variance: o.variance,
             inv_ls,
             z_scaled,
-            alpha: alpha.as_slice().to_vec(),
+            alpha,
+            m,
             q_packed,
             prior_var: o.variance + o.predictive_jitter,
             mean_constant: o.mean_constant,
@@ -721,12 +767,11 @@ impl OutputModel {
         })
     }
 
-    /// Normalised mean and latent variance; `k` is scratch space.
-    fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) -> (f64, f64) {
+    /// `k(Z, x)` into `k`.
+    fn kernel_vector(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.inv_ls[d]);
-        let m = self.alpha.len();
         k.clear();
-        k.reserve(m);
+        k.reserve(self.alpha.len());
         for z in self.z_scaled.chunks_exact(INPUT_DIM) {
             let mut u = 0.0;
             for d in 0..INPUT_DIM {
@@ -735,39 +780,30 @@ impl OutputModel {
             }
             k.push(self.variance * self.kind.f(u));
         }
+        k.resize(self.alpha.len(), 0.0);
+    }
+
+    /// Normalised mean and latent variance; `k` is scratch space.
+    fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) -> (f64, f64) {
+        self.kernel_vector(xn, k);
         let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = packed_quad(&self.q_packed, k);
+        let quad = packed_quad(&self.q_packed, k, self.m);
         (mean, (self.prior_var - quad).max(0.0))
     }
 }
 
-#[inline(always)]
 fn dot_generic(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f64; 8];
-    let chunks = n / 8;
-    for c in 0..chunks {
-        let (x, y) = (&a[c * 8..c * 8 + 8], &b[c * 8..c * 8 + 8]);
-        for l in 0..8 {
-            acc[l] = x[l].mul_add(y[l], acc[l]);
-        }
-    }
-    let mut s = 0.0;
-    for i in chunks * 8..n {
-        s += a[i] * b[i];
-    }
-    s + ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-#[inline(always)]
-fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
-    let m = k.len();
+fn packed_quad_generic(q: &[f64], k: &[f64], m: usize) -> f64 {
+    let m_pad = k.len();
     let mut off = 0;
     let mut acc = 0.0;
     for i in 0..m {
-        let len = m - i;
-        acc += k[i] * dot_generic(&q[off..off + len], &k[i..]);
+        let start = i & !3;
+        let len = m_pad - start;
+        acc += k[i] * dot_generic(&q[off..off + len], &k[start..]);
         off += len;
     }
     2.0 * acc
@@ -775,35 +811,54 @@ fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn packed_quad_avx2(q: &[f64], k: &[f64]) -> f64 {
-    packed_quad_generic(q, k)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dot_avx2(a: &[f64], b: &[f64]) -> f64 {
-    dot_generic(a, b)
-}
-
-/// `kᵀ Q k` for `Q` packed as in `OutputModel::q_packed`; AVX2/FMA when the CPU has it.
-fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    {
-        // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { packed_quad_avx2(q, k) };
+unsafe fn packed_quad_avx2(q: &[f64], k: &[f64], m: usize) -> f64 {
+    use std::arch::x86_64::*;
+    let m_pad = k.len();
+    debug_assert_eq!(m_pad % 4, 0);
+    let mut total = _mm256_setzero_pd();
+    let mut off = 0;
+    for i in 0..m {
+        let start = i & !3;
+        let len = m_pad - start;
+        assert!(off + len <= q.len());
+        // SAFETY: `off + len ≤ q.len()` (asserted) and `start + len = m_pad = k.len()`;
+        // `len` is a multiple of 4, so every 4-lane load is in bounds.
+        let (qp, kp) = (q.as_ptr().add(off), k.as_ptr().add(start));
+        let (mut a0, mut a1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+        let mut c = 0;
+        while c + 8 <= len {
+            a0 = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(c)), _mm256_loadu_pd(kp.add(c)), a0);
+            a1 = _mm256_fmadd_pd(
+                _mm256_loadu_pd(qp.add(c + 4)),
+                _mm256_loadu_pd(kp.add(c + 4)),
+                a1,
+            );
+            c += 8;
+        }
+        if c < len {
+            a0 = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(c)), _mm256_loadu_pd(kp.add(c)), a0);
+        }
+        total = _mm256_fmadd_pd(_mm256_set1_pd(k[i]), _mm256_add_pd(a0, a1), total);
+        off += len;
     }
-    packed_quad_generic(q, k)
+    let mut lanes = [0.0f64; 4];
+    _mm256_storeu_pd(lanes.as_mut_ptr(), total);
+    2.0 * ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
 }
 
-/// Dot product; AVX2/FMA when the CPU has it.
+/// `kᵀ Q k` for `Q` packed as in `OutputModel::q_packed` (`k` zero-padded to a multiple of
+/// 4, `m` real entries); AVX2/FMA when the CPU has it.
+fn packed_quad(q: &[f64], k: &[f64], m: usize) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { packed_quad_avx2(q, k, m) };
+    }
+    packed_quad_generic(q, k, m)
+}
+
+/// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`).
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    {
-        // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { dot_avx2(a, b) };
-    }
     dot_generic(a, b)
 }
 
@@ -931,7 +986,10 @@ impl GpConfig {
             ("coverage_margin", raw.coverage_margin),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(invalid(key, format!("must be a finite number > 0, got {v}")));
+                return Err(invalid(
+                    key,
+                    format!("must be a finite number > 0, got {v}"),
+                ));
             }
         }
         if raw.s_max_m <= raw.s_min_m {
@@ -1009,7 +1067,11 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
             jitter: 1e-6,
             predictive_jitter: 0.0,
             inducing: (0..m)
-                .map(|_| (0..INPUT_DIM).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .map(|_| {
+                    (0..INPUT_DIM)
+                        .map(|_| rng.random_range(-2.0..2.0))
+                        .collect()
+                })
                 .collect(),
             q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
             q_chol: (0..m)
@@ -1117,12 +1179,16 @@ mod tests {
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["version"] = 2.into();
-        let e = GpModel::from_json(&v.to_string(), "m.json").unwrap_err().to_string();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("version 2 is not supported"), "{e}");
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["input_names"].as_array_mut().unwrap().pop();
-        let e = GpModel::from_json(&v.to_string(), "m.json").unwrap_err().to_string();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("model has 6 inputs, tetherloc needs 7"), "{e}");
 
         let mut bad = good.clone();
@@ -1133,20 +1199,28 @@ mod tests {
         let mut bad = good.clone();
         bad.outputs[2].inducing[4].push(0.0);
         let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
-        assert!(e.contains("outputs[2].inducing[4]") && e.contains("expected 7"), "{e}");
+        assert!(
+            e.contains("outputs[2].inducing[4]") && e.contains("expected 7"),
+            "{e}"
+        );
 
         let mut bad = good.clone();
         bad.outputs[0].inducing[1] = bad.outputs[0].inducing[0].clone();
         bad.outputs[0].jitter = 0.0;
         let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
-        assert!(e.contains("not positive definite") && e.contains("K_uu"), "{e}");
+        assert!(
+            e.contains("not positive definite") && e.contains("K_uu"),
+            "{e}"
+        );
 
         let mut bad = good.clone();
         bad.outputs[0].q_chol[2][2] = -1.0;
         let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
         assert!(e.contains("variational covariance"), "{e}");
 
-        let e = GpModel::from_json("{\"format\":\"x\"}", "m.json").unwrap_err().to_string();
+        let e = GpModel::from_json("{\"format\":\"x\"}", "m.json")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a tetherloc GP model"), "{e}");
     }
 

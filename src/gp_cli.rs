@@ -115,22 +115,16 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
     );
     let elbos = std::sync::Mutex::new([f64::NAN; 3]);
     let t0 = Instant::now();
-    let file = gp_train::train(
-        &data,
-        &opts,
-        &iso8601_utc(now),
-        sources,
-        &|j, _step, f| {
-            bar.inc(1);
-            if let Ok(mut e) = elbos.lock() {
-                e[j] = f;
-                bar.set_message(format!(
-                    "ELBO/sample x {:.3} y {:.3} z {:.3}",
-                    e[0], e[1], e[2]
-                ));
-            }
-        },
-    )?;
+    let file = gp_train::train(&data, &opts, &iso8601_utc(now), sources, &|j, _step, f| {
+        bar.inc(1);
+        if let Ok(mut e) = elbos.lock() {
+            e[j] = f;
+            bar.set_message(format!(
+                "ELBO/sample x {:.3} y {:.3} z {:.3}",
+                e[0], e[1], e[2]
+            ));
+        }
+    })?;
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     let text = serde_json::to_string(&file)?;
@@ -212,12 +206,12 @@ pub struct BenchGpArgs {
 /// Runs `bench-gp`.
 pub fn bench_gp(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let text = match &args.model {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
-        None => serde_json::to_string(&gp::synthetic_model(
-            args.inducing,
-            7,
-            KernelKind::Matern52,
-        ))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
+        }
+        None => {
+            serde_json::to_string(&gp::synthetic_model(args.inducing, 7, KernelKind::Matern52))?
+        }
     };
     let loads = 5;
     let t0 = Instant::now();
@@ -226,6 +220,12 @@ pub fn bench_gp(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         model = Some(GpModel::from_json(&text, "bench")?);
     }
     let load_ms = t0.elapsed().as_secs_f64() * 1e3 / loads as f64;
+    let t1 = Instant::now();
+    for _ in 0..loads {
+        let f: gp::ModelFile = serde_json::from_str(&text)?;
+        std::hint::black_box(&f);
+    }
+    let parse_ms = t1.elapsed().as_secs_f64() * 1e3 / loads as f64;
     let model = model.expect("loaded at least once");
     let f = &model.file;
     // Inputs spread around the normalisation centre (±2 sd).
@@ -249,6 +249,11 @@ pub fn bench_gp(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let _ = time(&|x| model.predict(x)); // warm-up
     let (fast_us, a) = time(&|x| model.predict(x));
     let (naive_us, b) = time(&|x| model.predict_naive(x));
+    let (mean_us, _) = time(&|x| gp::Prediction {
+        mean_m: model.predict_mean(x),
+        var_m2: nalgebra::Vector3::zeros(),
+        coverage: 0.0,
+    });
     let mut max_rel = 0.0f64;
     for x in xs.iter().take(1000) {
         let (p, q) = (model.predict(x), model.predict_naive(x));
@@ -264,11 +269,19 @@ pub fn bench_gp(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         INPUT_DIM,
         text.len() / 1024
     )?;
-    writeln!(out, "load (parse + validate + factorise): {load_ms:.1} ms")?;
+    writeln!(
+        out,
+        "load (parse + validate + factorise): {load_ms:.1} ms, of which JSON parsing {parse_ms:.1} ms"
+    )?;
     writeln!(
         out,
         "predict mean+variance, 3 outputs: fast {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
         naive_us / fast_us
+    )?;
+    writeln!(
+        out,
+        "  of which kernel vectors + mean: {mean_us:.2} us/sample, variance quadratic forms: {:.2} us/sample",
+        fast_us - mean_us
     )?;
     writeln!(
         out,

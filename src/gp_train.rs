@@ -18,10 +18,13 @@
 //! β/2 (n s² − tr A)`. Its gradients with respect to `K`, `P`, `b` and β are written in
 //! whitened form (`L⁻ᵀ(·)L⁻¹` of small matrices) and chained through the kernel.
 
+// Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
+#![allow(clippy::needless_range_loop)]
+
 use crate::catenary::TetherMeasurement;
 use crate::gp::{
-    CoverageFile, KernelKind, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM,
-    INPUT_NAMES, OUTPUT_DIM, VERSION,
+    CoverageFile, KernelKind, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM, INPUT_NAMES,
+    OUTPUT_DIM, VERSION,
 };
 use crate::log::LogRow;
 use crate::pipeline::{Pipeline, Sample};
@@ -270,11 +273,10 @@ struct Stats {
 fn kuf(h: &Hyper, kind: KernelKind, x: &[[f64; D]]) -> DMatrix<f64> {
     let s2 = h.log_var.exp();
     let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
-    let zs: Vec<[f64; D]> = h
-        .z
-        .iter()
-        .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
-        .collect();
+    let zs: Vec<[f64; D]> =
+        h.z.iter()
+            .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
+            .collect();
     let m = zs.len();
     let mut k = DMatrix::zeros(m, x.len());
     for (i, p) in x.iter().enumerate() {
@@ -422,11 +424,10 @@ pub fn bound(
     g[1 + D] = -beta * dbeta;
     // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
     let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
-    let zs: Vec<[f64; D]> = h
-        .z
-        .iter()
-        .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
-        .collect();
+    let zs: Vec<[f64; D]> =
+        h.z.iter()
+            .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
+            .collect();
     let mut e = wk;
     for (i, p) in x.iter().enumerate() {
         let ps: [f64; D] = std::array::from_fn(|d| p[d] * inv_ls[d]);
@@ -612,19 +613,19 @@ pub fn train(
                 let (xs, xn, yn, init) = (&xs, &xn, &yn, init.clone());
                 let ys: Vec<f64> = sub.iter().map(|&i| yn[i][j]).collect();
                 scope.spawn(move || -> Result<(OutputFile, f64), TrainError> {
-                    let (h, _) = fit_output(init, opts.kernel, opts, xs, &ys, &|s, f| {
-                        progress(j, s, f)
-                    })
-                    .map_err(|_| TrainError::Numerical {
-                        output: j,
-                        what: "K_uu or B",
-                    })?;
+                    let (h, _) =
+                        fit_output(init, opts.kernel, opts, xs, &ys, &|s, f| progress(j, s, f))
+                            .map_err(|_| TrainError::Numerical {
+                                output: j,
+                                what: "K_uu or B",
+                            })?;
                     let yall: Vec<f64> = yn.iter().map(|r| r[j]).collect();
-                    let (qm, ls, elbo) = optimal_q(&h, opts.kernel, opts.jitter, xn, &yall)
-                        .ok_or(TrainError::Numerical {
+                    let (qm, ls, elbo) = optimal_q(&h, opts.kernel, opts.jitter, xn, &yall).ok_or(
+                        TrainError::Numerical {
                             output: j,
                             what: "optimal q(u)",
-                        })?;
+                        },
+                    )?;
                     let m = qm.len();
                     let max_abs = data
                         .y
@@ -732,8 +733,12 @@ mod tests {
                 tp[i] += eps;
                 let mut tm = theta.clone();
                 tm[i] -= eps;
-                let fp = bound(&Hyper::from_vec(&tp), kind, 1e-6, &x, &y, false).unwrap().0;
-                let fm = bound(&Hyper::from_vec(&tm), kind, 1e-6, &x, &y, false).unwrap().0;
+                let fp = bound(&Hyper::from_vec(&tp), kind, 1e-6, &x, &y, false)
+                    .unwrap()
+                    .0;
+                let fm = bound(&Hyper::from_vec(&tm), kind, 1e-6, &x, &y, false)
+                    .unwrap()
+                    .0;
                 let fd = (fp - fm) / (2.0 * eps);
                 assert!(
                     (fd - g[i]).abs() <= 1e-4 * (1.0 + fd.abs()),
@@ -753,7 +758,9 @@ mod tests {
                 let x: [f64; D] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
                 let f = [0.05 * (2.0 * x[0]).sin(), 0.03 * x[1] * x[2], 0.02 * x[6]];
                 d.x.push(x);
-                d.y.push(std::array::from_fn(|j| f[j] + 0.002 * rng.random_range(-1.0..1.0)));
+                d.y.push(std::array::from_fn(|j| {
+                    f[j] + 0.002 * rng.random_range(-1.0..1.0)
+                }));
             }
             d
         };
@@ -767,8 +774,22 @@ mod tests {
             learning_rate: 0.05,
             ..TrainOptions::default()
         };
-        let f1 = train(&train_d, &opts, "2026-01-01T00:00:00Z", vec![], &|_, _, _| {}).unwrap();
-        let f2 = train(&train_d, &opts, "2026-01-01T00:00:00Z", vec![], &|_, _, _| {}).unwrap();
+        let f1 = train(
+            &train_d,
+            &opts,
+            "2026-01-01T00:00:00Z",
+            vec![],
+            &|_, _, _| {},
+        )
+        .unwrap();
+        let f2 = train(
+            &train_d,
+            &opts,
+            "2026-01-01T00:00:00Z",
+            vec![],
+            &|_, _, _| {},
+        )
+        .unwrap();
         assert_eq!(f1, f2, "same seed, same model");
         let model = crate::gp::GpModel::from_file(f1, "t").unwrap();
         let (mut se0, mut se1) = (0.0, 0.0);
@@ -779,6 +800,9 @@ mod tests {
                 se1 += (y[j] - p.mean_m[j]).powi(2);
             }
         }
-        assert!(se1 < 0.1 * se0, "GP explains < 90 % of the residual: {se1} vs {se0}");
+        assert!(
+            se1 < 0.1 * se0,
+            "GP explains < 90 % of the residual: {se1} vs {se0}"
+        );
     }
 }
