@@ -118,6 +118,8 @@ pub struct RawConfig {
     pub frame: RawFrame,
     /// `[gp]` (see `gp::RawGp`)
     pub gp: crate::gp::RawGp,
+    /// `[sim]` (see `sim::config`)
+    pub sim: crate::sim::config::RawSim,
 }
 
 /// The validated configuration.
@@ -129,6 +131,8 @@ pub struct Config {
     pub pipeline: PipelineParams,
     /// The residual GP's `[gp]` section.
     pub gp: crate::gp::GpConfig,
+    /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
+    pub sim: crate::sim::SimConfig,
 }
 
 impl Default for Config {
@@ -163,6 +167,11 @@ impl Config {
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator { file: path };
         let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
+        let sim = raw.sim.validate().map_err(|e| ConfigError::Invalid {
+            file: path.to_path_buf(),
+            key: format!("sim.{}", e.key),
+            message: e.message,
+        })?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive("sensors.sigma_alpha_o_rad", s.sigma_alpha_o_rad)?,
@@ -199,6 +208,7 @@ impl Config {
         Ok(Config {
             source: None,
             gp,
+            sim,
             pipeline: PipelineParams {
                 sigmas,
                 solve,

@@ -15,4 +15,5 @@ pub mod gp_cli;
 pub mod gp_train;
 pub mod log;
 pub mod pipeline;
+pub mod sim;
 pub mod report;

@@ -24,7 +24,10 @@
 //! segment mode `ω_max = (2/l)·sqrt(EA/ρ)` (a wave crossing one segment), reduced by the
 //! damping ratio ζ to `dt < (2/ω)(sqrt(1+ζ²) − ζ)`. [`Tether::stable_dt_s`] returns that
 //! bound (also checking the bending mode `ω_b = (4/l²)·sqrt(EI/ρ)`) times a safety factor
-//! of 0.5; the simulator subdivides every sensor period into that many steps, so the step
+//! of 0.3. The factor is measured, not derived: segments switch between taut and slack
+//! (a cable cannot push), which the linear bound ignores; an undamped chain kicked at its
+//! end blows up at 0.5, keeps a 2·10⁻⁵ J energy band at 0.4 and a 5·10⁻⁷ J band at 0.3
+//! (tests/sim_physics.rs). The simulator subdivides every sensor period into that many steps, so the step
 //! shrinks automatically on a short tether (take-off) and grows on a long one. The
 //! symplectic scheme does not add energy: undamped, a resting chain keeps its energy to
 //! within the scheme's bounded oscillation (tested).
@@ -168,7 +171,7 @@ impl Tether {
         self.rest_length_m / self.segments() as f64
     }
 
-    /// Largest stable step for the current length (s), with a safety factor 0.5 (module
+    /// Largest stable step for the current length (s), with a safety factor 0.3 (module
     /// docs).
     pub fn stable_dt_s(&self) -> f64 {
         let p = &self.params;
@@ -182,7 +185,7 @@ impl Tether {
         } else {
             f64::INFINITY
         };
-        0.5 * dt_axial.min(dt_bend)
+        0.3 * dt_axial.min(dt_bend)
     }
 
     /// Advances by `dt_s` with the drone end moved to `end_m` with velocity `end_vel_mps`

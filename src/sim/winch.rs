@@ -26,7 +26,7 @@ impl Default for TensionControllerParams {
     fn default() -> Self {
         Self {
             setpoint_n: 3.5,
-            kp_rad_s_per_n2: 40.0,
+            kp_rad_s_per_n2: 80.0,
             kd_rad_per_n: 0.4,
             lowpass_hz: 4.0,
             max_speed_rad_s: 25.0,
