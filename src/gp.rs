@@ -902,15 +902,22 @@ impl Gate {
     }
 
     /// The correction for one prediction: `λ = λ_σ·λ_cov`, `delta = λ·μ_clamped`,
-    /// added covariance `diag(v) + (1 − λ)² μ μᵀ` (module docs).
-    pub fn apply(&self, p: &Prediction, max_abs_m: &Vector3<f64>) -> Correction {
+    /// added covariance `diag(v + σ_n²) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` is
+    /// the GP's observation-noise variance per axis.
+    pub fn apply(
+        &self,
+        p: &Prediction,
+        max_abs_m: &Vector3<f64>,
+        noise_var_m2: &Vector3<f64>,
+    ) -> Correction {
         let sigma = p.var_m2.sum().sqrt();
         let lambda = self.lambda_sigma(sigma) * self.lambda_coverage(p.coverage);
         let mu = Vector3::from_fn(|j, _| p.mean_m[j].clamp(-max_abs_m[j], max_abs_m[j]));
         let w = 1.0 - lambda;
         Correction {
             delta_m: mu * lambda,
-            added_cov_m2: Matrix3::from_diagonal(&p.var_m2) + mu * mu.transpose() * (w * w),
+            added_cov_m2: Matrix3::from_diagonal(&(p.var_m2 + noise_var_m2))
+                + mu * mu.transpose() * (w * w),
             lambda,
         }
     }
@@ -1046,7 +1053,14 @@ impl ResidualCorrector for GpCorrector {
         if !(p.mean_m.iter().all(|v| v.is_finite()) && p.var_m2.iter().all(|v| v.is_finite())) {
             return None;
         }
-        Some(self.gate.apply(&p, &self.model.max_abs_residual_m()))
+        let c = self.gate.apply(
+            &p,
+            &self.model.max_abs_residual_m(),
+            &self.model.noise_var_m2(),
+        );
+        // Fully withheld: the catenary-only estimate with its own covariance (sensor noise
+        // plus the model-error term) is the honest answer.
+        (c.lambda > 0.0).then_some(c)
     }
 }
 
@@ -1163,11 +1177,12 @@ mod tests {
             var_m2: Vector3::repeat(0.04f64.powi(2) / 3.0),
             coverage: 0.0,
         };
-        let c = g.apply(&p, &Vector3::new(1.0, 0.1, 1.0));
+        let noise = Vector3::new(1e-4, 2e-4, 3e-4);
+        let c = g.apply(&p, &Vector3::new(1.0, 0.1, 1.0), &noise);
         assert!((c.lambda - 0.5).abs() < 1e-12);
         let mu = Vector3::new(0.1, -0.1, 0.05); // y clamped to ±0.1
         assert!((c.delta_m - mu * 0.5).norm() < 1e-15);
-        let want = Matrix3::from_diagonal(&p.var_m2) + mu * mu.transpose() * 0.25;
+        let want = Matrix3::from_diagonal(&(p.var_m2 + noise)) + mu * mu.transpose() * 0.25;
         assert!((c.added_cov_m2 - want).norm() < 1e-15);
     }
 

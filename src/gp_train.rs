@@ -209,6 +209,39 @@ pub fn kmeans(x: &[[f64; D]], k: usize, iters: usize, rng: &mut ChaCha8Rng) -> V
     centres
 }
 
+/// Quantile of the distances to its centre that defines a coverage cluster's radius: a
+/// maximum would let a few transit samples (take-off, landing) inflate a cluster over
+/// space the training never flew.
+pub const COVERAGE_QUANTILE: f64 = 0.9;
+
+/// Coverage map (`gp` module docs): `k` k-means centres of the subsample `xs`, and for
+/// each the [`COVERAGE_QUANTILE`] of the distances of all inputs `x` assigned to it.
+pub fn coverage_map(
+    xs: &[[f64; D]],
+    x: &[[f64; D]],
+    k: usize,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<[f64; D]>, Vec<f64>) {
+    let centres = kmeans(xs, k.min(xs.len()), 20, rng);
+    let mut dist: Vec<Vec<f64>> = vec![Vec::new(); centres.len()];
+    for p in x {
+        let (j, d2) = nearest(&centres, p);
+        dist[j].push(d2.sqrt());
+    }
+    let mut keep_c = Vec::new();
+    let mut radii = Vec::new();
+    for (c, mut d) in centres.into_iter().zip(dist) {
+        if d.len() < 5 {
+            continue; // an outlier's own cluster covers nothing
+        }
+        d.sort_by(f64::total_cmp);
+        let r = d[((COVERAGE_QUANTILE * (d.len() - 1) as f64).round()) as usize];
+        keep_c.push(c);
+        radii.push(r.max(1e-3));
+    }
+    (keep_c, radii)
+}
+
 /// Index and squared distance of the nearest centre.
 fn nearest(centres: &[[f64; D]], p: &[f64; D]) -> (usize, f64) {
     let mut best = (0, f64::INFINITY);
@@ -593,14 +626,7 @@ pub fn train(
     let sub: Vec<usize> = idx[..ns].to_vec();
     let xs: Vec<[f64; D]> = sub.iter().map(|&i| xn[i]).collect();
     let centres = kmeans(&xs, opts.inducing, 20, &mut rng);
-    // Coverage radii over all training inputs.
-    let mut radii = vec![0.0f64; centres.len()];
-    for p in &xn {
-        let (j, d2) = nearest(&centres, p);
-        radii[j] = radii[j].max(d2.sqrt());
-    }
-    let min_r = 1e-3;
-    let radii: Vec<f64> = radii.iter().map(|r| r.max(min_r)).collect();
+    let (cov_centres, radii) = coverage_map(&xs, &xn, 2 * opts.inducing, &mut rng);
     let init = Hyper {
         log_var: 0.0,
         log_ls: [0.0; D],
@@ -677,7 +703,7 @@ pub fn train(
         input_scale: in_sd.to_vec(),
         outputs,
         coverage: Some(CoverageFile {
-            centres: centres.iter().map(|c| c.to_vec()).collect(),
+            centres: cov_centres.iter().map(|c| c.to_vec()).collect(),
             radii,
         }),
         training: TrainingMeta {
