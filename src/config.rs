@@ -118,6 +118,16 @@ pub struct RawConfig {
     pub frame: RawFrame,
     /// `[gp]` (see `gp::RawGp`)
     pub gp: crate::gp::RawGp,
+    /// `[daemon]` (see `daemon::config`)
+    pub daemon: crate::daemon::config::RawDaemon,
+    /// `[sources]`
+    pub sources: crate::daemon::config::RawSources,
+    /// `[mavlink]`
+    pub mavlink: crate::daemon::config::RawMavlink,
+    /// `[tms]`
+    pub tms: crate::daemon::config::RawTms,
+    /// `[adc]`
+    pub adc: crate::daemon::config::RawAdc,
     /// `[sim]` (see `sim::config`)
     pub sim: crate::sim::config::RawSim,
 }
@@ -131,6 +141,8 @@ pub struct Config {
     pub pipeline: PipelineParams,
     /// The residual GP's `[gp]` section.
     pub gp: crate::gp::GpConfig,
+    /// The daemon's sections (`tetherloc run`).
+    pub daemon: crate::daemon::config::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
     pub sim: crate::sim::SimConfig,
 }
@@ -167,6 +179,7 @@ impl Config {
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator { file: path };
         let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
+        let daemon = crate::daemon::config::DaemonConfig::from_raw(&raw, path)?;
         let sim = raw.sim.validate().map_err(|e| ConfigError::Invalid {
             file: path.to_path_buf(),
             key: format!("sim.{}", e.key),
@@ -208,7 +221,6 @@ impl Config {
         Ok(Config {
             source: None,
             gp,
-            sim,
             pipeline: PipelineParams {
                 sigmas,
                 solve,
@@ -216,6 +228,8 @@ impl Config {
                 model_error,
                 frame,
             },
+            daemon,
+            sim,
         })
     }
 }

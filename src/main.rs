@@ -36,8 +36,22 @@ enum Command {
     BenchGp(tetherloc::gp_cli::BenchGpArgs),
     /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
     Bench(tetherloc::bench::BenchArgs),
+    /// The daemon: sensors (or --sim / --replay) → estimator → PX4 over MAVLink (or --dry-run).
+    Run(tetherloc::daemon::RunArgs),
+    /// Benchmark the daemon against a mock autopilot: latency, memory, CPU.
+    BenchDaemon(tetherloc::daemon::bench::BenchDaemonArgs),
     /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
     Sim(tetherloc::sim::cli::SimArgs),
+}
+
+/// sysexits.h EX_CONFIG: `tetherloc run` exits with it on a configuration error, so
+/// systemd (RestartPreventExitStatus=78) does not restart a daemon that cannot work.
+const EX_CONFIG: u8 = 78;
+
+fn is_config_error(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<tetherloc::config::ConfigError>().is_some()
+        || e.downcast_ref::<tetherloc::daemon::DaemonError>()
+            .is_some_and(|d| d.is_config())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -45,6 +59,10 @@ fn run(cli: Cli) -> Result<()> {
         Some(path) => Config::load(path)?,
         None => Config::default(),
     };
+    if let Command::Run(a) = &cli.command {
+        tetherloc::daemon::main_run(cfg, a.clone())?;
+        return Ok(());
+    }
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match &cli.command {
@@ -62,6 +80,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),
         Command::BenchGp(a) => tetherloc::gp_cli::bench_gp(a, &mut out),
         Command::Bench(a) => tetherloc::bench::run(a, &mut out),
+        Command::Run(_) => unreachable!("handled above"),
+        Command::BenchDaemon(a) => tetherloc::daemon::bench::run(a, &cfg, &mut out),
         Command::Sim(a) => tetherloc::sim::cli::run(a, &cfg.sim, &mut out),
     }
 }
@@ -73,11 +93,17 @@ fn main() -> ExitCode {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    let is_run = matches!(cli.command, Command::Run(_));
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("tetherloc: error: {e:#}");
-            ExitCode::FAILURE
+            if is_run && is_config_error(&e) {
+                ExitCode::from(EX_CONFIG)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

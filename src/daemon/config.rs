@@ -1,0 +1,626 @@
+//! The daemon's sections of `config.toml` (`[daemon]`, `[sources]`, `[mavlink]`, `[tms]`,
+//! `[adc]`): raw serde structs mirroring the file (`deny_unknown_fields`, every key
+//! optional with the shipped default) and their validation into [`DaemonConfig`]. Errors
+//! are [`ConfigError::Invalid`] naming the file and the dotted key.
+
+use crate::config::ConfigError;
+use crate::daemon::calib::{LinearCal, TetherCal};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Highest VISION_POSITION_ESTIMATE rate we send (Hz); EKF2 gains nothing above it.
+pub const MAX_OUTPUT_RATE_HZ: f64 = 50.0;
+
+/// `[daemon]`: output timing and health.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawDaemon {
+    /// Rate of position messages to PX4 (Hz, 1..=50).
+    pub output_rate_hz: f64,
+    /// An estimate older than this when it is due to be sent is dropped (ms).
+    pub max_latency_ms: f64,
+    /// A gap in the estimates longer than this increments `reset_counter` (ms).
+    pub gap_reset_ms: f64,
+    /// Interval of the status line / systemd STATUS (s).
+    pub status_interval_s: f64,
+    /// Minimum interval between two log lines for the same rejection reason (s).
+    pub log_interval_s: f64,
+}
+
+impl Default for RawDaemon {
+    fn default() -> Self {
+        Self {
+            output_rate_hz: 30.0,
+            max_latency_ms: 100.0,
+            gap_reset_ms: 400.0,
+            status_interval_s: 5.0,
+            log_interval_s: 5.0,
+        }
+    }
+}
+
+/// `[sources]`: which hardware inputs run and how old their data may be.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawSources {
+    /// Read the tether management system stream (length, tension, base angles).
+    pub tms: bool,
+    /// Read the ADS1115 (drone gimbal potentiometers).
+    pub adc: bool,
+    /// Oldest base-angle reading combined into a sample (ms).
+    pub max_age_base_ms: f64,
+    /// Oldest drone gimbal reading combined into a sample (ms).
+    pub max_age_gimbal_ms: f64,
+    /// Oldest PX4 attitude combined into a sample (ms).
+    pub max_age_attitude_ms: f64,
+}
+
+impl Default for RawSources {
+    fn default() -> Self {
+        Self {
+            tms: false,
+            adc: false,
+            max_age_base_ms: 100.0,
+            max_age_gimbal_ms: 100.0,
+            max_age_attitude_ms: 100.0,
+        }
+    }
+}
+
+/// `[mavlink]`: the link to PX4.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawMavlink {
+    /// `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `serial:DEV:BAUD`.
+    pub address: String,
+    /// Our MAVLink system id (the vehicle's, normally 1).
+    pub system_id: u8,
+    /// Our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
+    pub component_id: u8,
+    /// `vision_position_estimate` or `odometry`.
+    pub message: String,
+    /// ATTITUDE_QUATERNION rate requested from PX4 (Hz); 0 = do not request.
+    pub attitude_rate_hz: f64,
+    /// File holding the 32-byte MAVLink 2 signing key (64 hex digits); empty = no signing.
+    pub signing_key_file: String,
+    /// Signing link id.
+    pub signing_link_id: u8,
+}
+
+impl Default for RawMavlink {
+    fn default() -> Self {
+        Self {
+            address: "udpin:0.0.0.0:14540".into(),
+            system_id: 1,
+            component_id: 197,
+            message: "vision_position_estimate".into(),
+            attitude_rate_hz: 50.0,
+            signing_key_file: String::new(),
+            signing_link_id: 0,
+        }
+    }
+}
+
+/// One angle axis' linear calibration as written in the file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawAxis {
+    /// ADC channel (0..=3), `[adc.*]` only; absent = axis not on the ADC.
+    #[serde(default)]
+    pub channel: Option<u8>,
+    /// Angle at zero counts (rad).
+    pub offset_rad: f64,
+    /// Slope (rad per count).
+    pub rad_per_count: f64,
+    /// Calibrated raw range, lower end (counts).
+    pub min_counts: f64,
+    /// Calibrated raw range, upper end (counts).
+    pub max_counts: f64,
+}
+
+impl RawAxis {
+    /// A 300° potentiometer centred on mid-scale of an ADS1115 at ±4.096 V, 3.3 V supply.
+    fn pot(channel: Option<u8>) -> Self {
+        // 3.3 V = 26400 counts span 300° = 5.236 rad, centred at 13200.
+        let rad_per_count = 300f64.to_radians() / 26_400.0;
+        Self {
+            channel,
+            offset_rad: -13_200.0 * rad_per_count,
+            rad_per_count,
+            min_counts: 0.0,
+            max_counts: 26_400.0,
+        }
+    }
+    /// A 16-bit encoder (65536 counts per turn) with zero at count 0.
+    fn encoder() -> Self {
+        Self {
+            channel: None,
+            offset_rad: 0.0,
+            rad_per_count: std::f64::consts::TAU / 65_536.0,
+            min_counts: -32_768.0,
+            max_counts: 32_768.0,
+        }
+    }
+}
+
+/// `[tms]`: the tether management system stream and its calibration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawTms {
+    /// `udp` or `serial`.
+    pub transport: String,
+    /// UDP address to listen on (`udp`).
+    pub udp_listen: String,
+    /// Serial device (`serial`).
+    pub serial_device: String,
+    /// Serial baud rate.
+    pub serial_baud: u32,
+    /// Encoder count at zero free length.
+    pub length_zero_counts: f64,
+    /// Encoder counts per metre.
+    pub counts_per_m: f64,
+    /// Calibrated length range (m): `[min, max]`.
+    pub length_range_m: [f64; 2],
+    /// Tension fit `N = c0 + c1·r + c2·r²` (`[c0, c1, c2]`).
+    pub tension_coeffs: [f64; 3],
+    /// Calibrated raw load-cell range `[min, max]`.
+    pub tension_raw_range: [f64; 2],
+    /// Base azimuth encoder.
+    pub alpha_o: RawAxis,
+    /// Base elevation encoder.
+    pub beta_o: RawAxis,
+}
+
+impl Default for RawTms {
+    fn default() -> Self {
+        Self {
+            transport: "udp".into(),
+            udp_listen: "0.0.0.0:14600".into(),
+            serial_device: "/dev/ttyUSB0".into(),
+            serial_baud: 115_200,
+            length_zero_counts: 0.0,
+            counts_per_m: 1000.0,
+            length_range_m: [0.2, 100.0],
+            tension_coeffs: [0.0, 0.01, 0.0],
+            tension_raw_range: [-1000.0, 100_000.0],
+            alpha_o: RawAxis::encoder(),
+            beta_o: RawAxis::encoder(),
+        }
+    }
+}
+
+/// `[adc]`: the ADS1115.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawAdc {
+    /// i2c-dev device.
+    pub device: String,
+    /// 7-bit I²C address (72 = 0x48, ADDR pin to GND).
+    pub address: u8,
+    /// PGA full scale (V).
+    pub full_scale_v: f64,
+    /// Data rate (samples/s).
+    pub rate_sps: u32,
+    /// Drone gimbal angle a.
+    pub gimbal_a: RawAxis,
+    /// Drone gimbal angle b.
+    pub gimbal_b: RawAxis,
+}
+
+impl Default for RawAdc {
+    fn default() -> Self {
+        Self {
+            device: "/dev/i2c-1".into(),
+            address: 0x48,
+            full_scale_v: 4.096,
+            rate_sps: 860,
+            gimbal_a: RawAxis::pot(Some(0)),
+            gimbal_b: RawAxis::pot(Some(1)),
+        }
+    }
+}
+
+/// Which position message goes to PX4.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutputMessage {
+    /// VISION_POSITION_ESTIMATE (#102).
+    VisionPositionEstimate,
+    /// ODOMETRY (#331), LOCAL_NED, estimator type VISION.
+    Odometry,
+}
+
+/// TMS transport.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TmsTransport {
+    /// Datagrams to this listen address.
+    Udp(String),
+    /// A serial port.
+    Serial {
+        /// Device path.
+        device: PathBuf,
+        /// Baud rate.
+        baud: u32,
+    },
+}
+
+/// Validated `[mavlink]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MavlinkConfig {
+    /// Connection address (syntax checked).
+    pub address: String,
+    /// System id.
+    pub system_id: u8,
+    /// Component id.
+    pub component_id: u8,
+    /// Message kind.
+    pub message: OutputMessage,
+    /// Requested ATTITUDE_QUATERNION rate (Hz), 0 = none.
+    pub attitude_rate_hz: f64,
+    /// Signing key and link id.
+    pub signing: Option<([u8; 32], u8)>,
+}
+
+/// Validated `[tms]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TmsConfig {
+    /// Where the stream comes from.
+    pub transport: TmsTransport,
+    /// Length and tension calibration.
+    pub tether: TetherCal,
+    /// Base azimuth calibration.
+    pub alpha_o: LinearCal,
+    /// Base elevation calibration.
+    pub beta_o: LinearCal,
+}
+
+/// Validated `[adc]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdcConfig {
+    /// Device path.
+    pub device: PathBuf,
+    /// Slave address.
+    pub address: u8,
+    /// Full scale (V), one of the PGA settings.
+    pub full_scale_v: f64,
+    /// Rate (SPS), one of the chip's rates.
+    pub rate_sps: u32,
+    /// Channel and calibration per mapped axis.
+    pub scan: crate::adc::AdcScan,
+}
+
+/// Everything the daemon reads from the file, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonConfig {
+    /// Position message rate (Hz).
+    pub output_rate_hz: f64,
+    /// Maximum age of an estimate at send time (s).
+    pub max_latency_s: f64,
+    /// Gap that increments `reset_counter` (s).
+    pub gap_reset_s: f64,
+    /// Status interval (s).
+    pub status_interval_s: f64,
+    /// Log rate limit per reason (s).
+    pub log_interval_s: f64,
+    /// TMS enabled.
+    pub tms_enabled: bool,
+    /// ADC enabled.
+    pub adc_enabled: bool,
+    /// Maximum age of base angles (s).
+    pub max_age_base_s: f64,
+    /// Maximum age of the gimbal reading (s).
+    pub max_age_gimbal_s: f64,
+    /// Maximum age of the attitude (s).
+    pub max_age_attitude_s: f64,
+    /// The MAVLink link.
+    pub mavlink: MavlinkConfig,
+    /// The TMS.
+    pub tms: TmsConfig,
+    /// The ADC.
+    pub adc: AdcConfig,
+}
+
+struct V<'a> {
+    file: &'a Path,
+}
+
+impl V<'_> {
+    fn err(&self, key: &str, message: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            file: self.file.to_path_buf(),
+            key: key.to_string(),
+            message: message.into(),
+        }
+    }
+    fn range(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if x.is_finite() && (lo..=hi).contains(&x) {
+            Ok(x)
+        } else {
+            Err(self.err(key, format!("must be within [{lo}, {hi}], got {x}")))
+        }
+    }
+    fn finite(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
+        if x.is_finite() {
+            Ok(x)
+        } else {
+            Err(self.err(key, format!("must be a finite number, got {x}")))
+        }
+    }
+    fn axis(&self, key: &str, axis: &'static str, a: &RawAxis) -> Result<LinearCal, ConfigError> {
+        let c = LinearCal {
+            axis,
+            offset_rad: self.finite(&format!("{key}.offset_rad"), a.offset_rad)?,
+            rad_per_count: self.finite(&format!("{key}.rad_per_count"), a.rad_per_count)?,
+            min_counts: self.finite(&format!("{key}.min_counts"), a.min_counts)?,
+            max_counts: self.finite(&format!("{key}.max_counts"), a.max_counts)?,
+        };
+        if c.rad_per_count == 0.0 {
+            return Err(self.err(&format!("{key}.rad_per_count"), "must not be 0"));
+        }
+        if c.min_counts > c.max_counts {
+            return Err(self.err(&format!("{key}.max_counts"), "must be ≥ min_counts"));
+        }
+        Ok(c)
+    }
+}
+
+/// Checks the syntax of a MAVLink address without opening anything.
+pub fn check_address(address: &str) -> Result<(), String> {
+    mavlink::ConnectionAddress::parse_address(address)
+        .map(|_| ())
+        .map_err(|e| format!("{e} (expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT or serial:DEV:BAUD)"))
+}
+
+fn parse_key(text: &str) -> Option<[u8; 32]> {
+    let hex: String = text.chars().filter(|c| !c.is_whitespace()).collect();
+    if hex.len() != 64 {
+        return None;
+    }
+    let mut key = [0u8; 32];
+    for (i, k) in key.iter_mut().enumerate() {
+        *k = u8::from_str_radix(hex.get(2 * i..2 * i + 2)?, 16).ok()?;
+    }
+    Some(key)
+}
+
+impl DaemonConfig {
+    /// Validates the raw sections; `file` names the configuration in errors.
+    pub fn from_raw(r: &crate::config::RawConfig, file: &Path) -> Result<Self, ConfigError> {
+        let v = V { file };
+        let d = &r.daemon;
+        let s = &r.sources;
+        let m = &r.mavlink;
+        check_address(&m.address).map_err(|e| v.err("mavlink.address", e))?;
+        let message = match m.message.as_str() {
+            "vision_position_estimate" => OutputMessage::VisionPositionEstimate,
+            "odometry" => OutputMessage::Odometry,
+            other => {
+                return Err(v.err(
+                    "mavlink.message",
+                    format!("must be \"vision_position_estimate\" or \"odometry\", got {other:?}"),
+                ))
+            }
+        };
+        let signing = if m.signing_key_file.is_empty() {
+            None
+        } else {
+            let text = std::fs::read_to_string(&m.signing_key_file).map_err(|e| {
+                v.err(
+                    "mavlink.signing_key_file",
+                    format!("{}: {e}", m.signing_key_file),
+                )
+            })?;
+            let key = parse_key(&text).ok_or_else(|| {
+                v.err(
+                    "mavlink.signing_key_file",
+                    "must hold 64 hexadecimal digits (32 bytes)",
+                )
+            })?;
+            Some((key, m.signing_link_id))
+        };
+        if m.component_id == 0 {
+            return Err(v.err("mavlink.component_id", "must be 1..=255"));
+        }
+        if m.system_id == 0 {
+            return Err(v.err("mavlink.system_id", "must be 1..=255"));
+        }
+        let t = &r.tms;
+        let transport = match t.transport.as_str() {
+            "udp" => TmsTransport::Udp(t.udp_listen.clone()),
+            "serial" => TmsTransport::Serial {
+                device: PathBuf::from(&t.serial_device),
+                baud: t.serial_baud,
+            },
+            other => {
+                return Err(v.err(
+                    "tms.transport",
+                    format!("must be \"udp\" or \"serial\", got {other:?}"),
+                ))
+            }
+        };
+        if t.udp_listen.parse::<std::net::SocketAddr>().is_err() {
+            return Err(v.err(
+                "tms.udp_listen",
+                format!("not HOST:PORT: {:?}", t.udp_listen),
+            ));
+        }
+        let cpm = v.finite("tms.counts_per_m", t.counts_per_m)?;
+        if cpm == 0.0 {
+            return Err(v.err("tms.counts_per_m", "must not be 0"));
+        }
+        let lr = [
+            v.finite("tms.length_range_m[0]", t.length_range_m[0])?,
+            v.finite("tms.length_range_m[1]", t.length_range_m[1])?,
+        ];
+        if !(lr[0] > 0.0 && lr[1] > lr[0]) {
+            return Err(v.err(
+                "tms.length_range_m",
+                "must be [min, max] with 0 < min < max",
+            ));
+        }
+        for (i, c) in t.tension_coeffs.iter().enumerate() {
+            v.finite(&format!("tms.tension_coeffs[{i}]"), *c)?;
+        }
+        let tr = [
+            v.finite("tms.tension_raw_range[0]", t.tension_raw_range[0])?,
+            v.finite("tms.tension_raw_range[1]", t.tension_raw_range[1])?,
+        ];
+        if tr[1] < tr[0] {
+            return Err(v.err("tms.tension_raw_range", "must be [min, max] with min ≤ max"));
+        }
+        let tms = TmsConfig {
+            transport,
+            tether: TetherCal {
+                length_zero_counts: v.finite("tms.length_zero_counts", t.length_zero_counts)?,
+                counts_per_m: cpm,
+                length_range_m: (lr[0], lr[1]),
+                tension_coeffs: t.tension_coeffs,
+                tension_raw_range: (tr[0], tr[1]),
+            },
+            alpha_o: v.axis("tms.alpha_o", "alpha_o", &t.alpha_o)?,
+            beta_o: v.axis("tms.beta_o", "beta_o", &t.beta_o)?,
+        };
+        let a = &r.adc;
+        crate::adc::config_word(0, a.full_scale_v, 860)
+            .map_err(|e| v.err("adc.full_scale_v", e.to_string()))?;
+        crate::adc::config_word(0, 4.096, a.rate_sps)
+            .map_err(|e| v.err("adc.rate_sps", e.to_string()))?;
+        let mut axes = Vec::new();
+        for (key, name, ax) in [
+            ("adc.gimbal_a", "gimbal_a", &a.gimbal_a),
+            ("adc.gimbal_b", "gimbal_b", &a.gimbal_b),
+        ] {
+            let cal = v.axis(key, name, ax)?;
+            let ch = ax
+                .channel
+                .ok_or_else(|| v.err(&format!("{key}.channel"), "is required"))?;
+            if ch > 3 {
+                return Err(v.err(
+                    &format!("{key}.channel"),
+                    format!("must be 0..=3, got {ch}"),
+                ));
+            }
+            if axes.iter().any(|(c, _)| *c == ch) {
+                return Err(v.err(
+                    &format!("{key}.channel"),
+                    format!("channel {ch} is used twice"),
+                ));
+            }
+            axes.push((ch, cal));
+        }
+        Ok(DaemonConfig {
+            output_rate_hz: v.range(
+                "daemon.output_rate_hz",
+                d.output_rate_hz,
+                1.0,
+                MAX_OUTPUT_RATE_HZ,
+            )?,
+            max_latency_s: v.range("daemon.max_latency_ms", d.max_latency_ms, 1.0, 190.0)? / 1e3,
+            gap_reset_s: v.range("daemon.gap_reset_ms", d.gap_reset_ms, 50.0, 10_000.0)? / 1e3,
+            status_interval_s: v.range(
+                "daemon.status_interval_s",
+                d.status_interval_s,
+                0.1,
+                3600.0,
+            )?,
+            log_interval_s: v.range("daemon.log_interval_s", d.log_interval_s, 0.0, 3600.0)?,
+            tms_enabled: s.tms,
+            adc_enabled: s.adc,
+            max_age_base_s: v.range("sources.max_age_base_ms", s.max_age_base_ms, 1.0, 190.0)?
+                / 1e3,
+            max_age_gimbal_s: v.range(
+                "sources.max_age_gimbal_ms",
+                s.max_age_gimbal_ms,
+                1.0,
+                190.0,
+            )? / 1e3,
+            max_age_attitude_s: v.range(
+                "sources.max_age_attitude_ms",
+                s.max_age_attitude_ms,
+                1.0,
+                190.0,
+            )? / 1e3,
+            mavlink: MavlinkConfig {
+                address: m.address.clone(),
+                system_id: m.system_id,
+                component_id: m.component_id,
+                message,
+                attitude_rate_hz: v.range(
+                    "mavlink.attitude_rate_hz",
+                    m.attitude_rate_hz,
+                    0.0,
+                    500.0,
+                )?,
+                signing,
+            },
+            tms,
+            adc: AdcConfig {
+                device: PathBuf::from(&a.device),
+                address: a.address,
+                full_scale_v: a.full_scale_v,
+                rate_sps: a.rate_sps,
+                scan: crate::adc::AdcScan { axes },
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::config::Config;
+    use std::path::Path;
+
+    fn err(text: &str) -> String {
+        Config::parse(text, Path::new("d.toml"))
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn shipped_daemon_sections_equal_the_defaults() {
+        let cfg =
+            Config::parse(include_str!("../../config.toml"), Path::new("config.toml")).unwrap();
+        assert_eq!(cfg.daemon, Config::default().daemon);
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        assert!(err("[mavlink]\naddress = \"bogus\"\n").contains("key `mavlink.address`"));
+        assert!(err("[daemon]\noutput_rate_hz = 80.0\n").contains("key `daemon.output_rate_hz`"));
+        assert!(err("[tms]\ntransport = \"can\"\n").contains("key `tms.transport`"));
+        assert!(err("[tms.alpha_o]\noffset_rad = 0.0\nrad_per_count = 0.0\nmin_counts = 0.0\nmax_counts = 1.0\n")
+            .contains("key `tms.alpha_o.rad_per_count`"));
+        assert!(err("[adc]\nrate_sps = 100\n").contains("key `adc.rate_sps`"));
+        assert!(err("[adc.gimbal_b]\nchannel = 0\noffset_rad = 0.0\nrad_per_count = 1.0\nmin_counts = 0.0\nmax_counts = 1.0\n")
+            .contains("key `adc.gimbal_b.channel`"));
+        assert!(err("[mavlink]\nsigning_key_file = \"/nonexistent/key\"\n")
+            .contains("key `mavlink.signing_key_file`"));
+        assert!(err("[sources]\nmax_age_gimbal_ms = 500.0\n")
+            .contains("key `sources.max_age_gimbal_ms`"));
+        assert!(err("[daemon]\nrate = 3\n").contains("rate"));
+    }
+
+    #[test]
+    fn signing_key_is_read_from_its_file() {
+        let dir = std::env::temp_dir().join(format!("tetherloc-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let key = dir.join("key");
+        std::fs::write(
+            &key,
+            "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF\n",
+        )
+        .unwrap();
+        let text = format!(
+            "[mavlink]\nsigning_key_file = {:?}\nsigning_link_id = 3\n",
+            key.display().to_string()
+        );
+        let cfg = Config::parse(&text, Path::new("d.toml")).unwrap();
+        let (k, link) = cfg.daemon.mavlink.signing.unwrap();
+        assert_eq!((k[0], k[1], k[31], link), (0x00, 0x11, 0xff, 3));
+        std::fs::write(&key, "abc").unwrap();
+        assert!(Config::parse(&text, Path::new("d.toml"))
+            .unwrap_err()
+            .to_string()
+            .contains("64 hexadecimal"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,222 @@
+//! The `tetherloc run` binary as systemd sees it: configuration errors exit with 78 and
+//! name the key; SIGTERM stops it cleanly; `--sim --dry-run` prints estimates and ends
+//! with the flight; the pymavlink cross-check of the real output.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tetherloc"))
+}
+
+fn temp_file(name: &str, text: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("tetherloc-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn config_errors_exit_78_and_name_the_key() {
+    for (name, text, key) in [
+        (
+            "addr.toml",
+            "[mavlink]\naddress = \"bogus:1\"\n",
+            "mavlink.address",
+        ),
+        ("typo.toml", "[daemon]\noutput_rate = 30\n", "output_rate"),
+        (
+            "rate.toml",
+            "[daemon]\noutput_rate_hz = 100\n",
+            "daemon.output_rate_hz",
+        ),
+    ] {
+        let cfg = temp_file(name, text);
+        let out = bin()
+            .args([
+                "--config",
+                cfg.to_str().unwrap(),
+                "run",
+                "--sim",
+                "--dry-run",
+            ])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(78), "{name}: {err}");
+        assert!(err.contains(key) && err.contains(name), "{name}: {err}");
+    }
+    let out = bin()
+        .args(["run", "--sim", "--dry-run", "--mavlink", "nope"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(78));
+}
+
+#[test]
+fn dry_run_prints_estimates_and_sigterm_stops_it() {
+    let mut child = bin()
+        .args(["run", "--sim", "--dry-run", "--format", "json"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let v: serde_json::Value = serde_json::from_str(&first).unwrap();
+    for k in [
+        "t_s",
+        "ned_m",
+        "sd_m",
+        "gate",
+        "status",
+        "truth_ned_m",
+        "err_m",
+    ] {
+        assert!(v.get(k).is_some(), "{k} missing in {first}");
+    }
+    let t = Instant::now();
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let mut status = None;
+    while t.elapsed() < Duration::from_secs(5) {
+        if let Some(s) = child.try_wait().unwrap() {
+            status = Some(s);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let Some(status) = status else {
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!("no exit 5 s after SIGTERM");
+    };
+    eprintln!("exited {:?} after SIGTERM", t.elapsed());
+    assert!(status.success(), "{status}");
+}
+
+#[test]
+fn sim_dry_run_ends_with_the_flight() {
+    let out = bin()
+        .args(["run", "--sim", "--dry-run", "--pace", "0", "--laps", "0.2"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    let n = text.lines().count();
+    assert!(n > 100, "{n} lines");
+    let l = text.lines().nth(n / 2).unwrap();
+    for k in ["t=", "ned=[", "sd=[", "gate=", "status=", "truth=[", "err="] {
+        assert!(l.contains(k), "{k} missing in {l}");
+    }
+}
+
+/// The venv's python (`.ci/run` creates `.venv` with pymavlink), or `$TETHERLOC_PYTHON`.
+fn venv_python() -> Option<std::path::PathBuf> {
+    if let Some(p) = std::env::var_os("TETHERLOC_PYTHON") {
+        return Some(p.into());
+    }
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    p.exists().then_some(p)
+}
+
+#[test]
+fn pymavlink_decodes_and_agrees_on_every_field() {
+    use mavlink::dialects::common::MavMessage;
+    let Some(py) = venv_python() else {
+        eprintln!("SKIPPED pymavlink cross-check: no .venv/bin/python (run .ci/run to create it)");
+        return;
+    };
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/pymavlink_check.py");
+    let mut pyc = Command::new(py)
+        .arg(script)
+        .arg("4")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(pyc.stdout.take().unwrap()).lines();
+    let port_line = lines.next().unwrap().unwrap();
+    let port: u16 = port_line
+        .strip_prefix("PORT ")
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let mut daemon = bin()
+        .args([
+            "run",
+            "--sim",
+            "--mavlink",
+            &format!("udpout:127.0.0.1:{port}"),
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut summary = String::new();
+    let mut checked = 0;
+    for line in lines {
+        let line = line.unwrap();
+        if let Some(s) = line.strip_prefix("SUMMARY ") {
+            summary = s.to_string();
+            break;
+        }
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        let raw = (0..v["hex"].as_str().unwrap().len() / 2)
+            .map(|i| u8::from_str_radix(&v["hex"].as_str().unwrap()[2 * i..2 * i + 2], 16).unwrap())
+            .collect::<Vec<u8>>();
+        let (hdr, msg) = mavlink::MavlinkReader::new(raw.as_slice())
+            .read_any_message::<MavMessage>()
+            .unwrap();
+        assert_eq!(u64::from(hdr.sequence), v["seq"].as_u64().unwrap());
+        let f = &v["fields"];
+        let num = |k: &str| f[k].as_f64();
+        // JSON text → f64 may be off by an f64 ulp; f32 values differ by far more.
+        let close = |a: f32, b: f64| (a as f64 - b).abs() <= 1e-12 * b.abs().max(1e-300);
+        let same = |a: f32, k: &str| match num(k) {
+            None => a.is_nan(),
+            Some(b) => close(a, b),
+        };
+        match msg {
+            MavMessage::VISION_POSITION_ESTIMATE(m) => {
+                assert_eq!(m.usec, f["usec"].as_u64().unwrap());
+                assert!(same(m.x, "x") && same(m.y, "y") && same(m.z, "z"));
+                assert!(same(m.roll, "roll") && same(m.pitch, "pitch") && same(m.yaw, "yaw"));
+                let cov = f["covariance"].as_array().unwrap();
+                for (i, c) in m.covariance.iter().enumerate() {
+                    match cov[i].as_f64() {
+                        None => assert!(c.is_nan()),
+                        Some(b) => assert!(close(*c, b), "cov[{i}] {c} vs {b}"),
+                    }
+                }
+                assert_eq!(
+                    u64::from(m.reset_counter),
+                    f["reset_counter"].as_u64().unwrap()
+                );
+                checked += 1;
+            }
+            MavMessage::HEARTBEAT(m) => {
+                assert_eq!(m.mavtype as u64, f["type"].as_u64().unwrap());
+                assert_eq!(m.autopilot as u64, f["autopilot"].as_u64().unwrap());
+            }
+            MavMessage::TIMESYNC(m) => {
+                assert_eq!(m.tc1, f["tc1"].as_i64().unwrap());
+                assert_eq!(m.ts1, f["ts1"].as_i64().unwrap());
+            }
+            MavMessage::COMMAND_LONG(m) => {
+                assert!(same(m.param1, "param1") && same(m.param2, "param2"));
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+    let status = pyc.wait().unwrap();
+    unsafe { libc::kill(daemon.id() as i32, libc::SIGTERM) };
+    let _ = daemon.wait();
+    eprintln!("pymavlink: {summary}");
+    assert!(status.success(), "pymavlink checks failed: {summary}");
+    assert!(checked >= 20, "{checked} VPE cross-checked");
+}

@@ -1,0 +1,389 @@
+//! The daemon in `--sim` mode against a mock autopilot on loopback (OS-chosen ports,
+//! tokio paused time: simulated seconds cost no real time). The mock sends HEARTBEAT,
+//! ATTITUDE_QUATERNION and TIMESYNC requests like PX4 and records what it receives.
+
+use mavlink::dialects::common::*;
+use mavlink::{MavHeader, MavlinkReader};
+use nalgebra::{Matrix3, Vector3};
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tetherloc::config::Config;
+use tetherloc::daemon::sources::Outage;
+use tetherloc::daemon::{self, RunArgs};
+use tetherloc::log::LogRow;
+use tetherloc::pipeline::{Pipeline, Sample};
+use tetherloc::sim::FlightSim;
+use tokio::net::UdpSocket;
+use tokio::time::Instant;
+
+/// What the mock received, with its arrival time (s since the test start).
+#[derive(Debug, Clone)]
+struct Rx {
+    t_s: f64,
+    header: MavHeader,
+    msg: MavMessage,
+}
+
+#[derive(Default)]
+struct MockLog {
+    rx: Vec<Rx>,
+    /// Offsets daemon clock − mock clock (ns) from answered TIMESYNC exchanges.
+    offsets_ns: Vec<i64>,
+}
+
+fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
+    let mut buf = Vec::new();
+    let h = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: seq,
+    };
+    mavlink::write_v2_msg(&mut buf, h, msg).unwrap();
+    buf
+}
+
+fn decode_all(bytes: &[u8]) -> Vec<(MavHeader, MavMessage)> {
+    let mut r = MavlinkReader::new(bytes);
+    let mut out = vec![];
+    while let Ok(m) = r.read_any_message::<MavMessage>() {
+        out.push(m);
+    }
+    out
+}
+
+/// A mock PX4: runs until `stop` is set; the socket can be closed and reopened.
+async fn mock_autopilot(
+    sock: UdpSocket,
+    t0: Instant,
+    log: Arc<Mutex<MockLog>>,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    let mut peer: Option<SocketAddr> = None;
+    let mut buf = vec![0u8; 4096];
+    let mut hb = tokio::time::interval(Duration::from_secs(1));
+    let mut att = tokio::time::interval(Duration::from_millis(20));
+    let mut ts = tokio::time::interval(Duration::from_millis(100));
+    let mut seq = 0u8;
+    // Like PX4 on an onboard link: ATTITUDE_QUATERNION only once requested.
+    let mut attitude_on = false;
+    let now_ns = || t0.elapsed().as_nanos() as i64;
+    loop {
+        let out: Option<MavMessage> = tokio::select! {
+            _ = stop.changed() => return,
+            r = sock.recv_from(&mut buf) => {
+                let Ok((n, from)) = r else { continue };
+                peer = Some(from);
+                let t_s = t0.elapsed().as_secs_f64();
+                let mut l = log.lock().unwrap();
+                for (header, msg) in decode_all(&buf[..n]) {
+                    if let MavMessage::TIMESYNC(t) = &msg {
+                        if t.tc1 != 0 {
+                            l.offsets_ns.push(t.tc1 - (t.ts1 + now_ns()) / 2);
+                        }
+                    }
+                    if let MavMessage::COMMAND_LONG(c) = &msg {
+                        attitude_on |= c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && c.param1 == 31.0;
+                    }
+                    l.rx.push(Rx { t_s, header, msg });
+                }
+                None
+            }
+            _ = hb.tick() => Some(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: MavModeFlag::empty(),
+                system_status: MavState::MAV_STATE_STANDBY,
+                mavlink_version: 3,
+            })),
+            _ = att.tick(), if attitude_on => Some(MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                time_boot_ms: t0.elapsed().as_millis() as u32,
+                q1: 1.0, q2: 0.0, q3: 0.0, q4: 0.0,
+                ..Default::default()
+            })),
+            _ = ts.tick() => Some(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                tc1: 0, ts1: now_ns(), target_system: 0, target_component: 0,
+            })),
+        };
+        if let (Some(m), Some(p)) = (out, peer) {
+            seq = seq.wrapping_add(1);
+            let _ = sock.send_to(&encode(&m, seq), p).await;
+        }
+    }
+}
+
+fn sim_args(duration_s: f64, outages: Vec<Outage>, address: String) -> RunArgs {
+    RunArgs {
+        sim: true,
+        mavlink: Some(address),
+        duration: Some(duration_s),
+        pace: 1.0,
+        outages,
+        ..RunArgs::default()
+    }
+}
+
+/// The simulator's rows for the same flight the daemon flies (deterministic, seeded).
+fn sim_rows(cfg: &Config, args: &RunArgs) -> Vec<LogRow> {
+    let mut sim = FlightSim::new(&args.sim_args.spec().unwrap(), &cfg.sim);
+    std::iter::from_fn(|| sim.next_sample()).collect()
+}
+
+fn test_config() -> Config {
+    let text = "[frame]\nbase_bearing_deg = 30.0\nbase_offset_ned_m = [1.0, -2.0, 0.5]\n";
+    Config::parse(text, std::path::Path::new("test.toml")).unwrap()
+}
+
+#[tokio::test(start_paused = true)]
+async fn sim_daemon_feeds_a_mock_autopilot() {
+    let t0 = Instant::now();
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+
+    let cfg = test_config();
+    let outage = Outage {
+        start_s: 15.0,
+        len_s: 1.0,
+    };
+    let args = sim_args(25.0, vec![outage], format!("udpout:{addr}"));
+    let rows = sim_rows(&cfg, &args);
+    let summary = daemon::run(
+        cfg.clone(),
+        args,
+        Box::new(std::io::sink()),
+        std::future::pending(),
+    )
+    .await
+    .unwrap();
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let log = log.lock().unwrap();
+    let c = &summary.counters;
+    eprintln!("counters: {}", c.summary());
+
+    // Heartbeat: 1 Hz, our ids, an onboard controller.
+    let hbs: Vec<&Rx> = log
+        .rx
+        .iter()
+        .filter(|r| matches!(r.msg, MavMessage::HEARTBEAT(_)))
+        .collect();
+    assert!((24..=27).contains(&hbs.len()), "{} heartbeats", hbs.len());
+    for r in &log.rx {
+        assert_eq!((r.header.system_id, r.header.component_id), (1, 197));
+    }
+    let MavMessage::HEARTBEAT(h) = &hbs[0].msg else {
+        unreachable!()
+    };
+    assert_eq!(h.mavtype, MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+    assert_eq!(h.autopilot, MavAutopilot::MAV_AUTOPILOT_INVALID);
+
+    // Attitude requested with SET_MESSAGE_INTERVAL (ATTITUDE_QUATERNION, 50 Hz).
+    assert!(log.rx.iter().any(|r| matches!(&r.msg, MavMessage::COMMAND_LONG(c)
+        if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && c.param1 == 31.0 && c.param2 == 20_000.0
+        && c.target_system == 1 && c.target_component == 1)));
+
+    // Timesync answered; usec on our clock: mapped through the offset, it is the arrival time.
+    assert!(
+        log.offsets_ns.len() > 100,
+        "{} timesync replies",
+        log.offsets_ns.len()
+    );
+    let offset_ns = log.offsets_ns[log.offsets_ns.len() / 2];
+    let vpe: Vec<(f64, VISION_POSITION_ESTIMATE_DATA)> = log
+        .rx
+        .iter()
+        .filter_map(|r| match &r.msg {
+            MavMessage::VISION_POSITION_ESTIMATE(v) => Some((r.t_s, v.clone())),
+            _ => None,
+        })
+        .collect();
+    assert!(vpe.len() > 300, "{} VPE", vpe.len());
+    for (t_rx, v) in &vpe {
+        let t_mock = (v.usec as i64 * 1000 - offset_ns) as f64 / 1e9;
+        assert!(
+            (t_rx - t_mock).abs() < 0.02,
+            "usec {} vs arrival {t_rx}",
+            v.usec
+        );
+    }
+
+    // Rate: never above 30 Hz (input 50 Hz); close to it where the estimates flow.
+    let in_window = |a: f64, b: f64| vpe.iter().filter(|(t, _)| *t >= a && *t < b).count();
+    let rate = in_window(8.0, 14.0) as f64 / 6.0;
+    assert!((24.0..=30.5).contains(&rate), "rate {rate} Hz");
+    for w in vpe.windows(2) {
+        assert!(
+            w[1].0 - w[0].0 >= 0.019,
+            "messages {} s apart",
+            w[1].0 - w[0].0
+        );
+    }
+
+    // Silence within 200 ms of the outage at 15 s, and recovery within 200 ms of its end,
+    // with a reset_counter increment.
+    let before: Vec<&(f64, VISION_POSITION_ESTIMATE_DATA)> =
+        vpe.iter().filter(|(t, _)| *t < 16.0).collect();
+    let last_before = before.last().unwrap();
+    assert!(last_before.0 <= 15.2, "last message {} s", last_before.0);
+    let first_after = vpe.iter().find(|(t, _)| *t >= 15.2).unwrap();
+    assert!(
+        first_after.0 >= 16.0 && first_after.0 <= 16.2,
+        "resumed at {} s",
+        first_after.0
+    );
+    assert_eq!(
+        first_after.1.reset_counter,
+        last_before.1.reset_counter.wrapping_add(1)
+    );
+    assert_eq!(vpe[0].1.reset_counter, 1);
+
+    // Position and covariance: the pipeline's NED output for the same row, rotated into
+    // NED with bearing 30°, and close to the simulator's truth.
+    let pipe = Pipeline::new(cfg.pipeline);
+    let psi = 30f64.to_radians();
+    let r = Matrix3::new(
+        psi.cos(),
+        psi.sin(),
+        0.0,
+        psi.sin(),
+        -psi.cos(),
+        0.0,
+        0.0,
+        0.0,
+        -1.0,
+    );
+    let mut errs = vec![];
+    for (_, v) in &vpe {
+        let k = (v.usec as f64 / 1e6 * 50.0).round() as usize;
+        let row = &rows[k];
+        let e = pipe.estimate(&Sample::from_log_row(row).unwrap()).unwrap();
+        let p = Vector3::new(v.x as f64, v.y as f64, v.z as f64);
+        assert!(
+            (p - e.position_ned_m).norm() < 1e-4,
+            "row {k}: {p} vs {}",
+            e.position_ned_m
+        );
+        let cov_ned = r * e.covariance_m2 * r.transpose();
+        let cv = &v.covariance;
+        let tri = [
+            (0, 0, 0),
+            (1, 0, 1),
+            (2, 0, 2),
+            (6, 1, 1),
+            (7, 1, 2),
+            (11, 2, 2),
+        ];
+        for (i, a, b) in tri {
+            let want = cov_ned[(a, b)];
+            assert!(
+                ((cv[i] as f64) - want).abs() <= 1e-6 * want.abs().max(1e-9) + 1e-12,
+                "cov[{i}]"
+            );
+        }
+        assert!(cv[0] > 0.0 && cv[6] > 0.0 && cv[11] > 0.0);
+        for i in [3, 4, 5, 8, 9, 10, 12, 13, 14, 15, 16, 17, 18, 19, 20] {
+            assert!(cv[i].is_nan(), "cov[{i}] = {}", cv[i]);
+        }
+        let gt = row.gt_m.unwrap();
+        let truth = r * Vector3::from(gt) + Vector3::new(1.0, -2.0, 0.5);
+        errs.push((p - truth).norm());
+    }
+    errs.sort_by(f64::total_cmp);
+    let median = errs[errs.len() / 2];
+    assert!(median < 0.3, "median error vs truth {median} m");
+    assert_eq!(c.get("sent"), vpe.len() as u64);
+    assert!(c.get("timesync_answered") > 100);
+}
+
+#[tokio::test(start_paused = true)]
+async fn survives_the_autopilot_going_away_and_coming_back() {
+    let t0 = Instant::now();
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+    let running = daemon::start(
+        test_config(),
+        sim_args(14.0, vec![], format!("udpout:{addr}")),
+        Box::new(std::io::sink()),
+    )
+    .await
+    .unwrap();
+    // Autopilot gone from 5 s to 9 s (socket closed: datagrams to it are refused).
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let n_before = log.lock().unwrap().rx.len();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let sock = UdpSocket::bind(addr).await.unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+    let summary = running.join().await;
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let log = log.lock().unwrap();
+    let after: Vec<&Rx> = log.rx[n_before..].iter().collect();
+    assert!(after.iter().all(|r| r.t_s >= 9.0));
+    let vpe_after = after
+        .iter()
+        .filter(|r| matches!(r.msg, MavMessage::VISION_POSITION_ESTIMATE(_)))
+        .count();
+    assert!(
+        vpe_after > 60,
+        "{vpe_after} VPE after the autopilot came back"
+    );
+    assert!(after
+        .iter()
+        .any(|r| matches!(r.msg, MavMessage::TIMESYNC(_))));
+    eprintln!("counters: {}", summary.counters.summary());
+}
+
+#[tokio::test(start_paused = true)]
+async fn malformed_tms_lines_are_counted_and_survived() {
+    let text = "[sources]\ntms = true\nadc = true\n[tms]\nudp_listen = \"127.0.0.1:0\"\n[adc]\ndevice = \"/nonexistent/i2c-9\"\n";
+    let cfg = Config::parse(text, std::path::Path::new("tms.toml")).unwrap();
+    let args = RunArgs {
+        dry_run: true,
+        ..RunArgs::default()
+    };
+    let running = daemon::start(cfg, args, Box::new(std::io::sink()))
+        .await
+        .unwrap();
+    let to = running.tms_addr.unwrap();
+    let tx = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let good = |seq| {
+        tetherloc::tms::encode(&tetherloc::tms::TmsFrame {
+            seq,
+            length_counts: 4284,
+            tension_raw: 350,
+            base_angles_raw: Some((18_000, 9_000)),
+        })
+    };
+    let mut datagrams: Vec<String> = (0..5).map(good).collect();
+    datagrams.push("$TMS,5,4284,350,18000,9000*00\r\n".into()); // bad checksum
+    datagrams.push("garbage\n".into());
+    let short = format!("$TMS,7*{:02X}\n", tetherloc::tms::checksum(b"TMS,7"));
+    datagrams.push(format!("{}{short}", good(6))); // good + malformed in one datagram
+    datagrams.push("x".repeat(300));
+    datagrams.extend((8..13).map(good));
+    for d in &datagrams {
+        tx.send_to(d.as_bytes(), to).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    running.shutdown.trigger();
+    let s = running.join().await;
+    let c = &s.counters;
+    eprintln!("counters: {}", c.summary());
+    assert_eq!(c.get("tms_bad_checksum"), 1);
+    assert_eq!(c.get("tms_malformed"), 2);
+    assert_eq!(c.get("tms_overlong"), 1);
+    // Every good line after the bad ones was decoded and reached assembly (no gimbal
+    // reading exists here, so each is refused as stale_gimbal).
+    assert_eq!(c.get("stale_gimbal"), 11);
+}
