@@ -349,3 +349,42 @@ fn the_simulator_never_uses_the_estimators_catenary() {
         );
     }
 }
+
+#[test]
+fn an_external_vehicle_can_drive_the_drone_end() {
+    // SITL-style use: another simulator owns the drone; the tether and winch follow.
+    let cfg = SimConfig::default();
+    let mut sim = FlightSim::new(&FlightSpec::default(), &cfg);
+    let q = nalgebra::UnitQuaternion::from_euler_angles(0.05, -0.1, 0.3);
+    let pad = Vector3::from(cfg.pad_m);
+    let mut last = None;
+    for k in 1..=1500 {
+        let t = k as f64 * 0.02;
+        // Smooth climb to 2 m in 6 s, then accelerate over 2 s to 0.2 m/s along x (a real
+        // vehicle's velocity is continuous).
+        let u = (t / 6.0).min(1.0);
+        let z = pad.z + (2.0 - pad.z) * (3.0 * u * u - 2.0 * u * u * u);
+        let tx = (t - 6.0).max(0.0);
+        let x = if tx < 2.0 {
+            0.05 * tx * tx
+        } else {
+            0.2 + 0.2 * (tx - 2.0)
+        };
+        let p = Vector3::new(pad.x + x, 0.0, z);
+        let row = sim.step_to(t, p, q);
+        assert!((row.t_s - t).abs() < 1e-6);
+        let gt = Vector3::from(row.gt_m.unwrap());
+        assert!((gt - p).norm() < 1e-9, "gt {gt} vs {p}");
+        let tension = sim.truth().base_tension_n;
+        assert!((2.0..5.0).contains(&tension), "t={t}: tension {tension}");
+        last = Some(row);
+    }
+    // The free length follows the drone: about the distance to the base at the end.
+    let row = last.unwrap();
+    let dist = Vector3::from(row.gt_m.unwrap()).norm();
+    assert!(
+        (row.length_m - dist).abs() < 0.05,
+        "length {} vs distance {dist}",
+        row.length_m
+    );
+}
