@@ -196,6 +196,8 @@ pub struct Running {
     pub shutdown: Shutdown,
     /// The TMS UDP socket's address, when that source runs (tests send to it).
     pub tms_addr: Option<SocketAddr>,
+    /// The daemon's clock (the benchmark measures latency on it).
+    pub clock: Clock,
     /// Resolves when the pipeline has stopped.
     handle: JoinHandle<RunSummary>,
 }
@@ -311,7 +313,7 @@ async fn estimator(
                 let now = clock.now_s();
                 if now >= next_status_s {
                     next_status_s = now + status_interval_s;
-                    let status = format!("estimates={} {}", counters.get("estimates"), counters.summary());
+                    let status = format!("t={now:.0} s {}", counters.summary());
                     tracing::info!("status: {status}");
                     if let Some(n) = &notifier {
                         n.notify(&format!("STATUS={status}"));
@@ -637,6 +639,7 @@ pub async fn start(
     Ok(Running {
         shutdown,
         tms_addr,
+        clock,
         handle,
     })
 }
