@@ -387,3 +387,46 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     // reading exists here, so each is refused as stale_gimbal).
     assert_eq!(c.get("stale_gimbal"), 11);
 }
+
+/// Counts VISION_POSITION_ESTIMATEs on a mock's connection for `secs` (virtual) seconds.
+async fn count_vpe(conn: &mavlink::AsyncConnection<MavMessage>, secs: u64) -> usize {
+    use mavlink::AsyncMavConnection;
+    let until = Instant::now() + Duration::from_secs(secs);
+    let mut n = 0;
+    while let Ok(Ok((_, m))) = tokio::time::timeout_at(until, conn.recv()).await {
+        n += usize::from(matches!(m, MavMessage::VISION_POSITION_ESTIMATE(_)));
+    }
+    n
+}
+
+#[tokio::test(start_paused = true)]
+async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let addr = format!("127.0.0.1:{port}");
+    let running = daemon::start(
+        test_config(),
+        sim_args(30.0, vec![], format!("tcpout:{addr}")),
+        Box::new(std::io::sink()),
+    )
+    .await
+    .unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let first = mavlink::connect_async::<MavMessage>(&format!("tcpin:{addr}"))
+        .await
+        .unwrap();
+    let n1 = count_vpe(&first, 4).await;
+    drop(first); // the autopilot goes away…
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let second = mavlink::connect_async::<MavMessage>(&format!("tcpin:{addr}"))
+        .await
+        .unwrap();
+    let n2 = count_vpe(&second, 4).await; // …and comes back
+    running.shutdown.trigger();
+    let s = running.join().await;
+    eprintln!("counters: {}", s.counters.summary());
+    assert!(n1 > 60 && n2 > 60, "VPE before {n1}, after {n2}");
+    assert!(s.counters.get("link_lost") >= 1);
+}
