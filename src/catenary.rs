@@ -509,7 +509,7 @@ pub fn solve(
     }
     let steep = t.co.abs() < STEEP_COS || t.cd.abs() < STEEP_COS;
     let mut cov = if steep {
-        second_order_covariance(m, &pos, &jac, &sig, (t.sa, t.ca))
+        second_order_covariance(m, &pos, &jac, &sig, &t)
     } else {
         propagate_diagonal(&jac, &sig)
     };
@@ -549,36 +549,46 @@ pub fn solve(
 /// the error.
 pub const STEEP_COS: f64 = 0.3;
 
-/// Second-order covariance for steep tethers: the elevations' contribution by central
-/// divided differences over `±√3 σ` (the second-order divided-difference filter of
+/// Second-order covariance for steep tethers: the drone-side elevation's contribution by
+/// central divided differences over `±√3 σ` (the second-order divided-difference filter of
 /// Nørgaard, Poulsen & Ravn, 2000: `S1 S1ᵀ + S2 S2ᵀ`) plus the square of the second-order
-/// bias that the (uncorrected) estimate carries; azimuth and length, in which the position
-/// is (nearly) linear, through the analytic Jacobian.
+/// bias that the (uncorrected) estimate carries. The base elevation (σ 2.7× smaller, so
+/// its second-order terms ~7× smaller), the azimuth and the length, in which the position
+/// is (nearly) linear, go through the analytic Jacobian.
 fn second_order_covariance(
     m: &TetherMeasurement,
     f0: &Vector3<f64>,
     jac: &Matrix3x4<f64>,
     sig: &SensorSigmas,
-    (sa, ca): (f64, f64),
+    t: &Trig,
 ) -> Matrix3<f64> {
     const H: f64 = 1.732_050_807_568_877_2; // √3, optimal for Gaussian inputs
     let mut cov = jac.column(0) * jac.column(0).transpose() * (sig.alpha_o_rad * sig.alpha_o_rad)
+        + jac.column(1) * jac.column(1).transpose() * (sig.beta_o_rad * sig.beta_o_rad)
         + jac.column(3) * jac.column(3).transpose() * (sig.length_m * sig.length_m);
-    // The elevations move the drone within the vertical plane at αo: work in (r, z).
-    let r0 = f0.x * ca + f0.y * sa;
-    let plane = |bo: f64, bd: f64| -> nalgebra::Vector2<f64> {
-        let (sm, cm) = (0.5 * (bd + bo)).sin_cos();
-        let (sh, ch) = (0.5 * (bd - bo)).sin_cos();
+    // βd moves the drone within the vertical plane at αo: work in (r, z). A step of ±2e in
+    // βd moves (m, δ/2) by (±e, ±e) (one in βo would be (±e, ∓e)); the shifted sines and
+    // cosines follow from angle addition, without further sin_cos calls.
+    let plane = |sm: f64, cm: f64, sh: f64, ch: f64| -> nalgebra::Vector2<f64> {
         let (co, cd) = (cm * ch + sm * sh, cm * ch - sm * sh);
         let sec_h = m.length_m / ch;
         nalgebra::Vector2::new(sec_h * cm * asinhc(2.0 * cm * sh / (co * cd)), sec_h * sm)
     };
-    let p0 = nalgebra::Vector2::new(r0, f0.z);
-    let lift = |v: nalgebra::Vector2<f64>| Vector3::new(v.x * ca, v.x * sa, v.y);
+    let p0 = nalgebra::Vector2::new(f0.x * t.ca + f0.y * t.sa, f0.z);
+    let lift = |v: nalgebra::Vector2<f64>| Vector3::new(v.x * t.ca, v.x * t.sa, v.y);
     let mut bias = nalgebra::Vector2::zeros();
-    for (db_o, db_d) in [(H * sig.beta_o_rad, 0.0), (0.0, H * sig.beta_d_rad)] {
-        let fp = plane(m.beta_o_rad + db_o, m.beta_d_rad + db_d);
-        let fm = plane(m.beta_o_rad - db_o, m.beta_d_rad - db_d);
+    for (s, h_sign) in [(sig.beta_d_rad, 1.0)] {
+        let (se, ce) = (0.5 * H * s).sin_cos();
+        let eval = |dir: f64| {
+            let (sem, seh) = (dir * se, dir * h_sign * se);
+            plane(
+                t.sm * ce + t.cm * sem,
+                t.cm * ce - t.sm * sem,
+                t.sh * ce + t.ch * seh,
+                t.ch * ce - t.sh * seh,
+            )
+        };
+        let (fp, fm) = (eval(1.0), eval(-1.0));
         let s1 = lift((fp - fm) / (2.0 * H));
         let curv = fp + fm - 2.0 * p0;
         let s2 = lift(curv * ((H * H - 1.0).sqrt() / (2.0 * H * H)));
