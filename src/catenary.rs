@@ -576,25 +576,22 @@ fn second_order_covariance(
     };
     let p0 = nalgebra::Vector2::new(f0.x * t.ca + f0.y * t.sa, f0.z);
     let lift = |v: nalgebra::Vector2<f64>| Vector3::new(v.x * t.ca, v.x * t.sa, v.y);
-    let mut bias = nalgebra::Vector2::zeros();
-    for (s, h_sign) in [(sig.beta_d_rad, 1.0)] {
-        let (se, ce) = (0.5 * H * s).sin_cos();
-        let eval = |dir: f64| {
-            let (sem, seh) = (dir * se, dir * h_sign * se);
-            plane(
-                t.sm * ce + t.cm * sem,
-                t.cm * ce - t.sm * sem,
-                t.sh * ce + t.ch * seh,
-                t.ch * ce - t.sh * seh,
-            )
-        };
-        let (fp, fm) = (eval(1.0), eval(-1.0));
-        let s1 = lift((fp - fm) / (2.0 * H));
-        let curv = fp + fm - 2.0 * p0;
-        let s2 = lift(curv * ((H * H - 1.0).sqrt() / (2.0 * H * H)));
-        cov += s1 * s1.transpose() + s2 * s2.transpose();
-        bias += curv / (2.0 * H * H);
-    }
+    let (se, ce) = (0.5 * H * sig.beta_d_rad).sin_cos();
+    let eval = |dir: f64| {
+        let e = dir * se;
+        plane(
+            t.sm * ce + t.cm * e,
+            t.cm * ce - t.sm * e,
+            t.sh * ce + t.ch * e,
+            t.ch * ce - t.sh * e,
+        )
+    };
+    let (fp, fm) = (eval(1.0), eval(-1.0));
+    let s1 = lift((fp - fm) / (2.0 * H));
+    let curv = fp + fm - 2.0 * p0;
+    let s2 = lift(curv * ((H * H - 1.0).sqrt() / (2.0 * H * H)));
+    cov += s1 * s1.transpose() + s2 * s2.transpose();
+    let bias = curv / (2.0 * H * H);
     let bias = lift(bias);
     cov + bias * bias.transpose()
 }
