@@ -243,6 +243,9 @@ pub struct LinkParams {
     pub log_interval_s: f64,
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
+    /// Send nothing at all (dry-run with hardware sources: the link only brings PX4's
+    /// attitude in, which PX4 must then stream on its own).
+    pub listen_only: bool,
 }
 
 async fn connect(p: &MavlinkConfig) -> std::io::Result<Conn> {
@@ -297,7 +300,7 @@ pub async fn run_link(
                     Verdict::Stale => { counters.bump("stale_at_send"); continue }
                 }
             }
-            _ = hb.tick() => heartbeat(),
+            _ = hb.tick(), if !p.listen_only => heartbeat(),
         };
         let conn = conn_rx.borrow().clone();
         let Some(conn) = conn else {
@@ -329,6 +332,26 @@ pub async fn run_link(
         Err(e) => tracing::error!("mavlink receiver task failed: {e}"),
     }
     counters
+}
+
+fn forward_attitude(
+    p: &LinkParams,
+    a: &ATTITUDE_QUATERNION_DATA,
+    now: f64,
+    inputs: &mpsc::Sender<Input>,
+    counters: &mut Counters,
+) {
+    match attitude_to_base(&p.frame, a) {
+        Some(q_wxyz) => {
+            let r = Reading::Attitude { t_s: now, q_wxyz };
+            if inputs.try_send(Input::Reading(r)).is_err() {
+                counters.bump("input_queue_full");
+            }
+        }
+        None => {
+            counters.bump("bad_attitude_message");
+        }
+    }
 }
 
 async fn receive_loop(
@@ -399,6 +422,11 @@ async fn receive_loop(
             };
             let now = clock.now_s();
             match &msg {
+                _ if p.listen_only => {
+                    if let MavMessage::ATTITUDE_QUATERNION(a) = &msg {
+                        forward_attitude(&p, a, now, &inputs, &mut counters);
+                    }
+                }
                 MavMessage::TIMESYNC(t) => {
                     if let Some(reply) = timesync_reply(t, &hdr, clock.now_ns()) {
                         if conn.send(&header, &reply).await.is_ok() {
@@ -428,17 +456,7 @@ async fn receive_loop(
                         continue;
                     }
                     last_attitude_s = now;
-                    match attitude_to_base(&p.frame, a) {
-                        Some(q_wxyz) => {
-                            let r = Reading::Attitude { t_s: now, q_wxyz };
-                            if inputs.try_send(Input::Reading(r)).is_err() {
-                                counters.bump("input_queue_full");
-                            }
-                        }
-                        None => {
-                            counters.bump("bad_attitude_message");
-                        }
-                    }
+                    forward_attitude(&p, a, now, &inputs, &mut counters);
                 }
                 _ => {}
             }
@@ -482,6 +500,72 @@ mod tests {
         for k in [3, 4, 5, 8, 9, 10, 12, 13, 14, 15, 16, 17, 18, 19, 20] {
             assert!(u[k].is_nan(), "{k}");
         }
+    }
+
+    fn output() -> Output {
+        use crate::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
+        let mut params = PipelineParams::default();
+        params.frame.psi_rad = 0.5;
+        let estimate = Pipeline::new(params)
+            .estimate(&Sample {
+                t_s: 1.25,
+                alpha_o_rad: 1.774,
+                beta_o_rad: 0.841,
+                drone: DroneSide::Elevation { beta_d_rad: 1.117 },
+                length_m: 4.284,
+                tension_n: Some(3.0),
+            })
+            .unwrap();
+        Output {
+            estimate,
+            truth_ned_m: None,
+        }
+    }
+
+    #[test]
+    fn position_messages_carry_the_ned_estimate() {
+        let o = output();
+        let p = o.estimate.position_ned_m;
+        let MavMessage::VISION_POSITION_ESTIMATE(v) = vision_position_estimate(&o, 3) else {
+            panic!()
+        };
+        assert_eq!((v.usec, v.reset_counter), (1_250_000, 3));
+        assert_eq!((v.x, v.y, v.z), (p.x as f32, p.y as f32, p.z as f32));
+        assert!(v.roll.is_nan() && v.pitch.is_nan() && v.yaw.is_nan());
+        assert_eq!(v.covariance[6], o.estimate.covariance_ned_m2[(1, 1)] as f32);
+        let MavMessage::ODOMETRY(m) = odometry(&o, 4) else {
+            panic!()
+        };
+        assert_eq!(
+            (m.time_usec, m.reset_counter, m.quality),
+            (1_250_000, 4, quality(&o))
+        );
+        assert_eq!(m.frame_id, MavFrame::MAV_FRAME_LOCAL_NED);
+        assert_eq!(
+            m.estimator_type,
+            MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION
+        );
+        assert_eq!((m.x, m.pose_covariance[11]), (v.x, v.covariance[11]));
+        assert!(m.q[0].is_nan() && m.vx.is_nan() && m.velocity_covariance[0].is_nan());
+        assert!(quality(&o) == 100 || quality(&o) == 50);
+    }
+
+    #[test]
+    fn px4_attitude_is_converted_to_the_base_frame() {
+        // Level, nose North (FRD = NED rotated by π about x from FLU), base x axis North:
+        // body FLU → base is a rotation by π about x composed with NED → base.
+        let frame = BaseFrame::default();
+        let a = ATTITUDE_QUATERNION_DATA {
+            q1: 1.0,
+            ..Default::default()
+        };
+        let q = attitude_to_base(&frame, &a).unwrap();
+        let q = crate::frames::quaternion_wxyz(q[0], q[1], q[2], q[3]).unwrap();
+        // Body up (FLU z) must be base up.
+        let up = q * nalgebra::Vector3::z();
+        assert!((up - nalgebra::Vector3::z()).norm() < 1e-9, "{up}");
+        let degenerate = ATTITUDE_QUATERNION_DATA::default();
+        assert!(attitude_to_base(&frame, &degenerate).is_none());
     }
 
     #[test]

@@ -345,7 +345,7 @@ async fn survives_the_autopilot_going_away_and_coming_back() {
 
 #[tokio::test(start_paused = true)]
 async fn malformed_tms_lines_are_counted_and_survived() {
-    let text = "[sources]\ntms = true\nadc = true\n[tms]\nudp_listen = \"127.0.0.1:0\"\n[adc]\ndevice = \"/nonexistent/i2c-9\"\n";
+    let text = "[sources]\ntms = true\nadc = true\n[tms]\nudp_listen = \"127.0.0.1:0\"\n[adc]\ndevice = \"/nonexistent/i2c-9\"\n[mavlink]\naddress = \"udpin:127.0.0.1:0\"\n";
     let cfg = Config::parse(text, std::path::Path::new("tms.toml")).unwrap();
     let args = RunArgs {
         dry_run: true,

@@ -506,6 +506,7 @@ pub async fn start(
     let mut source_tasks: Vec<JoinHandle<()>> = Vec::new();
     let mut tms_addr = None;
     let mut finite = None;
+    let source_tasks_are_hardware = rows.is_none();
     if let Some(rows) = rows {
         let pacing = RowPacing {
             speed: args.pace,
@@ -555,19 +556,33 @@ pub async fn start(
         out_tx,
         clock,
     ));
+    let link_params = |listen_only| LinkParams {
+        mavlink: mav.clone(),
+        output_rate_hz: d.output_rate_hz,
+        max_latency_s: d.max_latency_s,
+        gap_reset_s: d.gap_reset_s,
+        log_interval_s: d.log_interval_s,
+        frame,
+        listen_only,
+    };
+    let hardware = source_tasks_are_hardware;
+    let mut listen_link = None;
     let sink: JoinHandle<Counters> = if args.dry_run {
+        if hardware {
+            // Dry run on the real sensors: the link only brings the attitude in.
+            let (_none_tx, none_rx) = mpsc::channel::<Output>(1);
+            listen_link = Some(tokio::spawn(mavlink_out::run_link(
+                link_params(true),
+                clock,
+                in_tx.clone(),
+                none_rx,
+                sd_rx.clone(),
+            )));
+        }
         tokio::spawn(printer(out_rx, args.format, out))
     } else {
-        let lp = LinkParams {
-            mavlink: mav,
-            output_rate_hz: d.output_rate_hz,
-            max_latency_s: d.max_latency_s,
-            gap_reset_s: d.gap_reset_s,
-            log_interval_s: d.log_interval_s,
-            frame,
-        };
         tokio::spawn(mavlink_out::run_link(
-            lp,
+            link_params(false),
             clock,
             in_tx.clone(),
             out_rx,
@@ -627,6 +642,11 @@ pub async fn start(
             let _ = t.await;
         }
         let mut counters = est.await.unwrap_or_default();
+        if let Some(l) = listen_link {
+            if let Ok(c) = l.await {
+                counters.merge(&c);
+            }
+        }
         match sink.await {
             Ok(c) => counters.merge(&c),
             Err(e) => tracing::error!("sink task failed: {e}"),
