@@ -902,8 +902,8 @@ impl Gate {
     }
 
     /// The correction for one prediction: `λ = λ_σ·λ_cov`, `delta = λ·μ_clamped`,
-    /// added covariance `diag(v + σ_n²) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` is
-    /// the GP's observation-noise variance per axis.
+    /// added covariance `diag(v + n) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` (`n`)
+    /// is the GP's observation-noise variance per axis beyond the sensor noise.
     pub fn apply(
         &self,
         p: &Prediction,
@@ -1053,11 +1053,13 @@ impl ResidualCorrector for GpCorrector {
         if !(p.mean_m.iter().all(|v| v.is_finite()) && p.var_m2.iter().all(|v| v.is_finite())) {
             return None;
         }
-        let c = self.gate.apply(
-            &p,
-            &self.model.max_abs_residual_m(),
-            &self.model.noise_var_m2(),
-        );
+        // The GP's noise variance is all the scatter of the training residuals it does not
+        // explain, sensor noise included; the pipeline adds the sensor part itself.
+        let noise = self.model.noise_var_m2();
+        let excess = Vector3::from_fn(|j, _| (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0));
+        let c = self
+            .gate
+            .apply(&p, &self.model.max_abs_residual_m(), &excess);
         // Fully withheld: the catenary-only estimate with its own covariance (sensor noise
         // plus the model-error term) is the honest answer.
         (c.lambda > 0.0).then_some(c)

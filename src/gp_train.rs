@@ -213,6 +213,8 @@ pub fn kmeans(x: &[[f64; D]], k: usize, iters: usize, rng: &mut ChaCha8Rng) -> V
 /// maximum would let a few transit samples (take-off, landing) inflate a cluster over
 /// space the training never flew.
 pub const COVERAGE_QUANTILE: f64 = 0.9;
+/// Largest coverage radius, in medians of all radii.
+pub const COVERAGE_RADIUS_CAP: f64 = 2.0;
 
 /// Coverage map (`gp` module docs): `k` k-means centres of the subsample `xs`, and for
 /// each the [`COVERAGE_QUANTILE`] of the distances of all inputs `x` assigned to it.
@@ -239,6 +241,12 @@ pub fn coverage_map(
         keep_c.push(c);
         radii.push(r.max(1e-3));
     }
+    // A sparse cluster (transits, the azimuth wrap) can still have a huge radius, and one
+    // such cluster would cover everything: cap the radii at COVERAGE_RADIUS_CAP medians.
+    let mut sorted = radii.clone();
+    sorted.sort_by(f64::total_cmp);
+    let cap = COVERAGE_RADIUS_CAP * sorted.get(sorted.len() / 2).copied().unwrap_or(1.0);
+    let radii = radii.into_iter().map(|r| r.min(cap)).collect();
     (keep_c, radii)
 }
 

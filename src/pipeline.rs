@@ -127,6 +127,9 @@ pub struct CorrectionInput {
     pub position_m: Vector3<f64>,
     /// The measurement it came from (after attitude compensation / clamping as used).
     pub measurement: TetherMeasurement,
+    /// Sensor-noise covariance of the catenary position (`J Σ Jᵀ`, base frame, m²): the
+    /// part of the residual's scatter the pipeline already accounts for.
+    pub sensor_cov_m2: Matrix3<f64>,
 }
 
 /// A residual correction in the base frame.
@@ -315,6 +318,7 @@ impl Pipeline {
             match corrector.correct(&CorrectionInput {
                 position_m: sol.position_m,
                 measurement: m,
+                sensor_cov_m2: sol.covariance_m2,
             }) {
                 Some(c) => {
                     position_m += c.delta_m;
