@@ -220,3 +220,56 @@ fn pymavlink_decodes_and_agrees_on_every_field() {
     assert!(status.success(), "pymavlink checks failed: {summary}");
     assert!(checked >= 20, "{checked} VPE cross-checked");
 }
+
+#[test]
+fn systemd_notifications_ready_status_watchdog_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = std::env::temp_dir().join(format!("tetherloc-sd-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&path);
+    let sock = UnixDatagram::bind(&path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let cfg = temp_file("status.toml", "[daemon]\nstatus_interval_s = 0.2\n");
+    let mut child = bin()
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "run",
+            "--sim",
+            "--dry-run",
+            "--laps",
+            "0.1",
+        ])
+        .env("NOTIFY_SOCKET", &path)
+        .env("WATCHDOG_USEC", "200000")
+        .env("RUST_LOG", "error")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut got: Vec<String> = vec![];
+    let t = Instant::now();
+    let mut buf = [0u8; 512];
+    while t.elapsed() < Duration::from_secs(20) {
+        if let Ok(n) = sock.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+            let has = |p: &str| got.iter().any(|m| m.starts_with(p));
+            if has("READY=1") && has("STATUS=") && has("WATCHDOG=1") {
+                break;
+            }
+        }
+    }
+    // SAFETY: signal to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = child.wait().unwrap();
+    while let Ok(n) = sock.recv(&mut buf) {
+        got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(status.success());
+    for p in ["READY=1", "STATUS=", "WATCHDOG=1", "STOPPING=1"] {
+        assert!(got.iter().any(|m| m.starts_with(p)), "{p} not in {got:?}");
+    }
+    assert_eq!(got[0], "READY=1", "{got:?}");
+}
