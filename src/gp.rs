@@ -26,18 +26,22 @@
 //! (below): `λ = λ_σ · λ_cov`. The applied correction is `λ·μ`, with `μ` the predicted
 //! residual clamped per axis to the largest residual seen in training.
 //!
-//! With the residual modelled as `e = f + η` (`f` the GP latent, `η` the sensor-noise part
-//! that the catenary covariance already describes), the corrected error is
-//! `(x_cat + λμ) − gt = −(f − μ) − (1 − λ)μ − η`, hence the covariance added to the
-//! catenary's is `diag(v) + (1 − λ)² μ μᵀ`: the GP's own latent variance plus the
-//! systematic error the gate withheld.
+//! With the residual modelled as `e = f + ε + η` (`f` the GP latent, `η` the sensor-noise
+//! part that the pipeline's `J Σ Jᵀ` describes, `ε` the rest of the scatter the GP calls
+//! noise), the corrected error is `(x_cat + λμ) − gt = −(f − μ) − (1 − λ)μ − ε − η`, hence
+//! the covariance that replaces the catenary's model-error term is
+//! `diag(v + n) + (1 − λ)² μ μᵀ` with `n = max(σ_n² − (JΣJᵀ)_jj, 0)` per axis: the GP's own
+//! latent variance, its noise beyond the sensor noise, and the systematic error the gate
+//! withheld. When `λ = 0` the corrector declines and the catenary-only estimate (with its
+//! model-error term) is used unchanged.
 //!
 //! ## Coverage (no harm out of the training regime)
 //!
 //! A GP with long fitted length-scales can extrapolate a confident, wrong residual far
 //! from its data. The model file therefore carries a coverage map of the training
-//! inputs: k-means centres `c_j` in normalised input space with radius `r_j` (the
-//! largest distance of a training input assigned to the centre). The coverage distance
+//! inputs: k-means centres `c_j` in normalised input space with radius `r_j` (the 90 %
+//! quantile of the distances of the training inputs assigned to the centre, capped at
+//! twice the median radius; see `gp_train::coverage_map`). The coverage distance
 //! is `ρ = min_j ‖x_n − c_j‖ / r_j` (≤ 1 inside the training cloud), and `λ_cov` ramps
 //! linearly from 1 at `ρ = 1` to 0 at `ρ = 1 + coverage_margin`.
 
