@@ -22,7 +22,7 @@ struct Fixture {
 
 fn fixture() -> Fixture {
     let text = include_str!("fixtures/gp/gpy_fixture.json");
-    serde_json::from_str(&text).expect("fixture parses")
+    serde_json::from_str(text).expect("fixture parses")
 }
 
 #[test]

@@ -1,0 +1,113 @@
+//! The GP inside the pipeline: a loaded model corrects the estimate by `λ·μ` and replaces
+//! the model-error term by its own covariance; a missing or refused model falls back to
+//! catenary-only (or fails) as configured; a model of another version is refused by name.
+
+use std::path::{Path, PathBuf};
+use tetherloc::config::Config;
+use tetherloc::gp::{self, GpCorrector, KernelKind};
+use tetherloc::gp_cli::pipeline_with_model;
+use tetherloc::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tetherloc-gp-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn sample() -> Sample {
+    Sample {
+        t_s: 0.0,
+        alpha_o_rad: 1.774,
+        beta_o_rad: 0.841,
+        drone: DroneSide::Elevation { beta_d_rad: 1.117 },
+        length_m: 4.284,
+        tension_n: Some(3.0),
+    }
+}
+
+#[test]
+fn corrector_moves_the_estimate_and_owns_the_covariance() {
+    let mut file = gp::synthetic_model(30, 4, KernelKind::Se);
+    // Centre the model on the sample so it is inside coverage.
+    file.input_mean = vec![-0.46693, 2.26614, 3.58959, 1.774, 0.841, 1.117, 4.284];
+    file.coverage = None;
+    let model = gp::GpModel::from_file(file, "synthetic").unwrap();
+    let gate = gp::Gate {
+        s_min_m: 1.0,
+        s_max_m: 2.0,
+        coverage_margin: 0.5,
+    }; // σ always below s_min: λ = 1
+    let mut pipe = Pipeline::new(PipelineParams::default());
+    let plain = pipe.estimate(&sample()).unwrap();
+    pipe.corrector = Some(Box::new(GpCorrector {
+        model: model.clone(),
+        gate,
+    }));
+    let e = pipe.estimate(&sample()).unwrap();
+    assert_eq!(e.lambda, Some(1.0));
+    let x = [
+        plain.position_m.x,
+        plain.position_m.y,
+        plain.position_m.z,
+        1.774,
+        0.841,
+        1.117,
+        4.284,
+    ];
+    let p = model.predict(&x);
+    let mu = p
+        .mean_m
+        .zip_map(&model.max_abs_residual_m(), |m, b| m.clamp(-b, b));
+    assert!((e.position_m - (plain.position_m + mu)).norm() < 1e-12);
+    // λ = 1: sensor covariance + diag(v + noise beyond sensor noise).
+    for j in 0..3 {
+        let s = e.sensor_cov_m2[(j, j)];
+        let want = s + p.var_m2[j] + (model.noise_var_m2()[j] - s).max(0.0);
+        assert!((e.covariance_m2[(j, j)] - want).abs() < 1e-15);
+    }
+}
+
+#[test]
+fn missing_or_refused_model_falls_back_or_fails_as_configured() {
+    let missing = Path::new("/nonexistent/model.json");
+    let cfg = Config::parse(
+        &format!("[gp]\nmodel = \"{}\"\n", missing.display()),
+        Path::new("cfg.toml"),
+    )
+    .unwrap();
+    assert!(pipeline_with_model(&cfg, None).unwrap().corrector.is_none());
+    let cfg = Config::parse(
+        &format!(
+            "[gp]\nmodel = \"{}\"\nfallback = \"fail\"\n",
+            missing.display()
+        ),
+        Path::new("cfg.toml"),
+    )
+    .unwrap();
+    let e = pipeline_with_model(&cfg, None).err().unwrap().to_string();
+    assert!(e.contains("/nonexistent/model.json"), "{e}");
+
+    // A model of another version is refused with a clear message.
+    let mut v = serde_json::to_value(gp::synthetic_model(3, 1, KernelKind::Se)).unwrap();
+    v["version"] = 7.into();
+    let path = tmp("v7.json");
+    std::fs::write(&path, v.to_string()).unwrap();
+    let e = gp::load_model(&path).unwrap_err().to_string();
+    assert!(e.contains("version 7 is not supported"), "{e}");
+    let e = pipeline_with_model(&Config::default(), Some(&path))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("version 7"), "{e}");
+    let e = Config::parse(
+        "[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n",
+        Path::new("cfg.toml"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("gp.s_max_m"), "{e}");
+    let e = Config::parse("[gp]\nmodle = \"x\"\n", Path::new("cfg.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("modle"), "{e}");
+}
