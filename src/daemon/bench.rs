@@ -110,6 +110,7 @@ fn child_footprint(log: &Path, seconds: f64, idle: bool) -> Result<(u64, u64, f6
     let addr = sink.local_addr()?;
     sink.set_read_timeout(Some(Duration::from_millis(50)))?;
     let exe = std::env::current_exe()?;
+    let exe_name = exe.clone();
     let mut cmd = std::process::Command::new(exe);
     cmd.args(["run", "--replay"])
         .arg(log)
@@ -119,10 +120,13 @@ fn child_footprint(log: &Path, seconds: f64, idle: bool) -> Result<(u64, u64, f6
     if idle {
         cmd.args(["--outage", "0:100000"]);
     }
-    let mut child = cmd.spawn()?;
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {} (rebuilt meanwhile?)", exe_name.display()))?;
     let pid = child.id();
     let ticks = || -> Result<f64> {
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .with_context(|| format!("daemon child {pid} exited early"))?;
         let rest = stat.rsplit_once(')').map(|x| x.1).unwrap_or("");
         let f: Vec<&str> = rest.split_whitespace().collect();
         // Fields after the command: state is index 0; utime, stime are 11, 12.
@@ -138,7 +142,8 @@ fn child_footprint(log: &Path, seconds: f64, idle: bool) -> Result<(u64, u64, f6
         let _ = sink.recv_from(&mut buf);
     }
     let (dt, c1) = (t0.elapsed().as_secs_f64(), ticks()?);
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .with_context(|| format!("daemon child {pid} exited early"))?;
     let kib = |key: &str| {
         status
             .lines()

@@ -293,7 +293,7 @@ async fn estimator(
     } = p;
     let mut counters = Counters::default();
     let mut limiter = RateLimiter::new(log_interval_s);
-    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut next_status_s = status_interval_s;
     let mut reject = |counters: &mut Counters,
