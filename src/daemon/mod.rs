@@ -261,6 +261,29 @@ pub fn format_json(o: &Output) -> String {
     v.to_string()
 }
 
+/// Whether to feed the systemd watchdog: only while the estimator loop (which ticks every
+/// 250 ms even without input) has moved within the last second. Pure: time is an argument.
+#[derive(Debug, Clone, Default)]
+pub struct WatchdogGate {
+    /// Tick count seen last, and when it last changed (s).
+    last: Option<(u64, f64)>,
+}
+
+impl WatchdogGate {
+    /// Longest time without an estimator tick before the pipeline counts as stalled (s).
+    pub const STALL_S: f64 = 1.0;
+
+    /// `true` = feed the watchdog, given the current tick count at `now_s`.
+    pub fn feed(&mut self, ticks: u64, now_s: f64) -> bool {
+        match self.last {
+            Some((t, _)) if t == ticks => {}
+            _ => self.last = Some((ticks, now_s)),
+        }
+        self.last
+            .is_some_and(|(_, since)| now_s - since < Self::STALL_S)
+    }
+}
+
 /// Liveness of the estimator task, for the systemd watchdog.
 #[derive(Debug, Default)]
 pub struct Liveness {
@@ -597,20 +620,19 @@ pub async fn start(
         .map(|every| {
             let (n, live, mut sd) = (notifier.clone(), live.clone(), sd_rx.clone());
             tokio::spawn(async move {
-                let mut last = u64::MAX;
+                let mut gate = WatchdogGate::default();
                 let mut t = tokio::time::interval(every);
                 loop {
                     tokio::select! {
                         _ = sd.wait() => return,
                         _ = t.tick() => {}
                     }
-                    let now = live.ticks.load(Ordering::Relaxed);
-                    if now != last {
+                    let ticks = live.ticks.load(Ordering::Relaxed);
+                    if gate.feed(ticks, clock.now_s()) {
                         n.notify("WATCHDOG=1");
                     } else {
                         tracing::error!("estimator stalled: not feeding the watchdog");
                     }
-                    last = now;
                 }
             })
         });
@@ -715,4 +737,20 @@ pub fn main_run(cfg: Config, args: RunArgs) -> Result<RunSummary, DaemonError> {
     rt.shutdown_timeout(Duration::from_millis(100));
     tracing::info!("stopped: {}", summary.counters.summary());
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::WatchdogGate;
+
+    #[test]
+    fn watchdog_starves_when_the_estimator_stalls() {
+        let mut g = WatchdogGate::default();
+        assert!(g.feed(0, 0.0));
+        assert!(g.feed(1, 0.25));
+        assert!(g.feed(1, 1.0)); // 0.75 s without a tick: still alive
+        assert!(!g.feed(1, 1.3)); // 1.05 s: stalled, not fed
+        assert!(!g.feed(1, 5.0));
+        assert!(g.feed(2, 5.1)); // moving again
+    }
 }
