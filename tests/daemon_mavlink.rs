@@ -430,3 +430,41 @@ async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
     assert!(n1 > 60 && n2 > 60, "VPE before {n1}, after {n2}");
     assert!(s.counters.get("link_lost") >= 1);
 }
+
+#[tokio::test(start_paused = true)]
+async fn frames_are_signed_when_a_key_is_configured() {
+    let dir = std::env::temp_dir().join(format!("tetherloc-sign-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let key = dir.join("key.hex");
+    std::fs::write(&key, "42".repeat(32)).unwrap();
+    let text = format!(
+        "[mavlink]\nsigning_key_file = {:?}\nsigning_link_id = 7\n",
+        key.display().to_string()
+    );
+    let cfg = Config::parse(&text, std::path::Path::new("sign.toml")).unwrap();
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let running = daemon::start(
+        cfg,
+        sim_args(3.0, vec![], format!("udpout:{addr}")),
+        Box::new(std::io::sink()),
+    )
+    .await
+    .unwrap();
+    let mut buf = [0u8; 512];
+    let mut signed = 0;
+    for _ in 0..20 {
+        let (n, _) = sock.recv_from(&mut buf).await.unwrap();
+        // MAVLink 2: STX 0xFD, len, incompat flags (0x01 = signed); 10 header + payload +
+        // 2 CRC + 13 signature bytes (link id first).
+        assert_eq!(buf[0], 0xFD);
+        let len = buf[1] as usize;
+        if buf[2] & 0x01 == 1 && n == 10 + len + 2 + 13 && buf[10 + len + 2] == 7 {
+            signed += 1;
+        }
+    }
+    running.shutdown.trigger();
+    running.join().await;
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(signed, 20);
+}
