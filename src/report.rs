@@ -244,10 +244,13 @@ pub fn error_over_time(name: &str, trace: &[TracePoint]) -> String {
     svg
 }
 
-/// Fig. 6: top-down map of the mean catenary error in `cell_m` cells around the base
-/// (cells without samples stay grey).
-pub fn error_map(title: &str, trace: &[TracePoint], cell_m: f64, corrected: bool) -> String {
-    let mut svg = String::new();
+/// Mean 3-D error per `cell_m` cell of the ground truth's horizontal position: the grid's
+/// half-width (m), cells per side, and the means (row-major from −y, `None` where empty).
+fn cell_means(
+    trace: &[TracePoint],
+    cell_m: f64,
+    corrected: bool,
+) -> (f64, usize, Vec<Option<f64>>) {
     let pick = |p: &TracePoint| {
         if corrected {
             p.corrected_m.unwrap_or(p.catenary_m)
@@ -272,16 +275,37 @@ pub fn error_map(title: &str, trace: &[TracePoint], cell_m: f64, corrected: bool
             cnt[k] += 1;
         }
     }
-    let means: Vec<Option<f64>> = sum
+    let means = sum
         .iter()
         .zip(&cnt)
         .map(|(s, c)| (*c > 0).then(|| s / *c as f64))
         .collect();
-    let vmax = means
+    (half, n, means)
+}
+
+/// The largest cell mean of the catenary and (if present) the corrected map.
+fn max_cell_mean(trace: &[TracePoint], cell_m: f64) -> f64 {
+    [false, true]
         .iter()
+        .flat_map(|c| cell_means(trace, cell_m, *c).2)
         .flatten()
-        .copied()
         .fold(0.0, f64::max)
+}
+
+/// Fig. 6: top-down map of the mean error in `cell_m` cells around the base (cells
+/// without samples stay grey), of the catenary or of the corrected estimate; the colour
+/// scale tops out at `scale_max_m` (default: the largest cell mean).
+pub fn error_map(
+    title: &str,
+    trace: &[TracePoint],
+    cell_m: f64,
+    corrected: bool,
+    scale_max_m: Option<f64>,
+) -> String {
+    let mut svg = String::new();
+    let (half, n, means) = cell_means(trace, cell_m, corrected);
+    let vmax = scale_max_m
+        .unwrap_or_else(|| means.iter().flatten().copied().fold(0.0, f64::max))
         .max(1e-3);
     // Square plot area.
     let side = H - MT - MB;
@@ -573,24 +597,18 @@ pub fn write_plots(
         put(format!("{s}_error_time.svg"), error_over_time(&s, &f.trace))?;
         put(format!("{s}_path.svg"), path_by_error(&s, &f.trace))?;
     }
+    // Catenary and corrected maps share one colour scale so that they can be compared.
+    let scale = Some(max_cell_mean(&overall.trace, 0.1));
+    let title = "Mean catenary error per 10 cm cell (all flights)";
     put(
         "error_map.svg".into(),
-        error_map(
-            "Mean catenary error per 10 cm cell (all flights)",
-            &overall.trace,
-            0.1,
-            false,
-        ),
+        error_map(title, &overall.trace, 0.1, false, scale),
     )?;
     if overall.corrected.is_some() {
+        let title = "Mean GP-corrected error per 10 cm cell (all flights)";
         put(
             "error_map_gp.svg".into(),
-            error_map(
-                "Mean GP-corrected error per 10 cm cell (all flights)",
-                &overall.trace,
-                0.1,
-                true,
-            ),
+            error_map(title, &overall.trace, 0.1, true, scale),
         )?;
     }
     put(
@@ -679,7 +697,7 @@ mod tests {
         let t = trace();
         for svg in [
             error_over_time("f", &t),
-            error_map("m", &t, 0.1, false),
+            error_map("m", &t, 0.1, false, None),
             path_by_error("f", &t),
             error_distributions(&t),
         ] {
@@ -694,7 +712,7 @@ mod tests {
         // Both series are drawn when a correction exists.
         assert!(error_over_time("f", &t).contains("GP-corrected"));
         // The whole circle's cells are coloured, the far corners stay grey.
-        let map = error_map("m", &t, 0.1, false);
+        let map = error_map("m", &t, 0.1, false, None);
         assert!(map.contains("#cccccc"));
         assert!(map.contains(&color(1.0)));
     }
@@ -702,7 +720,7 @@ mod tests {
     #[test]
     fn empty_trace_does_not_panic() {
         let _ = error_over_time("e", &[]);
-        let _ = error_map("e", &[], 0.1, true);
+        let _ = error_map("e", &[], 0.1, true, Some(0.1));
         let _ = path_by_error("e", &[]);
         let _ = error_distributions(&[]);
     }
