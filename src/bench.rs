@@ -100,6 +100,36 @@ fn measurements(n: usize, steep: bool) -> Vec<TetherMeasurement> {
         .collect()
 }
 
+/// The measurements of the simulator's default flight (take-off, two laps of a 1.5 m
+/// circle at 2 m height, landing; drone-side elevation from the gimbal and attitude),
+/// repeated up to `n`: the mix of cruise and steep samples a real flight has.
+fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
+    let spec = crate::sim::FlightSpec::default();
+    let rows = crate::sim::simulate(&spec, &crate::sim::SimConfig::default(), &mut |_| {});
+    let one: Vec<TetherMeasurement> = rows
+        .iter()
+        .filter_map(|r| {
+            let beta_d_rad = match (r.beta_d_rad, r.gimbal, r.q_wxyz) {
+                (Some(b), _, _) => b,
+                (None, Some(g), Some(q)) => {
+                    let q = crate::frames::quaternion_wxyz(q[0], q[1], q[2], q[3])?;
+                    crate::frames::drone_tether_angle(g.a_rad, g.b_rad, &q, r.alpha_o_rad)
+                        .beta_d_rad
+                }
+                _ => return None,
+            };
+            Some(TetherMeasurement {
+                alpha_o_rad: r.alpha_o_rad,
+                beta_o_rad: r.beta_o_rad,
+                beta_d_rad,
+                length_m: r.length_m,
+            })
+        })
+        .collect();
+    let take = if one.is_empty() { 0 } else { n };
+    one.iter().cycle().take(take).copied().collect()
+}
+
 fn median(mut v: Vec<Duration>) -> Duration {
     v.sort();
     v[v.len() / 2]
@@ -163,19 +193,29 @@ pub fn run(args: &BenchArgs, out: &mut dyn Write) -> Result<()> {
         "solve + Jacobian + covariance, {} samples per case (median of {}):",
         args.samples, args.repeat
     )?;
-    for (name, steep) in [
-        ("cruise (first-order path)", false),
-        ("steep (second-order path)", true),
-    ] {
-        let ms = measurements(args.samples, steep);
+    let cases = [
+        (
+            "cruise (first-order path)",
+            measurements(args.samples, false),
+        ),
+        (
+            "steep (second-order path)",
+            measurements(args.samples, true),
+        ),
+        (
+            "a simulated flight (take-off, 2 circles, landing), repeated",
+            flight_measurements(args.samples),
+        ),
+    ];
+    for (name, ms) in &cases {
         let n = ms.len() as f64;
         let ours = time(args.repeat, || {
-            for m in &ms {
+            for m in ms {
                 black_box(catenary::solve(black_box(m), &sig, &opts).ok());
             }
         });
         let paper = time(args.repeat, || {
-            for m in &ms {
+            for m in ms {
                 black_box(paper_solve(black_box(m), &sig));
             }
         });
