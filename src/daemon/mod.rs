@@ -24,7 +24,7 @@ use crate::config::{Config, ConfigError};
 use crate::log::LogRow;
 use crate::mavlink_out::{self, LinkParams};
 use crate::pipeline::{Estimate, Pipeline};
-use crate::sim::{FlightSim, FlightSpec, Shape, SimConfig};
+use crate::sim::{FlightSim, SimConfig};
 use assembly::{Assembler, Counters, MaxAges, RateLimiter, Reading};
 use nalgebra::Vector3;
 use sources::{Outage, RowPacing};
@@ -403,88 +403,18 @@ async fn printer(
     c
 }
 
-/// Simulator options of `run --sim` (as for `tetherloc sim`).
-#[derive(Debug, Clone, clap::Args)]
-pub struct SimArgs {
-    /// Simulated trajectory shape.
-    #[arg(long, value_enum, default_value_t = Shape::Circle)]
-    pub shape: Shape,
-    /// Characteristic size of the shape (m).
-    #[arg(long, default_value_t = 1.5)]
-    pub size: f64,
-    /// Flight height (m).
-    #[arg(long, default_value_t = 2.0)]
-    pub height: f64,
-    /// Shape centre in the base frame (m): X Y.
-    #[arg(long, num_args = 2, value_names = ["X", "Y"], allow_hyphen_values = true)]
-    pub center: Option<Vec<f64>>,
-    /// Flight speed along the shape (m/s).
-    #[arg(long, default_value_t = 0.2)]
-    pub speed: f64,
-    /// Laps of the shape.
-    #[arg(long, default_value_t = 2.0)]
-    pub laps: f64,
-    /// Seed of the flight.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-}
-
-impl Default for SimArgs {
-    fn default() -> Self {
-        let f = FlightSpec::default();
-        Self {
-            shape: f.shape,
-            size: f.size_m,
-            height: f.height_m,
-            center: None,
-            speed: f.speed_mps,
-            laps: f.laps,
-            seed: f.seed,
-        }
-    }
-}
-
-impl SimArgs {
-    /// The flight to simulate.
-    pub fn spec(&self) -> Result<FlightSpec, DaemonError> {
-        let center_m = match self.center.as_deref() {
-            None => [0.0, 0.0],
-            Some([x, y]) => [*x, *y],
-            Some(_) => return Err(DaemonError::Usage("--center takes two numbers".into())),
-        };
-        let spec = FlightSpec {
-            shape: self.shape,
-            size_m: self.size,
-            height_m: self.height,
-            center_m,
-            speed_mps: self.speed,
-            laps: self.laps,
-            seed: self.seed,
-            ..FlightSpec::default()
-        };
-        let bad = |what: &str, x: f64| {
-            DaemonError::Usage(format!("--{what} must be a positive number, got {x}"))
-        };
-        for (what, x) in [
-            ("size", spec.size_m),
-            ("height", spec.height_m),
-            ("speed", spec.speed_mps),
-            ("laps", spec.laps),
-        ] {
-            if !(x.is_finite() && x > 0.0) {
-                return Err(bad(what, x));
-            }
-        }
-        Ok(spec)
-    }
-}
+/// Simulator options of `run --sim`: the same flight options as `tetherloc sim`.
+pub use crate::sim::cli::FlightArgs as SimArgs;
 
 /// Rows from the simulator per `--sim` options.
 fn sim_rows(
     args: &SimArgs,
     cfg: &SimConfig,
 ) -> Result<Box<dyn Iterator<Item = LogRow> + Send>, DaemonError> {
-    let mut sim = FlightSim::new(&args.spec()?, cfg);
+    let spec = args
+        .spec()
+        .map_err(|e| DaemonError::Usage(format!("{e:#}")))?;
+    let mut sim = FlightSim::new(&spec, cfg);
     Ok(Box::new(std::iter::from_fn(move || sim.next_sample())))
 }
 

@@ -12,9 +12,9 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// `tetherloc sim` arguments.
-#[derive(Debug, clap::Args)]
-pub struct SimArgs {
+/// The flight options shared by `tetherloc sim` and `tetherloc run --sim`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FlightArgs {
     /// Trajectory shape.
     #[arg(long, value_enum, default_value_t = Shape::Circle)]
     pub shape: Shape,
@@ -40,19 +40,27 @@ pub struct SimArgs {
     /// Seed of the flight (or of the campaign).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output log file (single flight).
-    #[arg(short = 'o', long, required_unless_present_any = ["campaign", "bench"])]
-    pub output: Option<PathBuf>,
-    /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["output", "bench"])]
-    pub campaign: Option<PathBuf>,
-    /// Time a 3-minute flight and print the speed against real time.
-    #[arg(long)]
-    pub bench: bool,
 }
 
-impl SimArgs {
-    fn spec(&self) -> Result<FlightSpec> {
+impl Default for FlightArgs {
+    fn default() -> Self {
+        let f = FlightSpec::default();
+        Self {
+            shape: f.shape,
+            size: f.size_m,
+            height: f.height_m,
+            center: None,
+            speed: f.speed_mps,
+            laps: f.laps,
+            gravity: f.gravity_mps2,
+            seed: f.seed,
+        }
+    }
+}
+
+impl FlightArgs {
+    /// The flight to simulate, checked.
+    pub fn spec(&self) -> Result<FlightSpec> {
         let center = match &self.center {
             Some(c) if c.len() == 2 => [c[0], c[1]],
             Some(_) => bail!("--center takes two numbers"),
@@ -72,6 +80,23 @@ impl SimArgs {
         check_spec(&spec)?;
         Ok(spec)
     }
+}
+
+/// `tetherloc sim` arguments.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// The flight.
+    #[command(flatten)]
+    pub flight: FlightArgs,
+    /// Output log file (single flight).
+    #[arg(short = 'o', long, required_unless_present_any = ["campaign", "bench"])]
+    pub output: Option<PathBuf>,
+    /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["output", "bench"])]
+    pub campaign: Option<PathBuf>,
+    /// Time a 3-minute flight and print the speed against real time.
+    #[arg(long)]
+    pub bench: bool,
 }
 
 /// Rejects flights the simulator cannot fly sensibly.
@@ -107,9 +132,9 @@ pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
         return bench(cfg, out);
     }
     if let Some(dir) = &args.campaign {
-        return campaign(dir, args.seed, cfg, out);
+        return campaign(dir, args.flight.seed, cfg, out);
     }
-    let spec = args.spec()?;
+    let spec = args.flight.spec()?;
     let path = args.output.as_ref().context("-o FLIGHT.csv is required")?;
     let bar = bar(1, "simulating");
     let rows = simulate(&spec, cfg, &mut |f| bar.set_position((f * 1000.0) as u64));
