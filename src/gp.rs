@@ -329,8 +329,12 @@ pub struct Prediction {
 
 /// The GP input vector of a catenary estimate.
 pub fn gp_input(input: &CorrectionInput) -> [f64; INPUT_DIM] {
-    let p = input.position_m;
-    let m = &input.measurement;
+    input_vector(&input.position_m, &input.measurement)
+}
+
+/// `[x, y, z, alpha_o, beta_o, beta_d, L]` from a catenary position and its measurement:
+/// the one definition training and prediction share.
+pub fn input_vector(p: &Vector3<f64>, m: &crate::catenary::TetherMeasurement) -> [f64; INPUT_DIM] {
     [
         p.x,
         p.y,

@@ -113,15 +113,7 @@ impl TrainData {
                 length_m: s.length_m,
             };
             let p = e.catenary_m;
-            let x = [
-                p.x,
-                p.y,
-                p.z,
-                m.alpha_o_rad,
-                m.beta_o_rad,
-                m.beta_d_rad,
-                m.length_m,
-            ];
+            let x = crate::gp::input_vector(&p, &m);
             let y = [gt[0] - p.x, gt[1] - p.y, gt[2] - p.z];
             if x.iter().chain(&y).all(|v| v.is_finite()) {
                 self.x.push(x);
