@@ -1,0 +1,432 @@
+#!/usr/bin/env python3
+"""Fly the paper's trajectories in PX4 SITL (OFFBOARD mode) on the tether estimate.
+
+Connects to PX4 on its own MAVLink link (default: the SITL GCS link, PX4 sends to
+UDP 14550), waits until EKF2 has a local position from external vision, arms, switches
+to OFFBOARD and streams SET_POSITION_TARGET_LOCAL_NED: vertical take-off to --height,
+--laps of the shape at --speed, back above the start, descent, Land mode, disarm.
+
+The shapes are those of tetherloc's simulator (src/sim/trajectory.rs), drawn in the base
+frame and turned into PX4's local NED with the base bearing --bearing (config key
+frame.base_bearing_deg): circle of radius SIZE, equilateral triangle of side SIZE
+(centroid at the centre), figure-eight x = SIZE sin t, y = SIZE sin t cos t.
+
+About once a second it prints whether EKF2 fuses EV position and height (cs_ev_pos /
+cs_ev_hgt of uORB estimator_status_flags, read with `listener` over the MAVLink shell;
+plus ESTIMATOR_STATUS.flags), EKF2's LOCAL_POSITION_NED, the setpoint and the simulator's
+truth (HIL_STATE_QUATERNION), and at the end a summary: RMSE of the EKF position against
+the setpoint path and against the truth, and of the truth against the setpoint path.
+"""
+
+import argparse
+import csv
+import math
+import os
+import re
+import sys
+import time
+from collections import deque
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+m = mavutil.mavlink
+
+# PX4 custom modes (src/modules/commander/px4_custom_mode.h).
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
+PX4_SUB_AUTO_LAND = 6
+# SET_POSITION_TARGET_LOCAL_NED: use position and velocity and yaw, ignore the rest.
+TYPE_MASK_POS_VEL_YAW = (
+    m.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | m.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | m.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
+EARTH_RADIUS_M = 6371000.0
+
+
+def parse_args():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--url", default="udpin:0.0.0.0:14550",
+                   help="MAVLink address of PX4 (default: SITL GCS link, udpin:0.0.0.0:14550)")
+    p.add_argument("--shape", choices=["circle", "triangle", "eight"], default="circle")
+    p.add_argument("--size", type=float, default=1.5,
+                   help="radius (circle), side (triangle), half-width (eight), m (default 1.5)")
+    p.add_argument("--height", type=float, default=2.0,
+                   help="flight height above the base, m (local NED down = -HEIGHT; default 2)")
+    p.add_argument("--center", type=float, nargs=2, default=[0.0, 0.0], metavar=("N", "E"),
+                   help="centre of the shape in local NED, m (default: the base, 0 0)")
+    p.add_argument("--bearing", type=float, default=0.0,
+                   help="base bearing psi, degrees clockwise from North (default 0)")
+    p.add_argument("--speed", type=float, default=0.2, help="speed along the path, m/s (0.2)")
+    p.add_argument("--vspeed", type=float, default=0.3, help="climb/descent speed, m/s (0.3)")
+    p.add_argument("--laps", type=float, default=2.0, help="laps of the shape (default 2)")
+    p.add_argument("--land-height", type=float, default=0.5,
+                   help="height above the start at which Land mode takes over, m (0.5)")
+    p.add_argument("--truth-start", type=float, nargs=3, default=[0.1, 0.0, -0.4],
+                   metavar=("N", "E", "D"),
+                   help="true local NED position of the vehicle at start, to place the "
+                        "simulator's truth in the base's frame (default 0.1 0 -0.4: "
+                        "tetherloc's pad [0.1, 0, 0.3] and the attachment 0.10 m below "
+                        "the centre of gravity)")
+    p.add_argument("--wait", type=float, default=60.0,
+                   help="seconds to wait for EV fusion before giving up (default 60)")
+    p.add_argument("--log", help="write every sample to this CSV file")
+    return p.parse_args()
+
+
+# ---------------------------------------------------------------- the setpoint path
+
+def shape_points(shape, size, laps):
+    """Vertices of the shape in the base frame (x, y), as in src/sim/trajectory.rs."""
+    if shape == "triangle":
+        r = size / math.sqrt(3.0)
+        corners = [(r * math.cos(math.pi / 2 + k * 2 * math.pi / 3),
+                    r * math.sin(math.pi / 2 + k * 2 * math.pi / 3)) for k in range(3)]
+        n = max(1, round(3 * laps))
+        return [corners[i % 3] for i in range(n + 1)]
+    n = max(2, math.ceil(720 * laps))
+    pts = []
+    for i in range(n + 1):
+        th = i / n * laps * 2 * math.pi
+        if shape == "circle":
+            pts.append((size * math.cos(th), size * math.sin(th)))
+        else:  # eight (lemniscate of Gerono)
+            pts.append((size * math.sin(th), size * math.sin(th) * math.cos(th)))
+    return pts
+
+
+class Path:
+    """Piecewise-linear NED path at piecewise-constant speed; .at(t) -> (pos, vel, phase)."""
+
+    def __init__(self, args, start):
+        psi = math.radians(args.bearing)
+        cn, ce = args.center
+        down = -args.height
+        ned = [(cn + x * math.cos(psi) + y * math.sin(psi),
+                ce + x * math.sin(psi) - y * math.cos(psi), down)
+               for x, y in shape_points(args.shape, args.size, args.laps)]
+        above = (start[0], start[1], down)
+        land = (start[0], start[1], start[2] - args.land_height)
+        legs = [("takeoff", [above], args.vspeed), ("transfer", [ned[0]], args.speed),
+                ("shape", ned[1:], args.speed), ("return", [above], args.speed),
+                ("descent", [land], args.vspeed)]
+        self.pts, self.times, self.phases = [tuple(start)], [0.0], []
+        for phase, pts, v in legs:
+            for p in pts:
+                d = math.dist(p, self.pts[-1])
+                if d < 1e-9:
+                    continue
+                self.pts.append(p)
+                self.times.append(self.times[-1] + d / v)
+                self.phases.append(phase)
+        self.duration = self.times[-1]
+
+    def at(self, t):
+        if t >= self.duration:
+            return self.pts[-1], (0.0, 0.0, 0.0), "descent"
+        t = max(t, 0.0)
+        # segments are short and few thousand: a linear scan from the last index is enough
+        i = getattr(self, "_i", 0)
+        if self.times[i] > t:
+            i = 0
+        while self.times[i + 1] < t:
+            i += 1
+        self._i = i
+        t0, t1 = self.times[i], self.times[i + 1]
+        a, b = self.pts[i], self.pts[i + 1]
+        f = (t - t0) / (t1 - t0)
+        pos = tuple(a[k] + f * (b[k] - a[k]) for k in range(3))
+        vel = tuple((b[k] - a[k]) / (t1 - t0) for k in range(3))
+        return pos, vel, self.phases[i]
+
+
+# ---------------------------------------------------------------- PX4 link
+
+class Px4:
+    def __init__(self, url):
+        self.mav = mavutil.mavlink_connection(url, source_system=255,
+                                              source_component=m.MAV_COMP_ID_MISSIONPLANNER)
+        self.lpos = None                       # latest LOCAL_POSITION_NED
+        self.lpos_hist = deque(maxlen=100)     # (time_boot_s, (n, e, d))
+        self.truth = None                      # latest truth, local NED, m
+        self.truth_t = None
+        self.truth_origin = None               # first HIL_STATE_QUATERNION (lat, lon, alt)
+        self.est_flags = None                  # ESTIMATOR_STATUS.flags
+        self.ev_pos = self.ev_hgt = None       # from `listener estimator_status_flags`
+        self.ev_t = 0.0
+        self.heartbeat = None
+        self.yaw = None
+        self.shell_buf = ""
+        self.on_truth = None
+
+    def wait_autopilot(self, timeout=30.0):
+        end = time.time() + timeout
+        while time.time() < end:
+            hb = self.mav.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+            if hb and hb.autopilot == m.MAV_AUTOPILOT_PX4 and hb.get_srcComponent() == 1:
+                self.mav.target_system, self.mav.target_component = hb.get_srcSystem(), 1
+                self.heartbeat = hb
+                return
+        sys.exit(f"no PX4 heartbeat on {self.mav.address} within {timeout:.0f} s")
+
+    def command(self, cmd, *params):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.mav.mav.command_long_send(self.mav.target_system, self.mav.target_component,
+                                       cmd, 0, *p)
+
+    def set_interval(self, msg_id, hz):
+        self.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+
+    def set_mode(self, main, sub=0):
+        self.command(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+
+    def mode(self):
+        if self.heartbeat is None:
+            return (0, 0), False
+        cm = self.heartbeat.custom_mode
+        armed = bool(self.heartbeat.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+        return ((cm >> 16) & 0xFF, (cm >> 24) & 0xFF), armed
+
+    def shell(self, line):
+        """Send one line to PX4's MAVLink shell (nsh); replies arrive as SERIAL_CONTROL."""
+        data = (line + "\n").encode()
+        while data:
+            chunk, data = data[:70], data[70:]
+            self.mav.mav.serial_control_send(
+                m.SERIAL_CONTROL_DEV_SHELL,
+                m.SERIAL_CONTROL_FLAG_EXCLUSIVE | m.SERIAL_CONTROL_FLAG_RESPOND,
+                0, 0, len(chunk), list(chunk) + [0] * (70 - len(chunk)))
+
+    def poll(self):
+        """Handle every message waiting on the link."""
+        while True:
+            msg = self.mav.recv_match(blocking=False)
+            if msg is None:
+                return
+            t = msg.get_type()
+            if msg.get_srcSystem() != self.mav.target_system and t != "BAD_DATA":
+                continue
+            if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.heartbeat = msg
+            elif t == "LOCAL_POSITION_NED":
+                self.lpos = msg
+                self.lpos_hist.append((msg.time_boot_ms / 1e3, (msg.x, msg.y, msg.z)))
+            elif t == "ATTITUDE":
+                self.yaw = msg.yaw
+            elif t == "ESTIMATOR_STATUS":
+                self.est_flags = msg.flags
+            elif t == "HIL_STATE_QUATERNION":
+                self._truth(msg)
+            elif t == "STATUSTEXT":
+                print(f"  PX4: {msg.text}")
+            elif t == "COMMAND_ACK" and msg.result != m.MAV_RESULT_ACCEPTED:
+                name = m.enums["MAV_CMD"].get(msg.command)
+                res = m.enums["MAV_RESULT"].get(msg.result)
+                print(f"  PX4 refused {name.name if name else msg.command}: "
+                      f"{res.name if res else msg.result}")
+            elif t == "SERIAL_CONTROL" and msg.count:
+                self.shell_buf = (self.shell_buf + bytes(msg.data[:msg.count]).decode(
+                    "utf-8", "replace"))[-4000:]
+                pos = re.findall(r"cs_ev_pos: (True|False)", self.shell_buf)
+                hgt = re.findall(r"cs_ev_hgt: (True|False)", self.shell_buf)
+                if pos and hgt:
+                    self.ev_pos, self.ev_hgt = pos[-1] == "True", hgt[-1] == "True"
+                    self.ev_t = time.time()
+                    self.shell_buf = ""
+
+    def _truth(self, msg):
+        lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
+        if self.truth_origin is None:
+            self.truth_origin = (lat, lon, alt)
+        lat0, lon0, alt0 = self.truth_origin
+        n = math.radians(lat - lat0) * EARTH_RADIUS_M
+        e = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+        self.truth = (n, e, -(alt - alt0))
+        self.truth_t = msg.time_usec / 1e6
+        if self.on_truth:
+            self.on_truth()
+
+    def lpos_at(self, t_s):
+        """EKF position nearest in time to t_s (PX4 boot time, s)."""
+        if not self.lpos_hist:
+            return None
+        tt, p = min(self.lpos_hist, key=lambda s: abs(s[0] - t_s))
+        return p if abs(tt - t_s) < 0.05 else None
+
+    def ev_fused(self):
+        """(cs_ev_pos, cs_ev_hgt) if the shell answered in the last 3 s, else (None, None)."""
+        if time.time() - self.ev_t > 3.0:
+            return None, None
+        return self.ev_pos, self.ev_hgt
+
+
+def fmt3(v):
+    return "(" + ", ".join(f"{x:+6.2f}" for x in v) + ")" if v else "(  n/a )"
+
+
+def yesno(b):
+    return "n/a" if b is None else ("yes" if b else "NO")
+
+
+def rmse(errs):
+    return math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else float("nan")
+
+
+def main():
+    args = parse_args()
+    px4 = Px4(args.url)
+    print(f"waiting for PX4 on {args.url} ...")
+    px4.wait_autopilot()
+    print(f"PX4 system {px4.mav.target_system} found")
+    px4.set_interval(m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50)
+    px4.set_interval(m.MAVLINK_MSG_ID_ATTITUDE, 20)
+    px4.set_interval(m.MAVLINK_MSG_ID_ESTIMATOR_STATUS, 2)
+    px4.set_interval(m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 50)
+    px4.shell("")  # starts the shell
+
+    # ---- wait for a local position fused from EV
+    t_wait = time.time()
+    last_ask = 0.0
+    while True:
+        px4.poll()
+        now = time.time()
+        if now - last_ask > 1.0:
+            last_ask = now
+            px4.shell("listener estimator_status_flags")
+            ev_pos, ev_hgt = px4.ev_fused()
+            print(f"[wait {now - t_wait:5.1f} s] EV pos fused {yesno(ev_pos)}, "
+                  f"EV hgt fused {yesno(ev_hgt)}, ESTIMATOR_STATUS.flags "
+                  f"{px4.est_flags if px4.est_flags is not None else 'n/a'}, "
+                  f"LOCAL_POSITION_NED {fmt3((px4.lpos.x, px4.lpos.y, px4.lpos.z)) if px4.lpos else 'n/a'}")
+            if ev_pos and ev_hgt and px4.lpos and px4.yaw is not None:
+                break
+            if now - t_wait > args.wait:
+                sys.exit("EKF2 does not fuse EV position and height: is `tetherloc sitl` "
+                         "running and were the parameters of sitl/tether.params set?")
+        time.sleep(0.01)
+    print(f"EV position and height fused after {time.time() - t_wait:.1f} s of waiting")
+
+    start = (px4.lpos.x, px4.lpos.y, px4.lpos.z)
+    yaw = px4.yaw
+    path = Path(args, start)
+    print(f"start (EKF) {fmt3(start)}, {args.shape} size {args.size} m at {args.height} m, "
+          f"{args.laps:g} laps, {path.duration:.0f} s of setpoints")
+
+    log = None
+    if args.log:
+        log = csv.writer(open(args.log, "w", newline=""))
+        log.writerow(["t_s", "phase", "sp_n", "sp_e", "sp_d", "ekf_n", "ekf_e", "ekf_d",
+                      "truth_n", "truth_e", "truth_d", "ev_pos", "ev_hgt", "est_flags"])
+
+    samples = []  # (phase, sp, ekf, truth) at each truth sample
+    t0 = None
+    truth_off = None
+
+    def on_truth():
+        nonlocal truth_off
+        if t0 is None or px4.lpos is None:
+            return
+        if truth_off is None:
+            truth_off = tuple(args.truth_start[k] - px4.truth[k] for k in range(3))
+        truth = tuple(px4.truth[k] + truth_off[k] for k in range(3))
+        ekf = px4.lpos_at(px4.truth_t)
+        t = time.time() - t0
+        sp, _, phase = path.at(t)
+        samples.append((phase, sp, ekf, truth))
+        if log:
+            ev_pos, ev_hgt = px4.ev_fused()
+            log.writerow([f"{t:.3f}", phase, *(f"{x:.4f}" for x in sp),
+                          *(f"{x:.4f}" for x in (ekf or (math.nan,) * 3)),
+                          *(f"{x:.4f}" for x in truth), ev_pos, ev_hgt, px4.est_flags])
+
+    px4.on_truth = on_truth
+
+    def send_setpoint(pos, vel):
+        px4.mav.mav.set_position_target_local_ned_send(
+            0, px4.mav.target_system, px4.mav.target_component, m.MAV_FRAME_LOCAL_NED,
+            TYPE_MASK_POS_VEL_YAW, *pos, *vel, 0, 0, 0, yaw, 0)
+
+    # ---- offboard needs a setpoint stream before the switch; then arm
+    t_arm = time.time()
+    while True:
+        px4.poll()
+        send_setpoint(start, (0, 0, 0))
+        (main_mode, _), armed = px4.mode()
+        if main_mode != PX4_MAIN_OFFBOARD and time.time() - t_arm > 1.0:
+            px4.set_mode(PX4_MAIN_OFFBOARD)
+        elif main_mode == PX4_MAIN_OFFBOARD and not armed:
+            px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if main_mode == PX4_MAIN_OFFBOARD and armed:
+            break
+        if time.time() - t_arm > 20:
+            sys.exit("could not switch to OFFBOARD and arm (see the PX4 messages above)")
+        time.sleep(0.25)
+    print("armed in OFFBOARD")
+
+    # ---- fly the path
+    t0 = time.time()
+    last_print = 0.0
+    try:
+        while True:
+            t = time.time() - t0
+            px4.poll()
+            sp, vel, phase = path.at(t)
+            send_setpoint(sp, vel)
+            (main_mode, _), armed = px4.mode()
+            if not armed or main_mode != PX4_MAIN_OFFBOARD:
+                print(f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s")
+                break
+            if t - last_print >= 1.0:
+                last_print = t
+                px4.shell("listener estimator_status_flags")
+                ev_pos, ev_hgt = px4.ev_fused()
+                ekf = (px4.lpos.x, px4.lpos.y, px4.lpos.z) if px4.lpos else None
+                truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
+                         if px4.truth and truth_off else None)
+                err = math.dist(ekf, truth) if ekf and truth else float("nan")
+                print(f"t {t:6.1f} {phase:8s} EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
+                      f"flags {px4.est_flags} | EKF NED {fmt3(ekf)} sp {fmt3(sp)} "
+                      f"truth {fmt3(truth)} |EKF-truth| {err:.3f} m")
+            if t > path.duration + 2.0:
+                break
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        print("interrupted: landing")
+
+    # ---- land and wait for the disarm
+    px4.on_truth = None
+    px4.set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+    t_land = time.time()
+    while time.time() - t_land < 60:
+        px4.poll()
+        if not px4.mode()[1]:
+            print(f"landed and disarmed {time.time() - t_land:.1f} s after the Land command")
+            break
+        time.sleep(0.05)
+    else:
+        print("still armed 60 s after the Land command: disarming")
+        px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    # ---- summary
+    def report(label, keep):
+        rows = [s for s in samples if keep(s[0])]
+        pairs = [s for s in rows if s[2] is not None]
+        e_sp = [math.dist(s[2], s[1]) for s in pairs]
+        e_tr = [math.dist(s[2], s[3]) for s in pairs]
+        t_sp = [math.dist(s[3], s[1]) for s in rows]
+        e_tr_xy = [math.dist(s[2][:2], s[3][:2]) for s in pairs]
+        e_tr_z = [s[2][2] - s[3][2] for s in pairs]
+        mean_z = sum(e_tr_z) / len(e_tr_z) if e_tr_z else float("nan")
+        print(f"  {label:22s} {len(rows):6d} samples | EKF vs setpoint {rmse(e_sp):.3f} m | "
+              f"EKF vs truth {rmse(e_tr):.3f} m (horiz {rmse(e_tr_xy):.3f}, "
+              f"vert {rmse(e_tr_z):.3f}, mean EKF-truth down {mean_z:+.3f}) | "
+              f"truth vs setpoint {rmse(t_sp):.3f} m")
+
+    print("summary (3-D RMSE; truth = HIL_STATE_QUATERNION placed with --truth-start):")
+    report(f"{args.shape} only", lambda ph: ph == "shape")
+    report("whole flight", lambda ph: True)
+
+
+if __name__ == "__main__":
+    main()
