@@ -169,24 +169,61 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
     Ok(())
 }
 
-/// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
-/// error if it cannot be loaded), else with `[gp] model` from the config (falling back
-/// to catenary-only with a warning when `fallback = "catenary_only"`), else without GP.
-pub fn pipeline_with_model(cfg: &Config, model: Option<&Path>) -> Result<Pipeline> {
-    let mut pipe = Pipeline::new(cfg.pipeline);
-    let gate = cfg.gp.gate;
-    if let Some(path) = model {
-        pipe.corrector = Some(Box::new(GpCorrector::load(path, gate)?));
-    } else if let Some(path) = &cfg.gp.model {
-        match GpCorrector::load(path, gate) {
-            Ok(c) => pipe.corrector = Some(Box::new(c)),
-            Err(e) if cfg.gp.fallback == Fallback::CatenaryOnly => {
-                tracing::warn!("GP model refused, running catenary-only: {e}");
-            }
-            Err(e) => return Err(e.into()),
+/// Whether estimates carry the GP correction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GpUse {
+    /// No model configured: catenary-only by configuration.
+    #[default]
+    Off,
+    /// The model is loaded; each estimate's gate λ says how much of it was applied.
+    On,
+    /// The configured model was refused at start (`fallback = "catenary_only"`): every
+    /// estimate is catenary-only, and says so.
+    Refused,
+}
+
+impl GpUse {
+    /// Name in status lines and JSON: `off`, `on`, `refused`.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            GpUse::Off => "off",
+            GpUse::On => "on",
+            GpUse::Refused => "refused",
         }
     }
-    Ok(pipe)
+}
+
+/// The pipeline with `[gp] model` from the config: loaded, refused with a warning and
+/// catenary-only when `fallback = "catenary_only"` (then [`GpUse::Refused`]), or an error.
+pub fn configured_pipeline(cfg: &Config) -> Result<(Pipeline, GpUse)> {
+    let mut pipe = Pipeline::new(cfg.pipeline);
+    let Some(path) = &cfg.gp.model else {
+        return Ok((pipe, GpUse::Off));
+    };
+    match GpCorrector::load(path, cfg.gp.gate) {
+        Ok(c) => {
+            pipe.corrector = Some(Box::new(c));
+            Ok((pipe, GpUse::On))
+        }
+        Err(e) if cfg.gp.fallback == Fallback::CatenaryOnly => {
+            tracing::warn!("GP model refused, running catenary-only: {e}");
+            Ok((pipe, GpUse::Refused))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
+/// error if it cannot be loaded), else as [`configured_pipeline`].
+pub fn pipeline_with_model(cfg: &Config, model: Option<&Path>) -> Result<Pipeline> {
+    match model {
+        Some(path) => {
+            let mut pipe = Pipeline::new(cfg.pipeline);
+            pipe.corrector = Some(Box::new(GpCorrector::load(path, cfg.gp.gate)?));
+            Ok(pipe)
+        }
+        None => Ok(configured_pipeline(cfg)?.0),
+    }
 }
 
 /// `tetherloc bench-gp`: prediction and load time.

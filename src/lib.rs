@@ -20,4 +20,5 @@ pub mod mavlink_out;
 pub mod pipeline;
 pub mod report;
 pub mod sim;
+pub mod sitl;
 pub mod tms;

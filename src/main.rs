@@ -42,6 +42,9 @@ enum Command {
     BenchDaemon(tetherloc::daemon::bench::BenchDaemonArgs),
     /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
     Sim(tetherloc::sim::cli::SimArgs),
+    /// Close the loop on PX4 SITL: its true state moves the simulated tether, the daemon's
+    /// estimate goes back as VISION_POSITION_ESTIMATE.
+    Sitl(tetherloc::sitl::SitlArgs),
 }
 
 /// sysexits.h EX_CONFIG: `tetherloc run` exits with it on a configuration error, so
@@ -63,6 +66,13 @@ fn run(cli: Cli) -> Result<()> {
         tetherloc::daemon::main_run(cfg, a.clone())?;
         return Ok(());
     }
+    if let Command::Sitl(a) = &cli.command {
+        let args = a
+            .run_args()
+            .map_err(tetherloc::daemon::DaemonError::Usage)?;
+        tetherloc::daemon::main_run(cfg, args)?;
+        return Ok(());
+    }
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match &cli.command {
@@ -80,7 +90,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),
         Command::BenchGp(a) => tetherloc::gp_cli::bench_gp(a, &mut out),
         Command::Bench(a) => tetherloc::bench::run(a, &mut out),
-        Command::Run(_) => unreachable!("handled above"),
+        Command::Run(_) | Command::Sitl(_) => unreachable!("handled above"),
         Command::BenchDaemon(a) => tetherloc::daemon::bench::run(a, &cfg, &mut out),
         Command::Sim(a) => tetherloc::sim::cli::run(a, &cfg.sim, &mut out),
     }
@@ -94,7 +104,7 @@ fn main() -> ExitCode {
         )
         .init();
     let cli = Cli::parse();
-    let is_run = matches!(cli.command, Command::Run(_));
+    let is_run = matches!(cli.command, Command::Run(_) | Command::Sitl(_));
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

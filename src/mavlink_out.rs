@@ -19,6 +19,7 @@ use crate::daemon::assembly::{Counters, RateLimiter, Reading};
 use crate::daemon::config::{MavlinkConfig, OutputMessage};
 use crate::daemon::{Clock, Input, Output, ShutdownRx};
 use crate::frames::{quaternion_wxyz, BaseFrame};
+use crate::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
     ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA, TIMESYNC_DATA,
@@ -246,7 +247,12 @@ pub struct LinkParams {
     /// Send nothing at all (dry-run with hardware sources: the link only brings PX4's
     /// attitude in, which PX4 must then stream on its own).
     pub listen_only: bool,
+    /// SITL: PX4's true states (HIL_STATE_QUATERNION, requested at 50 Hz) go here.
+    pub truth: Option<mpsc::Sender<GroundTruth>>,
 }
+
+/// Rate at which HIL_STATE_QUATERNION is requested from PX4 SITL (Hz).
+pub const TRUTH_RATE_HZ: f64 = 50.0;
 
 async fn connect(p: &MavlinkConfig) -> std::io::Result<Conn> {
     let mut c: Conn = mavlink::connect_async(&p.address).await?;
@@ -398,6 +404,8 @@ async fn receive_loop(
         let mut autopilot: Option<(u8, u8)> = None;
         let mut last_request_s = f64::NEG_INFINITY;
         let mut last_attitude_s = f64::NEG_INFINITY;
+        let mut last_truth_request_s = f64::NEG_INFINITY;
+        let mut last_truth_s = f64::NEG_INFINITY;
         loop {
             let r = tokio::select! {
                 _ = shutdown.wait() => break 'connect,
@@ -448,6 +456,37 @@ async fn receive_loop(
                         );
                         if conn.send(&header, &cmd).await.is_ok() {
                             counters.bump("attitude_requested");
+                        }
+                    }
+                    if p.truth.is_some()
+                        && now - last_truth_s > 2.0
+                        && now - last_truth_request_s > 5.0
+                    {
+                        last_truth_request_s = now;
+                        let cmd = set_message_interval(
+                            (hdr.system_id as u8, hdr.component_id),
+                            HIL_STATE_QUATERNION_ID,
+                            TRUTH_RATE_HZ,
+                        );
+                        if conn.send(&header, &cmd).await.is_ok() {
+                            counters.bump("truth_requested");
+                        }
+                    }
+                }
+                MavMessage::HIL_STATE_QUATERNION(h) => {
+                    let Some(tx) = &p.truth else { continue };
+                    if autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8) {
+                        continue;
+                    }
+                    match GroundTruth::from_mavlink(h) {
+                        Some(g) => {
+                            last_truth_s = now;
+                            if tx.try_send(g).is_err() {
+                                counters.bump("truth_queue_full");
+                            }
+                        }
+                        None => {
+                            counters.bump("bad_truth_message");
                         }
                     }
                 }
@@ -519,6 +558,7 @@ mod tests {
         Output {
             estimate,
             truth_ned_m: None,
+            gp: crate::gp_cli::GpUse::Off,
         }
     }
 

@@ -115,6 +115,64 @@ fn sim_dry_run_ends_with_the_flight() {
     }
 }
 
+#[test]
+fn daemon_with_a_refused_model_says_so_in_the_log_and_every_estimate() {
+    // A corrupt model file with fallback = "catenary_only": the daemon runs catenary-only.
+    let model = temp_file(
+        "corrupt-model.json",
+        "{\"format\": \"tetherloc-gp\", \"version\": 1",
+    );
+    let cfg = temp_file(
+        "gp-fallback.toml",
+        &format!(
+            "[gp]\nmodel = {:?}\nfallback = \"catenary_only\"\n",
+            model.to_str().unwrap()
+        ),
+    );
+    let run = |cfg: &std::path::Path| {
+        bin()
+            .args([
+                "--config",
+                cfg.to_str().unwrap(),
+                "run",
+                "--sim",
+                "--dry-run",
+            ])
+            .args(["--pace", "0", "--laps", "0.1", "--format", "json"])
+            .output()
+            .unwrap()
+    };
+    let out = run(&cfg);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("GP model refused") && err.contains("corrupt-model.json"),
+        "{err}"
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.lines().count() > 50);
+    for l in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        assert_eq!(v["gp"], "refused", "{l}");
+        assert!(v["gate"].is_null(), "{l}");
+    }
+    // With fallback = "fail" it does not start (configuration error, 78).
+    let cfg = temp_file(
+        "gp-fail.toml",
+        &format!(
+            "[gp]\nmodel = {:?}\nfallback = \"fail\"\n",
+            model.to_str().unwrap()
+        ),
+    );
+    let out = run(&cfg);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(78), "{err}");
+    assert!(
+        err.contains("gp.model") && err.contains("corrupt-model.json"),
+        "{err}"
+    );
+}
+
 /// The venv's python (`.ci/run` creates `.venv` with pymavlink), or `$TETHERLOC_PYTHON`.
 fn venv_python() -> Option<std::path::PathBuf> {
     if let Some(p) = std::env::var_os("TETHERLOC_PYTHON") {

@@ -21,10 +21,12 @@ pub mod notify;
 pub mod sources;
 
 use crate::config::{Config, ConfigError};
+use crate::gp_cli::GpUse;
 use crate::log::LogRow;
 use crate::mavlink_out::{self, LinkParams};
-use crate::pipeline::{Estimate, Pipeline};
+use crate::pipeline::Estimate;
 use crate::sim::{FlightSim, SimConfig};
+use crate::sitl::{GroundTruth, SitlOptions, SitlTether};
 use assembly::{Assembler, Counters, MaxAges, RateLimiter, Reading};
 use nalgebra::Vector3;
 use sources::{Outage, RowPacing};
@@ -113,6 +115,8 @@ pub struct Output {
     pub estimate: Estimate,
     /// The truth in local NED (m), from the simulator or a log with ground truth.
     pub truth_ned_m: Option<Vector3<f64>>,
+    /// Whether the GP correction is part of this estimate.
+    pub gp: GpUse,
 }
 
 /// Dry-run output format.
@@ -155,6 +159,12 @@ pub struct RunArgs {
     /// Simulated sensor outage START_S:LEN_S (sim/replay; repeatable).
     #[arg(long = "outage", value_name = "START:LEN")]
     pub outages: Vec<Outage>,
+    /// Also write every estimate (with the truth, when known) as one JSON line to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<PathBuf>,
+    /// The SITL link's tether simulator (set by `tetherloc sitl`, not a `run` option).
+    #[arg(skip)]
+    pub sitl: Option<SitlOptions>,
 }
 
 /// Why the daemon could not start.
@@ -188,6 +198,49 @@ impl DaemonError {
 pub struct RunSummary {
     /// Every counter (rejections by reason, `estimates`, `sent`, `timesync_answered`, …).
     pub counters: Counters,
+    /// Accuracy of the estimates against the truth, when the source knows it.
+    pub truth: TruthStats,
+}
+
+/// Estimates against the truth (sim, replay with ground truth, SITL): RMSE and the
+/// share inside the 95 % ellipsoid of their own covariance. Pure.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TruthStats {
+    /// Estimates with a truth.
+    pub n: u64,
+    /// Sum of squared 3-D errors (m²).
+    pub sum_sq_m2: f64,
+    /// Estimates whose NEES is within the 95 % quantile of χ²(3).
+    pub in95: u64,
+}
+
+impl TruthStats {
+    /// 95 % quantile of χ² with 3 degrees of freedom.
+    pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
+
+    /// Adds one estimate (ignored without a truth).
+    pub fn add(&mut self, o: &Output) {
+        let Some(t) = o.truth_ned_m else { return };
+        let e = o.estimate.position_ned_m - t;
+        self.n += 1;
+        self.sum_sq_m2 += e.norm_squared();
+        let nees = o
+            .estimate
+            .covariance_ned_m2
+            .try_inverse()
+            .map_or(f64::INFINITY, |c| (e.transpose() * c * e)[0]);
+        if nees <= Self::CHI2_3_95 {
+            self.in95 += 1;
+        }
+    }
+    /// RMSE of the 3-D error (m); NaN without estimates.
+    pub fn rmse_m(&self) -> f64 {
+        (self.sum_sq_m2 / self.n as f64).sqrt()
+    }
+    /// Share inside the 95 % ellipsoid; NaN without estimates.
+    pub fn in95_fraction(&self) -> f64 {
+        self.in95 as f64 / self.n as f64
+    }
 }
 
 /// A started daemon.
@@ -217,7 +270,11 @@ pub fn format_text(o: &Output) -> String {
     let e = &o.estimate;
     let p = e.position_ned_m;
     let c = e.covariance_ned_m2;
-    let gate = e.lambda.map_or("-".to_string(), |l| format!("{l:.2}"));
+    let gate = match (e.lambda, o.gp) {
+        (Some(l), _) => format!("{l:.2}"),
+        (None, GpUse::Refused) => "off".to_string(),
+        (None, _) => "-".to_string(),
+    };
     let mut s = format!(
         "t={:9.3} s  ned=[{:+8.3} {:+8.3} {:+8.3}] m  sd=[{:.3} {:.3} {:.3}] m  gate={gate:<4}  status={:<7}",
         e.t_s,
@@ -252,6 +309,7 @@ pub fn format_json(o: &Output) -> String {
         "sd_m": [c[(0, 0)].sqrt(), c[(1, 1)].sqrt(), c[(2, 2)].sqrt()],
         "cov_ned_m2": [[c[(0,0)], c[(0,1)], c[(0,2)]], [c[(1,0)], c[(1,1)], c[(1,2)]], [c[(2,0)], c[(2,1)], c[(2,2)]]],
         "gate": e.lambda,
+        "gp": o.gp.as_str(),
         "status": e.status.as_str(),
     });
     if let Some(t) = o.truth_ned_m {
@@ -292,7 +350,8 @@ pub struct Liveness {
 }
 
 struct EstimatorParams {
-    pipe: Pipeline,
+    pipe: crate::pipeline::Pipeline,
+    gp: GpUse,
     asm: Assembler,
     log_interval_s: f64,
     status_interval_s: f64,
@@ -308,6 +367,7 @@ async fn estimator(
 ) -> Counters {
     let EstimatorParams {
         pipe,
+        gp,
         mut asm,
         log_interval_s,
         status_interval_s,
@@ -371,6 +431,7 @@ async fn estimator(
                     .try_send(Output {
                         estimate,
                         truth_ned_m,
+                        gp,
                     })
                     .is_err()
                 {
@@ -401,6 +462,34 @@ async fn printer(
         c.bump("printed");
     }
     c
+}
+
+/// Between the estimator and the sink: accumulates [`TruthStats`] and writes the trace.
+async fn tee(
+    mut rx: mpsc::Receiver<Output>,
+    tx: mpsc::Sender<Output>,
+    mut trace: Option<Box<dyn Write + Send>>,
+) -> (Counters, TruthStats) {
+    let (mut c, mut stats) = (Counters::default(), TruthStats::default());
+    while let Some(o) = rx.recv().await {
+        stats.add(&o);
+        if let Some(w) = &mut trace {
+            if writeln!(w, "{}", format_json(&o)).is_err() {
+                c.bump("trace_error");
+                tracing::error!("trace file: write failed; trace stopped");
+                trace = None;
+            }
+        }
+        if tx.send(o).await.is_err() {
+            break;
+        }
+    }
+    if let Some(mut w) = trace {
+        if w.flush().is_err() {
+            c.bump("trace_error");
+        }
+    }
+    (c, stats)
 }
 
 /// Simulator options of `run --sim`: the same flight options as `tetherloc sim`.
@@ -436,6 +525,35 @@ pub async fn start(
             args.pace
         )));
     }
+    if args.sitl.is_some() && (args.sim || args.replay.is_some() || args.dry_run) {
+        return Err(DaemonError::Usage(
+            "the SITL link is its own source and sends to PX4: no --sim, --replay or --dry-run"
+                .into(),
+        ));
+    }
+    if args.sitl.is_some() {
+        // The attitude comes with the simulated sensor readings.
+        mav.attitude_rate_hz = 0.0;
+    }
+    let (pipe, gp) = crate::gp_cli::configured_pipeline(&cfg).map_err(|e| {
+        DaemonError::Config(ConfigError::Invalid {
+            file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
+            key: "gp.model".into(),
+            message: format!("{e:#}"),
+        })
+    })?;
+    if gp == GpUse::Refused {
+        tracing::warn!("every estimate is catenary-only (gp=refused in each estimate)");
+    }
+    let trace: Option<Box<dyn Write + Send>> = match &args.trace {
+        Some(path) => Some(Box::new(std::io::BufWriter::new(
+            std::fs::File::create(path).map_err(|source| DaemonError::Io {
+                context: format!("--trace {}", path.display()),
+                source,
+            })?,
+        ))),
+        None => None,
+    };
     let rows: Option<Box<dyn Iterator<Item = LogRow> + Send>> = if args.sim {
         Some(sim_rows(&args.sim_args, &cfg.sim)?)
     } else if let Some(path) = &args.replay {
@@ -444,7 +562,7 @@ pub async fn start(
     } else {
         None
     };
-    if rows.is_none() && !(d.tms_enabled && d.adc_enabled) {
+    if rows.is_none() && args.sitl.is_none() && !(d.tms_enabled && d.adc_enabled) {
         return Err(DaemonError::Usage(
             "no sensor source: enable [sources] tms and adc in the configuration, or use --sim or --replay".into(),
         ));
@@ -454,13 +572,24 @@ pub async fn start(
     let notifier = Arc::new(notify::Notifier::from_env());
     let live = Arc::new(Liveness::default());
     let (in_tx, in_rx) = mpsc::channel::<Input>(1024);
-    let (out_tx, out_rx) = mpsc::channel::<Output>(256);
+    let (out_tx, tee_rx) = mpsc::channel::<Output>(256);
+    let (tee_tx, out_rx) = mpsc::channel::<Output>(256);
+    let tee_task = tokio::spawn(tee(tee_rx, tee_tx, trace));
 
     let mut source_tasks: Vec<JoinHandle<()>> = Vec::new();
     let mut tms_addr = None;
     let mut finite = None;
-    let source_tasks_are_hardware = rows.is_none();
-    if let Some(rows) = rows {
+    let source_tasks_are_hardware = rows.is_none() && args.sitl.is_none();
+    let mut truth_tx: Option<mpsc::Sender<GroundTruth>> = None;
+    if let Some(opts) = &args.sitl {
+        let (ttx, trx) = mpsc::channel::<GroundTruth>(256);
+        truth_tx = Some(ttx);
+        let tether = SitlTether::new(opts, &cfg.sim, cfg.pipeline.frame, args.duration);
+        let (tx, sd) = (in_tx.clone(), sd_rx.clone());
+        finite = Some(tokio::spawn(async move {
+            sources::run_sitl(tether, trx, clock, tx, sd).await;
+        }));
+    } else if let Some(rows) = rows {
         let pacing = RowPacing {
             speed: args.pace,
             duration_s: args.duration,
@@ -490,11 +619,11 @@ pub async fn start(
         source_tasks.push(tokio::spawn(sources::run_adc(acfg, clock, tx, sd)));
     }
 
-    let pipe = Pipeline::new(cfg.pipeline);
     let frame = pipe.params.frame;
     let est = tokio::spawn(estimator(
         EstimatorParams {
             pipe,
+            gp,
             asm: Assembler::new(MaxAges {
                 base_s: d.max_age_base_s,
                 gimbal_s: d.max_age_gimbal_s,
@@ -517,6 +646,7 @@ pub async fn start(
         log_interval_s: d.log_interval_s,
         frame,
         listen_only,
+        truth: truth_tx.clone(),
     };
     let hardware = source_tasks_are_hardware;
     let mut listen_link = None;
@@ -543,6 +673,7 @@ pub async fn start(
         ))
     };
     drop(in_tx);
+    drop(truth_tx);
 
     // The watchdog is fed only while the estimator loop keeps ticking.
     let watchdog = notify::Notifier::watchdog_interval()
@@ -571,6 +702,8 @@ pub async fn start(
         "running: source={}, sink={}",
         if args.sim {
             "sim"
+        } else if args.sitl.is_some() {
+            "sitl (PX4 truth → tether simulator)"
         } else if args.replay.is_some() {
             "replay"
         } else {
@@ -594,6 +727,8 @@ pub async fn start(
             let _ = t.await;
         }
         let mut counters = est.await.unwrap_or_default();
+        let (tee_counters, truth) = tee_task.await.unwrap_or_default();
+        counters.merge(&tee_counters);
         if let Some(l) = listen_link {
             if let Ok(c) = l.await {
                 counters.merge(&c);
@@ -606,7 +741,15 @@ pub async fn start(
         if let Some(w) = watchdog {
             let _ = w.await;
         }
-        RunSummary { counters }
+        if truth.n > 0 {
+            tracing::info!(
+                "{} estimates against the truth: RMSE {:.3} m, {:.1} % inside their 95 % ellipsoid",
+                truth.n,
+                truth.rmse_m(),
+                100.0 * truth.in95_fraction()
+            );
+        }
+        RunSummary { counters, truth }
     });
     Ok(Running {
         shutdown,

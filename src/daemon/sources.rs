@@ -15,6 +15,7 @@ use crate::daemon::config::{AdcConfig, TmsConfig, TmsTransport};
 use crate::daemon::{Clock, Input, ShutdownRx};
 use crate::log::{Gimbal, LogRow};
 use crate::pipeline::Sample;
+use crate::sitl::{GroundTruth, SitlTether, Skip};
 use crate::tms::{self, TmsFrame};
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -58,6 +59,54 @@ pub struct RowPacing {
     pub duration_s: Option<f64>,
     /// Simulated outages.
     pub outages: Vec<Outage>,
+}
+
+/// The SITL source: each true state from PX4 moves the simulated tether and becomes one
+/// complete sample (with the truth), stamped on the daemon clock. Returns on shutdown,
+/// when the link is gone, or when the configured PX4 time is over.
+pub async fn run_sitl(
+    mut tether: SitlTether,
+    mut truth: mpsc::Receiver<GroundTruth>,
+    clock: Clock,
+    tx: mpsc::Sender<Input>,
+    mut shutdown: ShutdownRx,
+) -> u64 {
+    let mut sent = 0;
+    loop {
+        let g = tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            g = truth.recv() => match g { Some(g) => g, None => break },
+        };
+        let row = match tether.step(&g) {
+            Ok(row) => row,
+            Err(Skip::Done) => {
+                tracing::info!("sitl: --duration of PX4 time reached");
+                break;
+            }
+            Err(Skip::NotNewer) => {
+                let _ = tx.send(Input::Bad("truth_not_newer")).await;
+                continue;
+            }
+        };
+        if sent == 0 {
+            tracing::info!("sitl: first true state from PX4; the tether follows the vehicle");
+        }
+        let Some(mut sample) = Sample::from_log_row(&row) else {
+            let _ = tx.send(Input::Bad("no_drone_angle")).await;
+            continue;
+        };
+        sample.t_s = clock.now_s();
+        let r = Reading::Full {
+            sample,
+            truth_base_m: row.gt_m,
+        };
+        if tx.send(Input::Reading(r)).await.is_err() {
+            break;
+        }
+        sent += 1;
+    }
+    sent
 }
 
 /// Plays rows (log replay or simulator) as complete samples, stamped with the daemon clock

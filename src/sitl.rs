@@ -1,0 +1,487 @@
+//! `tetherloc sitl`: the tether estimate closing the loop on a PX4 software-in-the-loop
+//! simulator (SIH). The vehicle is PX4's; the tether and its sensors are ours.
+//!
+//! Per true state from PX4 ([`GroundTruth`], from HIL_STATE_QUATERNION, see below):
+//! 1. [`TruthFilter`] smooths PX4's quantised position (1e-7° ≈ 1.1 cm steps) with its
+//!    velocity;
+//! 2. [`Placement`] turns the vehicle's centre of gravity and attitude into the tether
+//!    attachment point and body attitude in the base frame (the drone starts on the pad,
+//!    `[sim] pad_m`, and every later position is the pad plus PX4's displacement);
+//! 3. the tether simulator ([`FlightSim::step_to`]) moves its drone end there, keeps the
+//!    winch controlling and measures every sensor;
+//! 4. the reading goes into **the daemon's own estimator task and MAVLink sink**
+//!    ([`crate::daemon::start`] with a SITL source), which send VISION_POSITION_ESTIMATE
+//!    back to PX4 — the link, timesync, rates, `reset_counter` and stale-data rules are
+//!    exactly those of `tetherloc run`.
+//!
+//! Why HIL_STATE_QUATERNION: it is the only ground-truth message PX4 sends over MAVLink
+//! (its GROUND_TRUTH stream fills it from the simulator's `*_groundtruth` topics).
+//! LOCAL_POSITION_NED, ODOMETRY and ATTITUDE_QUATERNION are EKF2's estimates, which in
+//! this loop are driven by our own output: moving the tether with them would let the
+//! estimate chase itself. We request message id 115 at 50 Hz once PX4's heartbeat is seen.
+//!
+//! The attitude the estimator compensates the drone gimbal with is the simulator's
+//! attitude measurement (PX4's true attitude plus the simulated attitude error), not
+//! EKF2's ATTITUDE_QUATERNION, for the same reason.
+
+use crate::frames::{quaternion_wxyz, BaseFrame};
+use crate::log::LogRow;
+use crate::sim::{FlightSim, FlightSpec, SimConfig};
+use mavlink::dialects::common::HIL_STATE_QUATERNION_DATA;
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// MAVLink message id of HIL_STATE_QUATERNION.
+pub const HIL_STATE_QUATERNION_ID: u32 = 115;
+
+/// Mean Earth radius used by PX4's local map projection (m).
+const EARTH_RADIUS_M: f64 = 6_371_000.0;
+
+/// One true vehicle state from PX4, decoded and checked.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundTruth {
+    /// PX4's time stamp (µs since boot).
+    pub time_usec: u64,
+    /// Latitude, longitude (rad) and altitude (m, up).
+    pub geo: (f64, f64, f64),
+    /// Velocity in NED (m/s).
+    pub vel_ned_mps: Vector3<f64>,
+    /// Attitude, body FRD → NED.
+    pub q_frd_to_ned: UnitQuaternion<f64>,
+}
+
+impl GroundTruth {
+    /// Decodes HIL_STATE_QUATERNION; `None` for a degenerate quaternion or a position
+    /// outside the globe (a message that must not move the tether).
+    pub fn from_mavlink(m: &HIL_STATE_QUATERNION_DATA) -> Option<Self> {
+        let q = m.attitude_quaternion.map(f64::from);
+        let q_frd_to_ned = quaternion_wxyz(q[0], q[1], q[2], q[3])?;
+        let lat = f64::from(m.lat) * 1e-7;
+        let lon = f64::from(m.lon) * 1e-7;
+        if !(lat.abs() <= 90.0 && lon.abs() <= 180.0) || (m.lat == 0 && m.lon == 0) {
+            return None;
+        }
+        Some(Self {
+            time_usec: m.time_usec,
+            geo: (lat.to_radians(), lon.to_radians(), f64::from(m.alt) * 1e-3),
+            vel_ned_mps: Vector3::new(
+                f64::from(m.vx) * 0.01,
+                f64::from(m.vy) * 0.01,
+                f64::from(m.vz) * 0.01,
+            ),
+            q_frd_to_ned,
+        })
+    }
+}
+
+/// NED displacement (m) of `p` from `origin`, both `(lat rad, lon rad, alt m)`: the
+/// equirectangular approximation, exact to well below a millimetre over the tether's
+/// few metres.
+pub fn geo_to_ned(origin: (f64, f64, f64), p: (f64, f64, f64)) -> Vector3<f64> {
+    let (lat0, lon0, alt0) = origin;
+    let (lat, lon, alt) = p;
+    let mut dlon = lon - lon0;
+    if dlon > std::f64::consts::PI {
+        dlon -= std::f64::consts::TAU;
+    } else if dlon < -std::f64::consts::PI {
+        dlon += std::f64::consts::TAU;
+    }
+    Vector3::new(
+        (lat - lat0) * EARTH_RADIUS_M,
+        dlon * EARTH_RADIUS_M * lat0.cos(),
+        -(alt - alt0),
+    )
+}
+
+/// Smooths PX4's quantised position with its velocity: `p̂ ← p̂ + v·dt`, then
+/// `p̂ ← p̂ + (dt/τ)(p − p̂)`. With the velocity fed forward a constant-velocity path has
+/// no lag; the 1.1 cm position steps are averaged over about `τ`. Pure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TruthFilter {
+    /// Time constant τ (s); 0 = no smoothing.
+    tau_s: f64,
+    /// Estimate and its time (s).
+    state: Option<(f64, Vector3<f64>)>,
+}
+
+impl TruthFilter {
+    /// A filter with time constant `tau_s`.
+    pub fn new(tau_s: f64) -> Self {
+        Self {
+            tau_s: tau_s.max(0.0),
+            state: None,
+        }
+    }
+
+    /// Feeds a measured position `p` with velocity `v` at `t_s`; returns the estimate.
+    /// A time that does not advance, or a jump of more than 1 s, restarts the filter.
+    pub fn update(&mut self, t_s: f64, p: Vector3<f64>, v: Vector3<f64>) -> Vector3<f64> {
+        let next = match self.state {
+            Some((t0, q)) if t_s > t0 && t_s - t0 <= 1.0 && self.tau_s > 0.0 => {
+                let dt = t_s - t0;
+                let pred = q + v * dt;
+                pred + (p - pred) * (dt / self.tau_s).min(1.0)
+            }
+            _ => p,
+        };
+        self.state = Some((t_s, next));
+        next
+    }
+}
+
+/// Where the drone is in the base frame, given PX4's vehicle state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Placement {
+    /// Base frame placement in NED (bearing, offset).
+    pub frame: BaseFrame,
+    /// Attachment point of the tether in body FRD (m), PX4's EKF2_EV_POS_X/Y/Z.
+    pub attach_frd_m: Vector3<f64>,
+    /// Attachment point of the landed drone in the base frame (m), `[sim] pad_m`.
+    pub pad_m: Vector3<f64>,
+    /// The attachment point's NED position at the first state (m), set by the first call.
+    origin_ned_m: Option<Vector3<f64>>,
+}
+
+impl Placement {
+    /// A placement; the first state given to [`Placement::place`] is the pad.
+    pub fn new(frame: BaseFrame, attach_frd_m: Vector3<f64>, pad_m: Vector3<f64>) -> Self {
+        Self {
+            frame,
+            attach_frd_m,
+            pad_m,
+            origin_ned_m: None,
+        }
+    }
+
+    /// Attachment point (m) and body FLU → base attitude for a vehicle whose centre of
+    /// gravity is at `cg_ned_m` (relative to any fixed origin) with attitude `q_frd_to_ned`.
+    pub fn place(
+        &mut self,
+        cg_ned_m: &Vector3<f64>,
+        q_frd_to_ned: &UnitQuaternion<f64>,
+    ) -> (Vector3<f64>, UnitQuaternion<f64>) {
+        let attach_ned = cg_ned_m + q_frd_to_ned * self.attach_frd_m;
+        let origin = *self.origin_ned_m.get_or_insert(attach_ned);
+        let p_base = self.pad_m + self.frame.rotation().transpose() * (attach_ned - origin);
+        (p_base, self.frame.attitude_from_px4(q_frd_to_ned))
+    }
+}
+
+/// Why a true state was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Skip {
+    /// Its time stamp is not after the previous one (counter `sitl_truth_not_newer`).
+    NotNewer,
+    /// The configured duration of PX4 time is over.
+    Done,
+}
+
+/// The SITL source's state: PX4 truth in, a simulated sensor row out. Pure apart from
+/// the simulator's own (seeded) randomness.
+#[derive(Debug, Clone)]
+pub struct SitlTether {
+    /// The tether simulator; its drone end is driven from outside.
+    sim: FlightSim,
+    /// Smoothing of PX4's position.
+    filter: TruthFilter,
+    /// PX4 → base frame.
+    placement: Placement,
+    /// First state: PX4 time (µs), geodetic origin, and the simulator's time then (s).
+    start: Option<(u64, (f64, f64, f64), f64)>,
+    /// Simulator time of the last row (s).
+    last_t_s: Option<f64>,
+    /// Stop after this much PX4 time (s).
+    duration_s: Option<f64>,
+}
+
+/// What `tetherloc sitl` simulates around PX4's vehicle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SitlOptions {
+    /// Seed and gravity of the tether simulator (shape options are unused: PX4 flies).
+    pub spec: FlightSpec,
+    /// Tether attachment point in body FRD (m).
+    pub attach_frd_m: Vector3<f64>,
+    /// Time constant of the truth smoothing (s).
+    pub smoothing_s: f64,
+}
+
+impl SitlTether {
+    /// Sets up the tether with the drone on the pad.
+    pub fn new(
+        opts: &SitlOptions,
+        sim_cfg: &SimConfig,
+        frame: BaseFrame,
+        duration_s: Option<f64>,
+    ) -> Self {
+        Self {
+            sim: FlightSim::new(&opts.spec, sim_cfg),
+            filter: TruthFilter::new(opts.smoothing_s),
+            placement: Placement::new(frame, opts.attach_frd_m, Vector3::from(sim_cfg.pad_m)),
+            start: None,
+            last_t_s: None,
+            duration_s,
+        }
+    }
+
+    /// Moves the tether's drone end to PX4's state and measures; the row's `gt_m` is the
+    /// attachment point in the base frame.
+    pub fn step(&mut self, g: &GroundTruth) -> Result<LogRow, Skip> {
+        let (u0, geo0, t0) = *self
+            .start
+            .get_or_insert((g.time_usec, g.geo, self.sim.time_s()));
+        if g.time_usec < u0 {
+            return Err(Skip::NotNewer);
+        }
+        let since_s = (g.time_usec - u0) as f64 * 1e-6;
+        if self.duration_s.is_some_and(|d| since_s > d) {
+            return Err(Skip::Done);
+        }
+        let t_s = t0 + since_s;
+        if self.last_t_s.is_some_and(|l| t_s <= l) {
+            return Err(Skip::NotNewer);
+        }
+        let cg = self
+            .filter
+            .update(t_s, geo_to_ned(geo0, g.geo), g.vel_ned_mps);
+        let (p_base, q_base) = self.placement.place(&cg, &g.q_frd_to_ned);
+        self.last_t_s = Some(t_s);
+        Ok(self.sim.step_to(t_s, p_base, q_base))
+    }
+}
+
+/// `tetherloc sitl` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SitlArgs {
+    /// MAVLink address of PX4 SITL's onboard link (SIH: udpin:0.0.0.0:14540).
+    #[arg(long, value_name = "ADDR")]
+    pub px4: String,
+    /// Seed of the tether simulator (sensor noise, friction, yaw).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Gravity of the tether (m/s²): Earth 9.81, Mars 3.71, Moon 1.62.
+    #[arg(long, default_value_t = 9.81)]
+    pub gravity: f64,
+    /// Tether attachment point in body FRD (m), as PX4's EKF2_EV_POS_X/Y/Z.
+    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_hyphen_values = true,
+          default_values_t = [0.0, 0.0, 0.10])]
+    pub attach: Vec<f64>,
+    /// Time constant smoothing PX4's 1.1 cm position quantisation (s).
+    #[arg(long, default_value_t = 0.2, value_name = "S")]
+    pub smoothing: f64,
+    /// Stop after this many seconds of PX4 time from its first true state.
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Also write every estimate, with the truth, as one JSON line to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<std::path::PathBuf>,
+}
+
+impl SitlArgs {
+    /// The checked options.
+    pub fn options(&self) -> Result<SitlOptions, String> {
+        let a = &self.attach;
+        if a.len() != 3 || !a.iter().all(|v| v.is_finite() && v.abs() <= 2.0) {
+            return Err(format!(
+                "--attach takes three offsets within ±2 m, got {a:?}"
+            ));
+        }
+        if !(self.smoothing.is_finite() && (0.0..=2.0).contains(&self.smoothing)) {
+            return Err(format!(
+                "--smoothing must be within 0..2 s, got {}",
+                self.smoothing
+            ));
+        }
+        if let Some(d) = self.duration {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(format!("--duration must be > 0 s, got {d}"));
+            }
+        }
+        let flight = crate::sim::cli::FlightArgs {
+            gravity: self.gravity,
+            seed: self.seed,
+            ..Default::default()
+        };
+        let spec = flight.spec().map_err(|e| format!("{e:#}"))?;
+        Ok(SitlOptions {
+            spec,
+            attach_frd_m: Vector3::new(a[0], a[1], a[2]),
+            smoothing_s: self.smoothing,
+        })
+    }
+
+    /// The daemon arguments that run this link.
+    pub fn run_args(&self) -> Result<crate::daemon::RunArgs, String> {
+        Ok(crate::daemon::RunArgs {
+            mavlink: Some(self.px4.clone()),
+            duration: self.duration,
+            trace: self.trace.clone(),
+            sitl: Some(self.options()?),
+            ..Default::default()
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn near(a: f64, b: f64, tol: f64) {
+        assert!((a - b).abs() <= tol, "{a} vs {b}");
+    }
+
+    fn near_v(a: Vector3<f64>, b: Vector3<f64>, tol: f64) {
+        assert!((a - b).norm() <= tol, "{a:?} vs {b:?}");
+    }
+
+    #[test]
+    fn geodetic_displacement_is_ned() {
+        let o = (47.0f64.to_radians(), 8.0f64.to_radians(), 500.0);
+        // 1e-5° of latitude north, 1e-5° of longitude east, 2 m up.
+        let p = (
+            o.0 + 1e-5f64.to_radians(),
+            o.1 + 1e-5f64.to_radians(),
+            502.0,
+        );
+        let d = geo_to_ned(o, p);
+        near(d.x, 1.1119, 1e-3);
+        near(d.y, 1.1119 * 47f64.to_radians().cos(), 1e-3);
+        near(d.z, -2.0, 1e-12);
+        // Across the antimeridian.
+        let a = (0.0, 179.99999f64.to_radians(), 0.0);
+        let b = (0.0, (-179.99999f64).to_radians(), 0.0);
+        near(geo_to_ned(a, b).y, 2.0 * 1.1119, 1e-3);
+    }
+
+    #[test]
+    fn filter_follows_constant_velocity_without_lag_and_averages_steps() {
+        let mut f = TruthFilter::new(0.2);
+        let v = Vector3::new(0.2, 0.0, 0.0);
+        let q = 0.0111; // PX4's position step (m)
+        let mut worst_raw: f64 = 0.0;
+        let mut worst: f64 = 0.0;
+        for k in 0..500 {
+            let t = k as f64 * 0.02;
+            let truth = 0.2 * t;
+            let measured = (truth / q).round() * q;
+            let e = f.update(t, Vector3::new(measured, 0.0, 0.0), v).x - truth;
+            if k > 50 {
+                worst = worst.max(e.abs());
+                worst_raw = worst_raw.max((measured - truth).abs());
+            }
+        }
+        assert!(worst_raw > 0.005, "{worst_raw}");
+        assert!(
+            worst < 0.5 * worst_raw,
+            "filtered {worst} vs raw {worst_raw}"
+        );
+        // A time jump restarts it at the measurement.
+        let p = Vector3::new(5.0, 1.0, 0.0);
+        assert_eq!(f.update(100.0, p, v), p);
+        assert_eq!(f.update(99.0, p * 2.0, v), p * 2.0);
+    }
+
+    #[test]
+    fn placement_starts_on_the_pad_and_adds_the_lever_arm() {
+        let frame = BaseFrame {
+            psi_rad: 90f64.to_radians(),
+            offset_ned_m: Vector3::new(1.0, 2.0, 0.0),
+        };
+        let pad = Vector3::new(0.1, 0.0, 0.3);
+        let mut p = Placement::new(frame, Vector3::new(0.0, 0.0, 0.1), pad);
+        let level = UnitQuaternion::identity();
+        let (a, _) = p.place(&Vector3::new(7.0, -3.0, 0.0), &level);
+        near_v(a, pad, 1e-12);
+        // 1 m north and 2 m up, level: base x points east (psi 90°), so north is base +y
+        // (N = x cos psi + y sin psi = y).
+        let (b, q) = p.place(&Vector3::new(8.0, -3.0, -2.0), &level);
+        near_v(b, pad + Vector3::new(0.0, 1.0, 2.0), 1e-12);
+        near_v(
+            frame.point_to_ned(&b) - frame.point_to_ned(&a),
+            Vector3::new(1.0, 0.0, -2.0),
+            1e-12,
+        );
+        // FLU z of a level drone is up in the base frame.
+        near_v(q * Vector3::z(), Vector3::z(), 1e-12);
+        // Rolled by 90° (right wing down): the belly faces west, so the attachment point
+        // moves from 0.1 m below the CG to 0.1 m west of it.
+        let roll = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 90f64.to_radians());
+        let (c, _) = p.place(&Vector3::new(8.0, -3.0, -2.0), &roll);
+        near_v(
+            frame.point_to_ned(&c) - frame.point_to_ned(&b),
+            Vector3::new(0.0, -0.1, -0.1),
+            1e-12,
+        );
+    }
+
+    fn truth(usec: u64, lat_e7: i32, alt_mm: i32) -> HIL_STATE_QUATERNION_DATA {
+        HIL_STATE_QUATERNION_DATA {
+            time_usec: usec,
+            attitude_quaternion: [1.0, 0.0, 0.0, 0.0],
+            lat: lat_e7,
+            lon: 85_000_000,
+            alt: alt_mm,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn bad_states_are_refused_and_time_must_advance() {
+        assert!(GroundTruth::from_mavlink(&HIL_STATE_QUATERNION_DATA::default()).is_none());
+        let mut t = truth(1, 473_000_000, 500_000);
+        t.attitude_quaternion = [0.0; 4];
+        assert!(GroundTruth::from_mavlink(&t).is_none());
+        t = truth(1, 999_000_000, 500_000);
+        assert!(GroundTruth::from_mavlink(&t).is_none());
+
+        let opts = SitlArgs {
+            px4: "udpin:0.0.0.0:14540".into(),
+            seed: 1,
+            gravity: 9.81,
+            attach: vec![0.0, 0.0, 0.1],
+            smoothing: 0.2,
+            duration: Some(1.0),
+            trace: None,
+        }
+        .options()
+        .unwrap();
+        let cfg = SimConfig::default();
+        let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), Some(1.0));
+        let g = |u, alt| GroundTruth::from_mavlink(&truth(u, 473_000_000, alt)).unwrap();
+        let first = s.step(&g(5_000_000, 500_000)).unwrap();
+        near_v(
+            Vector3::from(first.gt_m.unwrap()),
+            Vector3::from(cfg.pad_m),
+            1e-9,
+        );
+        assert_eq!(s.step(&g(5_000_000, 500_000)), Err(Skip::NotNewer));
+        assert_eq!(s.step(&g(4_000_000, 500_000)), Err(Skip::NotNewer));
+        let up = s.step(&g(5_020_000, 500_004)).unwrap();
+        assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2]);
+        assert!(up.length_m.is_finite() && up.alpha_o_rad.is_finite());
+        assert_eq!(s.step(&g(6_100_000, 500_004)), Err(Skip::Done));
+    }
+
+    #[test]
+    fn options_are_checked() {
+        let mut a = SitlArgs {
+            px4: "udpin:0.0.0.0:14540".into(),
+            seed: 0,
+            gravity: 9.81,
+            attach: vec![0.0, 0.0],
+            smoothing: 0.2,
+            duration: None,
+            trace: None,
+        };
+        assert!(a.options().unwrap_err().contains("--attach"));
+        a.attach = vec![0.0, 0.0, 0.1];
+        a.gravity = -1.0;
+        assert!(a.options().is_err());
+        a.gravity = 3.71;
+        a.smoothing = f64::NAN;
+        assert!(a.options().unwrap_err().contains("--smoothing"));
+        a.smoothing = 0.0;
+        a.duration = Some(0.0);
+        assert!(a.options().unwrap_err().contains("--duration"));
+        a.duration = None;
+        assert_eq!(a.options().unwrap().spec.gravity_mps2, 3.71);
+    }
+}
