@@ -25,7 +25,6 @@ import os
 import re
 import sys
 import time
-from collections import deque
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -148,9 +147,8 @@ class Px4:
         self.mav = mavutil.mavlink_connection(url, source_system=255,
                                               source_component=m.MAV_COMP_ID_MISSIONPLANNER)
         self.lpos = None                       # latest LOCAL_POSITION_NED
-        self.lpos_hist = deque(maxlen=100)     # (time_boot_s, (n, e, d))
+        self.lpos_t = 0.0                      # its arrival time (s, time.time())
         self.truth = None                      # latest truth, local NED, m
-        self.truth_t = None
         self.truth_origin = None               # first HIL_STATE_QUATERNION (lat, lon, alt)
         self.est_flags = None                  # ESTIMATOR_STATUS.flags
         self.ev_pos = self.ev_hgt = None       # from `listener estimator_status_flags`
@@ -159,6 +157,7 @@ class Px4:
         self.yaw = None
         self.shell_buf = ""
         self.on_truth = None
+        self.clock0 = None                     # first (PX4 boot time, wall time), s
 
     def wait_autopilot(self, timeout=30.0):
         end = time.time() + timeout
@@ -210,8 +209,9 @@ class Px4:
             if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self.heartbeat = msg
             elif t == "LOCAL_POSITION_NED":
-                self.lpos = msg
-                self.lpos_hist.append((msg.time_boot_ms / 1e3, (msg.x, msg.y, msg.z)))
+                self.lpos, self.lpos_t = msg, time.time()
+                if self.clock0 is None:
+                    self.clock0 = (msg.time_boot_ms / 1e3, self.lpos_t)
             elif t == "ATTITUDE":
                 self.yaw = msg.yaw
             elif t == "ESTIMATOR_STATUS":
@@ -243,16 +243,23 @@ class Px4:
         n = math.radians(lat - lat0) * EARTH_RADIUS_M
         e = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
         self.truth = (n, e, -(alt - alt0))
-        self.truth_t = msg.time_usec / 1e6
         if self.on_truth:
             self.on_truth()
 
-    def lpos_at(self, t_s):
-        """EKF position nearest in time to t_s (PX4 boot time, s)."""
-        if not self.lpos_hist:
+    def lpos_now(self):
+        """The EKF position if it arrived within 40 ms, to pair with a truth sample.
+
+        PX4 v1.16 leaves HIL_STATE_QUATERNION.time_usec at 0 (its stream never sets it),
+        so truth and estimate are paired by arrival time; both come at 50 Hz."""
+        if self.lpos is None or time.time() - self.lpos_t > 0.04:
             return None
-        tt, p = min(self.lpos_hist, key=lambda s: abs(s[0] - t_s))
-        return p if abs(tt - t_s) < 0.05 else None
+        return (self.lpos.x, self.lpos.y, self.lpos.z)
+
+    def clock_rate(self):
+        """PX4's clock rate against the wall clock since the first LOCAL_POSITION_NED."""
+        if self.clock0 is None or self.lpos_t - self.clock0[1] < 1.0:
+            return float("nan")
+        return (self.lpos.time_boot_ms / 1e3 - self.clock0[0]) / (self.lpos_t - self.clock0[1])
 
     def ev_fused(self):
         """(cs_ev_pos, cs_ev_hgt) if the shell answered in the last 3 s, else (None, None)."""
@@ -330,7 +337,7 @@ def main():
         if truth_off is None:
             truth_off = tuple(args.truth_start[k] - px4.truth[k] for k in range(3))
         truth = tuple(px4.truth[k] + truth_off[k] for k in range(3))
-        ekf = px4.lpos_at(px4.truth_t)
+        ekf = px4.lpos_now()
         t = time.time() - t0
         sp, _, phase = path.at(t)
         samples.append((phase, sp, ekf, truth))
@@ -426,6 +433,12 @@ def main():
     print("summary (3-D RMSE; truth = HIL_STATE_QUATERNION placed with --truth-start):")
     report(f"{args.shape} only", lambda ph: ph == "shape")
     report("whole flight", lambda ph: True)
+    rate = px4.clock_rate()
+    print(f"  PX4 clock / wall clock: {rate:.3f}")
+    if rate < 0.97:
+        print("  WARNING: PX4's time runs slower than real time (lockstep SITL on a busy "
+              "machine): TIMESYNC keeps resetting and EV time stamps are off; see "
+              "sitl/README.md (px4_sitl_nolockstep)")
 
 
 if __name__ == "__main__":
