@@ -478,7 +478,7 @@ async fn receive_loop(
                     if autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8) {
                         continue;
                     }
-                    match GroundTruth::from_mavlink(h) {
+                    match GroundTruth::from_mavlink(h, now) {
                         Some(g) => {
                             last_truth_s = now;
                             if tx.try_send(g).is_err() {

@@ -39,8 +39,10 @@ const EARTH_RADIUS_M: f64 = 6_371_000.0;
 /// One true vehicle state from PX4, decoded and checked.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GroundTruth {
-    /// PX4's time stamp (µs since boot).
+    /// PX4's time stamp (µs since boot); PX4 v1.16 leaves it at 0 (see [`TimeBase`]).
     pub time_usec: u64,
+    /// Arrival on the daemon clock (s).
+    pub arrival_s: f64,
     /// Latitude, longitude (rad) and altitude (m, up).
     pub geo: (f64, f64, f64),
     /// Velocity in NED (m/s).
@@ -50,9 +52,9 @@ pub struct GroundTruth {
 }
 
 impl GroundTruth {
-    /// Decodes HIL_STATE_QUATERNION; `None` for a degenerate quaternion or a position
-    /// outside the globe (a message that must not move the tether).
-    pub fn from_mavlink(m: &HIL_STATE_QUATERNION_DATA) -> Option<Self> {
+    /// Decodes HIL_STATE_QUATERNION received at `arrival_s`; `None` for a degenerate
+    /// quaternion or a position outside the globe (a message that must not move the tether).
+    pub fn from_mavlink(m: &HIL_STATE_QUATERNION_DATA, arrival_s: f64) -> Option<Self> {
         let q = m.attitude_quaternion.map(f64::from);
         let q_frd_to_ned = quaternion_wxyz(q[0], q[1], q[2], q[3])?;
         let lat = f64::from(m.lat) * 1e-7;
@@ -62,6 +64,7 @@ impl GroundTruth {
         }
         Some(Self {
             time_usec: m.time_usec,
+            arrival_s,
             geo: (lat.to_radians(), lon.to_radians(), f64::from(m.alt) * 1e-3),
             vel_ned_mps: Vector3::new(
                 f64::from(m.vx) * 0.01,
@@ -166,6 +169,18 @@ impl Placement {
     }
 }
 
+/// Which clock times the simulated tether: PX4's `time_usec` when it carries one, else
+/// the arrival of the states. PX4 v1.16's HIL_STATE_QUATERNION stream fills every field
+/// but the time (always 0), and SIH runs in real time, so arrival is then the best clock
+/// (its jitter of a few ms only makes the cable's end move in unequal steps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimeBase {
+    /// PX4's `time_usec`.
+    Px4,
+    /// Arrival on the daemon clock.
+    Arrival,
+}
+
 /// Why a true state was not used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skip {
@@ -185,8 +200,11 @@ pub struct SitlTether {
     filter: TruthFilter,
     /// PX4 → base frame.
     placement: Placement,
-    /// First state: PX4 time (µs), geodetic origin, and the simulator's time then (s).
-    start: Option<(u64, (f64, f64, f64), f64)>,
+    /// First state: its time (s, on the chosen [`TimeBase`]), geodetic origin, and the
+    /// simulator's time then (s).
+    start: Option<(f64, (f64, f64, f64), f64)>,
+    /// Chosen at the first state.
+    time_base: Option<TimeBase>,
     /// Simulator time of the last row (s).
     last_t_s: Option<f64>,
     /// Stop after this much PX4 time (s).
@@ -217,6 +235,7 @@ impl SitlTether {
             filter: TruthFilter::new(opts.smoothing_s),
             placement: Placement::new(frame, opts.attach_frd_m, Vector3::from(sim_cfg.pad_m)),
             start: None,
+            time_base: None,
             last_t_s: None,
             duration_s,
         }
@@ -225,13 +244,21 @@ impl SitlTether {
     /// Moves the tether's drone end to PX4's state and measures; the row's `gt_m` is the
     /// attachment point in the base frame.
     pub fn step(&mut self, g: &GroundTruth) -> Result<LogRow, Skip> {
-        let (u0, geo0, t0) = *self
-            .start
-            .get_or_insert((g.time_usec, g.geo, self.sim.time_s()));
-        if g.time_usec < u0 {
+        let base = *self.time_base.get_or_insert(if g.time_usec == 0 {
+            tracing::warn!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec; timing the tether by arrival");
+            TimeBase::Arrival
+        } else {
+            TimeBase::Px4
+        });
+        let t_g = match base {
+            TimeBase::Px4 => g.time_usec as f64 * 1e-6,
+            TimeBase::Arrival => g.arrival_s,
+        };
+        let (u0, geo0, t0) = *self.start.get_or_insert((t_g, g.geo, self.sim.time_s()));
+        if t_g < u0 {
             return Err(Skip::NotNewer);
         }
-        let since_s = (g.time_usec - u0) as f64 * 1e-6;
+        let since_s = t_g - u0;
         if self.duration_s.is_some_and(|d| since_s > d) {
             return Err(Skip::Done);
         }
@@ -267,7 +294,8 @@ pub struct SitlArgs {
     /// Time constant smoothing PX4's 1.1 cm position quantisation (s).
     #[arg(long, default_value_t = 0.2, value_name = "S")]
     pub smoothing: f64,
-    /// Stop after this many seconds of PX4 time from its first true state.
+    /// Stop after this many seconds of PX4 time from its first true state (of arrival
+    /// time when PX4 does not stamp its states, as v1.16 does not).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
     /// Also write every estimate, with the truth, as one JSON line to FILE.
@@ -425,12 +453,12 @@ mod tests {
 
     #[test]
     fn bad_states_are_refused_and_time_must_advance() {
-        assert!(GroundTruth::from_mavlink(&HIL_STATE_QUATERNION_DATA::default()).is_none());
+        assert!(GroundTruth::from_mavlink(&HIL_STATE_QUATERNION_DATA::default(), 0.0).is_none());
         let mut t = truth(1, 473_000_000, 500_000);
         t.attitude_quaternion = [0.0; 4];
-        assert!(GroundTruth::from_mavlink(&t).is_none());
+        assert!(GroundTruth::from_mavlink(&t, 0.0).is_none());
         t = truth(1, 999_000_000, 500_000);
-        assert!(GroundTruth::from_mavlink(&t).is_none());
+        assert!(GroundTruth::from_mavlink(&t, 0.0).is_none());
 
         let opts = SitlArgs {
             px4: "udpin:0.0.0.0:14540".into(),
@@ -445,7 +473,7 @@ mod tests {
         .unwrap();
         let cfg = SimConfig::default();
         let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), Some(1.0));
-        let g = |u, alt| GroundTruth::from_mavlink(&truth(u, 473_000_000, alt)).unwrap();
+        let g = |u, alt| GroundTruth::from_mavlink(&truth(u, 473_000_000, alt), 99.0).unwrap();
         let first = s.step(&g(5_000_000, 500_000)).unwrap();
         near_v(
             Vector3::from(first.gt_m.unwrap()),
@@ -458,6 +486,22 @@ mod tests {
         assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2]);
         assert!(up.length_m.is_finite() && up.alpha_o_rad.is_finite());
         assert_eq!(s.step(&g(6_100_000, 500_004)), Err(Skip::Done));
+
+        // PX4 v1.16: time_usec always 0, so the arrival times the tether.
+        let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), Some(1.0));
+        let a =
+            |arrival, alt| GroundTruth::from_mavlink(&truth(0, 473_000_000, alt), arrival).unwrap();
+        s.step(&a(3.0, 500_000)).unwrap();
+        assert_eq!(s.step(&a(3.0, 500_000)), Err(Skip::NotNewer));
+        let up = s.step(&a(3.5, 500_100)).unwrap();
+        assert!(
+            (up.t_s - first.t_s - 0.5).abs() < 1e-6,
+            "{} {}",
+            up.t_s,
+            first.t_s
+        );
+        assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2] + 0.09);
+        assert_eq!(s.step(&a(4.1, 500_100)), Err(Skip::Done));
     }
 
     #[test]

@@ -90,13 +90,15 @@ fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
 }
 
 /// Mock PX4 SIH: streams the truth at the requested rate once asked, with a gap of
-/// `gap` (start, length in s) in it.
+/// `gap` (start, length in s) in it; `stamped = false` leaves `time_usec` at 0 as PX4
+/// v1.16 does.
 async fn mock_px4(
     sock: UdpSocket,
     log: Arc<Mutex<MockLog>>,
     base: [f64; 2],
     dir0: f64,
     gap: (f64, f64),
+    stamped: bool,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     let t0 = Instant::now();
@@ -153,7 +155,8 @@ async fn mock_px4(
                     let (p, v, q) = vehicle(tv, base, dir0);
                     let attach = p + q * Vector3::new(0.0, 0.0, ATTACH_Z_M);
                     log.lock().unwrap().truth.push((t, attach - attach0));
-                    Some(hil(10_000_000 + (t * 1e6) as u64, &p, &v, &q))
+                    let usec = if stamped { 10_000_000 + (t * 1e6) as u64 } else { 0 };
+                    Some(hil(usec, &p, &v, &q))
                 }
             }
         };
@@ -216,7 +219,7 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     let log = Arc::new(Mutex::new(MockLog::default()));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let gap = (30.0, 1.0);
-    let mock = tokio::spawn(mock_px4(sock, log.clone(), base, dir0, gap, stop_rx));
+    let mock = tokio::spawn(mock_px4(sock, log.clone(), base, dir0, gap, true, stop_rx));
 
     let args = sitl_args(format!("udpout:{addr}"), 60.0)
         .run_args()
@@ -309,7 +312,8 @@ async fn sitl_refuses_other_sources() {
 }
 
 /// The binary, end to end in real time: `tetherloc sitl --px4 udpout:… --duration 3`
-/// against the mock, exits 0 by itself and reports its accuracy.
+/// against the mock (unstamped states, like PX4 v1.16), exits 0 by itself and reports
+/// its accuracy.
 #[tokio::test]
 async fn sitl_binary_runs_against_a_mock_px4() {
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
@@ -325,6 +329,7 @@ async fn sitl_binary_runs_against_a_mock_px4() {
         [base.x, base.y],
         pad_ned.y.atan2(pad_ned.x),
         (1e9, 0.0),
+        false,
         stop_rx,
     ));
     let trace = std::env::temp_dir().join(format!("tetherloc-sitl-{}.jsonl", std::process::id()));
