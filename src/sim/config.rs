@@ -97,6 +97,8 @@ pub struct RawWinch {
     pub arm_stiffness_n_m: f64,
     /// Tension sensor arm travel (m of path length).
     pub arm_travel_m: f64,
+    /// Effective friction coefficient of the exit rollers (capstan), 0 = off.
+    pub exit_friction_coefficient: f64,
 }
 
 /// `[sim.drone]`: the vehicle.
@@ -167,6 +169,10 @@ pub struct RawSensorErrors {
     pub sigma_attitude_yaw_deg: f64,
     /// Correlation time of the attitude error (s).
     pub attitude_error_tau_s: f64,
+    /// Attitude time skew against the gimbal sample on/off.
+    pub attitude_delay: bool,
+    /// Age of the logged attitude at the gimbal sample (ms).
+    pub attitude_delay_ms: f64,
 }
 
 impl Default for RawSim {
@@ -221,6 +227,7 @@ impl Default for RawWinch {
             drum_radius_m: w.drum_radius_m,
             arm_stiffness_n_m: w.arm_stiffness_n_m,
             arm_travel_m: w.arm_travel_m,
+            exit_friction_coefficient: w.exit_friction_coefficient,
         }
     }
 }
@@ -267,6 +274,8 @@ impl Default for RawSensorErrors {
             sigma_attitude_tilt_deg: deg(s.sigma_attitude_tilt_rad),
             sigma_attitude_yaw_deg: deg(s.sigma_attitude_yaw_rad),
             attitude_error_tau_s: s.attitude_error_tau_s,
+            attitude_delay: s.attitude_delay,
+            attitude_delay_ms: s.attitude_delay_s * 1e3,
         }
     }
 }
@@ -388,6 +397,12 @@ impl RawSim {
                 max_accel_rad_s2: positive("winch.max_accel_rad_s2", w.max_accel_rad_s2, 1e5)?,
                 arm_stiffness_n_m: positive("winch.arm_stiffness_n_m", w.arm_stiffness_n_m, 1e5)?,
                 arm_travel_m: positive("winch.arm_travel_m", w.arm_travel_m, 10.0)?,
+                exit_friction_coefficient: check(
+                    "winch.exit_friction_coefficient",
+                    w.exit_friction_coefficient,
+                    0.0,
+                    1.0,
+                )?,
                 ..WinchParams::default()
             },
             drone: DroneParams {
@@ -472,6 +487,13 @@ impl RawSim {
                     s.attitude_error_tau_s,
                     1e4,
                 )?,
+                attitude_delay: s.attitude_delay,
+                attitude_delay_s: check(
+                    "sensors.attitude_delay_ms",
+                    s.attitude_delay_ms,
+                    0.0,
+                    1000.0,
+                )? * 1e-3,
             },
             pad_m: self.pad_m,
             vertical_speed_mps: positive("vertical_speed_mps", self.vertical_speed_mps, 5.0)?,

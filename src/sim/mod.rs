@@ -280,6 +280,18 @@ impl FlightSim {
         (a + self.cfg.pad_time_s, b + self.cfg.pad_time_s)
     }
 
+    /// Times of the shape's turn points in simulation time (s): corners, the
+    /// figure-eight's tips and the joins with the transfer legs
+    /// ([`trajectory::Trajectory::turn_times_s`]).
+    pub fn turn_times_s(&self) -> Vec<f64> {
+        let pad = self.cfg.pad_time_s;
+        self.traj
+            .turn_times_s()
+            .into_iter()
+            .map(|t| t + pad)
+            .collect()
+    }
+
     /// Advances to the next sensor sample (fixed rate); `None` once the drone has landed
     /// (the sample at touch-down plus 0.5 s is the last). `gt_m` is the truth.
     pub fn next_sample(&mut self) -> Option<LogRow> {
@@ -357,9 +369,12 @@ impl FlightSim {
                 self.command_rad_s = self.controller.update(reading, control_dt);
                 self.next_control_s += control_dt;
             }
+            // The tether turns from its exit direction down the gimbal's azimuth axis into the
+            // TMS over the rollers: a wrap of π/2 − βo.
+            let wrap = self.tether.base_tangent().z.clamp(-1.0, 1.0).acos();
             let l = self
                 .winch
-                .step(self.command_rad_s, self.tether.base_tension_n(), dt);
+                .step(self.command_rad_s, self.tether.base_tension_n(), wrap, dt);
             self.tether.set_rest_length_m(l);
             self.t_s = t_next;
         }

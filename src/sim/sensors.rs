@@ -19,7 +19,12 @@
 //! 5. The drone's attitude estimate differs from the truth by a slowly varying
 //!    (Gauss–Markov) error; the log carries the estimate, the gimbal reads the truth, so
 //!    the pipeline's attitude compensation sees the real error.
-//! 6. Encoder length: the unstretched payout (the cable's stretch is not seen) with a
+//! 6. **Attitude time skew**: the quaternion paired with a gimbal reading is the attitude of
+//!    `attitude_delay_s` earlier (PX4's ATTITUDE_QUATERNION stream is sampled and held at
+//!    its stream rate and arrives over MAVLink after a transport latency; the estimator
+//!    pairs the newest values). The gimbal itself reads the body-relative tether angle now,
+//!    so while the drone tilts (corners, reversals) the compensation uses a stale attitude.
+//! 7. Encoder length: the unstretched payout (the cable's stretch is not seen) with a
 //!    scale error, noise and quantisation. Tension: the base segment's axial force with a
 //!    scale error, offset, noise and quantisation.
 //!
@@ -31,6 +36,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use std::collections::VecDeque;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 /// Sensor error parameters and switches.
@@ -88,6 +94,12 @@ pub struct SensorParams {
     pub sigma_attitude_yaw_rad: f64,
     /// Correlation time of the attitude error (s).
     pub attitude_error_tau_s: f64,
+    /// Attitude time skew on/off.
+    pub attitude_delay: bool,
+    /// Age of the logged attitude against the gimbal sample (s): half the 20 ms period of
+    /// a 50 Hz ATTITUDE_QUATERNION stream (sample and hold) plus ~15 ms of serial MAVLink
+    /// and companion-side transport.
+    pub attitude_delay_s: f64,
 }
 
 impl Default for SensorParams {
@@ -119,6 +131,8 @@ impl Default for SensorParams {
             sigma_attitude_tilt_rad: 0.3f64.to_radians(),
             sigma_attitude_yaw_rad: 1.0f64.to_radians(),
             attitude_error_tau_s: 10.0,
+            attitude_delay: true,
+            attitude_delay_s: 0.025,
         }
     }
 }
@@ -132,6 +146,7 @@ impl SensorParams {
             friction: false,
             calibration_errors: false,
             attitude_error: false,
+            attitude_delay: false,
             ..Self::default()
         }
     }
@@ -211,6 +226,8 @@ pub struct Sensors {
     att_err: Vector3<f64>,
     /// Time of the previous sample (s).
     last_t_s: Option<f64>,
+    /// True attitudes of the recent samples, oldest first (for the attitude time skew).
+    attitude_history: VecDeque<(f64, UnitQuaternion<f64>)>,
 }
 
 impl Sensors {
@@ -224,6 +241,7 @@ impl Sensors {
             drone_b: Axis { angle_rad: 0.0 },
             att_err: Vector3::zeros(),
             last_t_s: None,
+            attitude_history: VecDeque::new(),
         };
         let t = s.base_sensor_tangent(&truth.base_tangent);
         s.base_az.angle_rad = t.y.atan2(t.x);
@@ -310,6 +328,39 @@ impl Sensors {
         self.quantise(x, p.tension_lsb_n)
     }
 
+    /// The true attitude `attitude_delay_s` before `truth.t_s` (interpolated between the
+    /// recorded samples; the oldest one before the history covers the delay), after
+    /// recording the current one. Without the skew: the current attitude.
+    fn delayed_attitude(&mut self, truth: &Truth) -> UnitQuaternion<f64> {
+        let p = &self.params;
+        if !p.attitude_delay || p.attitude_delay_s <= 0.0 {
+            return truth.q_body_to_base;
+        }
+        let h = &mut self.attitude_history;
+        if h.back().is_some_and(|(t, _)| *t > truth.t_s) {
+            // Time went backwards: start over.
+            h.clear();
+        }
+        if h.back().is_some_and(|(t, _)| *t == truth.t_s) {
+            // A repeated sample time (an external step of zero length): replace it.
+            h.pop_back();
+        }
+        h.push_back((truth.t_s, truth.q_body_to_base));
+        let want = truth.t_s - p.attitude_delay_s;
+        // Keep one sample at or before `want`.
+        while h.len() > 2 && h[1].0 <= want {
+            h.pop_front();
+        }
+        let (t0, q0) = h[0];
+        if want <= t0 {
+            return q0;
+        }
+        match h.iter().find(|(t, _)| *t >= want) {
+            Some(&(t1, q1)) if t1 > t0 => q0.slerp(&q1, (want - t0) / (t1 - t0)),
+            _ => truth.q_body_to_base,
+        }
+    }
+
     /// Measures one sample.
     pub fn measure(&mut self, truth: &Truth, rng: &mut ChaCha8Rng) -> LogRow {
         let p = self.params;
@@ -368,11 +419,12 @@ impl Sensors {
             }
         }
         self.last_t_s = Some(truth.t_s);
+        let q_seen = self.delayed_attitude(truth);
         let q_est = if p.attitude_error {
             let e = self.att_err;
-            truth.q_body_to_base * UnitQuaternion::from_euler_angles(e[0], e[1], e[2])
+            q_seen * UnitQuaternion::from_euler_angles(e[0], e[1], e[2])
         } else {
-            truth.q_body_to_base
+            q_seen
         };
         let q = q_est.into_inner();
 
@@ -516,5 +568,38 @@ mod tests {
         }
         let sd = (ss / n as f64).sqrt();
         assert!((sd - 0.0096).abs() < 0.0003, "{sd}");
+    }
+
+    #[test]
+    fn logged_attitude_lags_the_gimbal_by_the_delay() {
+        let p = SensorParams {
+            attitude_delay: true,
+            ..SensorParams::ideal()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        // The drone rolls at 0.5 rad/s; samples at 50 Hz.
+        let at = |t: f64| {
+            let mut tr = truth(0.7, 0.8, 1.1, 3.5);
+            tr.t_s = t;
+            tr.q_body_to_base = UnitQuaternion::from_euler_angles(0.5 * t, 0.0, 0.3);
+            tr
+        };
+        let mut s = Sensors::new(p, &at(0.0));
+        let mut last = None;
+        for k in 0..50 {
+            last = Some(s.measure(&at(k as f64 * 0.02), &mut rng));
+        }
+        let q = last.unwrap().q_wxyz.unwrap();
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+        let t = 49.0 * 0.02;
+        let want = at(t - p.attitude_delay_s).q_body_to_base;
+        assert!(q.angle_to(&want) < 1e-9, "{}", q.angle_to(&want));
+        // ... and is not the current attitude (the check can fail).
+        assert!(q.angle_to(&at(t).q_body_to_base) > 0.5 * 0.5 * p.attitude_delay_s);
+        // Off: the current attitude.
+        let mut s = Sensors::new(SensorParams::ideal(), &at(0.0));
+        let r = s.measure(&at(t), &mut rng).q_wxyz.unwrap();
+        let r = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(r[0], r[1], r[2], r[3]));
+        assert!(r.angle_to(&at(t).q_body_to_base) < 1e-12);
     }
 }

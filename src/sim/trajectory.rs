@@ -97,6 +97,8 @@ pub struct Trajectory {
     times_s: Vec<f64>,
     /// Time at which the shape starts and ends (s).
     shape_window_s: (f64, f64),
+    /// Horizontal centre of the shape (m).
+    center_m: [f64; 2],
 }
 
 /// Samples per lap of a curved shape.
@@ -181,6 +183,7 @@ impl Trajectory {
             pts,
             times_s: times,
             shape_window_s: (t_shape0, t_shape1),
+            center_m: spec.center_m,
         }
     }
 
@@ -192,6 +195,32 @@ impl Trajectory {
     /// Start and end of the shape itself (s).
     pub fn shape_window_s(&self) -> (f64, f64) {
         self.shape_window_s
+    }
+
+    /// Times of the shape's turn points (s), within the shape window: vertices where the
+    /// path turns by more than 30° (triangle corners, waypoints, the joins with the
+    /// transfer legs) and vertices where the horizontal distance from the shape's centre
+    /// has a strict local maximum (the figure-eight's tips, where the drone reverses toward
+    /// the origin; corners are both). Circles have only their joins.
+    pub fn turn_times_s(&self) -> Vec<f64> {
+        let (a, b) = self.shape_window_s;
+        let c = Vector3::new(self.center_m[0], self.center_m[1], 0.0);
+        let horiz = |v: Vector3<f64>| Vector3::new(v.x, v.y, 0.0);
+        let dist = |k: usize| horiz(self.pts[k] - c).norm();
+        let cos_30 = 30f64.to_radians().cos();
+        (1..self.pts.len().saturating_sub(1))
+            .filter(|&k| self.times_s[k] >= a - 1e-9 && self.times_s[k] <= b + 1e-9)
+            .filter(|&k| {
+                let u = horiz(self.pts[k] - self.pts[k - 1]);
+                let w = horiz(self.pts[k + 1] - self.pts[k]);
+                let sharp = u.norm() > 1e-9
+                    && w.norm() > 1e-9
+                    && u.normalize().dot(&w.normalize()) < cos_30;
+                let tip = dist(k) > dist(k - 1) + 1e-9 && dist(k) > dist(k + 1) + 1e-9;
+                sharp || tip
+            })
+            .map(|k| self.times_s[k])
+            .collect()
     }
 
     /// Reference at time `t_s` (clamped to the path's ends).
@@ -282,5 +311,33 @@ mod tests {
         let end = tr.at(tr.duration_s() - 0.5);
         assert!((end.vel_mps - Vector3::new(0.0, 0.0, -0.3)).norm() < 1e-12);
         assert!(tr.at(tr.duration_s() + 1.0).on_ground);
+    }
+
+    #[test]
+    fn turn_points_are_the_corners_and_the_eights_tips() {
+        // Triangle, 1 lap: the shape's first corner (join with the transfer leg), the two
+        // corners after it, and the last (join with the return), a side (1.5 m) apart.
+        let tr = Trajectory::new(&spec(Shape::Triangle));
+        let turns = tr.turn_times_s();
+        let (a, b) = tr.shape_window_s();
+        assert_eq!(turns.len(), 4, "{turns:?}");
+        assert!((turns[0] - a).abs() < 1e-9 && (turns[3] - b).abs() < 1e-9);
+        for w in turns.windows(2) {
+            assert!((w[1] - w[0] - 1.5 / 0.2).abs() < 1e-9, "{turns:?}");
+        }
+        // Figure-eight, 1 lap: the joins at the centre and the two tips (|x| = size,
+        // y = 0), where the drone turns back toward the origin.
+        let tr = Trajectory::new(&spec(Shape::Eight));
+        let turns = tr.turn_times_s();
+        assert_eq!(turns.len(), 4, "{turns:?}");
+        for t in &turns[1..3] {
+            let p = tr.at(*t).pos_m;
+            assert!((p.x.abs() - 1.5).abs() < 1e-6 && p.y.abs() < 1e-6, "{p}");
+        }
+        // Circle: only the joins with the transfer legs.
+        assert_eq!(
+            Trajectory::new(&spec(Shape::Circle)).turn_times_s().len(),
+            2
+        );
     }
 }

@@ -6,6 +6,14 @@
 //! takes time as data, no clock). Positive `ω` reels in (shortens the free tether, which
 //! raises the tension). [`Winch`] is the motor and drum: it follows the commanded speed
 //! with a bounded acceleration and turns it into a free-length rate `dL/dt = −ω·r`.
+//!
+//! Between the free span and the tension sensor's arm the tether bends over the base
+//! gimbal's rollers (7.5 mm rollers on metal pins, paper IV-A) into the TMS. Their pin
+//! friction makes the rollers a capstan: the arm feels `T_free·exp(∓μ·θ)` while the line
+//! pays out / reels in (`θ = π/2 − βo` the wrap angle down into the TMS, `μ` the effective roller friction). The
+//! controller regulates the arm's reading, so the free-span tension sits `±μθ·T` off the
+//! setpoint and jumps by twice that whenever the line reverses: at triangle corners and
+//! figure-eight reversals. The Coulomb law is regularised over a small line speed.
 
 /// Parameters of the tension controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -110,6 +118,11 @@ pub struct WinchParams {
     pub arm_mass_kg: f64,
     /// Damping ratio of the arm.
     pub arm_damping_ratio: f64,
+    /// Effective friction coefficient of the exit rollers, `μ_pin·r_pin/r_roller`
+    /// (dimensionless); 0 turns the roller friction off.
+    pub exit_friction_coefficient: f64,
+    /// Line speed over which the roller friction builds up to its Coulomb value (m/s).
+    pub exit_friction_speed_mps: f64,
 }
 
 impl Default for WinchParams {
@@ -123,6 +136,9 @@ impl Default for WinchParams {
             arm_travel_m: 0.1,
             arm_mass_kg: 0.02,
             arm_damping_ratio: 0.3,
+            // Plastic roller on a steel pin μ ≈ 0.25, 1 mm pin radius in a 3.75 mm roller.
+            exit_friction_coefficient: 0.25 * 1.0 / 3.75,
+            exit_friction_speed_mps: 0.005,
         }
     }
 }
@@ -178,9 +194,27 @@ impl Winch {
         self.params.arm_stiffness_n_m * self.arm_m
     }
 
+    /// Line speed through the exit (m/s, positive paying out): drum plus arm.
+    pub fn line_speed_mps(&self) -> f64 {
+        -self.speed_rad_s * self.params.drum_radius_m + self.arm_vel_mps
+    }
+
+    /// The tension reaching the arm from a free-span tension `tension_n` over rollers
+    /// wrapped by `wrap_rad`, at the current line speed (N).
+    pub fn arm_side_tension_n(&self, tension_n: f64, wrap_rad: f64) -> f64 {
+        let p = &self.params;
+        if p.exit_friction_coefficient <= 0.0 {
+            return tension_n;
+        }
+        let slip = (self.line_speed_mps() / p.exit_friction_speed_mps).tanh();
+        tension_n * (-p.exit_friction_coefficient * wrap_rad.max(0.0) * slip).exp()
+    }
+
     /// Moves the motor toward `command_rad_s` and the arm under the tether tension at the
-    /// exit `tension_n` for `dt_s`; returns the new free length (m).
-    pub fn step(&mut self, command_rad_s: f64, tension_n: f64, dt_s: f64) -> f64 {
+    /// exit `tension_n` (free span, over rollers wrapped by `wrap_rad`) for `dt_s`;
+    /// returns the new free length (m).
+    pub fn step(&mut self, command_rad_s: f64, tension_n: f64, wrap_rad: f64, dt_s: f64) -> f64 {
+        let tension_n = self.arm_side_tension_n(tension_n, wrap_rad);
         let p = &self.params;
         let dmax = p.max_accel_rad_s2 * dt_s;
         self.speed_rad_s += (command_rad_s - self.speed_rad_s).clamp(-dmax, dmax);
@@ -298,7 +332,7 @@ mod tests {
                 if i % 500 == 0 {
                     cmd = c.update(w.arm_force_n(), 0.01);
                 }
-                l = w.step(cmd, tension, dt);
+                l = w.step(cmd, tension, 0.0, dt);
                 worst = worst.max((tension - 3.5).abs());
                 if t > 15.0 {
                     worst_late = worst_late.max((w.arm_force_n() - 3.5).abs());
@@ -317,15 +351,51 @@ mod tests {
         let arm = 3.0 / p.arm_stiffness_n_m;
         assert!((w.free_length_m() - 2.0).abs() < 1e-12);
         // The arm is in equilibrium at 3 N: only the drum moves.
-        let l = w.step(100.0, 3.0, 0.01);
+        let l = w.step(100.0, 3.0, 0.0, 0.01);
         assert!((w.speed_rad_s() - 2.0).abs() < 1e-12);
         assert!((l - (2.0 - 2.0 * 0.02 * 0.01)).abs() < 1e-12, "{l}");
         assert!((w.arm_force_n() - 3.0).abs() < 1e-9);
         let mut w = Winch::new(p, 0.5, 3.0);
         for _ in 0..1000 {
-            w.step(20.0, 3.0, 0.01);
+            w.step(20.0, 3.0, 0.0, 0.01);
         }
         assert_eq!(w.drum_payout_m(), p.min_length_m);
         assert!((w.free_length_m() - p.min_length_m - arm).abs() < 1e-9);
+    }
+
+    #[test]
+    fn exit_rollers_are_a_capstan_that_reverses_with_the_line() {
+        let p = WinchParams::default();
+        let wrap = 2.0;
+        let mut w = Winch::new(p, 3.0, 3.5);
+        // At rest the arm feels the free tension.
+        assert!((w.arm_side_tension_n(3.5, wrap) - 3.5).abs() < 1e-12);
+        // Paying out fast (motor reeling out at 5 rad/s = 0.1 m/s): the arm feels less.
+        // (1 s: the motor is at speed and the arm has settled.)
+        for _ in 0..10_000 {
+            w.step(-5.0, 3.5, wrap, 1e-4);
+        }
+        let out = w.arm_side_tension_n(3.5, wrap);
+        let k = (p.exit_friction_coefficient * wrap).exp();
+        assert!((out - 3.5 / k).abs() < 0.01, "{out} vs {}", 3.5 / k);
+        // Reeling in: more.
+        for _ in 0..10_000 {
+            w.step(5.0, 3.5, wrap, 1e-4);
+        }
+        let inn = w.arm_side_tension_n(3.5, wrap);
+        assert!((inn - 3.5 * k).abs() < 0.01, "{inn} vs {}", 3.5 * k);
+        // The jump at a reversal is about 2μθ·T (0.9 N here).
+        assert!(inn - out > 0.8, "{out} {inn}");
+        // Off: no friction.
+        let mut w = Winch::new(
+            WinchParams {
+                exit_friction_coefficient: 0.0,
+                ..p
+            },
+            3.0,
+            3.5,
+        );
+        w.step(5.0, 3.5, wrap, 1e-4);
+        assert_eq!(w.arm_side_tension_n(3.5, wrap), 3.5);
     }
 }
