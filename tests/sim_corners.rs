@@ -87,6 +87,8 @@ struct TurnStats {
     /// Squared catenary errors within ±window of a turn, and elsewhere on the shape (m²).
     near: Vec<f64>,
     far: Vec<f64>,
+    /// Every shape sample: time to the nearest turn (s) and squared error (m²).
+    all: Vec<(f64, f64)>,
     /// Free-span tension range near turns and elsewhere on the shape (N).
     tension_near: (f64, f64),
     tension_far: (f64, f64),
@@ -126,7 +128,12 @@ fn turn_stats(spec: &FlightSpec, cfg: &SimConfig, pipe: &Pipeline, window_s: f64
         };
         let gt = Vector3::from(row.gt_m.expect("the simulator logs truth"));
         let e2 = (est.catenary_m - gt).norm_squared();
-        let near = turns.iter().any(|c| (row.t_s - c).abs() <= window_s);
+        let to_turn = turns
+            .iter()
+            .map(|c| (row.t_s - c).abs())
+            .fold(f64::INFINITY, f64::min);
+        s.all.push((to_turn, e2));
+        let near = to_turn <= window_s;
         let tension = truth.base_tension_n;
         let (range, r) = if near {
             s.near.push(e2);
@@ -154,9 +161,9 @@ fn turn_point_error_report() {
     let pipe = Pipeline::new(cfg.pipeline);
     let window_s = 2.0;
     println!(
-        "| test flight (seed 3) | turns | RMSE ±{window_s} s of turns (m) | RMSE elsewhere (m) | ratio | free tension near turns (N) | elsewhere (N) | min drone-end tension near turns (N) | max body rate near / elsewhere (°/s) |"
+        "| test flight (seed 3) | turns | RMSE ±{window_s} s of turns (m) | RMSE elsewhere (m) | ratio | RMSE ±0.5 s (m) | free tension near turns (N) | elsewhere (N) | min drone-end tension near turns (N) | max body rate near / elsewhere (°/s) |"
     );
-    println!("|---|---:|---:|---:|---:|---|---|---:|---|");
+    println!("|---|---:|---:|---:|---:|---:|---|---|---:|---|");
     let mut checked = 0;
     for f in campaign_flights(3)
         .into_iter()
@@ -167,13 +174,21 @@ fn turn_point_error_report() {
         // Both windows are populated on every flight (each has at least its two joins).
         assert!(!s.near.is_empty() && !s.far.is_empty(), "{}", f.name);
         checked += 1;
+        let close: Vec<f64> = s
+            .all
+            .iter()
+            .filter(|(d, _)| *d <= 0.5)
+            .map(|(_, e2)| *e2)
+            .collect();
+        assert_eq!(s.all.len(), s.near.len() + s.far.len());
         println!(
-            "| {} | {} | {:.4} | {:.4} | {:.2} | {:.2}–{:.2} | {:.2}–{:.2} | {:.2} | {:.0} / {:.0} |",
+            "| {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.2}–{:.2} | {:.2}–{:.2} | {:.2} | {:.0} / {:.0} |",
             f.name.trim_start_matches("test/"),
             n_turns,
             rms(&s.near),
             rms(&s.far),
             rms(&s.near) / rms(&s.far),
+            rms(&close),
             s.tension_near.0,
             s.tension_near.1,
             s.tension_far.0,
