@@ -60,6 +60,9 @@ def parse_args():
     p.add_argument("--speed", type=float, default=0.2, help="speed along the path, m/s (0.2)")
     p.add_argument("--vspeed", type=float, default=0.3, help="climb/descent speed, m/s (0.3)")
     p.add_argument("--laps", type=float, default=2.0, help="laps of the shape (default 2)")
+    p.add_argument("--max-lag", type=float, default=0.3,
+                   help="hold the path while EKF2's position is farther than this from the "
+                        "setpoint, m (default 0.3; a '*' after the phase marks it)")
     p.add_argument("--land-height", type=float, default=0.5,
                    help="height above the start at which Land mode takes over, m (0.5)")
     p.add_argument("--truth-start", type=float, nargs=3, default=[0.1, 0.0, -0.4],
@@ -327,7 +330,8 @@ def main():
                       "truth_n", "truth_e", "truth_d", "ev_pos", "ev_hgt", "est_flags"])
 
     samples = []  # (phase, sp, ekf, truth) at each truth sample
-    t0 = None
+    t0 = None        # wall time of the start of the path
+    t_path = 0.0     # time along the path (s): stops while the vehicle lags behind
     truth_off = None
 
     def on_truth():
@@ -339,7 +343,7 @@ def main():
         truth = tuple(px4.truth[k] + truth_off[k] for k in range(3))
         ekf = px4.lpos_now()
         t = time.time() - t0
-        sp, _, phase = path.at(t)
+        sp, _, phase = path.at(t_path)
         samples.append((phase, sp, ekf, truth))
         if log:
             ev_pos, ev_hgt = px4.ev_fused()
@@ -373,13 +377,24 @@ def main():
 
     # ---- fly the path
     t0 = time.time()
-    last_print = 0.0
+    last_print = t_last = 0.0
+    held = 0.0
     try:
         while True:
             t = time.time() - t0
             px4.poll()
-            sp, vel, phase = path.at(t)
-            send_setpoint(sp, vel)
+            # The path's clock runs only while EKF2's position is within --max-lag of the
+            # setpoint: a setpoint far ahead would have PX4 fly at its speed limits in all
+            # axes at once, faster than the winch pays out (see tether.params).
+            lag = (math.dist((px4.lpos.x, px4.lpos.y, px4.lpos.z), path.at(t_path)[0])
+                   if px4.lpos else 0.0)
+            if lag <= args.max_lag:
+                t_path += t - t_last
+            else:
+                held += t - t_last
+            t_last = t
+            sp, vel, phase = path.at(t_path)
+            send_setpoint(sp, vel if lag <= args.max_lag else (0.0, 0.0, 0.0))
             (main_mode, _), armed = px4.mode()
             if not armed or main_mode != PX4_MAIN_OFFBOARD:
                 print(f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s")
@@ -392,10 +407,10 @@ def main():
                 truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
                          if px4.truth and truth_off else None)
                 err = math.dist(ekf, truth) if ekf and truth else float("nan")
-                print(f"t {t:6.1f} {phase:8s} EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
+                print(f"t {t:6.1f} {phase:8s}{'*' if lag > args.max_lag else ' '}EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
                       f"flags {px4.est_flags} | EKF NED {fmt3(ekf)} sp {fmt3(sp)} "
                       f"truth {fmt3(truth)} |EKF-truth| {err:.3f} m")
-            if t > path.duration + 2.0:
+            if t_path > path.duration + 2.0:
                 break
             time.sleep(0.05)
     except KeyboardInterrupt:
@@ -430,7 +445,8 @@ def main():
               f"vert {rmse(e_tr_z):.3f}, mean EKF-truth down {mean_z:+.3f}) | "
               f"truth vs setpoint {rmse(t_sp):.3f} m")
 
-    print("summary (3-D RMSE; truth = HIL_STATE_QUATERNION placed with --truth-start):")
+    print(f"summary (3-D RMSE; truth = HIL_STATE_QUATERNION placed with --truth-start; "
+          f"path held {held:.1f} s for lag):")
     report(f"{args.shape} only", lambda ph: ph == "shape")
     report("whole flight", lambda ph: True)
     rate = px4.clock_rate()
