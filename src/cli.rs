@@ -98,6 +98,10 @@ pub struct ReplayArgs {
     /// GP model for the residual correction (overrides `[gp] model`).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Gravity the flight was flown at (m/s², overrides `[gp] gravity_mps2`); a GP
+    /// trained at another gravity is refused (catenary-only).
+    #[arg(long)]
+    pub gravity: Option<f64>,
 }
 
 /// Header of replay's output.
@@ -187,6 +191,10 @@ pub struct EvaluateArgs {
     /// corrected columns.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Gravity the flights were flown at (m/s², overrides `[gp] gravity_mps2`); a GP
+    /// trained at another gravity is refused (catenary-only).
+    #[arg(long)]
+    pub gravity: Option<f64>,
     /// Write the figures (SVG: error over time, error map, paths, distributions) here.
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,

@@ -62,8 +62,18 @@ pub const INPUT_DIM: usize = 7;
 pub const OUTPUT_DIM: usize = 3;
 /// The `format` string of a model file.
 pub const FORMAT: &str = "tetherloc-gp";
-/// The model-file version this build reads and writes.
-pub const VERSION: u32 = 1;
+/// The model-file version this build writes. Version 2 added the training gravity and
+/// the leave-one-flight-out calibration ([`CalibrationFile`]); version 1 files still load
+/// (gravity taken as Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 2;
+/// The oldest model-file version this build reads.
+pub const MIN_VERSION: u32 = 1;
+/// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
+pub const EARTH_GRAVITY_MPS2: f64 = 9.81;
+/// Largest relative difference between the gravity a model was trained at and the
+/// run-time gravity that still counts as "the same" (Earth's gravity varies by 0.5 %
+/// between equator and poles; Mars and the Moon are 60–80 % off).
+pub const GRAVITY_REL_TOL: f64 = 0.01;
 /// Names of the inputs, in order (stored in the file and checked at load).
 pub const INPUT_NAMES: [&str; INPUT_DIM] = [
     "x_m",
@@ -95,14 +105,26 @@ pub enum GpError {
         message: String,
     },
     /// The file's version is not the one this build reads.
-    #[error("{name}: model format version {found} is not supported (this build reads version {supported}); retrain with this tetherloc")]
+    #[error("{name}: model format version {found} is not supported (this build reads versions {MIN_VERSION} to {supported}); retrain with this tetherloc")]
     Version {
         /// File name.
         name: String,
         /// Version in the file.
         found: u32,
-        /// Version this build reads.
+        /// Newest version this build reads.
         supported: u32,
+    },
+    /// The model was trained at another gravity than the one configured for this run:
+    /// the residual it learned does not transfer (README, "No harm out of the training
+    /// regime").
+    #[error("{name}: model trained at gravity {model_mps2} m/s², this run is at {run_mps2} m/s² (more than {tol} % apart); retrain at this gravity (`tetherloc train --gravity {run_mps2}`)", tol = GRAVITY_REL_TOL * 100.0)]
+    Gravity {
+        /// File name.
+        name: String,
+        /// Gravity the model was trained at (m/s²).
+        model_mps2: f64,
+        /// Gravity of this run (m/s²).
+        run_mps2: f64,
     },
     /// The model's input dimension does not match the pipeline's.
     #[error("{name}: model has {found} inputs, tetherloc needs {expected} ({names})", names = INPUT_NAMES.join(", "))]
@@ -218,6 +240,53 @@ pub struct CoverageFile {
     pub radii: Vec<f64>,
 }
 
+/// The gate parameters a calibration was made with (`Gate` without the shrinkage).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateFile {
+    /// `s_min` (m).
+    pub s_min_m: f64,
+    /// `s_max` (m).
+    pub s_max_m: f64,
+    /// Coverage ramp width.
+    pub coverage_margin: f64,
+}
+
+/// One training flight as the leave-one-flight-out calibration saw it: predicted by a
+/// model whose `q(u)` and coverage map were built without it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvFlight {
+    /// The log it came from (file name).
+    pub source: String,
+    /// Samples of the flight.
+    pub samples: usize,
+    /// Catenary-only 3-D RMSE (m).
+    pub catenary_rmse_m: f64,
+    /// Corrected 3-D RMSE with the calibrated shrinkage (m).
+    pub gp_rmse_m: f64,
+    /// The flight's own best shrinkage `Σ λe·μ / Σ λ²|μ|²` (uncapped; `null` when the
+    /// gate withheld everything).
+    pub best_shrinkage: Option<f64>,
+    /// Mean gate `λ` with the calibrated shrinkage.
+    pub lambda_mean: f64,
+}
+
+/// Leave-one-flight-out calibration of the correction (module docs, "Calibration").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFile {
+    /// How it was computed (free text).
+    pub method: String,
+    /// The gate the calibration was computed with.
+    pub gate: GateFile,
+    /// The shrinkage `κ ∈ [0, 1]` that multiplies the gate: the smallest of the flights'
+    /// best shrinkages, capped at 1.
+    pub shrinkage: f64,
+    /// Every training flight, held out in turn.
+    pub flights: Vec<CvFlight>,
+}
+
 /// How the model was trained (metadata, not used for prediction).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -264,6 +333,15 @@ pub struct ModelFile {
     pub outputs: Vec<OutputFile>,
     /// Coverage map; `None` disables the coverage gate (`λ_cov = 1`).
     pub coverage: Option<CoverageFile>,
+    /// Gravity of the training flights (m/s²); required from version 2 on (version 1:
+    /// absent, taken as [`EARTH_GRAVITY_MPS2`]). A run at another gravity refuses the
+    /// model ([`GpError::Gravity`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gravity_mps2: Option<f64>,
+    /// Leave-one-flight-out calibration; required from version 2 on (version 1: absent,
+    /// shrinkage 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationFile>,
     /// Training metadata.
     pub training: TrainingMeta,
 }
@@ -312,6 +390,10 @@ pub struct GpModel {
     input_inv_scale: [f64; INPUT_DIM],
     outputs: Vec<OutputModel>,
     coverage: Option<(Vec<f64>, Vec<f64>)>,
+    /// Gravity the model was trained at (m/s²).
+    gravity_mps2: f64,
+    /// Calibrated shrinkage `κ` (1 for an uncalibrated version-1 model).
+    shrinkage: f64,
     /// The file it came from (metadata kept for status reports).
     pub file: ModelFile,
 }
@@ -422,7 +504,7 @@ impl GpModel {
             });
         }
         match h.version {
-            Some(VERSION) => {}
+            Some(MIN_VERSION..=VERSION) => {}
             Some(found) => {
                 return Err(GpError::Version {
                     name: name.to_string(),
@@ -456,7 +538,7 @@ impl GpModel {
         if file.format != FORMAT {
             return Err(c.invalid("format", format!("must be \"{FORMAT}\"")));
         }
-        if file.version != VERSION {
+        if !(MIN_VERSION..=VERSION).contains(&file.version) {
             return Err(GpError::Version {
                 name: name.to_string(),
                 found: file.version,
@@ -539,12 +621,73 @@ impl GpModel {
                 Some((centres, inv_r))
             }
         };
+        let gravity_mps2 = match (file.gravity_mps2, file.version) {
+            (Some(g), _) => c.positive("gravity_mps2", g)?,
+            (None, 1) => EARTH_GRAVITY_MPS2,
+            (None, _) => {
+                return Err(c.invalid("gravity_mps2", "missing (required from version 2 on)"))
+            }
+        };
+        let shrinkage = match (&file.calibration, file.version) {
+            (Some(cal), _) => {
+                let k = c.finite("calibration.shrinkage", cal.shrinkage)?;
+                if !(0.0..=1.0).contains(&k) {
+                    return Err(c.invalid(
+                        "calibration.shrinkage",
+                        format!("must be within [0, 1], got {k}"),
+                    ));
+                }
+                c.positive("calibration.gate.s_min_m", cal.gate.s_min_m)?;
+                c.positive("calibration.gate.s_max_m", cal.gate.s_max_m)?;
+                c.positive("calibration.gate.coverage_margin", cal.gate.coverage_margin)?;
+                k
+            }
+            (None, 1) => 1.0,
+            (None, _) => {
+                return Err(c.invalid("calibration", "missing (required from version 2 on)"))
+            }
+        };
         Ok(GpModel {
             input_mean,
             input_inv_scale,
             outputs,
             coverage,
+            gravity_mps2,
+            shrinkage,
             file,
+        })
+    }
+
+    /// Gravity the model was trained at (m/s²; Earth's for a version-1 file).
+    pub fn gravity_mps2(&self) -> f64 {
+        self.gravity_mps2
+    }
+
+    /// Refuses the model for a run at another gravity ([`GRAVITY_REL_TOL`]).
+    pub fn check_gravity(&self, run_mps2: f64, name: &str) -> Result<(), GpError> {
+        if (self.gravity_mps2 - run_mps2).abs() <= GRAVITY_REL_TOL * run_mps2.abs() {
+            Ok(())
+        } else {
+            Err(GpError::Gravity {
+                name: name.to_string(),
+                model_mps2: self.gravity_mps2,
+                run_mps2,
+            })
+        }
+    }
+
+    /// The calibrated shrinkage `κ` (module docs); 1 for an uncalibrated model.
+    pub fn shrinkage(&self) -> f64 {
+        self.shrinkage
+    }
+
+    /// The gate the model's calibration was computed with, if it has one.
+    pub fn calibrated_gate(&self) -> Option<Gate> {
+        self.file.calibration.as_ref().map(|c| Gate {
+            s_min_m: c.gate.s_min_m,
+            s_max_m: c.gate.s_max_m,
+            coverage_margin: c.gate.coverage_margin,
+            shrinkage: c.shrinkage,
         })
     }
 
@@ -879,6 +1022,9 @@ pub struct Gate {
     pub s_max_m: f64,
     /// Width of the coverage ramp: `λ_cov` falls from 1 at `ρ = 1` to 0 at `ρ = 1 + margin`.
     pub coverage_margin: f64,
+    /// Shrinkage `κ ∈ [0, 1]` multiplying `λ_σ·λ_cov`: the model's leave-one-flight-out
+    /// calibration ([`GpModel::shrinkage`]), never set from the configuration.
+    pub shrinkage: f64,
 }
 
 impl Default for Gate {
@@ -887,6 +1033,7 @@ impl Default for Gate {
             s_min_m: 0.015,
             s_max_m: 0.065,
             coverage_margin: 0.5,
+            shrinkage: 1.0,
         }
     }
 }
@@ -909,7 +1056,20 @@ impl Gate {
         (1.0 - (rho - 1.0) / self.coverage_margin).clamp(0.0, 1.0)
     }
 
-    /// The correction for one prediction: `λ = λ_σ·λ_cov`, `delta = λ·μ_clamped`,
+    /// Whether two gates have the same thresholds (the shrinkage aside).
+    pub fn same_thresholds(&self, other: &Gate) -> bool {
+        self.s_min_m == other.s_min_m
+            && self.s_max_m == other.s_max_m
+            && self.coverage_margin == other.coverage_margin
+    }
+
+    /// `λ = κ·λ_σ·λ_cov` of a prediction.
+    pub fn lambda(&self, p: &Prediction) -> f64 {
+        let sigma = p.var_m2.sum().sqrt();
+        self.shrinkage * self.lambda_sigma(sigma) * self.lambda_coverage(p.coverage)
+    }
+
+    /// The correction for one prediction: `λ = κ·λ_σ·λ_cov`, `delta = λ·μ_clamped`,
     /// added covariance `diag(v + n) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` (`n`)
     /// is the GP's observation-noise variance per axis beyond the sensor noise.
     pub fn apply(
@@ -918,8 +1078,7 @@ impl Gate {
         max_abs_m: &Vector3<f64>,
         noise_var_m2: &Vector3<f64>,
     ) -> Correction {
-        let sigma = p.var_m2.sum().sqrt();
-        let lambda = self.lambda_sigma(sigma) * self.lambda_coverage(p.coverage);
+        let lambda = self.lambda(p);
         let mu = Vector3::from_fn(|j, _| p.mean_m[j].clamp(-max_abs_m[j], max_abs_m[j]));
         let w = 1.0 - lambda;
         Correction {
@@ -955,6 +1114,8 @@ pub struct RawGp {
     pub coverage_margin: f64,
     /// `"catenary_only"` or `"fail"`.
     pub fallback: Fallback,
+    /// Gravity where the drone flies (m/s²); a model trained at another gravity is refused.
+    pub gravity_mps2: f64,
 }
 
 impl Default for RawGp {
@@ -966,6 +1127,7 @@ impl Default for RawGp {
             s_max_m: g.s_max_m,
             coverage_margin: g.coverage_margin,
             fallback: Fallback::CatenaryOnly,
+            gravity_mps2: EARTH_GRAVITY_MPS2,
         }
     }
 }
@@ -979,6 +1141,8 @@ pub struct GpConfig {
     pub gate: Gate,
     /// Behaviour when the model is missing or refused.
     pub fallback: Fallback,
+    /// Gravity of the run (m/s²).
+    pub gravity_mps2: f64,
 }
 
 impl Default for GpConfig {
@@ -1007,6 +1171,12 @@ impl GpConfig {
                 ));
             }
         }
+        if !(raw.gravity_mps2.is_finite() && raw.gravity_mps2 > 0.0 && raw.gravity_mps2 <= 100.0) {
+            return Err(invalid(
+                "gravity_mps2",
+                format!("must be within (0, 100] m/s², got {}", raw.gravity_mps2),
+            ));
+        }
         if raw.s_max_m <= raw.s_min_m {
             return Err(invalid(
                 "s_max_m",
@@ -1026,8 +1196,10 @@ impl GpConfig {
                 s_min_m: raw.s_min_m,
                 s_max_m: raw.s_max_m,
                 coverage_margin: raw.coverage_margin,
+                shrinkage: 1.0,
             },
             fallback: raw.fallback,
+            gravity_mps2: raw.gravity_mps2,
         })
     }
 }
@@ -1042,12 +1214,21 @@ pub struct GpCorrector {
 }
 
 impl GpCorrector {
-    /// Loads `path` and wraps it with `gate`.
-    pub fn load(path: &Path, gate: Gate) -> Result<GpCorrector, GpError> {
-        Ok(GpCorrector {
-            model: load_model(path)?,
-            gate,
-        })
+    /// Wraps `model` with the thresholds of `gate` and the model's calibrated shrinkage.
+    pub fn new(model: GpModel, gate: Gate) -> GpCorrector {
+        let gate = Gate {
+            shrinkage: model.shrinkage(),
+            ..gate
+        };
+        GpCorrector { model, gate }
+    }
+
+    /// Loads `path`, refuses it when it was trained at another gravity than
+    /// `gravity_mps2`, and wraps it as [`GpCorrector::new`] does.
+    pub fn load(path: &Path, gate: Gate, gravity_mps2: f64) -> Result<GpCorrector, GpError> {
+        let model = load_model(path)?;
+        model.check_gravity(gravity_mps2, &path.display().to_string())?;
+        Ok(GpCorrector::new(model, gate))
     }
 }
 
@@ -1124,6 +1305,17 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
         coverage: Some(CoverageFile {
             centres: vec![vec![0.0; INPUT_DIM]],
             radii: vec![3.0],
+        }),
+        gravity_mps2: Some(EARTH_GRAVITY_MPS2),
+        calibration: Some(CalibrationFile {
+            method: "none (synthetic model)".into(),
+            gate: GateFile {
+                s_min_m: 0.015,
+                s_max_m: 0.065,
+                coverage_margin: 0.5,
+            },
+            shrinkage: 1.0,
+            flights: Vec::new(),
         }),
         training: TrainingMeta::default(),
     }
@@ -1203,11 +1395,11 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 2.into();
+        v["version"] = 3.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("version 2 is not supported"), "{e}");
+        assert!(e.contains("version 3 is not supported"), "{e}");
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["input_names"].as_array_mut().unwrap().pop();

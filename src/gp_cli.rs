@@ -58,6 +58,10 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 0.02)]
     pub lr: f64,
+    /// Gravity the training flights were flown at (m/s²), stored in the model; default
+    /// `[gp] gravity_mps2` (9.81).
+    #[arg(long)]
+    pub gravity: Option<f64>,
 }
 
 /// UTC `YYYY-MM-DDTHH:MM:SSZ` of a Unix time (civil-from-days, no time-zone database).
@@ -86,13 +90,17 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
     let pipe = Pipeline::new(cfg.pipeline);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
+    let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
+    if !(gravity_mps2.is_finite() && gravity_mps2 > 0.0 && gravity_mps2 <= 100.0) {
+        anyhow::bail!("--gravity must be within (0, 100] m/s², got {gravity_mps2}");
+    }
     for path in &args.logs {
         let rows = read_log(path)?;
-        data.extend_from_log(&rows, &pipe);
-        sources.push(
-            path.file_name()
-                .map_or(path.display().to_string(), |n| n.to_string_lossy().into()),
-        );
+        let name = path
+            .file_name()
+            .map_or(path.display().to_string(), |n| n.to_string_lossy().into());
+        data.extend_from_log(&name, &rows, &pipe);
+        sources.push(name);
     }
     let opts = TrainOptions {
         inducing: args.inducing,
@@ -101,6 +109,8 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
         seed: args.seed,
         kernel: args.kernel.into(),
         learning_rate: args.lr,
+        gate: cfg.gp.gate,
+        gravity_mps2,
         ..TrainOptions::default()
     };
     let now = SystemTime::now()
@@ -160,6 +170,32 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
                 .join(" ")
         )?;
     }
+    if let Some(cal) = &file.calibration {
+        writeln!(
+            out,
+            "leave-one-flight-out calibration (gravity {} m/s²): shrinkage {:.3}",
+            gravity_mps2, cal.shrinkage
+        )?;
+        writeln!(
+            out,
+            "  {:<36} {:>7} {:>10} {:>10} {:>8} {:>7} {:>6}",
+            "held-out flight", "samples", "cat_rmse_m", "gp_rmse_m", "change", "best_k", "lambda"
+        )?;
+        for f in &cal.flights {
+            writeln!(
+                out,
+                "  {:<36} {:>7} {:>10.4} {:>10.4} {:>+7.1}% {:>7} {:>6.3}",
+                f.source,
+                f.samples,
+                f.catenary_rmse_m,
+                f.gp_rmse_m,
+                100.0 * (f.gp_rmse_m / f.catenary_rmse_m - 1.0),
+                f.best_shrinkage
+                    .map_or("-".to_string(), |k| format!("{k:.3}")),
+                f.lambda_mean
+            )?;
+        }
+    }
     writeln!(
         out,
         "wrote {} ({} bytes)",
@@ -172,20 +208,54 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
 /// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
 /// error if it cannot be loaded), else with `[gp] model` from the config (falling back
 /// to catenary-only with a warning when `fallback = "catenary_only"`), else without GP.
-pub fn pipeline_with_model(cfg: &Config, model: Option<&Path>) -> Result<Pipeline> {
+///
+/// A model trained at another gravity than `gravity_mps2` (`--gravity`, else `[gp]
+/// gravity_mps2`) is not broken but does not apply: it follows `fallback` in both cases.
+/// A model without calibration (version 1), or calibrated with other gate thresholds
+/// than the configured ones, is used with a warning.
+pub fn pipeline_with_model(
+    cfg: &Config,
+    model: Option<&Path>,
+    gravity_mps2: Option<f64>,
+) -> Result<Pipeline> {
     let mut pipe = Pipeline::new(cfg.pipeline);
     let gate = cfg.gp.gate;
-    if let Some(path) = model {
-        pipe.corrector = Some(Box::new(GpCorrector::load(path, gate)?));
-    } else if let Some(path) = &cfg.gp.model {
-        match GpCorrector::load(path, gate) {
-            Ok(c) => pipe.corrector = Some(Box::new(c)),
-            Err(e) if cfg.gp.fallback == Fallback::CatenaryOnly => {
-                tracing::warn!("GP model refused, running catenary-only: {e}");
-            }
-            Err(e) => return Err(e.into()),
+    let gravity = gravity_mps2.unwrap_or(cfg.gp.gravity_mps2);
+    let (path, explicit) = match (model, &cfg.gp.model) {
+        (Some(p), _) => (p, true),
+        (None, Some(p)) => (p.as_path(), false),
+        (None, None) => return Ok(pipe),
+    };
+    let loaded = match gp::load_model(path) {
+        Ok(m) => m,
+        Err(e) if !explicit && cfg.gp.fallback == Fallback::CatenaryOnly => {
+            tracing::warn!("GP model refused, running catenary-only: {e}");
+            return Ok(pipe);
         }
+        Err(e) => return Err(e.into()),
+    };
+    if let Err(e) = loaded.check_gravity(gravity, &path.display().to_string()) {
+        if cfg.gp.fallback == Fallback::Fail {
+            return Err(e.into());
+        }
+        tracing::warn!("GP model refused, running catenary-only: {e}");
+        return Ok(pipe);
     }
+    match loaded.calibrated_gate() {
+        None => tracing::warn!(
+            "{}: model has no leave-one-flight-out calibration (format version 1): no-harm shrinkage not applied; retrain with this tetherloc",
+            path.display()
+        ),
+        Some(g) if !g.same_thresholds(&gate) => tracing::warn!(
+            "{}: model was calibrated with gate s_min {} m, s_max {} m, coverage margin {}; the configured gate differs, so its no-harm calibration does not hold",
+            path.display(),
+            g.s_min_m,
+            g.s_max_m,
+            g.coverage_margin
+        ),
+        Some(_) => {}
+    }
+    pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
     Ok(pipe)
 }
 

@@ -23,8 +23,9 @@
 
 use crate::catenary::TetherMeasurement;
 use crate::gp::{
-    CoverageFile, KernelKind, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM, INPUT_NAMES,
-    OUTPUT_DIM, VERSION,
+    CalibrationFile, CoverageFile, CvFlight, Gate, GateFile, GpModel, KernelKind, ModelFile,
+    OutputFile, TrainingMeta, EARTH_GRAVITY_MPS2, FORMAT, INPUT_DIM, INPUT_NAMES, OUTPUT_DIM,
+    VERSION,
 };
 use crate::log::LogRow;
 use crate::pipeline::{Pipeline, Sample};
@@ -37,6 +38,20 @@ const D: usize = INPUT_DIM;
 /// Training failures.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    /// The leave-one-flight-out calibration needs at least two flights.
+    #[error("{flights} training flight(s), the leave-one-flight-out calibration needs at least 2")]
+    TooFewFlights {
+        /// Flights available.
+        flights: usize,
+    },
+    /// The model of a calibration fold was invalid (a bug or a degenerate flight).
+    #[error("calibration without flight {flight}: {source}")]
+    Fold {
+        /// The held-out flight.
+        flight: String,
+        /// Why its model was refused.
+        source: crate::gp::GpError,
+    },
     /// Fewer samples than inducing points (or none).
     #[error("{samples} training samples with ground truth, need at least {needed}")]
     TooFewSamples {
@@ -72,6 +87,11 @@ pub struct TrainOptions {
     pub learning_rate: f64,
     /// Jitter added to `K_uu` (normalised units²).
     pub jitter: f64,
+    /// The gate the leave-one-flight-out calibration is computed with (its shrinkage is
+    /// ignored: the calibration finds it).
+    pub gate: Gate,
+    /// Gravity of the training flights (m/s²), stored in the model.
+    pub gravity_mps2: f64,
 }
 
 impl Default for TrainOptions {
@@ -84,6 +104,8 @@ impl Default for TrainOptions {
             kernel: KernelKind::Matern52,
             learning_rate: 0.02,
             jitter: 1e-6,
+            gate: Gate::default(),
+            gravity_mps2: EARTH_GRAVITY_MPS2,
         }
     }
 }
@@ -95,12 +117,18 @@ pub struct TrainData {
     pub x: Vec<[f64; D]>,
     /// Residuals `gt − catenary` (m).
     pub y: Vec<[f64; OUTPUT_DIM]>,
+    /// Index of the first sample of each flight, ascending (the calibration holds out one
+    /// flight at a time).
+    pub flight_starts: Vec<usize>,
+    /// Name of each flight (its log's file name), parallel to `flight_starts`.
+    pub flight_names: Vec<String>,
 }
 
 impl TrainData {
     /// Appends the residual samples of a log: every row with ground truth whose catenary
     /// estimate succeeded (the pipeline must have no corrector).
-    pub fn extend_from_log(&mut self, rows: &[LogRow], pipe: &Pipeline) {
+    pub fn extend_from_log(&mut self, name: &str, rows: &[LogRow], pipe: &Pipeline) {
+        self.start_flight(name);
         for row in rows {
             let (Some(gt), Some(s)) = (row.gt_m, Sample::from_log_row(row)) else {
                 continue;
@@ -120,6 +148,38 @@ impl TrainData {
                 self.y.push(y);
             }
         }
+    }
+
+    /// Marks the start of a new flight: the samples pushed from now on belong to it.
+    pub fn start_flight(&mut self, name: &str) {
+        self.flight_starts.push(self.x.len());
+        self.flight_names.push(name.to_string());
+    }
+
+    /// Names and sample ranges of the flights that have samples (samples pushed before
+    /// the first [`TrainData::start_flight`] form a flight of their own).
+    pub fn flights(&self) -> Vec<(String, std::ops::Range<usize>)> {
+        let mut starts: Vec<(String, usize)> = self
+            .flight_names
+            .iter()
+            .cloned()
+            .zip(self.flight_starts.iter().copied())
+            .collect();
+        if starts.first().map(|s| s.1) != Some(0) {
+            starts.insert(0, ("(unnamed)".into(), 0));
+        }
+        let ends: Vec<usize> = starts
+            .iter()
+            .skip(1)
+            .map(|s| s.1)
+            .chain([self.x.len()])
+            .collect();
+        starts
+            .into_iter()
+            .zip(ends)
+            .filter(|((_, a), b)| b > a)
+            .map(|((name, a), b)| (name, a..b))
+            .collect()
     }
 
     /// FNV-1a 64 hash of all inputs and targets (bit patterns), hex.
@@ -335,21 +395,52 @@ fn kuu(h: &Hyper, kind: KernelKind, jitter: f64) -> DMatrix<f64> {
     (&k + k.transpose()) * 0.5
 }
 
-fn stats(h: &Hyper, kind: KernelKind, jitter: f64, x: &[[f64; D]], y: &[f64]) -> Stats {
-    let m = h.z.len();
-    let mut p = DMatrix::zeros(m, m);
-    let mut b = DVector::zeros(m);
-    for (xc, yc) in x.chunks(8192).zip(y.chunks(8192)) {
-        let k = kuf(h, kind, xc);
-        p += &k * k.transpose();
-        b += &k * DVector::from_column_slice(yc);
+/// The data part of [`Stats`] for one block of samples (one flight); additive over
+/// blocks, so the statistics without a flight are the total minus the flight's.
+#[derive(Clone)]
+struct DataStats {
+    p: DMatrix<f64>,
+    b: DVector<f64>,
+    yy: f64,
+    n: f64,
+}
+
+impl DataStats {
+    fn of(h: &Hyper, kind: KernelKind, x: &[[f64; D]], y: &[f64]) -> DataStats {
+        let m = h.z.len();
+        let mut p = DMatrix::zeros(m, m);
+        let mut b = DVector::zeros(m);
+        for (xc, yc) in x.chunks(8192).zip(y.chunks(8192)) {
+            let k = kuf(h, kind, xc);
+            p += &k * k.transpose();
+            b += &k * DVector::from_column_slice(yc);
+        }
+        DataStats {
+            p: (&p + p.transpose()) * 0.5,
+            b,
+            yy: y.iter().map(|v| v * v).sum(),
+            n: x.len() as f64,
+        }
     }
-    Stats {
-        kuu: kuu(h, kind, jitter),
-        p: (&p + p.transpose()) * 0.5,
-        b,
-        yy: y.iter().map(|v| v * v).sum(),
-        n: x.len() as f64,
+
+    /// `self + sign·other`.
+    fn add(&self, other: &DataStats, sign: f64) -> DataStats {
+        DataStats {
+            p: &self.p + &other.p * sign,
+            b: &self.b + &other.b * sign,
+            yy: self.yy + sign * other.yy,
+            n: self.n + sign * other.n,
+        }
+    }
+
+    fn with_kuu(self, h: &Hyper, kind: KernelKind, jitter: f64) -> Stats {
+        Stats {
+            kuu: kuu(h, kind, jitter),
+            p: self.p,
+            b: self.b,
+            yy: self.yy,
+            n: self.n,
+        }
     }
 }
 
@@ -580,8 +671,12 @@ pub fn optimal_q(
     x: &[[f64; D]],
     y: &[f64],
 ) -> Option<(DVector<f64>, DMatrix<f64>, f64)> {
-    let st = stats(h, kind, jitter, x, y);
-    let sv = solve(h, &st)?;
+    q_from_stats(h, &DataStats::of(h, kind, x, y).with_kuu(h, kind, jitter))
+}
+
+/// Optimal whitened `q(u)` and the bound for given statistics.
+fn q_from_stats(h: &Hyper, st: &Stats) -> Option<(DVector<f64>, DMatrix<f64>, f64)> {
+    let sv = solve(h, st)?;
     let beta = (-h.log_noise).exp();
     let q_mean = &sv.w * beta;
     let sw = sv.lb.inverse();
@@ -590,7 +685,8 @@ pub fn optimal_q(
 }
 
 /// Trains a model on `data`. `date` and `sources` go into the metadata; `progress` is
-/// called with `(output, step, bound per sample)` from worker threads.
+/// called with `(output, step, bound per sample)` from worker threads. Ends with the
+/// leave-one-flight-out calibration of the gate's shrinkage ([`calibrate`]).
 pub fn train(
     data: &TrainData,
     opts: &TrainOptions,
@@ -602,6 +698,12 @@ pub fn train(
     let needed = opts.inducing.max(1) * 2;
     if n < needed {
         return Err(TrainError::TooFewSamples { samples: n, needed });
+    }
+    let flights = data.flights();
+    if flights.len() < 2 {
+        return Err(TrainError::TooFewFlights {
+            flights: flights.len(),
+        });
     }
     let (in_mean, in_sd) = moments(&data.x, 1e-9);
     let (out_mean, out_sd) = moments(&data.y, 1e-6);
@@ -633,38 +735,49 @@ pub fn train(
         log_noise: (0.1f64).ln(),
         z: centres.clone(),
     };
-    let results: Vec<Result<(OutputFile, f64), TrainError>> = std::thread::scope(|scope| {
+    let ranges: Vec<std::ops::Range<usize>> = flights.iter().map(|(_, r)| r.clone()).collect();
+    type Fitted = (OutputFile, f64, Vec<FoldQ>);
+    let results: Vec<Result<Fitted, TrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..OUTPUT_DIM)
             .map(|j| {
-                let (xs, xn, yn, init) = (&xs, &xn, &yn, init.clone());
+                let (xs, xn, yn, init, ranges) = (&xs, &xn, &yn, init.clone(), &ranges);
                 let ys: Vec<f64> = sub.iter().map(|&i| yn[i][j]).collect();
-                scope.spawn(move || -> Result<(OutputFile, f64), TrainError> {
-                    let (h, _) =
-                        fit_output(init, opts.kernel, opts, xs, &ys, &|s, f| progress(j, s, f))
-                            .map_err(|_| TrainError::Numerical {
-                                output: j,
-                                what: "K_uu or B",
-                            })?;
+                scope.spawn(move || -> Result<Fitted, TrainError> {
+                    let numerical = |what| TrainError::Numerical { output: j, what };
+                    let kind = opts.kernel;
+                    let (h, _) = fit_output(init, kind, opts, xs, &ys, &|s, f| progress(j, s, f))
+                        .map_err(|_| numerical("K_uu or B"))?;
                     let yall: Vec<f64> = yn.iter().map(|r| r[j]).collect();
-                    let (qm, ls, elbo) = optimal_q(&h, opts.kernel, opts.jitter, xn, &yall).ok_or(
-                        TrainError::Numerical {
-                            output: j,
-                            what: "optimal q(u)",
-                        },
-                    )?;
-                    let m = qm.len();
-                    let max_abs = data
-                        .y
+                    // One pass over the data, flight by flight: the statistics without a
+                    // flight are the total minus that flight's.
+                    let per: Vec<DataStats> = ranges
                         .iter()
-                        .map(|r| r[j].abs())
-                        .fold(0.0f64, f64::max)
-                        .max(1e-6);
+                        .map(|r| DataStats::of(&h, kind, &xn[r.clone()], &yall[r.clone()]))
+                        .collect();
+                    let total = per[1..]
+                        .iter()
+                        .fold(per[0].clone(), |acc, s| acc.add(s, 1.0));
+                    let q_of = |st: DataStats| {
+                        q_from_stats(&h, &st.with_kuu(&h, kind, opts.jitter))
+                            .map(|(qm, ls, elbo)| (qm.as_slice().to_vec(), chol_rows(&ls), elbo))
+                    };
+                    let (q_mean, q_chol, elbo) =
+                        q_of(total.clone()).ok_or(numerical("optimal q(u)"))?;
+                    let folds = per
+                        .iter()
+                        .map(|pf| {
+                            q_of(total.add(pf, -1.0))
+                                .map(|(qm, qc, _)| (qm, qc))
+                                .ok_or(numerical("optimal q(u) without one flight"))
+                        })
+                        .collect::<Result<Vec<_>, _>>()?;
+                    let max_abs = max_abs_residual(data.y.iter(), j);
                     Ok((
                         OutputFile {
                             name: ["x", "y", "z"][j].into(),
                             output_mean: out_mean[j],
                             output_scale: out_sd[j],
-                            kernel: opts.kernel,
+                            kernel: kind,
                             variance: h.log_var.exp(),
                             lengthscales: h.log_ls.iter().map(|l| l.exp()).collect(),
                             mean_constant: 0.0,
@@ -672,13 +785,12 @@ pub fn train(
                             jitter: opts.jitter,
                             predictive_jitter: 0.0,
                             inducing: h.z.iter().map(|r| r.to_vec()).collect(),
-                            q_mean: qm.as_slice().to_vec(),
-                            q_chol: (0..m)
-                                .map(|i| (0..=i).map(|k| ls[(i, k)]).collect())
-                                .collect(),
+                            q_mean,
+                            q_chol,
                             max_abs_residual_m: Some(max_abs),
                         },
                         elbo,
+                        folds,
                     ))
                 })
             })
@@ -689,13 +801,15 @@ pub fn train(
             .collect()
     });
     let mut outputs = Vec::with_capacity(OUTPUT_DIM);
+    let mut folds = Vec::with_capacity(OUTPUT_DIM);
     let mut final_elbo = 0.0;
     for r in results {
-        let (o, e) = r?;
+        let (o, e, f) = r?;
         final_elbo += e;
         outputs.push(o);
+        folds.push(f);
     }
-    Ok(ModelFile {
+    let mut file = ModelFile {
         format: FORMAT.into(),
         version: VERSION,
         input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
@@ -706,6 +820,8 @@ pub fn train(
             centres: cov_centres.iter().map(|c| c.to_vec()).collect(),
             radii,
         }),
+        gravity_mps2: Some(opts.gravity_mps2),
+        calibration: None,
         training: TrainingMeta {
             data_hash: data.hash(),
             samples: n,
@@ -718,6 +834,219 @@ pub fn train(
             objective: "collapsed Titsias bound (Adam on hyper-parameters and inducing inputs over a seeded subsample), optimal q(u) on all data".into(),
             sources,
         },
+    };
+    let folds = Folds {
+        xn: &xn,
+        sub: &sub,
+        flights: &flights,
+        q: &folds,
+        coverage_k: 2 * opts.inducing,
+        seed: opts.seed,
+    };
+    file.calibration = Some(calibrate(&file, data, &folds, &opts.gate)?);
+    Ok(file)
+}
+
+/// The thresholds of a gate as stored in a calibration.
+fn gate_file(g: &Gate) -> GateFile {
+    GateFile {
+        s_min_m: g.s_min_m,
+        s_max_m: g.s_max_m,
+        coverage_margin: g.coverage_margin,
+    }
+}
+
+/// One output's whitened `q(u)` without one flight: mean and the rows of `chol(S)`.
+type FoldQ = (Vec<f64>, Vec<Vec<f64>>);
+
+/// Rows of a lower-triangular factor as stored in the model file.
+fn chol_rows(l: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    (0..l.nrows())
+        .map(|i| (0..=i).map(|k| l[(i, k)]).collect())
+        .collect()
+}
+
+/// Largest |residual| along axis `j` (m), floored.
+fn max_abs_residual<'a>(y: impl Iterator<Item = &'a [f64; OUTPUT_DIM]>, j: usize) -> f64 {
+    y.map(|r| r[j].abs()).fold(0.0f64, f64::max).max(1e-6)
+}
+
+/// What the calibration needs from training: the normalised inputs, the hyper-parameter
+/// subsample, the flights and, per output and flight, `q(u)` without that flight.
+pub struct Folds<'a> {
+    /// Normalised inputs of all samples.
+    pub xn: &'a [[f64; D]],
+    /// Indices of the subsample the coverage centres are drawn from.
+    pub sub: &'a [usize],
+    /// Flight names and sample ranges.
+    pub flights: &'a [(String, std::ops::Range<usize>)],
+    /// `q[output][flight]`: the optimal `q(u)` on all other flights.
+    pub q: &'a [Vec<FoldQ>],
+    /// Coverage centres (as for the final model).
+    pub coverage_k: usize,
+    /// Seed (each fold's coverage map uses `seed + 1 + flight`).
+    pub seed: u64,
+}
+
+/// Per-flight sums of the calibration, for a gate without shrinkage: `a = Σ λ eᵀμ`,
+/// `b = Σ λ²|μ|²`, `c = Σ |e|²` (e the residual, μ the clamped predicted residual, λ the
+/// gate), `lambda = Σ λ`, over `n` samples.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CvSums {
+    /// `Σ λ eᵀμ` (m²).
+    pub a: f64,
+    /// `Σ λ²|μ|²` (m²).
+    pub b: f64,
+    /// `Σ |e|²` (m²).
+    pub c: f64,
+    /// `Σ λ`.
+    pub lambda: f64,
+    /// Samples.
+    pub n: usize,
+}
+
+impl CvSums {
+    /// The squared-error sum with shrinkage `κ`: `Σ|e − κλμ|² = c − 2κa + κ²b`.
+    pub fn sse(&self, kappa: f64) -> f64 {
+        (self.c - 2.0 * kappa * self.a + kappa * kappa * self.b).max(0.0)
+    }
+
+    /// The flight's own best shrinkage `a/b` (`None` when nothing was applied).
+    pub fn best_shrinkage(&self) -> Option<f64> {
+        (self.b > 0.0).then(|| self.a / self.b)
+    }
+}
+
+/// The calibration sums of one held-out flight under a model that never saw it.
+pub fn cv_sums(model: &GpModel, gate: &Gate, x: &[[f64; D]], y: &[[f64; OUTPUT_DIM]]) -> CvSums {
+    let bound = model.max_abs_residual_m();
+    let mut s = CvSums::default();
+    for (xi, yi) in x.iter().zip(y) {
+        let e = nalgebra::Vector3::from(*yi);
+        s.c += e.norm_squared();
+        s.n += 1;
+        let p = model.predict(xi);
+        if !(p.mean_m.iter().all(|v| v.is_finite()) && p.var_m2.iter().all(|v| v.is_finite())) {
+            continue;
+        }
+        let lambda = gate.lambda(&p);
+        let mu = p.mean_m.zip_map(&bound, |m, b| m.clamp(-b, b));
+        s.a += lambda * e.dot(&mu);
+        s.b += lambda * lambda * mu.norm_squared();
+        s.lambda += lambda;
+    }
+    s
+}
+
+/// The calibrated shrinkage: the smallest of the flights' best shrinkages, within
+/// `[0, 1]`. With it, no held-out flight is past its own optimum, so each one's error is
+/// no larger than without the correction, with a factor-2 margin (a flight is harmed
+/// only when `κ > 2a/b`).
+pub fn shrinkage(sums: &[CvSums]) -> f64 {
+    sums.iter()
+        .filter_map(CvSums::best_shrinkage)
+        .fold(1.0f64, f64::min)
+        .clamp(0.0, 1.0)
+}
+
+/// Leave-one-flight-out calibration: each training flight is predicted by a model with
+/// the final hyper-parameters and inducing inputs but `q(u)`, coverage map and residual
+/// bound built without it, gated by `gate` (shrinkage 1); [`shrinkage`] of the
+/// per-flight sums is the model's `κ`.
+pub fn calibrate(
+    file: &ModelFile,
+    data: &TrainData,
+    folds: &Folds,
+    gate: &Gate,
+) -> Result<CalibrationFile, TrainError> {
+    let gate = Gate {
+        shrinkage: 1.0,
+        ..*gate
+    };
+    let nf = folds.flights.len();
+    let workers = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .clamp(1, nf);
+    let fold = |f: usize| -> Result<CvSums, TrainError> {
+        let r = folds.flights[f].1.clone();
+        let outside = |i: &usize| !r.contains(i);
+        let xs: Vec<[f64; D]> = folds
+            .sub
+            .iter()
+            .filter(|i| outside(i))
+            .map(|&i| folds.xn[i])
+            .collect();
+        let x_rest: Vec<[f64; D]> = folds.xn[..r.start]
+            .iter()
+            .chain(&folds.xn[r.end..])
+            .copied()
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(folds.seed.wrapping_add(1 + f as u64));
+        let (centres, radii) = coverage_map(&xs, &x_rest, folds.coverage_k, &mut rng);
+        let mut ff = file.clone();
+        // The fold's own gate is passed to `cv_sums`; this only satisfies the format.
+        ff.calibration = Some(CalibrationFile {
+            method: "calibration fold".into(),
+            gate: gate_file(&gate),
+            shrinkage: 1.0,
+            flights: Vec::new(),
+        });
+        ff.coverage = Some(CoverageFile {
+            centres: centres.iter().map(|c| c.to_vec()).collect(),
+            radii,
+        });
+        for (j, o) in ff.outputs.iter_mut().enumerate() {
+            (o.q_mean, o.q_chol) = folds.q[j][f].clone();
+            let rest = data.y[..r.start].iter().chain(&data.y[r.end..]);
+            o.max_abs_residual_m = Some(max_abs_residual(rest, j));
+        }
+        let model =
+            GpModel::from_file(ff, "calibration fold").map_err(|source| TrainError::Fold {
+                flight: folds.flights[f].0.clone(),
+                source,
+            })?;
+        Ok(cv_sums(&model, &gate, &data.x[r.clone()], &data.y[r]))
+    };
+    let sums: Vec<CvSums> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let fold = &fold;
+                scope.spawn(move || {
+                    (w..nf)
+                        .step_by(workers)
+                        .map(|f| (f, fold(f)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        let mut all: Vec<(usize, Result<CvSums, TrainError>)> = handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("calibration thread panicked"))
+            .collect();
+        all.sort_by_key(|(f, _)| *f);
+        all.into_iter()
+            .map(|(_, s)| s)
+            .collect::<Result<Vec<_>, _>>()
+    })?;
+    let kappa = shrinkage(&sums);
+    let rmse = |sse: f64, n: usize| (sse / n.max(1) as f64).sqrt();
+    Ok(CalibrationFile {
+        method: "leave-one-flight-out: final hyper-parameters and inducing inputs; q(u), coverage map and residual bound without the flight; shrinkage = min over flights of their best shrinkage, capped at 1".into(),
+        gate: gate_file(&gate),
+        shrinkage: kappa,
+        flights: folds
+            .flights
+            .iter()
+            .zip(&sums)
+            .map(|((name, _), s)| CvFlight {
+                source: name.clone(),
+                samples: s.n,
+                catenary_rmse_m: rmse(s.c, s.n),
+                gp_rmse_m: rmse(s.sse(kappa), s.n),
+                best_shrinkage: s.best_shrinkage(),
+                lambda_mean: kappa * s.lambda / s.n.max(1) as f64,
+            })
+            .collect(),
     })
 }
 
@@ -790,7 +1119,10 @@ mod tests {
             }
             d
         };
-        let train_d = mk(&mut rng, 600);
+        // Two "flights" of 300 samples each (the calibration holds each out in turn).
+        let mut train_d = mk(&mut rng, 600);
+        train_d.flight_starts = vec![0, 300];
+        train_d.flight_names = vec!["a".into(), "b".into()];
         let test_d = mk(&mut rng, 200);
         let opts = TrainOptions {
             inducing: 25,

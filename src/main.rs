@@ -69,12 +69,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Solve(a) => cli::solve(a, &cfg, &mut out),
         Command::Replay(a) => cli::replay(
             a,
-            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref())?,
+            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
         Command::Evaluate(a) => cli::evaluate(
             a,
-            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref())?,
+            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
         Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),

@@ -52,9 +52,14 @@ fn predictions_match_gpy_to_1e6_relative() {
 #[test]
 fn our_training_is_comparable_to_gpy() {
     let f = fixture();
+    // Two halves stand in for flights (the trainer's calibration holds out one at a time;
+    // it does not change the fitted model compared here).
+    let half = f.train_x.len() / 2;
     let data = TrainData {
         x: f.train_x.clone(),
         y: f.train_y.clone(),
+        flight_starts: vec![0, half],
+        flight_names: vec!["first half".into(), "second half".into()],
     };
     let opts = TrainOptions {
         inducing: 20,

@@ -36,6 +36,7 @@ fn corrector_moves_the_estimate_and_owns_the_covariance() {
         s_min_m: 1.0,
         s_max_m: 2.0,
         coverage_margin: 0.5,
+        shrinkage: 1.0,
     }; // σ always below s_min: λ = 1
     let mut pipe = Pipeline::new(PipelineParams::default());
     let plain = pipe.estimate(&sample()).unwrap();
@@ -75,7 +76,10 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         Path::new("cfg.toml"),
     )
     .unwrap();
-    assert!(pipeline_with_model(&cfg, None).unwrap().corrector.is_none());
+    assert!(pipeline_with_model(&cfg, None, None)
+        .unwrap()
+        .corrector
+        .is_none());
     let cfg = Config::parse(
         &format!(
             "[gp]\nmodel = \"{}\"\nfallback = \"fail\"\n",
@@ -84,7 +88,10 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         Path::new("cfg.toml"),
     )
     .unwrap();
-    let e = pipeline_with_model(&cfg, None).err().unwrap().to_string();
+    let e = pipeline_with_model(&cfg, None, None)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("/nonexistent/model.json"), "{e}");
 
     // A model of another version is refused with a clear message.
@@ -94,7 +101,7 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
     std::fs::write(&path, v.to_string()).unwrap();
     let e = gp::load_model(&path).unwrap_err().to_string();
     assert!(e.contains("version 7 is not supported"), "{e}");
-    let e = pipeline_with_model(&Config::default(), Some(&path))
+    let e = pipeline_with_model(&Config::default(), Some(&path), None)
         .err()
         .unwrap()
         .to_string();
