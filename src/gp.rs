@@ -1442,6 +1442,73 @@ mod tests {
     }
 
     #[test]
+    fn version_1_loads_as_earth_uncalibrated_and_version_2_needs_both() {
+        let good = random_model(5, 3, KernelKind::Se);
+        let mut v1 = good.clone();
+        v1.version = 1;
+        v1.gravity_mps2 = None;
+        v1.calibration = None;
+        let m = GpModel::from_file(v1, "old.json").unwrap();
+        assert_eq!(m.gravity_mps2(), EARTH_GRAVITY_MPS2);
+        assert_eq!(m.shrinkage(), 1.0);
+        assert!(m.calibrated_gate().is_none());
+
+        let mut bad = good.clone();
+        bad.gravity_mps2 = None;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("gravity_mps2") && e.contains("version 2"), "{e}");
+        let mut bad = good.clone();
+        bad.calibration = None;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("`calibration`") && e.contains("version 2"),
+            "{e}"
+        );
+        let mut bad = good.clone();
+        bad.calibration.as_mut().unwrap().shrinkage = 1.5;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("calibration.shrinkage") && e.contains("[0, 1]"),
+            "{e}"
+        );
+        let mut bad = good.clone();
+        bad.gravity_mps2 = Some(-1.0);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("gravity_mps2") && e.contains("> 0"), "{e}");
+        // A typo in the new fields is a parse error naming the field.
+        let mut v = serde_json::to_value(&good).unwrap();
+        v["gravity"] = 9.81.into();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `gravity`"), "{e}");
+    }
+
+    #[test]
+    fn gravity_mismatch_refuses_and_shrinkage_scales_the_gate() {
+        let mut f = random_model(5, 3, KernelKind::Se);
+        f.calibration.as_mut().unwrap().shrinkage = 0.5;
+        let m = GpModel::from_file(f, "m.json").unwrap();
+        assert!(m.check_gravity(9.81, "m.json").is_ok());
+        assert!(m.check_gravity(9.78, "m.json").is_ok()); // equator
+        let e = m.check_gravity(3.71, "m.json").unwrap_err();
+        assert!(matches!(e, GpError::Gravity { .. }));
+        let e = e.to_string();
+        assert!(
+            e.contains("trained at gravity 9.81") && e.contains("3.71") && e.contains("--gravity"),
+            "{e}"
+        );
+        let c = GpCorrector::new(m, Gate::default());
+        assert_eq!(c.gate.shrinkage, 0.5);
+        let p = Prediction {
+            mean_m: Vector3::new(0.1, 0.0, 0.0),
+            var_m2: Vector3::zeros(),
+            coverage: 0.0,
+        };
+        assert_eq!(c.gate.lambda(&p), 0.5);
+    }
+
+    #[test]
     fn gp_config_validates_and_resolves() {
         let p = Path::new("cfg.toml");
         assert_eq!(GpConfig::from_raw(RawGp::default(), p).unwrap().model, None);
@@ -1451,5 +1518,11 @@ mod tests {
         };
         let e = GpConfig::from_raw(raw, p).unwrap_err().to_string();
         assert!(e.contains("gp.s_max_m"), "{e}");
+        let raw = RawGp {
+            gravity_mps2: 0.0,
+            ..RawGp::default()
+        };
+        let e = GpConfig::from_raw(raw, p).unwrap_err().to_string();
+        assert!(e.contains("gp.gravity_mps2"), "{e}");
     }
 }

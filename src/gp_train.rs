@@ -1067,6 +1067,56 @@ mod tests {
     }
 
     #[test]
+    fn shrinkage_is_the_smallest_flight_optimum_within_0_1() {
+        let f = |a: f64, b: f64| CvSums {
+            a,
+            b,
+            c: 1.0,
+            lambda: 0.0,
+            n: 10,
+        };
+        assert_eq!(shrinkage(&[f(0.9, 1.0), f(0.6, 1.0)]), 0.6);
+        assert_eq!(shrinkage(&[f(2.0, 1.0)]), 1.0);
+        assert_eq!(shrinkage(&[f(-0.1, 1.0), f(0.5, 1.0)]), 0.0);
+        // A flight the gate withheld everything on does not constrain it.
+        assert_eq!(shrinkage(&[f(0.0, 0.0), f(0.8, 1.0)]), 0.8);
+        // At its own optimum a/b a flight gains a²/b; at 2a/b it is back to c.
+        let s = f(0.3, 0.5);
+        assert!((s.sse(0.6) - (1.0 - 0.09 / 0.5)).abs() < 1e-12);
+        assert!((s.sse(1.2) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn flights_split_the_samples() {
+        let mut d = TrainData::default();
+        d.x.push([0.0; D]); // before any flight
+        d.y.push([0.0; 3]);
+        d.start_flight("a");
+        d.start_flight("empty");
+        d.start_flight("b");
+        for _ in 0..3 {
+            d.x.push([0.0; D]);
+            d.y.push([0.0; 3]);
+        }
+        let f = d.flights();
+        assert_eq!(
+            f,
+            vec![("(unnamed)".to_string(), 0..1), ("b".to_string(), 1..4)]
+        );
+        let opts = TrainOptions {
+            inducing: 1,
+            ..TrainOptions::default()
+        };
+        let one = TrainData {
+            flight_starts: vec![0],
+            flight_names: vec!["only".into()],
+            ..d.clone()
+        };
+        let e = train(&one, &opts, "", vec![], &|_, _, _| {}).unwrap_err();
+        assert!(matches!(e, TrainError::TooFewFlights { flights: 1 }), "{e}");
+    }
+
+    #[test]
     fn gradient_matches_finite_differences() {
         for kind in [KernelKind::Se, KernelKind::Matern52] {
             let (x, y) = toy(60, 1);

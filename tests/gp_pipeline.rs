@@ -118,3 +118,51 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         .to_string();
     assert!(e.contains("modle"), "{e}");
 }
+
+#[test]
+fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
+    let path = tmp("earth.json");
+    std::fs::write(
+        &path,
+        serde_json::to_string(&gp::synthetic_model(3, 1, KernelKind::Se)).unwrap(),
+    )
+    .unwrap();
+    let cfg = |extra: &str| {
+        Config::parse(
+            &format!("[gp]\nmodel = \"{}\"\n{extra}", path.display()),
+            Path::new("cfg.toml"),
+        )
+        .unwrap()
+    };
+    // Same gravity (config default 9.81): the GP is used.
+    assert!(pipeline_with_model(&cfg(""), None, None)
+        .unwrap()
+        .corrector
+        .is_some());
+    // Mars from the config or from --gravity: catenary-only.
+    assert!(
+        pipeline_with_model(&cfg("gravity_mps2 = 3.71\n"), None, None)
+            .unwrap()
+            .corrector
+            .is_none()
+    );
+    assert!(
+        pipeline_with_model(&Config::default(), Some(&path), Some(3.71))
+            .unwrap()
+            .corrector
+            .is_none()
+    );
+    // fallback = "fail": the refusal is an error that says why.
+    let e = pipeline_with_model(&cfg("fallback = \"fail\"\n"), None, Some(3.71))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("trained at gravity 9.81") && e.contains("3.71"),
+        "{e}"
+    );
+    let e = Config::parse("[gp]\ngravity_mps2 = -3\n", Path::new("cfg.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("gp.gravity_mps2"), "{e}");
+}
