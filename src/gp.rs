@@ -23,8 +23,9 @@
 //! (observation noise excluded), comparable with the 3-D error percentiles that define
 //! the paper's `s_min`, `s_max`. The paper's gate `λ_σ = 1 − (clamp(σ_GP, s_min, s_max) −
 //! s_min)/(s_max − s_min)` is multiplied by an input-space coverage gate `λ_cov`
-//! (below): `λ = λ_σ · λ_cov`. The applied correction is `λ·μ`, with `μ` the predicted
-//! residual clamped per axis to the largest residual seen in training.
+//! (below) and the calibrated shrinkage `κ` (below): `λ = κ · λ_σ · λ_cov`. The applied
+//! correction is `λ·μ`, with `μ` the predicted residual clamped per axis to the largest
+//! residual seen in training.
 //!
 //! With the residual modelled as `e = f + ε + η` (`f` the GP latent, `η` the sensor-noise
 //! part that the pipeline's `J Σ Jᵀ` describes, `ε` the rest of the scatter the GP calls
@@ -44,6 +45,22 @@
 //! twice the median radius; see `gp_train::coverage_map`). The coverage distance
 //! is `ρ = min_j ‖x_n − c_j‖ / r_j` (≤ 1 inside the training cloud), and `λ_cov` ramps
 //! linearly from 1 at `ρ = 1` to 0 at `ρ = 1 + coverage_margin`.
+//!
+//! ## Calibration (leave-one-flight-out shrinkage)
+//!
+//! The residual also depends on what the inputs do not show (the motion, the tether's
+//! history), so a flight the GP never saw can be covered in input space and still be
+//! mispredicted. `tetherloc train` therefore holds out every training flight in turn:
+//! with the final hyper-parameters and inducing inputs, the optimal `q(u)`, the coverage
+//! map and the residual bound are rebuilt from the other flights (the statistics are
+//! additive over flights, so this costs one pass over the data), and the held-out
+//! flight is predicted and gated. Per flight, with `a = Σ λ eᵀμ` and `b = Σ λ²|μ|²` (e the
+//! true residual), the squared error under a shrinkage `κ` is `Σ|e|² − 2κa + κ²b`: the
+//! flight's best `κ` is `a/b` and it is harmed only beyond `2a/b`. The model's shrinkage
+//! is the smallest best `κ` over the flights, capped at 1 (0 if any flight is
+//! anti-correlated), stored in the file with the per-flight table, and multiplies the
+//! gate: `λ = κ·λ_σ·λ_cov`. A model also records the gravity it was trained at; a run
+//! at another gravity refuses it ([`GpModel::check_gravity`]).
 
 // Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
 #![allow(clippy::needless_range_loop)]
