@@ -146,11 +146,29 @@ fn gp_does_no_harm_out_of_the_training_regime() {
         },
     }));
 
+    // Only the shrinkage off (coverage gate as configured), to tell the two apart.
+    let mut no_shrink = Pipeline::new(PipelineParams::default());
+    no_shrink.corrector = Some(Box::new(GpCorrector {
+        model: model.clone(),
+        gate: Gate {
+            shrinkage: 1.0,
+            ..gate
+        },
+    }));
+
     let mut worse = Vec::new();
     let mut worse_off = 0;
     println!(
-        "{:<34} {:>9} {:>9} {:>7} {:>7} | {:>9} {:>7}",
-        "held-out flight", "cat_m", "gp_m", "change", "lambda", "off: gp_m", "change"
+        "{:<34} {:>9} {:>9} {:>7} {:>7} | {:>9} {:>7} | {:>9} {:>7}",
+        "held-out flight",
+        "cat_m",
+        "gp_m",
+        "change",
+        "lambda",
+        "κ=1: gp_m",
+        "change",
+        "off: gp_m",
+        "change"
     );
     for ((name, sp), (_, rows)) in held.iter().zip(held_rows) {
         let (pipe_on, gravity_refused) = match model.check_gravity(sp.gravity_mps2, name) {
@@ -161,11 +179,13 @@ fn gp_does_no_harm_out_of_the_training_regime() {
         // A model trained on Earth is refused exactly for the flight at Mars gravity.
         assert_eq!(gravity_refused, sp.gravity_mps2 != 9.81, "{name}");
         let (cat, gp, lambda) = rmse(pipe_on, rows);
+        let (_, gp_k1, _) = rmse(&no_shrink, rows);
         let (_, gp_off, _) = rmse(&off, rows);
         let pct = |x: f64| 100.0 * (x / cat - 1.0);
         println!(
-            "{name:<34} {cat:>9.4} {gp:>9.4} {:>+6.1}% {lambda:>7.3} | {gp_off:>9.4} {:>+6.1}%{}",
+            "{name:<34} {cat:>9.4} {gp:>9.4} {:>+6.1}% {lambda:>7.3} | {gp_k1:>9.4} {:>+6.1}% | {gp_off:>9.4} {:>+6.1}%{}",
             pct(gp),
+            pct(gp_k1),
             pct(gp_off),
             if gravity_refused {
                 "  (GP refused: gravity)"
