@@ -85,15 +85,21 @@ pub fn iso8601_utc(unix_s: u64) -> String {
     )
 }
 
+/// `--gravity` must be a gravity (the `[gp] gravity_mps2` range).
+fn check_gravity_arg(g: f64) -> Result<()> {
+    if !(g.is_finite() && g > 0.0 && g <= 100.0) {
+        anyhow::bail!("--gravity must be within (0, 100] m/s², got {g}");
+    }
+    Ok(())
+}
+
 /// Runs `train`.
 pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let pipe = Pipeline::new(cfg.pipeline);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
-    if !(gravity_mps2.is_finite() && gravity_mps2 > 0.0 && gravity_mps2 <= 100.0) {
-        anyhow::bail!("--gravity must be within (0, 100] m/s², got {gravity_mps2}");
-    }
+    check_gravity_arg(gravity_mps2)?;
     for path in &args.logs {
         let rows = read_log(path)?;
         let name = path
@@ -221,6 +227,7 @@ pub fn pipeline_with_model(
     let mut pipe = Pipeline::new(cfg.pipeline);
     let gate = cfg.gp.gate;
     let gravity = gravity_mps2.unwrap_or(cfg.gp.gravity_mps2);
+    check_gravity_arg(gravity)?;
     let (path, explicit) = match (model, &cfg.gp.model) {
         (Some(p), _) => (p, true),
         (None, Some(p)) => (p.as_path(), false),

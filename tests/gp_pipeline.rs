@@ -161,6 +161,11 @@ fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
         e.contains("trained at gravity 9.81") && e.contains("3.71"),
         "{e}"
     );
+    let e = pipeline_with_model(&Config::default(), Some(&path), Some(0.0))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("--gravity must be within"), "{e}");
     let e = Config::parse("[gp]\ngravity_mps2 = -3\n", Path::new("cfg.toml"))
         .unwrap_err()
         .to_string();
