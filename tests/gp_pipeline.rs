@@ -14,6 +14,21 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
+/// The message of a configuration that must be refused.
+fn config_error(text: &str) -> String {
+    Config::parse(text, Path::new("cfg.toml"))
+        .unwrap_err()
+        .to_string()
+}
+
+/// The message of a pipeline set-up that must fail.
+fn pipeline_error(cfg: &Config, model: Option<&Path>, gravity_mps2: Option<f64>) -> String {
+    pipeline_with_model(cfg, model, gravity_mps2)
+        .err()
+        .expect("refused")
+        .to_string()
+}
+
 fn sample() -> Sample {
     Sample {
         t_s: 0.0,
@@ -88,10 +103,7 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         Path::new("cfg.toml"),
     )
     .unwrap();
-    let e = pipeline_with_model(&cfg, None, None)
-        .err()
-        .unwrap()
-        .to_string();
+    let e = pipeline_error(&cfg, None, None);
     assert!(e.contains("/nonexistent/model.json"), "{e}");
 
     // A model of another version is refused with a clear message.
@@ -101,21 +113,11 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
     std::fs::write(&path, v.to_string()).unwrap();
     let e = gp::load_model(&path).unwrap_err().to_string();
     assert!(e.contains("version 7 is not supported"), "{e}");
-    let e = pipeline_with_model(&Config::default(), Some(&path), None)
-        .err()
-        .unwrap()
-        .to_string();
+    let e = pipeline_error(&Config::default(), Some(&path), None);
     assert!(e.contains("version 7"), "{e}");
-    let e = Config::parse(
-        "[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n",
-        Path::new("cfg.toml"),
-    )
-    .unwrap_err()
-    .to_string();
+    let e = config_error("[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n");
     assert!(e.contains("gp.s_max_m"), "{e}");
-    let e = Config::parse("[gp]\nmodle = \"x\"\n", Path::new("cfg.toml"))
-        .unwrap_err()
-        .to_string();
+    let e = config_error("[gp]\nmodle = \"x\"\n");
     assert!(e.contains("modle"), "{e}");
 }
 
@@ -153,21 +155,13 @@ fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
             .is_none()
     );
     // fallback = "fail": the refusal is an error that says why.
-    let e = pipeline_with_model(&cfg("fallback = \"fail\"\n"), None, Some(3.71))
-        .err()
-        .unwrap()
-        .to_string();
+    let e = pipeline_error(&cfg("fallback = \"fail\"\n"), None, Some(3.71));
     assert!(
         e.contains("trained at gravity 9.81") && e.contains("3.71"),
         "{e}"
     );
-    let e = pipeline_with_model(&Config::default(), Some(&path), Some(0.0))
-        .err()
-        .unwrap()
-        .to_string();
+    let e = pipeline_error(&Config::default(), Some(&path), Some(0.0));
     assert!(e.contains("--gravity must be within"), "{e}");
-    let e = Config::parse("[gp]\ngravity_mps2 = -3\n", Path::new("cfg.toml"))
-        .unwrap_err()
-        .to_string();
+    let e = config_error("[gp]\ngravity_mps2 = -3\n");
     assert!(e.contains("gp.gravity_mps2"), "{e}");
 }
