@@ -136,6 +136,12 @@ fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
         )
         .unwrap()
     };
+    // The daemon-facing loader refuses by gravity too.
+    assert!(GpCorrector::load(&path, gp::Gate::default(), 9.81).is_ok());
+    assert!(matches!(
+        GpCorrector::load(&path, gp::Gate::default(), 3.71),
+        Err(gp::GpError::Gravity { .. })
+    ));
     // Same gravity (config default 9.81): the GP is used.
     assert!(pipeline_with_model(&cfg(""), None, None)
         .unwrap()
