@@ -58,6 +58,10 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 0.02)]
     pub lr: f64,
+    /// Gravity the training flights were flown at (m/s²), stored in the model; default
+    /// `[gp] gravity_mps2` (9.81).
+    #[arg(long)]
+    pub gravity: Option<f64>,
 }
 
 /// UTC `YYYY-MM-DDTHH:MM:SSZ` of a Unix time (civil-from-days, no time-zone database).
@@ -81,18 +85,28 @@ pub fn iso8601_utc(unix_s: u64) -> String {
     )
 }
 
+/// `--gravity` must be a gravity (the `[gp] gravity_mps2` range).
+fn check_gravity_arg(g: f64) -> Result<()> {
+    if !(g.is_finite() && g > 0.0 && g <= 100.0) {
+        anyhow::bail!("--gravity must be within (0, 100] m/s², got {g}");
+    }
+    Ok(())
+}
+
 /// Runs `train`.
 pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let pipe = Pipeline::new(cfg.pipeline);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
+    let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
+    check_gravity_arg(gravity_mps2)?;
     for path in &args.logs {
         let rows = read_log(path)?;
-        data.extend_from_log(&rows, &pipe);
-        sources.push(
-            path.file_name()
-                .map_or(path.display().to_string(), |n| n.to_string_lossy().into()),
-        );
+        let name = path
+            .file_name()
+            .map_or(path.display().to_string(), |n| n.to_string_lossy().into());
+        data.extend_from_log(&name, &rows, &pipe);
+        sources.push(name);
     }
     let opts = TrainOptions {
         inducing: args.inducing,
@@ -101,6 +115,8 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
         seed: args.seed,
         kernel: args.kernel.into(),
         learning_rate: args.lr,
+        gate: cfg.gp.gate,
+        gravity_mps2,
         ..TrainOptions::default()
     };
     let now = SystemTime::now()
@@ -160,6 +176,32 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
                 .join(" ")
         )?;
     }
+    if let Some(cal) = &file.calibration {
+        writeln!(
+            out,
+            "leave-one-flight-out calibration (gravity {} m/s²): shrinkage {:.3}",
+            gravity_mps2, cal.shrinkage
+        )?;
+        writeln!(
+            out,
+            "  {:<36} {:>7} {:>10} {:>10} {:>8} {:>7} {:>6}",
+            "held-out flight", "samples", "cat_rmse_m", "gp_rmse_m", "change", "best_k", "lambda"
+        )?;
+        for f in &cal.flights {
+            writeln!(
+                out,
+                "  {:<36} {:>7} {:>10.4} {:>10.4} {:>+7.1}% {:>7} {:>6.3}",
+                f.source,
+                f.samples,
+                f.catenary_rmse_m,
+                f.gp_rmse_m,
+                100.0 * (f.gp_rmse_m / f.catenary_rmse_m - 1.0),
+                f.best_shrinkage
+                    .map_or("-".to_string(), |k| format!("{k:.3}")),
+                f.lambda_mean
+            )?;
+        }
+    }
     writeln!(
         out,
         "wrote {} ({} bytes)",
@@ -193,37 +235,69 @@ impl GpUse {
     }
 }
 
-/// The pipeline with `[gp] model` from the config: loaded, refused with a warning and
-/// catenary-only when `fallback = "catenary_only"` (then [`GpUse::Refused`]), or an error.
-pub fn configured_pipeline(cfg: &Config) -> Result<(Pipeline, GpUse)> {
-    let mut pipe = Pipeline::new(cfg.pipeline);
-    let Some(path) = &cfg.gp.model else {
-        return Ok((pipe, GpUse::Off));
-    };
-    match GpCorrector::load(path, cfg.gp.gate) {
-        Ok(c) => {
-            pipe.corrector = Some(Box::new(c));
-            Ok((pipe, GpUse::On))
-        }
-        Err(e) if cfg.gp.fallback == Fallback::CatenaryOnly => {
-            tracing::warn!("GP model refused, running catenary-only: {e}");
-            Ok((pipe, GpUse::Refused))
-        }
-        Err(e) => Err(e.into()),
-    }
+/// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
+/// error if it cannot be loaded), else with `[gp] model` from the config (falling back
+/// to catenary-only with a warning when `fallback = "catenary_only"`), else without GP.
+/// See [`pipeline_and_use`] (the daemon's, which also says whether the GP is used).
+pub fn pipeline_with_model(
+    cfg: &Config,
+    model: Option<&Path>,
+    gravity_mps2: Option<f64>,
+) -> Result<Pipeline> {
+    Ok(pipeline_and_use(cfg, model, gravity_mps2)?.0)
 }
 
-/// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
-/// error if it cannot be loaded), else as [`configured_pipeline`].
-pub fn pipeline_with_model(cfg: &Config, model: Option<&Path>) -> Result<Pipeline> {
-    match model {
-        Some(path) => {
-            let mut pipe = Pipeline::new(cfg.pipeline);
-            pipe.corrector = Some(Box::new(GpCorrector::load(path, cfg.gp.gate)?));
-            Ok(pipe)
+/// The pipeline and whether its GP is used.
+///
+/// A model trained at another gravity than `gravity_mps2` (`--gravity`, else `[gp]
+/// gravity_mps2`) is not broken but does not apply: it follows `fallback` in both cases.
+/// A model without calibration (version 1), or calibrated with other gate thresholds
+/// than the configured ones, is used with a warning.
+pub fn pipeline_and_use(
+    cfg: &Config,
+    model: Option<&Path>,
+    gravity_mps2: Option<f64>,
+) -> Result<(Pipeline, GpUse)> {
+    let mut pipe = Pipeline::new(cfg.pipeline);
+    let gate = cfg.gp.gate;
+    let gravity = gravity_mps2.unwrap_or(cfg.gp.gravity_mps2);
+    check_gravity_arg(gravity)?;
+    let (path, explicit) = match (model, &cfg.gp.model) {
+        (Some(p), _) => (p, true),
+        (None, Some(p)) => (p.as_path(), false),
+        (None, None) => return Ok((pipe, GpUse::Off)),
+    };
+    let loaded = match gp::load_model(path) {
+        Ok(m) => m,
+        Err(e) if !explicit && cfg.gp.fallback == Fallback::CatenaryOnly => {
+            tracing::warn!("GP model refused, running catenary-only: {e}");
+            return Ok((pipe, GpUse::Refused));
         }
-        None => Ok(configured_pipeline(cfg)?.0),
+        Err(e) => return Err(e.into()),
+    };
+    if let Err(e) = loaded.check_gravity(gravity, &path.display().to_string()) {
+        if cfg.gp.fallback == Fallback::Fail {
+            return Err(e.into());
+        }
+        tracing::warn!("GP model refused, running catenary-only: {e}");
+        return Ok((pipe, GpUse::Refused));
     }
+    match loaded.calibrated_gate() {
+        None => tracing::warn!(
+            "{}: model has no leave-one-flight-out calibration (format version 1): no-harm shrinkage not applied; retrain with this tetherloc",
+            path.display()
+        ),
+        Some(g) if !g.same_thresholds(&gate) => tracing::warn!(
+            "{}: model was calibrated with gate s_min {} m, s_max {} m, coverage margin {}; the configured gate differs, so its no-harm calibration does not hold",
+            path.display(),
+            g.s_min_m,
+            g.s_max_m,
+            g.coverage_margin
+        ),
+        Some(_) => {}
+    }
+    pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
+    Ok((pipe, GpUse::On))
 }
 
 /// `tetherloc bench-gp`: prediction and load time.

@@ -14,6 +14,21 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
+/// The message of a configuration that must be refused.
+fn config_error(text: &str) -> String {
+    Config::parse(text, Path::new("cfg.toml"))
+        .unwrap_err()
+        .to_string()
+}
+
+/// The message of a pipeline set-up that must fail.
+fn pipeline_error(cfg: &Config, model: Option<&Path>, gravity_mps2: Option<f64>) -> String {
+    pipeline_with_model(cfg, model, gravity_mps2)
+        .err()
+        .expect("refused")
+        .to_string()
+}
+
 fn sample() -> Sample {
     Sample {
         t_s: 0.0,
@@ -36,6 +51,7 @@ fn corrector_moves_the_estimate_and_owns_the_covariance() {
         s_min_m: 1.0,
         s_max_m: 2.0,
         coverage_margin: 0.5,
+        shrinkage: 1.0,
     }; // σ always below s_min: λ = 1
     let mut pipe = Pipeline::new(PipelineParams::default());
     let plain = pipe.estimate(&sample()).unwrap();
@@ -75,7 +91,10 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         Path::new("cfg.toml"),
     )
     .unwrap();
-    assert!(pipeline_with_model(&cfg, None).unwrap().corrector.is_none());
+    assert!(pipeline_with_model(&cfg, None, None)
+        .unwrap()
+        .corrector
+        .is_none());
     let cfg = Config::parse(
         &format!(
             "[gp]\nmodel = \"{}\"\nfallback = \"fail\"\n",
@@ -84,7 +103,7 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
         Path::new("cfg.toml"),
     )
     .unwrap();
-    let e = pipeline_with_model(&cfg, None).err().unwrap().to_string();
+    let e = pipeline_error(&cfg, None, None);
     assert!(e.contains("/nonexistent/model.json"), "{e}");
 
     // A model of another version is refused with a clear message.
@@ -94,20 +113,61 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
     std::fs::write(&path, v.to_string()).unwrap();
     let e = gp::load_model(&path).unwrap_err().to_string();
     assert!(e.contains("version 7 is not supported"), "{e}");
-    let e = pipeline_with_model(&Config::default(), Some(&path))
-        .err()
-        .unwrap()
-        .to_string();
+    let e = pipeline_error(&Config::default(), Some(&path), None);
     assert!(e.contains("version 7"), "{e}");
-    let e = Config::parse(
-        "[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n",
-        Path::new("cfg.toml"),
-    )
-    .unwrap_err()
-    .to_string();
+    let e = config_error("[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n");
     assert!(e.contains("gp.s_max_m"), "{e}");
-    let e = Config::parse("[gp]\nmodle = \"x\"\n", Path::new("cfg.toml"))
-        .unwrap_err()
-        .to_string();
+    let e = config_error("[gp]\nmodle = \"x\"\n");
     assert!(e.contains("modle"), "{e}");
+}
+
+#[test]
+fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
+    let path = tmp("earth.json");
+    std::fs::write(
+        &path,
+        serde_json::to_string(&gp::synthetic_model(3, 1, KernelKind::Se)).unwrap(),
+    )
+    .unwrap();
+    let cfg = |extra: &str| {
+        Config::parse(
+            &format!("[gp]\nmodel = \"{}\"\n{extra}", path.display()),
+            Path::new("cfg.toml"),
+        )
+        .unwrap()
+    };
+    // The daemon-facing loader refuses by gravity too.
+    assert!(GpCorrector::load(&path, gp::Gate::default(), 9.81).is_ok());
+    assert!(matches!(
+        GpCorrector::load(&path, gp::Gate::default(), 3.71),
+        Err(gp::GpError::Gravity { .. })
+    ));
+    // Same gravity (config default 9.81): the GP is used.
+    assert!(pipeline_with_model(&cfg(""), None, None)
+        .unwrap()
+        .corrector
+        .is_some());
+    // Mars from the config or from --gravity: catenary-only.
+    assert!(
+        pipeline_with_model(&cfg("gravity_mps2 = 3.71\n"), None, None)
+            .unwrap()
+            .corrector
+            .is_none()
+    );
+    assert!(
+        pipeline_with_model(&Config::default(), Some(&path), Some(3.71))
+            .unwrap()
+            .corrector
+            .is_none()
+    );
+    // fallback = "fail": the refusal is an error that says why.
+    let e = pipeline_error(&cfg("fallback = \"fail\"\n"), None, Some(3.71));
+    assert!(
+        e.contains("trained at gravity 9.81") && e.contains("3.71"),
+        "{e}"
+    );
+    let e = pipeline_error(&Config::default(), Some(&path), Some(0.0));
+    assert!(e.contains("--gravity must be within"), "{e}");
+    let e = config_error("[gp]\ngravity_mps2 = -3\n");
+    assert!(e.contains("gp.gravity_mps2"), "{e}");
 }

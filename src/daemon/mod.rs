@@ -535,7 +535,13 @@ pub async fn start(
         // The attitude comes with the simulated sensor readings.
         mav.attitude_rate_hz = 0.0;
     }
-    let (pipe, gp) = crate::gp_cli::configured_pipeline(&cfg).map_err(|e| {
+    // The planet: the simulated tether's gravity with --sim / sitl, else `[gp] gravity_mps2`.
+    let gravity = match (&args.sitl, args.sim) {
+        (Some(o), _) => Some(o.spec.gravity_mps2),
+        (None, true) => Some(args.sim_args.gravity),
+        (None, false) => None,
+    };
+    let (pipe, gp) = crate::gp_cli::pipeline_and_use(&cfg, None, gravity).map_err(|e| {
         DaemonError::Config(ConfigError::Invalid {
             file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
             key: "gp.model".into(),
