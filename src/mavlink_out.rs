@@ -360,6 +360,37 @@ fn forward_attitude(
     }
 }
 
+/// A stream requested from the autopilot with SET_MESSAGE_INTERVAL (at its heartbeat)
+/// while it does not flow: at most every 5 s, and only after 2 s without the message.
+#[derive(Debug, Clone, Copy)]
+struct Wanted {
+    id: u32,
+    rate_hz: f64,
+    counter: &'static str,
+    last_seen_s: f64,
+    last_request_s: f64,
+}
+
+impl Wanted {
+    fn new(id: u32, rate_hz: f64, counter: &'static str) -> Self {
+        Self {
+            id,
+            rate_hz,
+            counter,
+            last_seen_s: f64::NEG_INFINITY,
+            last_request_s: f64::NEG_INFINITY,
+        }
+    }
+    /// Whether to request it now (and then remembers that it was).
+    fn due(&mut self, now_s: f64) -> bool {
+        let due = now_s - self.last_seen_s > 2.0 && now_s - self.last_request_s > 5.0;
+        if due {
+            self.last_request_s = now_s;
+        }
+        due
+    }
+}
+
 async fn receive_loop(
     p: LinkParams,
     clock: Clock,
@@ -402,10 +433,17 @@ async fn receive_loop(
         backoff = Duration::from_millis(200);
         conn_tx.send_replace(Some(conn.clone()));
         let mut autopilot: Option<(u8, u8)> = None;
-        let mut last_request_s = f64::NEG_INFINITY;
-        let mut last_attitude_s = f64::NEG_INFINITY;
-        let mut last_truth_request_s = f64::NEG_INFINITY;
-        let mut last_truth_s = f64::NEG_INFINITY;
+        let mut attitude_req = (p.mavlink.attitude_rate_hz > 0.0).then(|| {
+            Wanted::new(
+                ATTITUDE_QUATERNION_ID,
+                p.mavlink.attitude_rate_hz,
+                "attitude_requested",
+            )
+        });
+        let mut truth_req = p
+            .truth
+            .is_some()
+            .then(|| Wanted::new(HIL_STATE_QUATERNION_ID, TRUTH_RATE_HZ, "truth_requested"));
         loop {
             let r = tokio::select! {
                 _ = shutdown.wait() => break 'connect,
@@ -444,32 +482,13 @@ async fn receive_loop(
                 }
                 MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
                     autopilot = Some((hdr.system_id as u8, hdr.component_id));
-                    if p.mavlink.attitude_rate_hz > 0.0
-                        && now - last_attitude_s > 2.0
-                        && now - last_request_s > 5.0
-                    {
-                        last_request_s = now;
-                        let cmd = set_message_interval(
-                            (hdr.system_id as u8, hdr.component_id),
-                            ATTITUDE_QUATERNION_ID,
-                            p.mavlink.attitude_rate_hz,
-                        );
-                        if conn.send(&header, &cmd).await.is_ok() {
-                            counters.bump("attitude_requested");
-                        }
-                    }
-                    if p.truth.is_some()
-                        && now - last_truth_s > 2.0
-                        && now - last_truth_request_s > 5.0
-                    {
-                        last_truth_request_s = now;
-                        let cmd = set_message_interval(
-                            (hdr.system_id as u8, hdr.component_id),
-                            HIL_STATE_QUATERNION_ID,
-                            TRUTH_RATE_HZ,
-                        );
-                        if conn.send(&header, &cmd).await.is_ok() {
-                            counters.bump("truth_requested");
+                    for w in [&mut attitude_req, &mut truth_req].into_iter().flatten() {
+                        if w.due(now) {
+                            let target = (hdr.system_id as u8, hdr.component_id);
+                            let cmd = set_message_interval(target, w.id, w.rate_hz);
+                            if conn.send(&header, &cmd).await.is_ok() {
+                                counters.bump(w.counter);
+                            }
                         }
                     }
                 }
@@ -480,7 +499,9 @@ async fn receive_loop(
                     }
                     match GroundTruth::from_mavlink(h, now) {
                         Some(g) => {
-                            last_truth_s = now;
+                            if let Some(w) = &mut truth_req {
+                                w.last_seen_s = now;
+                            }
                             if tx.try_send(g).is_err() {
                                 counters.bump("truth_queue_full");
                             }
@@ -494,7 +515,9 @@ async fn receive_loop(
                     if autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8) {
                         continue;
                     }
-                    last_attitude_s = now;
+                    if let Some(w) = &mut attitude_req {
+                        w.last_seen_s = now;
+                    }
                     forward_attitude(&p, a, now, &inputs, &mut counters);
                 }
                 _ => {}

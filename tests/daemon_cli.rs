@@ -10,6 +10,19 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_tetherloc"))
 }
 
+/// `tetherloc --config CFG run --sim --dry-run`.
+fn sim_dry_run(cfg: &std::path::Path) -> Command {
+    let mut c = bin();
+    c.args([
+        "--config",
+        cfg.to_str().unwrap(),
+        "run",
+        "--sim",
+        "--dry-run",
+    ]);
+    c
+}
+
 fn temp_file(name: &str, text: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("tetherloc-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -34,16 +47,7 @@ fn config_errors_exit_78_and_name_the_key() {
         ),
     ] {
         let cfg = temp_file(name, text);
-        let out = bin()
-            .args([
-                "--config",
-                cfg.to_str().unwrap(),
-                "run",
-                "--sim",
-                "--dry-run",
-            ])
-            .output()
-            .unwrap();
+        let out = sim_dry_run(&cfg).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(78), "{name}: {err}");
         assert!(err.contains(key) && err.contains(name), "{name}: {err}");
@@ -130,14 +134,7 @@ fn daemon_with_a_refused_model_says_so_in_the_log_and_every_estimate() {
         ),
     );
     let run = |cfg: &std::path::Path| {
-        bin()
-            .args([
-                "--config",
-                cfg.to_str().unwrap(),
-                "run",
-                "--sim",
-                "--dry-run",
-            ])
+        sim_dry_run(cfg)
             .args(["--pace", "0", "--laps", "0.1", "--format", "json"])
             .output()
             .unwrap()

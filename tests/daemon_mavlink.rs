@@ -2,9 +2,12 @@
 //! tokio paused time: simulated seconds cost no real time). The mock sends HEARTBEAT,
 //! ATTITUDE_QUATERNION and TIMESYNC requests like PX4 and records what it receives.
 
+mod common;
+
+use common::{bearing30_config, bearing30_to_ned, encode, px4_heartbeat, timesync_request};
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -30,17 +33,6 @@ struct MockLog {
     rx: Vec<Rx>,
     /// Offsets daemon clock − mock clock (ns) from answered TIMESYNC exchanges.
     offsets_ns: Vec<i64>,
-}
-
-fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
-    let mut buf = Vec::new();
-    let h = MavHeader {
-        system_id: 1,
-        component_id: 1,
-        sequence: seq,
-    };
-    mavlink::write_v2_msg(&mut buf, h, msg).unwrap();
-    buf
 }
 
 fn decode_all(bytes: &[u8]) -> Vec<(MavHeader, MavMessage)> {
@@ -89,22 +81,13 @@ async fn mock_autopilot(
                 }
                 None
             }
-            _ = hb.tick() => Some(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                custom_mode: 0,
-                mavtype: MavType::MAV_TYPE_QUADROTOR,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-                base_mode: MavModeFlag::empty(),
-                system_status: MavState::MAV_STATE_STANDBY,
-                mavlink_version: 3,
-            })),
+            _ = hb.tick() => Some(px4_heartbeat(MavState::MAV_STATE_STANDBY)),
             _ = att.tick(), if attitude_on => Some(MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
                 time_boot_ms: t0.elapsed().as_millis() as u32,
                 q1: 1.0, q2: 0.0, q3: 0.0, q4: 0.0,
                 ..Default::default()
             })),
-            _ = ts.tick() => Some(MavMessage::TIMESYNC(TIMESYNC_DATA {
-                tc1: 0, ts1: now_ns(), target_system: 0, target_component: 0,
-            })),
+            _ = ts.tick() => Some(timesync_request(now_ns())),
         };
         if let (Some(m), Some(p)) = (out, peer) {
             seq = seq.wrapping_add(1);
@@ -130,11 +113,6 @@ fn sim_rows(cfg: &Config, args: &RunArgs) -> Vec<LogRow> {
     std::iter::from_fn(|| sim.next_sample()).collect()
 }
 
-fn test_config() -> Config {
-    let text = "[frame]\nbase_bearing_deg = 30.0\nbase_offset_ned_m = [1.0, -2.0, 0.5]\n";
-    Config::parse(text, std::path::Path::new("test.toml")).unwrap()
-}
-
 #[tokio::test(start_paused = true)]
 async fn sim_daemon_feeds_a_mock_autopilot() {
     let t0 = Instant::now();
@@ -144,7 +122,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
 
-    let cfg = test_config();
+    let cfg = bearing30_config();
     let outage = Outage {
         start_s: 15.0,
         len_s: 1.0,
@@ -244,18 +222,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     // Position and covariance: the pipeline's NED output for the same row, rotated into
     // NED with bearing 30°, and close to the simulator's truth.
     let pipe = Pipeline::new(cfg.pipeline);
-    let psi = 30f64.to_radians();
-    let r = Matrix3::new(
-        psi.cos(),
-        psi.sin(),
-        0.0,
-        psi.sin(),
-        -psi.cos(),
-        0.0,
-        0.0,
-        0.0,
-        -1.0,
-    );
+    let r = bearing30_to_ned();
     let mut errs = vec![];
     for (_, v) in &vpe {
         let k = (v.usec as f64 / 1e6 * 50.0).round() as usize;
@@ -308,7 +275,7 @@ async fn survives_the_autopilot_going_away_and_coming_back() {
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
     let running = daemon::start(
-        test_config(),
+        bearing30_config(),
         sim_args(14.0, vec![], format!("udpout:{addr}")),
         Box::new(std::io::sink()),
     )
@@ -407,7 +374,7 @@ async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
     };
     let addr = format!("127.0.0.1:{port}");
     let running = daemon::start(
-        test_config(),
+        bearing30_config(),
         sim_args(30.0, vec![], format!("tcpout:{addr}")),
         Box::new(std::io::sink()),
     )

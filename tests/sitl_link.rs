@@ -4,9 +4,12 @@
 //! around the base; it records the VISION_POSITION_ESTIMATEs it gets back and compares
 //! them with its own truth, mapped by hand into the base's NED frame.
 
+mod common;
+
+use common::{bearing30_config, bearing30_to_ned, encode, px4_heartbeat, timesync_request};
 use mavlink::dialects::common::*;
-use mavlink::{MavHeader, MavlinkReader};
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use mavlink::MavlinkReader;
+use nalgebra::{UnitQuaternion, Vector3};
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -78,17 +81,6 @@ struct MockLog {
     heartbeats: usize,
 }
 
-fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
-    let mut buf = Vec::new();
-    let h = MavHeader {
-        system_id: 1,
-        component_id: 1,
-        sequence: seq,
-    };
-    mavlink::write_v2_msg(&mut buf, h, msg).unwrap();
-    buf
-}
-
 /// Mock PX4 SIH: streams the truth at the requested rate once asked, with a gap of
 /// `gap` (start, length in s) in it; `stamped = false` leaves `time_usec` at 0 as PX4
 /// v1.16 does.
@@ -135,17 +127,8 @@ async fn mock_px4(
                 }
                 None
             }
-            _ = hb.tick() => Some(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                custom_mode: 0,
-                mavtype: MavType::MAV_TYPE_QUADROTOR,
-                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-                base_mode: MavModeFlag::empty(),
-                system_status: MavState::MAV_STATE_ACTIVE,
-                mavlink_version: 3,
-            })),
-            _ = ts.tick() => Some(MavMessage::TIMESYNC(TIMESYNC_DATA {
-                tc1: 0, ts1: t0.elapsed().as_nanos() as i64, target_system: 0, target_component: 0,
-            })),
+            _ = hb.tick() => Some(px4_heartbeat(MavState::MAV_STATE_ACTIVE)),
+            _ = ts.tick() => Some(timesync_request(t0.elapsed().as_nanos() as i64)),
             _ = truth.tick(), if truth_on => {
                 let t = t0.elapsed().as_secs_f64();
                 if t >= gap.0 && t < gap.0 + gap.1 {
@@ -179,31 +162,10 @@ fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
     }
 }
 
-/// The base frame by hand: x at bearing 30°, origin at NED (1, −2, 0.5).
-fn test_config() -> Config {
-    let text = "[frame]\nbase_bearing_deg = 30.0\nbase_offset_ned_m = [1.0, -2.0, 0.5]\n";
-    Config::parse(text, std::path::Path::new("test.toml")).unwrap()
-}
-
-fn base_to_ned() -> Matrix3<f64> {
-    let psi = 30f64.to_radians();
-    Matrix3::new(
-        psi.cos(),
-        psi.sin(),
-        0.0,
-        psi.sin(),
-        -psi.cos(),
-        0.0,
-        0.0,
-        0.0,
-        -1.0,
-    )
-}
-
 #[tokio::test(start_paused = true)]
 async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
-    let cfg = test_config();
-    let r = base_to_ned();
+    let cfg = bearing30_config();
+    let r = bearing30_to_ned();
     let pad = Vector3::from(cfg.sim.pad_m);
     let offset = Vector3::new(1.0, -2.0, 0.5);
     // Where the pad and the base are in the mock's frame (vehicle starts at its origin):

@@ -61,6 +61,24 @@ pub struct RowPacing {
     pub outages: Vec<Outage>,
 }
 
+/// Sends a row as one complete sample (with its truth) stamped now on the daemon clock:
+/// `Some(true)` sent, `Some(false)` unusable (counted), `None` once the estimator is gone.
+async fn send_row(row: &LogRow, clock: Clock, tx: &mpsc::Sender<Input>) -> Option<bool> {
+    let Some(mut sample) = Sample::from_log_row(row) else {
+        return tx
+            .send(Input::Bad("no_drone_angle"))
+            .await
+            .ok()
+            .map(|_| false);
+    };
+    sample.t_s = clock.now_s();
+    let r = Reading::Full {
+        sample,
+        truth_base_m: row.gt_m,
+    };
+    tx.send(Input::Reading(r)).await.ok().map(|_| true)
+}
+
 /// The SITL source: each true state from PX4 moves the simulated tether and becomes one
 /// complete sample (with the truth), stamped on the daemon clock. Returns on shutdown,
 /// when the link is gone, or when the configured PX4 time is over.
@@ -92,19 +110,11 @@ pub async fn run_sitl(
         if sent == 0 {
             tracing::info!("sitl: first true state from PX4; the tether follows the vehicle");
         }
-        let Some(mut sample) = Sample::from_log_row(&row) else {
-            let _ = tx.send(Input::Bad("no_drone_angle")).await;
-            continue;
-        };
-        sample.t_s = clock.now_s();
-        let r = Reading::Full {
-            sample,
-            truth_base_m: row.gt_m,
-        };
-        if tx.send(Input::Reading(r)).await.is_err() {
-            break;
+        match send_row(&row, clock, &tx).await {
+            Some(true) => sent += 1,
+            Some(false) => {}
+            None => break,
         }
-        sent += 1;
     }
     sent
 }
@@ -142,19 +152,11 @@ pub async fn run_rows<I: Iterator<Item = LogRow> + Send>(
         {
             continue;
         }
-        let Some(mut sample) = Sample::from_log_row(&row) else {
-            let _ = tx.send(Input::Bad("no_drone_angle")).await;
-            continue;
-        };
-        sample.t_s = clock.now_s();
-        let r = Reading::Full {
-            sample,
-            truth_base_m: row.gt_m,
-        };
-        if tx.send(Input::Reading(r)).await.is_err() {
-            break;
+        match send_row(&row, clock, &tx).await {
+            Some(true) => sent += 1,
+            Some(false) => {}
+            None => break,
         }
-        sent += 1;
     }
     sent
 }
