@@ -452,9 +452,9 @@ def main():
     rate = px4.clock_rate()
     print(f"  PX4 clock / wall clock: {rate:.3f}")
     if rate < 0.97:
-        print("  WARNING: PX4's time runs slower than real time (lockstep SITL on a busy "
-              "machine): TIMESYNC keeps resetting and EV time stamps are off; see "
-              "sitl/README.md (px4_sitl_nolockstep)")
+        print("  note: PX4's time runs slower than real time (lockstep SITL on a busy "
+              "machine): TIMESYNC does not settle, PX4 stamps EV samples by arrival "
+              "(sitl/README.md, section 2)")
 
 
 if __name__ == "__main__":
