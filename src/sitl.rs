@@ -244,11 +244,13 @@ impl SitlTether {
     /// Moves the tether's drone end to PX4's state and measures; the row's `gt_m` is the
     /// attachment point in the base frame.
     pub fn step(&mut self, g: &GroundTruth) -> Result<LogRow, Skip> {
-        let base = *self.time_base.get_or_insert(if g.time_usec == 0 {
-            tracing::warn!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec; timing the tether by arrival");
-            TimeBase::Arrival
-        } else {
-            TimeBase::Px4
+        let base = *self.time_base.get_or_insert_with(|| {
+            if g.time_usec == 0 {
+                tracing::warn!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec; timing the tether by arrival");
+                TimeBase::Arrival
+            } else {
+                TimeBase::Px4
+            }
         });
         let t_g = match base {
             TimeBase::Px4 => g.time_usec as f64 * 1e-6,

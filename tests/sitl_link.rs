@@ -324,6 +324,8 @@ async fn sitl_binary_runs_against_a_mock_px4() {
         stderr.contains("estimates against the truth: RMSE"),
         "{stderr}"
     );
+    // PX4 v1.16's unstamped states: said once, not once per state.
+    assert_eq!(stderr.matches("without time_usec").count(), 1, "{stderr}");
     let n = log.lock().unwrap().vpe.len();
     assert!(n >= 40, "{n} VPE\n{stderr}");
     let lines = std::fs::read_to_string(&trace).unwrap();
