@@ -170,6 +170,34 @@ fn daemon_with_a_refused_model_says_so_in_the_log_and_every_estimate() {
     );
 }
 
+#[test]
+fn daemon_refuses_a_model_of_another_gravity() {
+    // A valid model trained at Earth gravity: used on Earth, refused on Mars.
+    let mut f = tetherloc::gp::synthetic_model(20, 3, tetherloc::gp::KernelKind::Matern52);
+    f.gravity_mps2 = Some(9.81);
+    let model = temp_file("earth-model.json", &serde_json::to_string(&f).unwrap());
+    let cfg = temp_file(
+        "gp-earth.toml",
+        &format!("[gp]\nmodel = {:?}\n", model.to_str().unwrap()),
+    );
+    let gp_of = |gravity: &str| {
+        let out = sim_dry_run(&cfg)
+            .args(["--pace", "0", "--laps", "0.1", "--format", "json"])
+            .args(["--gravity", gravity])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{err}");
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+        (first["gp"].as_str().unwrap().to_string(), err)
+    };
+    assert_eq!(gp_of("9.81").0, "on");
+    let (gp, err) = gp_of("3.71");
+    assert_eq!(gp, "refused");
+    assert!(err.contains("3.71") && err.contains("9.81"), "{err}");
+}
+
 /// The venv's python (`.ci/run` creates `.venv` with pymavlink), or `$TETHERLOC_PYTHON`.
 fn venv_python() -> Option<std::path::PathBuf> {
     if let Some(p) = std::env::var_os("TETHERLOC_PYTHON") {
