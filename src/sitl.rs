@@ -308,6 +308,8 @@ pub struct SitlArgs {
 impl SitlArgs {
     /// The checked options.
     pub fn options(&self) -> Result<SitlOptions, String> {
+        crate::daemon::config::check_address(&self.px4)
+            .map_err(|e| format!("--px4 {}: {e}", self.px4))?;
         let a = &self.attach;
         if a.len() != 3 || !a.iter().all(|v| v.is_finite() && v.abs() <= 2.0) {
             return Err(format!(
@@ -518,6 +520,9 @@ mod tests {
             trace: None,
         };
         assert!(a.options().unwrap_err().contains("--attach"));
+        a.px4 = "bogus:1".into();
+        assert!(a.options().unwrap_err().contains("--px4 bogus:1"));
+        a.px4 = "udpin:0.0.0.0:14540".into();
         a.attach = vec![0.0, 0.0, 0.1];
         a.gravity = -1.0;
         assert!(a.options().is_err());
