@@ -227,7 +227,8 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
         // Diagonal position variances (PX4 reads only those), finite and positive.
         let var = Vector3::new(cov[0] as f64, cov[6] as f64, cov[11] as f64);
         assert!(var.iter().all(|x| x.is_finite() && *x > 0.0), "{var:?}");
-        if (e.x * e.x / var.x + e.y * e.y / var.y + e.z * e.z / var.z) <= 7.8147 {
+        if (e.x * e.x / var.x + e.y * e.y / var.y + e.z * e.z / var.z) <= tetherloc::eval::CHI2_3_95
+        {
             in95 += 1;
         }
         // Flying: the estimate is above the ground (NED down negative) after take-off.

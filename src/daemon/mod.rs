@@ -215,21 +215,13 @@ pub struct TruthStats {
 }
 
 impl TruthStats {
-    /// 95 % quantile of χ² with 3 degrees of freedom.
-    pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
-
     /// Adds one estimate (ignored without a truth).
     pub fn add(&mut self, o: &Output) {
         let Some(t) = o.truth_ned_m else { return };
         let e = o.estimate.position_ned_m - t;
         self.n += 1;
         self.sum_sq_m2 += e.norm_squared();
-        let nees = o
-            .estimate
-            .covariance_ned_m2
-            .try_inverse()
-            .map_or(f64::INFINITY, |c| (e.transpose() * c * e)[0]);
-        if nees <= Self::CHI2_3_95 {
+        if crate::eval::nees(&e, &o.estimate.covariance_ned_m2) <= crate::eval::CHI2_3_95 {
             self.in95 += 1;
         }
     }
