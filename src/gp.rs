@@ -67,7 +67,7 @@
 
 use crate::config::ConfigError;
 use crate::pipeline::{Correction, CorrectionInput, ResidualCorrector};
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Dyn, Matrix3, MatrixView, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -378,14 +378,17 @@ struct OutputModel {
     variance: f64,
     /// `1/ℓ_d`.
     inv_ls: [f64; INPUT_DIM],
-    /// `Z/ℓ`, row-major `m × 7`.
+    /// `Z/ℓ`, row-major `m × 7` (the scalar kernel vector and the naive path).
     z_scaled: Vec<f64>,
-    /// `L⁻ᵀ m`, zero-padded to a multiple of 4.
+    /// `Z/ℓ` column-major, `7 × m_pad` (`z_t[d·m_pad + i]`, zero past `m`): four inducing
+    /// points per vector load in the SIMD kernel vector.
+    z_t: Vec<f64>,
+    /// `L⁻ᵀ m`, zero-padded to `m_pad`, a multiple of 4.
     alpha: Vec<f64>,
     /// Inducing points.
     m: usize,
-    /// Upper triangle of `Q` by rows, diagonal halved, each row padded to whole 4-lane
-    /// vectors (see `OutputModel::new`), so `kᵀQk = 2 Σ_i k_i row_i·k[4⌊i/4⌋..]`.
+    /// Upper triangle of `Q`, diagonal halved, in 4 × 4 tiles (`pack_upper`), so that
+    /// `kᵀQk = 2 Σ_{i ≤ j} q'_ij k_i k_j`.
     q_packed: Vec<f64>,
     /// `k(x, x) + predictive_jitter`.
     prior_var: f64,
@@ -487,19 +490,26 @@ impl Check<'_> {
             Err(self.invalid(field, format!("must be >= 0, got {x}")))
         }
     }
+    /// Whether `v` has `len` entries, all finite (the test [`Check::vector`] makes,
+    /// without building field names: a model has ~10⁵ numbers).
+    fn is_finite_vector(v: &[f64], len: usize) -> bool {
+        v.len() == len && v.iter().all(|x| x.is_finite())
+    }
     fn vector(&self, field: &str, v: &[f64], len: usize) -> Result<(), GpError> {
         if v.len() != len {
             return Err(self.invalid(field, format!("has {} entries, expected {len}", v.len())));
         }
-        for (i, x) in v.iter().enumerate() {
-            self.finite(&format!("{field}[{i}]"), *x)?;
+        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(self.invalid(format!("{field}[{i}]"), format!("must be finite, got {x}")));
         }
         Ok(())
     }
     fn rows(&self, field: &str, rows: &[Vec<f64>], width: usize) -> Result<Vec<f64>, GpError> {
         let mut flat = Vec::with_capacity(rows.len() * width);
         for (i, r) in rows.iter().enumerate() {
-            self.vector(&format!("{field}[{i}]"), r, width)?;
+            if !Self::is_finite_vector(r, width) {
+                self.vector(&format!("{field}[{i}]"), r, width)?;
+            }
             flat.extend_from_slice(r);
         }
         Ok(flat)
@@ -513,14 +523,41 @@ impl GpModel {
             name: name.to_string(),
             message: e.to_string(),
         };
-        let h: Header = serde_json::from_str(text).map_err(parse_err)?;
-        if h.format.as_deref() != Some(FORMAT) {
+        // One full parse; the header alone is parsed only when that fails, to report a
+        // wrong format, version or input count rather than the first field that differs.
+        // A file that parses fully has a header that parses, with the same values.
+        match serde_json::from_str::<ModelFile>(text) {
+            Ok(file) => {
+                Self::check_header(
+                    Some(&file.format),
+                    Some(file.version),
+                    Some(&file.input_names),
+                    name,
+                )?;
+                Self::from_file(file, name)
+            }
+            Err(full) => {
+                let h: Header = serde_json::from_str(text).map_err(parse_err)?;
+                Self::check_header(h.format.as_ref(), h.version, h.input_names.as_ref(), name)?;
+                Err(parse_err(full))
+            }
+        }
+    }
+
+    /// The checks on a file's header, in the order they are reported.
+    fn check_header(
+        format: Option<&String>,
+        version: Option<u32>,
+        input_names: Option<&Vec<String>>,
+        name: &str,
+    ) -> Result<(), GpError> {
+        if format.map(String::as_str) != Some(FORMAT) {
             return Err(GpError::Parse {
                 name: name.to_string(),
-                message: format!("`format` must be \"{FORMAT}\", got {:?}", h.format),
+                message: format!("`format` must be \"{FORMAT}\", got {format:?}"),
             });
         }
-        match h.version {
+        match version {
             Some(MIN_VERSION..=VERSION) => {}
             Some(found) => {
                 return Err(GpError::Version {
@@ -536,7 +573,7 @@ impl GpModel {
                 })
             }
         }
-        if let Some(names) = &h.input_names {
+        if let Some(names) = input_names {
             if names.len() != INPUT_DIM {
                 return Err(GpError::InputDim {
                     name: name.to_string(),
@@ -545,8 +582,7 @@ impl GpModel {
                 });
             }
         }
-        let file: ModelFile = serde_json::from_str(text).map_err(parse_err)?;
-        Self::from_file(file, name)
+        Ok(())
     }
 
     /// Validates a parsed model file and computes the prediction factors.
@@ -809,6 +845,11 @@ impl GpModel {
     }
 }
 
+/// Rows and columns of the tiles the load-time products work on (`variance_form`):
+/// large enough for the GEMM kernel to run near its peak, small enough that the
+/// triangular shapes of `L⁻ᵀ` and `L_S` let most products skip zero tiles.
+const FACTOR_BLOCK: usize = 64;
+
 impl OutputModel {
     fn new(o: &OutputFile, at: &str, c: &Check) -> Result<OutputModel, GpError> {
         let f = |s: &str| format!("{at}.{s}");
@@ -844,7 +885,9 @@ impl OutputModel {
         }
         let mut q_chol = DMatrix::zeros(m, m);
         for (i, row) in o.q_chol.iter().enumerate() {
-            c.vector(&f(&format!("q_chol[{i}]")), row, i + 1)?;
+            if !Check::is_finite_vector(row, i + 1) {
+                c.vector(&f(&format!("q_chol[{i}]")), row, i + 1)?;
+            }
             if row[i] <= 0.0 {
                 return Err(GpError::NotPositiveDefinite {
                     name: c.name.to_string(),
@@ -863,17 +906,24 @@ impl OutputModel {
             .flat_map(|r| (0..INPUT_DIM).map(move |d| r[d] * inv_ls[d]))
             .collect();
         let kind = o.kernel;
-        let kuu = DMatrix::from_fn(m, m, |a, b| {
-            let za = &z_scaled[a * INPUT_DIM..(a + 1) * INPUT_DIM];
+        // K_uu is symmetric, and (z_a − z_b)² = (z_b − z_a)² exactly: one evaluation per pair.
+        let mut kuu = DMatrix::<f64>::zeros(m, m);
+        for b in 0..m {
             let zb = &z_scaled[b * INPUT_DIM..(b + 1) * INPUT_DIM];
-            let u: f64 = (0..INPUT_DIM).map(|d| (za[d] - zb[d]).powi(2)).sum();
-            o.variance * kind.f(u) + if a == b { o.jitter } else { 0.0 }
-        });
+            for a in b..m {
+                let za = &z_scaled[a * INPUT_DIM..(a + 1) * INPUT_DIM];
+                let u: f64 = (0..INPUT_DIM).map(|d| (za[d] - zb[d]).powi(2)).sum();
+                let v = o.variance * kind.f(u);
+                kuu[(a, b)] = v;
+                kuu[(b, a)] = v;
+            }
+            kuu[(b, b)] += o.jitter;
+        }
         let chol = kuu.cholesky().ok_or_else(|| GpError::NotPositiveDefinite {
             name: c.name.to_string(),
             what: format!("{at}: K_uu + jitter·I (duplicate inducing points or too little jitter)"),
         })?;
-        let l = chol.l();
+        let l = chol.unpack();
         // A pivot this small is a numerically singular K_uu: the factor would amplify
         // rounding into the prediction by ~1/pivot.
         let min_pivot2 = (0..m)
@@ -887,39 +937,28 @@ impl OutputModel {
                 ),
             });
         }
-        let linv = l
-            .solve_lower_triangular(&DMatrix::identity(m, m))
-            .ok_or_else(|| GpError::NotPositiveDefinite {
-                name: c.name.to_string(),
-                what: format!("{at}: chol(K_uu)"),
-            })?;
+        // X = L⁻¹ row by row (zeros above the diagonal skipped); column-major storage of
+        // X by rows is Xᵀ.
+        let xt = DMatrix::from_vec(m, m, lower_inverse_rows(l.as_slice(), m));
         let q_mean = DVector::from_column_slice(&o.q_mean);
-        let linv_t = linv.transpose();
-        let alpha = &linv_t * &q_mean;
-        // Q = L⁻ᵀ (I − L_S L_Sᵀ) L⁻¹ = L⁻ᵀL⁻¹ − TᵀT with T = L_Sᵀ L⁻¹ (plain products:
-        // they go to the blocked GEMM, the transposed-product helpers do not).
-        let t = q_chol.transpose() * &linv;
-        let q = &linv_t * &linv - t.transpose() * &t;
-        // Row i holds columns 4⌊i/4⌋ .. m_pad (zeros left of the diagonal and past m), so
-        // every row is whole 4-lane vectors starting at an aligned column of `k`.
+        let alpha = &xt * &q_mean;
+        let q = variance_form(&xt, &q_chol);
+        let q_packed = pack_upper(&q, m);
         let m_pad = m.div_ceil(4) * 4;
-        let mut q_packed = Vec::with_capacity(m * (m_pad + 4) / 2);
-        for i in 0..m {
-            for jj in (i & !3)..m_pad {
-                q_packed.push(match jj {
-                    _ if jj < i || jj >= m => 0.0,
-                    _ if jj == i => 0.5 * q[(i, i)],
-                    _ => 0.5 * (q[(i, jj)] + q[(jj, i)]),
-                });
-            }
-        }
         let mut alpha = alpha.as_slice().to_vec();
         alpha.resize(m_pad, 0.0);
+        let mut z_t = vec![0.0; INPUT_DIM * m_pad];
+        for (i, zi) in z_scaled.chunks_exact(INPUT_DIM).enumerate() {
+            for d in 0..INPUT_DIM {
+                z_t[d * m_pad + i] = zi[d];
+            }
+        }
         Ok(OutputModel {
             kind,
             variance: o.variance,
             inv_ls,
             z_scaled,
+            z_t,
             alpha,
             m,
             q_packed,
@@ -935,99 +974,514 @@ impl OutputModel {
         })
     }
 
-    /// `k(Z, x)` into `k`.
+    /// `k(Z, x)` into `k`: `m` kernel values, then zeros up to the padded length.
     fn kernel_vector(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.inv_ls[d]);
         k.clear();
-        k.reserve(self.alpha.len());
-        for z in self.z_scaled.chunks_exact(INPUT_DIM) {
-            let mut u = 0.0;
-            for d in 0..INPUT_DIM {
-                let t = z[d] - xs[d];
-                u += t * t;
-            }
-            k.push(self.variance * self.kind.f(u));
-        }
         k.resize(self.alpha.len(), 0.0);
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { kernel_vector_avx2(self, &xs, k) };
+            return;
+        }
+        kernel_vector_generic(self, &xs, k);
+    }
+
+    /// [`OutputModel::predict`] on the portable path (no SIMD), for the tests.
+    #[cfg(test)]
+    fn predict_generic(&self, xn: &[f64; INPUT_DIM]) -> (f64, f64) {
+        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.inv_ls[d]);
+        let mut k = vec![0.0; self.alpha.len()];
+        kernel_vector_generic(self, &xs, &mut k);
+        let mean = self.mean_constant + dot(&k, &self.alpha);
+        let quad = packed_quad_generic(&self.q_packed, &k);
+        (mean, (self.prior_var - quad).max(0.0))
     }
 
     /// Normalised mean and latent variance; `k` is scratch space.
     fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) -> (f64, f64) {
         self.kernel_vector(xn, k);
         let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = packed_quad(&self.q_packed, k, self.m);
+        let quad = packed_quad(&self.q_packed, k);
         (mean, (self.prior_var - quad).max(0.0))
     }
 }
 
-fn dot_generic(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+/// Row-major `X = L⁻¹` of a lower-triangular `L` given column-major (`l[k·m + i] = L_ik`,
+/// nalgebra's storage; entries above the diagonal are not read). Row `i` is
+/// `(e_i − Σ_{k<i} L_ik X_k)/L_ii` with the sum taken in ascending `k`: the same
+/// operations, in the same order, as forward substitution on the columns of the identity
+/// (nalgebra's `solve_lower_triangular`), so the result is bitwise the same (a test checks
+/// it), with `m³/6` multiply-subtracts instead of `m³/2`: rows of `X` are zero past their
+/// diagonal and are never touched there.
+fn lower_inverse_rows(l: &[f64], m: usize) -> Vec<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { lower_inverse_rows_avx2(l, m) };
+    }
+    lower_inverse_rows_body(l, m)
 }
 
-fn packed_quad_generic(q: &[f64], k: &[f64], m: usize) -> f64 {
-    let m_pad = k.len();
-    let mut off = 0;
-    let mut acc = 0.0;
+/// [`lower_inverse_rows_body`] compiled for AVX2 (same operations, wider vectors; no FMA
+/// contraction, which Rust never does on its own).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn lower_inverse_rows_avx2(l: &[f64], m: usize) -> Vec<f64> {
+    lower_inverse_rows_body(l, m)
+}
+
+#[inline(always)]
+fn lower_inverse_rows_body(l: &[f64], m: usize) -> Vec<f64> {
+    assert_eq!(l.len(), m * m);
+    let mut x = vec![0.0; m * m];
+    let mut row = vec![0.0; m];
     for i in 0..m {
-        let start = i & !3;
-        let len = m_pad - start;
-        acc += k[i] * dot_generic(&q[off..off + len], &k[start..]);
-        off += len;
+        let (done, rest) = x.split_at_mut(i * m);
+        let acc = &mut rest[..=i];
+        acc[i] = 1.0;
+        // Row i of L left of the diagonal.
+        for (k, v) in row[..i].iter_mut().enumerate() {
+            *v = l[k * m + i];
+        }
+        let li = &row[..i];
+        let mut k = 0;
+        // Four rows of X per pass over `acc`; each element still subtracts the terms in
+        // ascending k (rows are zero past their diagonal, so the short rows add exact
+        // zeros).
+        while k + 4 <= i {
+            let n = k + 4;
+            let (l0, l1, l2, l3) = (li[k], li[k + 1], li[k + 2], li[k + 3]);
+            let r0 = &done[k * m..k * m + n];
+            let r1 = &done[(k + 1) * m..(k + 1) * m + n];
+            let r2 = &done[(k + 2) * m..(k + 2) * m + n];
+            let r3 = &done[(k + 3) * m..(k + 3) * m + n];
+            for ((((a, &v0), &v1), &v2), &v3) in acc[..n].iter_mut().zip(r0).zip(r1).zip(r2).zip(r3)
+            {
+                *a = (((*a - l0 * v0) - l1 * v1) - l2 * v2) - l3 * v3;
+            }
+            k = n;
+        }
+        while k < i {
+            let lk = li[k];
+            for (a, &v) in acc[..=k].iter_mut().zip(&done[k * m..=k * m + k]) {
+                *a -= lk * v;
+            }
+            k += 1;
+        }
+        let d = l[i * m + i];
+        for a in acc.iter_mut() {
+            *a /= d;
+        }
+    }
+    x
+}
+
+/// The transpose of a square column-major matrix, as a view (no copy). Only ever the
+/// right operand of a product: nalgebra's small-matrix product path (any dimension ≤ 5)
+/// walks a left operand's columns as if they were contiguous.
+fn transposed(a: &DMatrix<f64>) -> MatrixView<'_, f64, Dyn, Dyn, Dyn, Dyn> {
+    let m = a.nrows();
+    assert_eq!(a.ncols(), m);
+    MatrixView::from_slice_with_strides_generic(a.as_slice(), Dyn(m), Dyn(m), Dyn(m), Dyn(1))
+}
+
+/// `Q = XᵀX − TᵀT` with `X = L⁻¹`, `T = L_Sᵀ X` (module docs: `Q = L⁻ᵀ (I − S) L⁻¹`),
+/// from `U = Xᵀ` (upper triangular) and `L_S` (lower): `Q = U Uᵀ − W Wᵀ` with `W = Tᵀ =
+/// U L_S`. Block products on [`FACTOR_BLOCK`]² tiles, each one GEMM, skipping the tiles
+/// that the triangular shapes make zero, and only the tiles of `Q` on and above the
+/// diagonal (the others are left zero): about 1.3 dense `m³` products instead of three.
+fn variance_form(u: &DMatrix<f64>, ls: &DMatrix<f64>) -> DMatrix<f64> {
+    let m = u.nrows();
+    let tiles: Vec<(usize, usize)> = (0..m)
+        .step_by(FACTOR_BLOCK)
+        .map(|s| (s, (m - s).min(FACTOR_BLOCK)))
+        .collect();
+    // W[I][J] = Σ_{K ≥ max(I, J)} U[I][K] L_S[K][J].
+    let mut w = DMatrix::zeros(m, m);
+    for (bi, &(ri, ni)) in tiles.iter().enumerate() {
+        for (bj, &(rj, nj)) in tiles.iter().enumerate() {
+            let mut wb = w.view_mut((ri, rj), (ni, nj));
+            for &(rk, nk) in &tiles[bi.max(bj)..] {
+                wb.gemm(
+                    1.0,
+                    &u.view((ri, rk), (ni, nk)),
+                    &ls.view((rk, rj), (nk, nj)),
+                    1.0,
+                );
+            }
+        }
+    }
+    let (u_t, w_t) = (transposed(u), transposed(&w));
+    // Q[I][J], I ≤ J: Σ_{K ≥ J} U[I][K] Uᵀ[K][J] − Σ_K W[I][K] Wᵀ[K][J].
+    let mut q = DMatrix::zeros(m, m);
+    for (bi, &(ri, ni)) in tiles.iter().enumerate() {
+        for (bj, &(rj, nj)) in tiles.iter().enumerate().skip(bi) {
+            let mut qb = q.view_mut((ri, rj), (ni, nj));
+            for &(rk, nk) in &tiles[bj..] {
+                qb.gemm(
+                    1.0,
+                    &u.view((ri, rk), (ni, nk)),
+                    &u_t.view((rk, rj), (nk, nj)),
+                    1.0,
+                );
+            }
+            for &(rk, nk) in &tiles {
+                qb.gemm(
+                    -1.0,
+                    &w.view((ri, rk), (ni, nk)),
+                    &w_t.view((rk, rj), (nk, nj)),
+                    1.0,
+                );
+            }
+        }
+    }
+    q
+}
+
+/// Packs the upper triangle of the symmetric `m × m` `q` for [`packed_quad`]: the
+/// off-diagonal entries as they are, the diagonal halved, zeros below the diagonal and
+/// past `m`, so that `kᵀ q k = 2 Σ_{i ≤ j} q'_ij k_i k_j`. Rows go in blocks of four
+/// (rows `4b .. 4b+4`, `m` padded to a multiple of 4); a block holds columns `4b ..
+/// m_pad` as 4-column tiles, and a tile is the four rows' four entries, row after row:
+/// one sequential stream in the order the quadratic form reads it.
+fn pack_upper(q: &DMatrix<f64>, m: usize) -> Vec<f64> {
+    let nb = m.div_ceil(4);
+    let mut packed = Vec::with_capacity(8 * nb * (nb + 1));
+    for b in 0..nb {
+        for tile in b..nb {
+            for i in 4 * b..4 * b + 4 {
+                for jj in 4 * tile..4 * tile + 4 {
+                    packed.push(match jj {
+                        _ if i >= m || jj >= m || jj < i => 0.0,
+                        _ if jj == i => 0.5 * q[(i, i)],
+                        _ => q[(i, jj)],
+                    });
+                }
+            }
+        }
+    }
+    packed
+}
+
+/// Whether the AVX2/FMA kernels can run (the result is cached by the standard library).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// The kernel vector with the scalar `exp` (and the row-major inducing points).
+fn kernel_vector_generic(o: &OutputModel, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    for (kv, z) in k.iter_mut().zip(o.z_scaled.chunks_exact(INPUT_DIM)) {
+        let mut u = 0.0;
+        for d in 0..INPUT_DIM {
+            let t = z[d] - xs[d];
+            u += t * t;
+        }
+        *kv = o.variance * o.kind.f(u);
+    }
+}
+
+/// `1/n!`, the Taylor coefficients of `exp` up to degree 13 ([`exp_avx2`]).
+const INV_FACTORIAL: [f64; 14] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5040.0,
+    1.0 / 40320.0,
+    1.0 / 362880.0,
+    1.0 / 3628800.0,
+    1.0 / 39916800.0,
+    1.0 / 479001600.0,
+    1.0 / 6227020800.0,
+];
+
+/// Largest `|x|` [`exp_avx2`] handles; outside (and for NaN) the scalar `exp` is used.
+/// `e^-700 ≈ 1e-304` is still a normal number.
+const EXP_SIMD_MAX_ABS: f64 = 700.0;
+
+/// `e^x` on four lanes, all of which have `|x| ≤ EXP_SIMD_MAX_ABS` (the caller checks):
+/// `x = n ln2 + r` with `n` the nearest integer to `x/ln2` and `ln2` split in two parts
+/// (the products are exact in the FMA), `|r| ≤ ln2/2`; `e^r` by its Taylor series to
+/// degree 13 (truncation ≤ 6e-18 relative) in Horner form, `1 + (r + r²·p(r))` last;
+/// times `2^n` built in the exponent bits. The tests find it within 1 ulp of the scalar
+/// `exp` (they allow 2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    const LN2_HI: f64 = std::f64::consts::LN_2;
+    // ln 2 − LN2_HI.
+    const LN2_LO: f64 = 2.319_046_813_846_299_6e-17;
+    // 1.5·2^52: adding it rounds to an integer and leaves the integer in the low bits.
+    const ROUND: f64 = 6755399441055744.0;
+    let shifted = _mm256_fmadd_pd(
+        x,
+        _mm256_set1_pd(std::f64::consts::LOG2_E),
+        _mm256_set1_pd(ROUND),
+    );
+    let n = _mm256_sub_pd(shifted, _mm256_set1_pd(ROUND));
+    let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_HI), x);
+    let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_LO), r);
+    let mut p = _mm256_set1_pd(INV_FACTORIAL[13]);
+    for &c in INV_FACTORIAL[2..13].iter().rev() {
+        p = _mm256_fmadd_pd(p, r, _mm256_set1_pd(c));
+    }
+    let y = _mm256_add_pd(
+        _mm256_fmadd_pd(p, _mm256_mul_pd(r, r), r),
+        _mm256_set1_pd(1.0),
+    );
+    // 2^n: (n + 1023) in the exponent field (n + 1023 ∈ [13, 2033] for |x| ≤ 700).
+    let two_n = _mm256_slli_epi64::<52>(_mm256_add_epi64(
+        _mm256_castpd_si256(shifted),
+        _mm256_set1_epi64x(1023),
+    ));
+    _mm256_mul_pd(y, _mm256_castsi256_pd(two_n))
+}
+
+/// Whether every lane has `|x| ≤ EXP_SIMD_MAX_ABS` (false for NaN).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2_in_range(x: std::arch::x86_64::__m256d) -> bool {
+    use std::arch::x86_64::*;
+    let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
+    let ok = _mm256_cmp_pd::<_CMP_LE_OQ>(abs, _mm256_set1_pd(EXP_SIMD_MAX_ABS));
+    _mm256_movemask_pd(ok) == 0b1111
+}
+
+/// Four kernel values `k(z_c.., x)`, `c .. c + 4`, from the column-major inducing points
+/// (`z_t`; lanes past `m` are not zeroed), with [`exp_avx2`]. The squared distance and the
+/// Matérn polynomial are the scalar code's operations in the scalar code's order; only
+/// `exp` differs (≈ 1 ulp). A group with an argument out of the vector `exp`'s range (an
+/// input far from these inducing points, or not finite) is done by the scalar code.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn kernel_group_avx2(
+    o: &OutputModel,
+    xv: &[std::arch::x86_64::__m256d; INPUT_DIM],
+    m_pad: usize,
+    c: usize,
+) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    debug_assert!(c + 4 <= m_pad && o.z_t.len() == INPUT_DIM * m_pad);
+    let zp = o.z_t.as_ptr();
+    let mut u = _mm256_setzero_pd();
+    for d in 0..INPUT_DIM {
+        // SAFETY (caller): c + 4 ≤ m_pad and z_t has INPUT_DIM·m_pad entries.
+        let t = _mm256_sub_pd(_mm256_loadu_pd(zp.add(d * m_pad + c)), xv[d]);
+        u = _mm256_add_pd(u, _mm256_mul_pd(t, t));
+    }
+    let f = match o.kind {
+        KernelKind::Se => {
+            let x = _mm256_mul_pd(_mm256_set1_pd(-0.5), u);
+            exp_avx2_in_range(x).then(|| exp_avx2(x))
+        }
+        KernelKind::Matern52 => {
+            let r = _mm256_sqrt_pd(_mm256_mul_pd(_mm256_set1_pd(5.0), u));
+            let x = _mm256_xor_pd(r, _mm256_set1_pd(-0.0));
+            exp_avx2_in_range(x).then(|| {
+                let poly = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_set1_pd(1.0), r),
+                    _mm256_div_pd(_mm256_mul_pd(r, r), _mm256_set1_pd(3.0)),
+                );
+                _mm256_mul_pd(poly, exp_avx2(x))
+            })
+        }
+    };
+    match f {
+        Some(f) => _mm256_mul_pd(_mm256_set1_pd(o.variance), f),
+        None => {
+            let mut lanes = [0.0; 4];
+            _mm256_storeu_pd(lanes.as_mut_ptr(), u);
+            for v in &mut lanes {
+                *v = o.variance * o.kind.f(*v);
+            }
+            _mm256_loadu_pd(lanes.as_ptr())
+        }
+    }
+}
+
+/// `xs` in every lane, one vector per input.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn broadcast_inputs(xs: &[f64; INPUT_DIM]) -> [std::arch::x86_64::__m256d; INPUT_DIM] {
+    use std::arch::x86_64::*;
+    let mut xv = [_mm256_setzero_pd(); INPUT_DIM];
+    for d in 0..INPUT_DIM {
+        xv[d] = _mm256_set1_pd(xs[d]);
+    }
+    xv
+}
+
+/// The kernel vector with [`kernel_group_avx2`] (`k.len()` = `m_pad`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_vector_avx2(o: &OutputModel, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    let xv = broadcast_inputs(xs);
+    for (c, out) in (0..m_pad).step_by(4).zip(k.chunks_exact_mut(4)) {
+        // SAFETY: c + 4 ≤ m_pad (asserted layout); `out` has four entries.
+        _mm256_storeu_pd(out.as_mut_ptr(), kernel_group_avx2(o, &xv, m_pad, c));
+    }
+    for kv in &mut k[o.m..] {
+        *kv = 0.0;
+    }
+}
+
+/// How far ahead (in `f64`, 2 KiB) the quadratic form prefetches `Q` into L1. The loop
+/// is bound by the L2 → L1 bandwidth (`Q` is ~365 KB per output, beyond L1, within L2),
+/// and the hardware prefetchers alone leave part of it unused.
+#[cfg(target_arch = "x86_64")]
+const QUAD_PREFETCH_AHEAD: usize = 256;
+
+/// Block `b` of the quadratic form (rows `4b .. 4b+4`, tiles `b .. nb`) read from `qp`
+/// on: `tot[r] += k_{4b+r} · (row 4b+r of Q')·k`, lane-wise. Each 4-lane load of `k` serves
+/// the four rows' tiles, and two tiles per step keep eight independent FMA chains in
+/// flight (one chain per row would be bound by the FMA latency). Returns the pointer past
+/// the block.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn quad_block_avx2(
+    qp: *const f64,
+    k: &[f64],
+    b: usize,
+    tot: &mut [std::arch::x86_64::__m256d; 4],
+) -> *const f64 {
+    use std::arch::x86_64::*;
+    // SAFETY (caller): `qp` points at block b, 16·(nb − b) readable entries; k has 4·nb.
+    let nb = k.len() / 4;
+    let kp = k.as_ptr();
+    let mut qp = qp;
+    let mut a = [_mm256_setzero_pd(); 8];
+    let mut c = b;
+    while c + 2 <= nb {
+        for line in 0..4 {
+            // A prefetch never faults; the address may lie past the end of `Q`.
+            _mm_prefetch::<_MM_HINT_T0>(
+                qp.wrapping_add(QUAD_PREFETCH_AHEAD + 8 * line) as *const i8
+            );
+        }
+        let k0 = _mm256_loadu_pd(kp.add(4 * c));
+        let k1 = _mm256_loadu_pd(kp.add(4 * c + 4));
+        for r in 0..4 {
+            a[r] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(4 * r)), k0, a[r]);
+            a[r + 4] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(16 + 4 * r)), k1, a[r + 4]);
+        }
+        qp = qp.add(32);
+        c += 2;
+    }
+    if c < nb {
+        let k0 = _mm256_loadu_pd(kp.add(4 * c));
+        for r in 0..4 {
+            a[r] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(4 * r)), k0, a[r]);
+        }
+        qp = qp.add(16);
+    }
+    for r in 0..4 {
+        tot[r] = _mm256_fmadd_pd(
+            _mm256_set1_pd(k[4 * b + r]),
+            _mm256_add_pd(a[r], a[r + 4]),
+            tot[r],
+        );
+    }
+    qp
+}
+
+/// The horizontal sum of four vectors.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn hsum4_avx2(v: &[std::arch::x86_64::__m256d; 4]) -> f64 {
+    use std::arch::x86_64::*;
+    let t = _mm256_add_pd(_mm256_add_pd(v[0], v[1]), _mm256_add_pd(v[2], v[3]));
+    let mut lanes = [0.0f64; 4];
+    _mm256_storeu_pd(lanes.as_mut_ptr(), t);
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3])
+}
+
+/// `kᵀ Q k` block by block with [`quad_block_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn packed_quad_avx2(q: &[f64], k: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && q.len() == packed_len(m_pad));
+    let mut qp = q.as_ptr();
+    let mut tot = [_mm256_setzero_pd(); 4];
+    for b in 0..m_pad / 4 {
+        // SAFETY: the blocks are read in their packed order and add up to q.len().
+        qp = quad_block_avx2(qp, k, b, &mut tot);
+    }
+    2.0 * hsum4_avx2(&tot)
+}
+
+/// Number of `f64` in [`pack_upper`]'s layout for `k.len() = m_pad`.
+fn packed_len(m_pad: usize) -> usize {
+    let nb = m_pad / 4;
+    8 * nb * (nb + 1)
+}
+
+/// `kᵀ Q k` block by block, portable (the same tiles as [`quad_block_avx2`]).
+fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
+    let nb = k.len() / 4;
+    assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
+    let mut tiles = q.chunks_exact(16);
+    let mut acc = 0.0;
+    for b in 0..nb {
+        let mut rows = [0.0; 4];
+        for kt in k[4 * b..].chunks_exact(4) {
+            let tile = tiles.next().expect("length checked");
+            for (r, row) in rows.iter_mut().zip(tile.chunks_exact(4)) {
+                *r += dot4(row, kt);
+            }
+        }
+        acc += dot4(&rows, &k[4 * b..4 * b + 4]);
     }
     2.0 * acc
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn packed_quad_avx2(q: &[f64], k: &[f64], m: usize) -> f64 {
-    use std::arch::x86_64::*;
-    let m_pad = k.len();
-    debug_assert_eq!(m_pad % 4, 0);
-    let mut total = _mm256_setzero_pd();
-    let mut off = 0;
-    for i in 0..m {
-        let start = i & !3;
-        let len = m_pad - start;
-        assert!(off + len <= q.len());
-        // SAFETY: `off + len ≤ q.len()` (asserted) and `start + len = m_pad = k.len()`;
-        // `len` is a multiple of 4, so every 4-lane load is in bounds.
-        let (qp, kp) = (q.as_ptr().add(off), k.as_ptr().add(start));
-        let (mut a0, mut a1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
-        let mut c = 0;
-        while c + 8 <= len {
-            a0 = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(c)), _mm256_loadu_pd(kp.add(c)), a0);
-            a1 = _mm256_fmadd_pd(
-                _mm256_loadu_pd(qp.add(c + 4)),
-                _mm256_loadu_pd(kp.add(c + 4)),
-                a1,
-            );
-            c += 8;
-        }
-        if c < len {
-            a0 = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(c)), _mm256_loadu_pd(kp.add(c)), a0);
-        }
-        total = _mm256_fmadd_pd(_mm256_set1_pd(k[i]), _mm256_add_pd(a0, a1), total);
-        off += len;
-    }
-    let mut lanes = [0.0f64; 4];
-    _mm256_storeu_pd(lanes.as_mut_ptr(), total);
-    2.0 * ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
+#[inline(always)]
+fn dot4(a: &[f64], b: &[f64]) -> f64 {
+    (a[0] * b[0] + a[1] * b[1]) + (a[2] * b[2] + a[3] * b[3])
 }
 
-/// `kᵀ Q k` for `Q` packed as in `OutputModel::q_packed` (`k` zero-padded to a multiple of
-/// 4, `m` real entries); AVX2/FMA when the CPU has it.
-fn packed_quad(q: &[f64], k: &[f64], m: usize) -> f64 {
+/// `kᵀ Q k` for `Q` packed by [`pack_upper`] (`k` zero-padded to a multiple of 4);
+/// AVX2/FMA when the CPU has it.
+fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if has_avx2_fma() {
         // SAFETY: the CPU supports the features the function was compiled for.
-        return unsafe { packed_quad_avx2(q, k, m) };
+        return unsafe { packed_quad_avx2(q, k) };
     }
-    packed_quad_generic(q, k, m)
+    packed_quad_generic(q, k)
 }
 
-/// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`).
+/// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`), four partial sums.
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    dot_generic(a, b)
+    let mut s = [0.0; 4];
+    for (x, y) in a.chunks_exact(4).zip(b.chunks_exact(4)) {
+        for l in 0..4 {
+            s[l] += x[l] * y[l];
+        }
+    }
+    let tail: f64 = a
+        .chunks_exact(4)
+        .remainder()
+        .iter()
+        .zip(b.chunks_exact(4).remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
 }
 
 /// The paper's variance gate (eq. in section III-C).
@@ -1350,20 +1804,246 @@ mod tests {
 
     #[test]
     fn fast_prediction_equals_naive() {
-        for kind in [KernelKind::Se, KernelKind::Matern52] {
-            let model = GpModel::from_file(random_model(40, 1, kind), "t").unwrap();
-            let mut rng = ChaCha8Rng::seed_from_u64(9);
-            for _ in 0..50 {
-                let x: [f64; 7] = std::array::from_fn(|d| {
-                    model.input_mean[d] + rng.random_range(-3.0..3.0) / model.input_inv_scale[d]
-                });
-                let a = model.predict(&x);
-                let b = model.predict_naive(&x);
-                for j in 0..3 {
-                    assert!((a.mean_m[j] - b.mean_m[j]).abs() <= 1e-10 * (1.0 + b.mean_m[j].abs()));
-                    assert!((a.var_m2[j] - b.var_m2[j]).abs() <= 1e-9 * b.var_m2[j].max(1e-8));
+        // Sizes around the 4-lane packing and the 64-wide factorisation tiles.
+        for m in [1, 2, 3, 4, 5, 17, 40, 63, 64, 65, 130] {
+            for kind in [KernelKind::Se, KernelKind::Matern52] {
+                let model = GpModel::from_file(random_model(m, 1 + m as u64, kind), "t").unwrap();
+                let mut rng = ChaCha8Rng::seed_from_u64(9);
+                for _ in 0..50 {
+                    let x: [f64; 7] = std::array::from_fn(|d| {
+                        model.input_mean[d] + rng.random_range(-3.0..3.0) / model.input_inv_scale[d]
+                    });
+                    let a = model.predict(&x);
+                    let b = model.predict_naive(&x);
+                    for j in 0..3 {
+                        assert!(
+                            (a.mean_m[j] - b.mean_m[j]).abs() <= 1e-10 * (1.0 + b.mean_m[j].abs()),
+                            "m = {m}, {kind:?}: mean {} vs {}",
+                            a.mean_m[j],
+                            b.mean_m[j]
+                        );
+                        assert!(
+                            (a.var_m2[j] - b.var_m2[j]).abs() <= 1e-9 * b.var_m2[j].max(1e-8),
+                            "m = {m}, {kind:?}: variance {} vs {}",
+                            a.var_m2[j],
+                            b.var_m2[j]
+                        );
+                    }
+                    assert_eq!(a.coverage, b.coverage);
+                    // The portable path (no SIMD) gives the same prediction.
+                    let xn = model.normalise(&x);
+                    for (j, o) in model.outputs.iter().enumerate() {
+                        let (mu, var) = o.predict_generic(&xn);
+                        let (mu, var) = (
+                            o.output_mean + o.output_scale * mu,
+                            o.output_scale * o.output_scale * var,
+                        );
+                        assert!((mu - a.mean_m[j]).abs() <= 1e-12 * (1.0 + mu.abs()));
+                        assert!((var - a.var_m2[j]).abs() <= 1e-10 * var.max(1e-8));
+                    }
                 }
-                assert_eq!(a.coverage, b.coverage);
+            }
+        }
+    }
+
+    /// How many representable doubles apart two finite doubles of the same sign are.
+    fn ulps(a: f64, b: f64) -> u64 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp4(x: [f64; 4]) -> ([f64; 4], bool) {
+        use std::arch::x86_64::*;
+        let v = _mm256_loadu_pd(x.as_ptr());
+        let mut y = [0.0; 4];
+        _mm256_storeu_pd(y.as_mut_ptr(), exp_avx2(v));
+        (y, exp_avx2_in_range(v))
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_exp_is_within_two_ulp_of_the_scalar_exp() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let ln2 = std::f64::consts::LN_2;
+        let lim = EXP_SIMD_MAX_ABS;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut xs = vec![0.0, -0.0, 1e-300, -1e-300, 1e-17, -1e-17, lim, -lim];
+        // The ends of the reduction interval, where |r| is largest.
+        for n in -1010..=1010 {
+            for x in [(n as f64 + 0.5) * ln2, n as f64 * ln2]
+                .into_iter()
+                .filter(|x| *x != 0.0)
+            {
+                for y in [
+                    x,
+                    f64::from_bits(x.to_bits() + 1),
+                    f64::from_bits(x.to_bits() - 1),
+                ] {
+                    if y.abs() <= lim {
+                        xs.push(y);
+                    }
+                }
+            }
+        }
+        xs.extend((0..200_000).map(|_| rng.random_range(-lim..=lim)));
+        // The kernels' typical arguments.
+        xs.extend((0..200_000).map(|_| rng.random_range(-20.0..=0.0)));
+        let mut worst = 0;
+        for chunk in xs.chunks(4) {
+            let mut x = [0.0; 4];
+            x[..chunk.len()].copy_from_slice(chunk);
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            let (y, in_range) = unsafe { exp4(x) };
+            assert!(in_range);
+            for l in 0..chunk.len() {
+                worst = worst.max(ulps(y[l], x[l].exp()));
+            }
+        }
+        assert!(worst <= 2, "SIMD exp is {worst} ulp from the scalar exp");
+        // Out-of-range and NaN lanes send the group to the scalar code.
+        for bad in [-lim * 1.001, lim * 1.001, f64::NAN, f64::NEG_INFINITY] {
+            // SAFETY: as above.
+            let (_, in_range) = unsafe { exp4([0.0, bad, -1.0, -2.0]) };
+            assert!(!in_range, "{bad}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_kernel_vector_matches_the_scalar_one() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let mut worst = 0;
+        for m in [1, 2, 3, 4, 5, 17, 300] {
+            for kind in [KernelKind::Se, KernelKind::Matern52] {
+                let model = GpModel::from_file(random_model(m, 11 + m as u64, kind), "t").unwrap();
+                let mut rng = ChaCha8Rng::seed_from_u64(m as u64);
+                for trial in 0..40 {
+                    // Far inputs take the scalar fallback for some or all groups.
+                    let xn: [f64; INPUT_DIM] = match trial {
+                        0 => [1e3; INPUT_DIM],
+                        1 => [40.0; INPUT_DIM],
+                        2 => [25.0; INPUT_DIM],
+                        3 => [f64::NAN; INPUT_DIM],
+                        _ => std::array::from_fn(|_| rng.random_range(-3.0..3.0)),
+                    };
+                    for o in &model.outputs {
+                        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * o.inv_ls[d]);
+                        let mut a = vec![1.0; o.alpha.len()];
+                        let mut b = vec![0.0; o.alpha.len()];
+                        // SAFETY: the CPU has AVX2 and FMA (checked above).
+                        unsafe { kernel_vector_avx2(o, &xs, &mut a) };
+                        kernel_vector_generic(o, &xs, &mut b);
+                        for i in 0..o.m {
+                            if b[i].is_nan() {
+                                assert!(a[i].is_nan());
+                            } else {
+                                worst = worst.max(ulps(a[i], b[i]));
+                            }
+                        }
+                        assert!(a[o.m..].iter().all(|v| *v == 0.0));
+                    }
+                }
+            }
+        }
+        assert!(
+            worst <= 4,
+            "SIMD kernel vector is {worst} ulp from the scalar one"
+        );
+    }
+
+    #[test]
+    fn packed_quad_matches_the_dense_form() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for m in [1, 2, 3, 4, 5, 7, 8, 9, 16, 17, 31, 33, 64, 65, 100, 300] {
+            let a = DMatrix::from_fn(m, m, |_, _| rng.random_range(-1.0..1.0));
+            let q = &a + a.transpose();
+            let m_pad = m.div_ceil(4) * 4;
+            let packed = pack_upper(&q, m);
+            assert_eq!(packed.len(), packed_len(m_pad));
+            let mut k: Vec<f64> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+            k.resize(m_pad, 0.0);
+            let (mut dense, mut scale) = (0.0, 0.0);
+            for i in 0..m {
+                for j in 0..m {
+                    let t = k[i] * q[(i, j)] * k[j];
+                    dense += t;
+                    scale += t.abs();
+                }
+            }
+            let generic = packed_quad_generic(&packed, &k);
+            assert!(
+                (generic - dense).abs() <= 1e-13 * scale,
+                "m = {m}: {generic} vs {dense}"
+            );
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA.
+                let simd = unsafe { packed_quad_avx2(&packed, &k) };
+                assert!(
+                    (simd - dense).abs() <= 1e-13 * scale,
+                    "m = {m}: {simd} vs {dense}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn lower_inverse_is_bitwise_forward_substitution() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for m in [1, 2, 3, 4, 5, 8, 17, 64, 65, 150] {
+            let b = DMatrix::from_fn(m, m, |_, _| rng.random_range(-1.0..1.0));
+            let spd = &b * b.transpose() + DMatrix::identity(m, m) * 0.1;
+            let l = spd.cholesky().unwrap().unpack();
+            let want = l.solve_lower_triangular(&DMatrix::identity(m, m)).unwrap();
+            for x in [
+                lower_inverse_rows(l.as_slice(), m),
+                lower_inverse_rows_body(l.as_slice(), m),
+            ] {
+                for i in 0..m {
+                    for j in 0..m {
+                        assert_eq!(
+                            x[i * m + j].to_bits(),
+                            want[(i, j)].to_bits(),
+                            "m = {m}, ({i}, {j})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn blocked_variance_form_matches_the_dense_products() {
+        for m in [1, 2, 3, 5, 17, 63, 64, 65, 130, 200] {
+            let model =
+                GpModel::from_file(random_model(m, 21 + m as u64, KernelKind::Matern52), "t")
+                    .unwrap();
+            let o = &model.outputs[0];
+            let linv = o
+                .chol_kuu
+                .solve_lower_triangular(&DMatrix::identity(m, m))
+                .unwrap();
+            let t = o.q_chol.transpose() * &linv;
+            let kinv = linv.transpose() * &linv;
+            let dense = &kinv - t.transpose() * &t;
+            let xt = DMatrix::from_vec(m, m, lower_inverse_rows(o.chol_kuu.as_slice(), m));
+            let q = variance_form(&xt, &o.q_chol);
+            let scale = kinv.amax();
+            for i in 0..m {
+                // The tiles on and above the diagonal are computed.
+                for j in (i / FACTOR_BLOCK) * FACTOR_BLOCK..m {
+                    let want = dense[(i, j)];
+                    assert!(
+                        (q[(i, j)] - want).abs() <= 1e-12 * scale,
+                        "m = {m}, ({i}, {j}): {} vs {want}",
+                        q[(i, j)]
+                    );
+                }
             }
         }
     }
