@@ -382,14 +382,14 @@ struct OutputModel {
     z_scaled: Vec<f64>,
     /// `Z/ℓ` column-major, `7 × m_pad` (`z_t[d·m_pad + i]`, zero past `m`): four inducing
     /// points per vector load in the SIMD kernel vector.
-    z_t: Vec<f64>,
+    z_t: AlignedF64,
     /// `L⁻ᵀ m`, zero-padded to `m_pad`, a multiple of 4.
     alpha: Vec<f64>,
     /// Inducing points.
     m: usize,
     /// Upper triangle of `Q`, diagonal halved, in 4 × 4 tiles (`pack_upper`), so that
     /// `kᵀQk = 2 Σ_{i ≤ j} q'_ij k_i k_j`.
-    q_packed: Vec<f64>,
+    q_packed: AlignedF64,
     /// `k(x, x) + predictive_jitter`.
     prior_var: f64,
     mean_constant: f64,
@@ -788,7 +788,7 @@ impl GpModel {
         let xn = self.normalise(x);
         let mut mean_m = Vector3::zeros();
         let mut var_m2 = Vector3::zeros();
-        let mut k = Vec::new();
+        let mut k = AlignedF64::default();
         for (j, o) in self.outputs.iter().enumerate() {
             let (mu, var) = o.predict(&xn, &mut k);
             mean_m[j] = o.output_mean + o.output_scale * mu;
@@ -805,7 +805,7 @@ impl GpModel {
     /// variance (the benchmark uses it to split the cost).
     pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
         let xn = self.normalise(x);
-        let mut k = Vec::new();
+        let mut k = AlignedF64::default();
         Vector3::from_fn(|j, _| {
             let o = &self.outputs[j];
             o.kernel_vector(&xn, &mut k);
@@ -947,7 +947,7 @@ impl OutputModel {
         let m_pad = m.div_ceil(4) * 4;
         let mut alpha = alpha.as_slice().to_vec();
         alpha.resize(m_pad, 0.0);
-        let mut z_t = vec![0.0; INPUT_DIM * m_pad];
+        let mut z_t = AlignedF64::zeros(INPUT_DIM * m_pad);
         for (i, zi) in z_scaled.chunks_exact(INPUT_DIM).enumerate() {
             for d in 0..INPUT_DIM {
                 z_t[d * m_pad + i] = zi[d];
@@ -975,10 +975,9 @@ impl OutputModel {
     }
 
     /// `k(Z, x)` into `k`: `m` kernel values, then zeros up to the padded length.
-    fn kernel_vector(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) {
+    fn kernel_vector(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.inv_ls[d]);
-        k.clear();
-        k.resize(self.alpha.len(), 0.0);
+        k.reset(self.alpha.len());
         #[cfg(target_arch = "x86_64")]
         if has_avx2_fma() {
             // SAFETY: the CPU supports the features the function was compiled for.
@@ -1000,7 +999,7 @@ impl OutputModel {
     }
 
     /// Normalised mean and latent variance; `k` is scratch space.
-    fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut Vec<f64>) -> (f64, f64) {
+    fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
         self.kernel_vector(xn, k);
         let mean = self.mean_constant + dot(k, &self.alpha);
         let quad = packed_quad(&self.q_packed, k);
@@ -1146,23 +1145,72 @@ fn variance_form(u: &DMatrix<f64>, ls: &DMatrix<f64>) -> DMatrix<f64> {
 /// (rows `4b .. 4b+4`, `m` padded to a multiple of 4); a block holds columns `4b ..
 /// m_pad` as 4-column tiles, and a tile is the four rows' four entries, row after row:
 /// one sequential stream in the order the quadratic form reads it.
-fn pack_upper(q: &DMatrix<f64>, m: usize) -> Vec<f64> {
+fn pack_upper(q: &DMatrix<f64>, m: usize) -> AlignedF64 {
     let nb = m.div_ceil(4);
-    let mut packed = Vec::with_capacity(8 * nb * (nb + 1));
+    let mut packed = AlignedF64::zeros(packed_len(4 * nb));
+    let mut at = 0;
     for b in 0..nb {
         for tile in b..nb {
             for i in 4 * b..4 * b + 4 {
                 for jj in 4 * tile..4 * tile + 4 {
-                    packed.push(match jj {
+                    packed[at] = match jj {
                         _ if i >= m || jj >= m || jj < i => 0.0,
                         _ if jj == i => 0.5 * q[(i, i)],
                         _ => q[(i, jj)],
-                    });
+                    };
+                    at += 1;
                 }
             }
         }
     }
     packed
+}
+
+/// One cache line of `f64`: the storage unit of [`AlignedF64`].
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([f64; 8]);
+
+/// A buffer of `f64` that starts on a 64-byte (cache-line) boundary, so that no 4-lane
+/// load at a multiple of 4 straddles two lines (a `Vec<f64>` from the allocator is only
+/// 16-byte aligned: half such loads would be split, which costs the bandwidth-bound
+/// quadratic form about a fifth of its speed).
+#[derive(Debug, Clone, Default)]
+struct AlignedF64 {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedF64 {
+    /// `len` zeros.
+    fn zeros(len: usize) -> AlignedF64 {
+        let mut a = AlignedF64::default();
+        a.reset(len);
+        a
+    }
+
+    /// Makes it `len` zeros, keeping the allocation when it is large enough.
+    fn reset(&mut self, len: usize) {
+        self.lines.clear();
+        self.lines.resize(len.div_ceil(8), Line([0.0; 8]));
+        self.len = len;
+    }
+}
+
+impl std::ops::Deref for AlignedF64 {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        // SAFETY: `Line` is `repr(C)` around `[f64; 8]` (size 64, no padding), so the
+        // lines are 8·lines.len() ≥ len contiguous, initialised `f64`.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f64>(), self.len) }
+    }
+}
+
+impl std::ops::DerefMut for AlignedF64 {
+    fn deref_mut(&mut self) -> &mut [f64] {
+        // SAFETY: as in `deref`, and the slice borrows `self` mutably.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f64>(), self.len) }
+    }
 }
 
 /// Whether the AVX2/FMA kernels can run (the result is cached by the standard library).
@@ -2046,6 +2094,20 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn aligned_buffer_is_cache_line_aligned_and_zeroed() {
+        let mut a = AlignedF64::zeros(13);
+        assert_eq!(a.len(), 13);
+        assert_eq!(a.as_ptr() as usize % 64, 0);
+        a[12] = 3.0;
+        a.reset(5);
+        assert_eq!(&a[..], &[0.0; 5]);
+        a.reset(300);
+        assert!(a.iter().all(|v| *v == 0.0) && a.len() == 300);
+        assert_eq!(a.as_ptr() as usize % 64, 0);
+        assert!(AlignedF64::default().is_empty());
     }
 
     #[test]
