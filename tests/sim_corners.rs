@@ -89,6 +89,8 @@ struct TurnStats {
     far: Vec<f64>,
     /// Every shape sample: time to the nearest turn (s) and squared error (m²).
     all: Vec<(f64, f64)>,
+    /// Every shape sample's error vector (m), in time order.
+    errs: Vec<Vector3<f64>>,
     /// Free-span tension range near turns and elsewhere on the shape (N).
     tension_near: (f64, f64),
     tension_far: (f64, f64),
@@ -101,6 +103,35 @@ struct TurnStats {
 
 fn rms(v: &[f64]) -> f64 {
     (v.iter().sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
+/// Share of the worst `frac` of samples (by squared error) that lie within `window_s` of a
+/// turn, and the share of all samples that do (what the first would be without spikes).
+fn worst_share_near(all: &[(f64, f64)], frac: f64, window_s: f64) -> (f64, f64) {
+    let mut by_err: Vec<&(f64, f64)> = all.iter().collect();
+    by_err.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let n = ((all.len() as f64 * frac).ceil() as usize).max(1);
+    let near = |v: &[&(f64, f64)]| v.iter().filter(|(d, _)| *d <= window_s).count() as f64;
+    (
+        near(&by_err[..n]) / n as f64,
+        near(&by_err) / all.len() as f64,
+    )
+}
+
+/// Largest norm of the error vector averaged over `n` consecutive samples (the white
+/// noise averages out, a systematic excursion stays), near turns and elsewhere (m).
+fn smoothed_peak(all: &[(f64, f64)], errs: &[Vector3<f64>], n: usize, window_s: f64) -> (f64, f64) {
+    let (mut near, mut far) = (0.0f64, 0.0f64);
+    for (i, w) in errs.windows(n).enumerate() {
+        let mean = w.iter().sum::<Vector3<f64>>() / n as f64;
+        let centre = all[i + n / 2].0;
+        if centre <= window_s {
+            near = near.max(mean.norm());
+        } else {
+            far = far.max(mean.norm());
+        }
+    }
+    (near, far)
 }
 
 fn turn_stats(spec: &FlightSpec, cfg: &SimConfig, pipe: &Pipeline, window_s: f64) -> TurnStats {
@@ -127,7 +158,9 @@ fn turn_stats(spec: &FlightSpec, cfg: &SimConfig, pipe: &Pipeline, window_s: f64
             continue;
         };
         let gt = Vector3::from(row.gt_m.expect("the simulator logs truth"));
-        let e2 = (est.catenary_m - gt).norm_squared();
+        let err = est.catenary_m - gt;
+        let e2 = err.norm_squared();
+        s.errs.push(err);
         let to_turn = turns
             .iter()
             .map(|c| (row.t_s - c).abs())
@@ -161,9 +194,9 @@ fn turn_point_error_report() {
     let pipe = Pipeline::new(cfg.pipeline);
     let window_s = 2.0;
     println!(
-        "| test flight (seed 3) | turns | RMSE ±{window_s} s of turns (m) | RMSE elsewhere (m) | ratio | RMSE ±0.5 s (m) | free tension near turns (N) | elsewhere (N) | min drone-end tension near turns (N) | max body rate near / elsewhere (°/s) |"
+        "| test flight (seed 3) | turns | RMSE ±{window_s} s of turns (m) | RMSE elsewhere (m) | ratio | RMSE ±0.5 s (m) | free tension near turns (N) | elsewhere (N) | min drone-end tension near turns (N) | max body rate near / elsewhere (°/s) | worst 1 % of samples near turns (time share near) | peak 1 s-mean error near / elsewhere (m) |"
     );
-    println!("|---|---:|---:|---:|---:|---:|---|---|---:|---|");
+    println!("|---|---:|---:|---:|---:|---:|---|---|---:|---|---|---|");
     let mut checked = 0;
     for f in campaign_flights(3)
         .into_iter()
@@ -181,8 +214,10 @@ fn turn_point_error_report() {
             .map(|(_, e2)| *e2)
             .collect();
         assert_eq!(s.all.len(), s.near.len() + s.far.len());
+        let (worst, share) = worst_share_near(&s.all, 0.01, window_s);
+        let (peak_near, peak_far) = smoothed_peak(&s.all, &s.errs, 50, window_s);
         println!(
-            "| {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.2}–{:.2} | {:.2}–{:.2} | {:.2} | {:.0} / {:.0} |",
+            "| {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.2}–{:.2} | {:.2}–{:.2} | {:.2} | {:.0} / {:.0} | {:.0} % ({:.0} %) | {:.3} / {:.3} |",
             f.name.trim_start_matches("test/"),
             n_turns,
             rms(&s.near),
@@ -196,6 +231,10 @@ fn turn_point_error_report() {
             s.drone_tension_min_near,
             s.rate_near.to_degrees(),
             s.rate_far.to_degrees(),
+            100.0 * worst,
+            100.0 * share,
+            peak_near,
+            peak_far,
         );
     }
     assert_eq!(checked, 6);
