@@ -1950,6 +1950,7 @@ mod tests {
                 worst = worst.max(ulps(y[l], x[l].exp()));
             }
         }
+        println!("SIMD exp: worst {worst} ulp from the scalar exp");
         assert!(worst <= 2, "SIMD exp is {worst} ulp from the scalar exp");
         // Out-of-range and NaN lanes send the group to the scalar code.
         for bad in [-lim * 1.001, lim * 1.001, f64::NAN, f64::NEG_INFINITY] {
@@ -1998,6 +1999,7 @@ mod tests {
                 }
             }
         }
+        println!("SIMD kernel vector: worst {worst} ulp from the scalar one");
         assert!(
             worst <= 4,
             "SIMD kernel vector is {worst} ulp from the scalar one"
