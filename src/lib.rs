@@ -1,24 +1,24 @@
 //! tetherloc: localisation of a tethered drone from its tether (closed-form catenary,
 //! analytic covariance, variance-gated sparse-GP residual correction) for PX4's EKF2.
 //!
-//! Pure math modules (`catenary`, `frames`, `pipeline`, `eval`) do no I/O and read no
-//! clock; `log` and `config` parse files; `cli` holds the offline subcommands.
+//! The modules follow the way of one sample:
+//! - [`sensors`]: pure decoders of the raw inputs (TMS frames, ADS1115 words) and their
+//!   calibration;
+//! - [`estimator`]: the pure pipeline — sample → catenary → covariance → GP → NED;
+//! - [`gp`]: the sparse-GP residual corrector, its model file and its training;
+//! - [`flightlog`]: log format v1, the offline source and sink;
+//! - [`eval`]: accuracy and consistency metrics, SVG and Markdown reports;
+//! - [`sim`]: the tether simulator and the pure part of the PX4 SITL coupling;
+//! - [`daemon`]: the tokio runtime — sources, the MAVLink link, sinks;
+//! - [`config`]: `config.toml`, raw and validated, every section;
+//! - [`cli`]: one file per subcommand (the only place with clap and anyhow).
 
-pub mod adc;
-pub mod bench;
-pub mod catenary;
 pub mod cli;
 pub mod config;
 pub mod daemon;
+pub mod estimator;
 pub mod eval;
-pub mod frames;
+pub mod flightlog;
 pub mod gp;
-pub mod gp_cli;
-pub mod gp_train;
-pub mod log;
-pub mod mavlink_out;
-pub mod pipeline;
-pub mod report;
+pub mod sensors;
 pub mod sim;
-pub mod sitl;
-pub mod tms;

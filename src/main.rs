@@ -5,7 +5,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use tetherloc::cli;
+use tetherloc::cli::offline;
 use tetherloc::config::Config;
 
 #[derive(Debug, Parser)]
@@ -25,26 +25,26 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Solve one measurement: position and covariance in the base frame.
-    Solve(cli::SolveArgs),
+    Solve(offline::SolveArgs),
     /// Run the pipeline over a flight log, one output row per sample.
-    Replay(cli::ReplayArgs),
+    Replay(offline::ReplayArgs),
     /// Accuracy and covariance consistency against ground truth.
-    Evaluate(cli::EvaluateArgs),
+    Evaluate(offline::EvaluateArgs),
     /// Train the residual GP on flight logs with ground truth.
-    Train(tetherloc::gp_cli::TrainArgs),
+    Train(tetherloc::cli::train::TrainArgs),
     /// Time GP prediction (fast vs naive) and model loading.
-    BenchGp(tetherloc::gp_cli::BenchGpArgs),
+    BenchGp(tetherloc::cli::train::BenchGpArgs),
     /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
-    Bench(tetherloc::bench::BenchArgs),
+    Bench(tetherloc::cli::bench::catenary::BenchArgs),
     /// The daemon: sensors (or --sim / --replay) → estimator → PX4 over MAVLink (or --dry-run).
     Run(tetherloc::daemon::RunArgs),
     /// Benchmark the daemon against a mock autopilot: latency, memory, CPU.
-    BenchDaemon(tetherloc::daemon::bench::BenchDaemonArgs),
+    BenchDaemon(tetherloc::cli::bench::daemon::BenchDaemonArgs),
     /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
-    Sim(tetherloc::sim::cli::SimArgs),
+    Sim(tetherloc::cli::sim::SimArgs),
     /// Close the loop on PX4 SITL: its true state moves the simulated tether, the daemon's
     /// estimate goes back as VISION_POSITION_ESTIMATE.
-    Sitl(tetherloc::sitl::SitlArgs),
+    Sitl(tetherloc::sim::sitl::SitlArgs),
 }
 
 /// sysexits.h EX_CONFIG: `tetherloc run` exits with it on a configuration error, so
@@ -76,23 +76,23 @@ fn run(cli: Cli) -> Result<()> {
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match &cli.command {
-        Command::Solve(a) => cli::solve(a, &cfg, &mut out),
-        Command::Replay(a) => cli::replay(
+        Command::Solve(a) => offline::solve(a, &cfg, &mut out),
+        Command::Replay(a) => offline::replay(
             a,
-            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
+            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
-        Command::Evaluate(a) => cli::evaluate(
+        Command::Evaluate(a) => offline::evaluate(
             a,
-            &tetherloc::gp_cli::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
+            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
-        Command::Train(a) => tetherloc::gp_cli::train(a, &cfg, &mut out),
-        Command::BenchGp(a) => tetherloc::gp_cli::bench_gp(a, &mut out),
-        Command::Bench(a) => tetherloc::bench::run(a, &mut out),
+        Command::Train(a) => tetherloc::cli::train::train(a, &cfg, &mut out),
+        Command::BenchGp(a) => tetherloc::cli::train::bench_gp(a, &mut out),
+        Command::Bench(a) => tetherloc::cli::bench::catenary::run(a, &mut out),
         Command::Run(_) | Command::Sitl(_) => unreachable!("handled above"),
-        Command::BenchDaemon(a) => tetherloc::daemon::bench::run(a, &cfg, &mut out),
-        Command::Sim(a) => tetherloc::sim::cli::run(a, &cfg.sim, &mut out),
+        Command::BenchDaemon(a) => tetherloc::cli::bench::daemon::run(a, &cfg, &mut out),
+        Command::Sim(a) => tetherloc::cli::sim::run(a, &cfg.sim, &mut out),
     }
 }
 

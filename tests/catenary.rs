@@ -8,12 +8,12 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use std::f64::consts::{FRAC_PI_2, PI};
-use tetherloc::bench::paper_jacobian;
-use tetherloc::catenary::{
+use tetherloc::cli::bench::catenary::paper_jacobian;
+use tetherloc::estimator::catenary::{
     position, position_and_jacobian, propagate, solve, SensorSigmas, SolveOptions, SolveStatus,
     TetherMeasurement,
 };
-use tetherloc::eval::{nees, CHI2_3_95};
+use tetherloc::eval::metrics::{nees, CHI2_3_95};
 
 fn meas(alpha: f64, bo: f64, bd: f64, l: f64) -> TetherMeasurement {
     TetherMeasurement {

@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use tetherloc::catenary::{position, TetherMeasurement};
-use tetherloc::log::{LogRow, LogWriter};
+use tetherloc::estimator::catenary::{position, TetherMeasurement};
+use tetherloc::flightlog::{LogRow, LogWriter};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_tetherloc"))

@@ -4,8 +4,8 @@
 use proptest::prelude::*;
 use std::path::Path;
 use tetherloc::config::Config;
-use tetherloc::log::parse_log;
-use tetherloc::tms;
+use tetherloc::flightlog::parse_log;
+use tetherloc::sensors::tms;
 
 /// Fragments that make random input look like the real thing often enough to reach deep
 /// code paths.
@@ -31,7 +31,7 @@ fn config_like() -> impl Strategy<Value = String> {
 fn log_like() -> impl Strategy<Value = String> {
     let header = prop_oneof![
         Just("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m\n".to_string()),
-        Just(format!("{}\n", tetherloc::log::COLUMNS.join(","))),
+        Just(format!("{}\n", tetherloc::flightlog::COLUMNS.join(","))),
         "[a-z_,]{0,60}\n",
     ];
     let row = "[0-9eE\\.,+\\-naNinf ]{0,80}\n";

@@ -14,8 +14,8 @@ use std::time::Duration;
 use tetherloc::config::Config;
 use tetherloc::daemon::sources::Outage;
 use tetherloc::daemon::{self, RunArgs};
-use tetherloc::log::LogRow;
-use tetherloc::pipeline::{Pipeline, Sample};
+use tetherloc::estimator::pipeline::{Pipeline, Sample};
+use tetherloc::flightlog::LogRow;
 use tetherloc::sim::FlightSim;
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
@@ -324,7 +324,7 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     let to = running.tms_addr.unwrap();
     let tx = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let good = |seq| {
-        tetherloc::tms::encode(&tetherloc::tms::TmsFrame {
+        tetherloc::sensors::tms::encode(&tetherloc::sensors::tms::TmsFrame {
             seq,
             length_counts: 4284,
             tension_raw: 350,
@@ -334,7 +334,10 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     let mut datagrams: Vec<String> = (0..5).map(good).collect();
     datagrams.push("$TMS,5,4284,350,18000,9000*00\r\n".into()); // bad checksum
     datagrams.push("garbage\n".into());
-    let short = format!("$TMS,7*{:02X}\n", tetherloc::tms::checksum(b"TMS,7"));
+    let short = format!(
+        "$TMS,7*{:02X}\n",
+        tetherloc::sensors::tms::checksum(b"TMS,7")
+    );
     datagrams.push(format!("{}{short}", good(6))); // good + malformed in one datagram
     datagrams.push("x".repeat(300));
     datagrams.extend((8..13).map(good));

@@ -4,8 +4,8 @@
 //! latent variance to 1e-6 relative; our trainer, on the same data, must reach a bound and
 //! a held-out RMSE comparable to GPy's.
 
+use tetherloc::gp::train::{train, TrainData, TrainOptions};
 use tetherloc::gp::{GpModel, ModelFile};
-use tetherloc::gp_train::{train, TrainData, TrainOptions};
 
 #[derive(serde::Deserialize)]
 struct Fixture {

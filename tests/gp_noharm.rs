@@ -6,12 +6,12 @@
 //! (`--nocapture`); the test also requires that this unprotected GP does make at least
 //! one of them worse, so the held-out set keeps exercising the mechanism.
 
-use tetherloc::cli::estimate_rows;
-use tetherloc::eval::FlightEval;
+use tetherloc::cli::offline::estimate_rows;
+use tetherloc::estimator::pipeline::{Pipeline, PipelineParams};
+use tetherloc::eval::metrics::FlightEval;
+use tetherloc::flightlog::LogRow;
+use tetherloc::gp::train::{train, TrainData, TrainOptions};
 use tetherloc::gp::{Gate, GpCorrector, GpError, GpModel};
-use tetherloc::gp_train::{train, TrainData, TrainOptions};
-use tetherloc::log::LogRow;
-use tetherloc::pipeline::{Pipeline, PipelineParams};
 use tetherloc::sim::{simulate, FlightSpec, Shape, SimConfig};
 
 fn spec(shape: Shape, size_m: f64, height_m: f64, center_m: [f64; 2], seed: u64) -> FlightSpec {

@@ -3,10 +3,10 @@
 //! catenary-only (or fails) as configured; a model of another version is refused by name.
 
 use std::path::{Path, PathBuf};
+use tetherloc::cli::train::pipeline_with_model;
 use tetherloc::config::Config;
+use tetherloc::estimator::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
 use tetherloc::gp::{self, GpCorrector, KernelKind};
-use tetherloc::gp_cli::pipeline_with_model;
-use tetherloc::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
 
 fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("tetherloc-gp-test-{}", std::process::id()));

@@ -8,9 +8,9 @@
 //! evaluate` does; the simulator itself never sees it.
 
 use nalgebra::Vector3;
+use tetherloc::cli::sim::campaign_flights;
 use tetherloc::config::Config;
-use tetherloc::pipeline::{Pipeline, Sample};
-use tetherloc::sim::cli::campaign_flights;
+use tetherloc::estimator::pipeline::{Pipeline, Sample};
 use tetherloc::sim::{FlightSim, FlightSpec, Shape, SimConfig};
 
 /// Mean free-span (true base) tension in `[t − 3 s, t − 1 s]` and `[t + 1 s, t + 3 s]`

@@ -1,6 +1,6 @@
 //! Validation of the tether simulator (issue 3 item 6): the settled lumped-mass shape
 //! against an analytic catenary through both end points (computed here, independently
-//! of `tetherloc::catenary`), energy behaviour of a hanging chain, the tension controller
+//! of `tetherloc::estimator::catenary`), energy behaviour of a hanging chain, the tension controller
 //! through a circle flight, determinism, and the honesty rule (the simulator never uses
 //! the estimator's catenary).
 
@@ -331,8 +331,8 @@ fn the_simulator_never_uses_the_estimators_catenary() {
         ("winch.rs", include_str!("../src/sim/winch.rs")),
         ("drone.rs", include_str!("../src/sim/drone.rs")),
         ("trajectory.rs", include_str!("../src/sim/trajectory.rs")),
-        ("cli.rs", include_str!("../src/sim/cli.rs")),
-        ("config.rs", include_str!("../src/sim/config.rs")),
+        ("sitl.rs", include_str!("../src/sim/sitl.rs")),
+        ("../config/sim.rs", include_str!("../src/config/sim.rs")),
     ] {
         let code: String = src
             .lines()

@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tetherloc::config::Config;
 use tetherloc::daemon;
-use tetherloc::sitl::SitlArgs;
+use tetherloc::sim::sitl::SitlArgs;
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
@@ -227,7 +227,8 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
         // Diagonal position variances (PX4 reads only those), finite and positive.
         let var = Vector3::new(cov[0] as f64, cov[6] as f64, cov[11] as f64);
         assert!(var.iter().all(|x| x.is_finite() && *x > 0.0), "{var:?}");
-        if (e.x * e.x / var.x + e.y * e.y / var.y + e.z * e.z / var.z) <= tetherloc::eval::CHI2_3_95
+        if (e.x * e.x / var.x + e.y * e.y / var.y + e.z * e.z / var.z)
+            <= tetherloc::eval::metrics::CHI2_3_95
         {
             in95 += 1;
         }

@@ -2,7 +2,7 @@
 //! each: simulator or log replay, TMS stream, ADS1115, PX4 attitude over MAVLink) send
 //! [`Input`]s to the estimator task, the single owner of the estimator state (sample
 //! [`assembly`] + the pure [`Pipeline`]); its [`Output`]s go to exactly one sink chosen at
-//! start-up: the MAVLink link to PX4 ([`crate::mavlink_out`]) or the dry-run printer.
+//! start-up: the MAVLink link to PX4 ([`crate::daemon::mavlink`]) or the dry-run printer.
 //!
 //! Shutdown: one signal (SIGTERM, SIGINT, or the end of a finite source such as a
 //! simulated flight) stops the sources; the estimator drains its queue and ends when the
@@ -13,21 +13,18 @@
 //! clock starting at process start); MAVLink `usec` and our TIMESYNC answers use the same
 //! clock. Tests run the whole daemon with `tokio::time::pause()`.
 
-pub mod assembly;
-pub mod bench;
-pub mod calib;
-pub mod config;
+pub mod mavlink;
 pub mod notify;
 pub mod sources;
 
+use crate::cli::train::GpUse;
 use crate::config::{Config, ConfigError};
-use crate::gp_cli::GpUse;
-use crate::log::LogRow;
-use crate::mavlink_out::{self, LinkParams};
-use crate::pipeline::Estimate;
+use crate::estimator::assembly::{Assembler, Counters, MaxAges, RateLimiter, Reading};
+use crate::estimator::pipeline::Estimate;
+use crate::flightlog::LogRow;
+use crate::sim::sitl::{GroundTruth, SitlOptions, SitlTether};
 use crate::sim::{FlightSim, SimConfig};
-use crate::sitl::{GroundTruth, SitlOptions, SitlTether};
-use assembly::{Assembler, Counters, MaxAges, RateLimiter, Reading};
+use mavlink::LinkParams;
 use nalgebra::Vector3;
 use sources::{Outage, RowPacing};
 use std::io::Write;
@@ -221,7 +218,9 @@ impl TruthStats {
         let e = o.estimate.position_ned_m - t;
         self.n += 1;
         self.sum_sq_m2 += e.norm_squared();
-        if crate::eval::nees(&e, &o.estimate.covariance_ned_m2) <= crate::eval::CHI2_3_95 {
+        if crate::eval::metrics::nees(&e, &o.estimate.covariance_ned_m2)
+            <= crate::eval::metrics::CHI2_3_95
+        {
             self.in95 += 1;
         }
     }
@@ -342,7 +341,7 @@ pub struct Liveness {
 }
 
 struct EstimatorParams {
-    pipe: crate::pipeline::Pipeline,
+    pipe: crate::estimator::pipeline::Pipeline,
     gp: GpUse,
     asm: Assembler,
     log_interval_s: f64,
@@ -485,7 +484,7 @@ async fn tee(
 }
 
 /// Simulator options of `run --sim`: the same flight options as `tetherloc sim`.
-pub use crate::sim::cli::FlightArgs as SimArgs;
+pub use crate::cli::sim::FlightArgs as SimArgs;
 
 /// Rows from the simulator per `--sim` options.
 fn sim_rows(
@@ -508,7 +507,8 @@ pub async fn start(
     let d = cfg.daemon.clone();
     let mut mav = d.mavlink.clone();
     if let Some(a) = &args.mavlink {
-        config::check_address(a).map_err(|e| DaemonError::Usage(format!("--mavlink {a}: {e}")))?;
+        crate::config::daemon::check_address(a)
+            .map_err(|e| DaemonError::Usage(format!("--mavlink {a}: {e}")))?;
         mav.address = a.clone();
     }
     if !(args.pace.is_finite() && args.pace >= 0.0) {
@@ -533,7 +533,7 @@ pub async fn start(
         (None, true) => Some(args.sim_args.gravity),
         (None, false) => None,
     };
-    let (pipe, gp) = crate::gp_cli::pipeline_and_use(&cfg, None, gravity).map_err(|e| {
+    let (pipe, gp) = crate::cli::train::pipeline_and_use(&cfg, None, gravity).map_err(|e| {
         DaemonError::Config(ConfigError::Invalid {
             file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
             key: "gp.model".into(),
@@ -555,7 +555,8 @@ pub async fn start(
     let rows: Option<Box<dyn Iterator<Item = LogRow> + Send>> = if args.sim {
         Some(sim_rows(&args.sim_args, &cfg.sim)?)
     } else if let Some(path) = &args.replay {
-        let rows = crate::log::read_log(path).map_err(|e| DaemonError::Usage(e.to_string()))?;
+        let rows =
+            crate::flightlog::read_log(path).map_err(|e| DaemonError::Usage(e.to_string()))?;
         Some(Box::new(rows.into_iter()))
     } else {
         None
@@ -599,7 +600,7 @@ pub async fn start(
         }));
     } else {
         let udp = match &d.tms.transport {
-            config::TmsTransport::Udp(addr) => {
+            crate::config::daemon::TmsTransport::Udp(addr) => {
                 let s = sources::bind_tms_udp(addr)
                     .await
                     .map_err(|source| DaemonError::Io {
@@ -609,7 +610,7 @@ pub async fn start(
                 tms_addr = sources::local_addr(&s);
                 Some(s)
             }
-            config::TmsTransport::Serial { .. } => None,
+            crate::config::daemon::TmsTransport::Serial { .. } => None,
         };
         let (tx, sd, cal) = (in_tx.clone(), sd_rx.clone(), d.tms.clone());
         source_tasks.push(tokio::spawn(sources::run_tms(cal, udp, clock, tx, sd)));
@@ -652,7 +653,7 @@ pub async fn start(
         if hardware {
             // Dry run on the real sensors: the link only brings the attitude in.
             let (_none_tx, none_rx) = mpsc::channel::<Output>(1);
-            listen_link = Some(tokio::spawn(mavlink_out::run_link(
+            listen_link = Some(tokio::spawn(mavlink::run_link(
                 link_params(true),
                 clock,
                 in_tx.clone(),
@@ -662,7 +663,7 @@ pub async fn start(
         }
         tokio::spawn(printer(out_rx, args.format, out))
     } else {
-        tokio::spawn(mavlink_out::run_link(
+        tokio::spawn(mavlink::run_link(
             link_params(false),
             clock,
             in_tx.clone(),

@@ -4,19 +4,19 @@
 //! * [`run_rows`]: log replay and the built-in simulator (complete samples with truth),
 //!   paced in real time (or faster with `--speed`), with optional simulated outages;
 //! * [`run_tms`]: the tether management system line stream over UDP or a serial port
-//!   (decoder in [`crate::tms`]);
-//! * [`run_adc`]: the ADS1115 on a blocking thread (register maths in [`crate::adc`]).
+//!   (decoder in [`crate::sensors::tms`]);
+//! * [`run_adc`]: the ADS1115 on a blocking thread (register maths in [`crate::sensors::adc`]).
 //!
-//! The MAVLink attitude source lives with the link in [`crate::mavlink_out`].
+//! The MAVLink attitude source lives with the link in [`crate::daemon::mavlink`].
 
-use crate::adc::{read_channel, I2cDev};
-use crate::daemon::assembly::Reading;
-use crate::daemon::config::{AdcConfig, TmsConfig, TmsTransport};
+use crate::config::daemon::{AdcConfig, TmsConfig, TmsTransport};
 use crate::daemon::{Clock, Input, ShutdownRx};
-use crate::log::{Gimbal, LogRow};
-use crate::pipeline::Sample;
-use crate::sitl::{GroundTruth, SitlTether, Skip};
-use crate::tms::{self, TmsFrame};
+use crate::estimator::assembly::Reading;
+use crate::estimator::pipeline::Sample;
+use crate::flightlog::{Gimbal, LogRow};
+use crate::sensors::adc::{read_channel, I2cDev};
+use crate::sensors::tms::{self, TmsFrame};
+use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
 use std::net::SocketAddr;
 use std::time::Duration;
 use tokio::io::AsyncReadExt;
@@ -407,7 +407,7 @@ pub fn local_addr(s: &tokio::net::UdpSocket) -> Option<SocketAddr> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::daemon::calib::{LinearCal, TetherCal};
+    use crate::sensors::calib::{LinearCal, TetherCal};
 
     fn cal() -> TmsConfig {
         let ax = |axis| LinearCal {

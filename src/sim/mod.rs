@@ -4,7 +4,7 @@
 //! truth. Pure and deterministic: no I/O, no clock, every random draw from one seeded
 //! `ChaCha8Rng`.
 //!
-//! Honesty rule: the estimator's catenary (`crate::catenary`) is used nowhere here. The
+//! Honesty rule: the estimator's catenary (`crate::estimator::catenary`) is used nowhere here. The
 //! truth is whatever shape the lumped-mass cable takes; the sensors measure that shape. The
 //! closed-form model therefore has real model error (discrete dynamic cable, stretch,
 //! bending, drag, friction, calibration) for the GP to learn.
@@ -18,15 +18,14 @@
 //! sensor samples at [`SimConfig::sample_rate_hz`]; the winch controller runs at
 //! [`SimConfig::control_rate_hz`] on the tension sensor's reading.
 
-pub mod cli;
-pub mod config;
 pub mod drone;
 pub mod sensors;
+pub mod sitl;
 pub mod tether;
 pub mod trajectory;
 pub mod winch;
 
-use crate::log::LogRow;
+use crate::flightlog::LogRow;
 use drone::{Drone, DroneParams};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};

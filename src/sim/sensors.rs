@@ -30,8 +30,8 @@
 //!
 //! Every error source has its own switch ([`SensorParams`]).
 
-use crate::frames::gimbal_from_tangent;
-use crate::log::{Gimbal, LogRow};
+use crate::estimator::frames::gimbal_from_tangent;
+use crate::flightlog::{Gimbal, LogRow};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -461,7 +461,7 @@ use std::f64::consts::FRAC_PI_4;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frames::{drone_tether_angle, tangent_from_angles};
+    use crate::estimator::frames::{drone_tether_angle, tangent_from_angles};
     use rand::SeedableRng;
 
     fn truth(alpha: f64, beta_o: f64, beta_d: f64, tension: f64) -> Truth {
@@ -487,7 +487,7 @@ mod tests {
         assert!((row.alpha_o_rad - 0.7).abs() < 1e-12);
         assert!((row.beta_o_rad - 0.8).abs() < 1e-12);
         let g = row.gimbal.unwrap();
-        let q = crate::frames::quaternion_wxyz(
+        let q = crate::estimator::frames::quaternion_wxyz(
             row.q_wxyz.unwrap()[0],
             row.q_wxyz.unwrap()[1],
             row.q_wxyz.unwrap()[2],

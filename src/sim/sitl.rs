@@ -24,8 +24,8 @@
 //! attitude measurement (PX4's true attitude plus the simulated attitude error), not
 //! EKF2's ATTITUDE_QUATERNION, for the same reason.
 
-use crate::frames::{quaternion_wxyz, BaseFrame};
-use crate::log::LogRow;
+use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
+use crate::flightlog::LogRow;
 use crate::sim::{FlightSim, FlightSpec, SimConfig};
 use mavlink::dialects::common::HIL_STATE_QUATERNION_DATA;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -308,7 +308,7 @@ pub struct SitlArgs {
 impl SitlArgs {
     /// The checked options.
     pub fn options(&self) -> Result<SitlOptions, String> {
-        crate::daemon::config::check_address(&self.px4)
+        crate::config::daemon::check_address(&self.px4)
             .map_err(|e| format!("--px4 {}: {e}", self.px4))?;
         let a = &self.attach;
         if a.len() != 3 || !a.iter().all(|v| v.is_finite() && v.abs() <= 2.0) {
@@ -327,7 +327,7 @@ impl SitlArgs {
                 return Err(format!("--duration must be > 0 s, got {d}"));
             }
         }
-        let flight = crate::sim::cli::FlightArgs {
+        let flight = crate::cli::sim::FlightArgs {
             gravity: self.gravity,
             seed: self.seed,
             ..Default::default()

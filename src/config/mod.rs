@@ -3,9 +3,12 @@
 //! [`Config::from_raw`] validates it into typed values. Every error names the file and the
 //! key (`sensors.sigma_beta_o_rad`).
 
-use crate::catenary::{SensorSigmas, SolveOptions};
-use crate::frames::BaseFrame;
-use crate::pipeline::{HealthLimits, PipelineParams};
+pub mod daemon;
+pub mod sim;
+
+use crate::estimator::catenary::{SensorSigmas, SolveOptions};
+use crate::estimator::frames::BaseFrame;
+use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -90,8 +93,8 @@ impl Default for RawEstimator {
             impossible_sigma: SolveOptions::default().impossible_sigma,
             min_tension_n: h.min_tension_n,
             max_out_of_plane: h.max_out_of_plane,
-            model_error_m: crate::pipeline::ModelError::default().floor_m,
-            model_error_per_m: crate::pipeline::ModelError::default().per_length,
+            model_error_m: crate::estimator::pipeline::ModelError::default().floor_m,
+            model_error_per_m: crate::estimator::pipeline::ModelError::default().per_length,
         }
     }
 }
@@ -119,17 +122,17 @@ pub struct RawConfig {
     /// `[gp]` (see `gp::RawGp`)
     pub gp: crate::gp::RawGp,
     /// `[daemon]` (see `daemon::config`)
-    pub daemon: crate::daemon::config::RawDaemon,
+    pub daemon: crate::config::daemon::RawDaemon,
     /// `[sources]`
-    pub sources: crate::daemon::config::RawSources,
+    pub sources: crate::config::daemon::RawSources,
     /// `[mavlink]`
-    pub mavlink: crate::daemon::config::RawMavlink,
+    pub mavlink: crate::config::daemon::RawMavlink,
     /// `[tms]`
-    pub tms: crate::daemon::config::RawTms,
+    pub tms: crate::config::daemon::RawTms,
     /// `[adc]`
-    pub adc: crate::daemon::config::RawAdc,
+    pub adc: crate::config::daemon::RawAdc,
     /// `[sim]` (see `sim::config`)
-    pub sim: crate::sim::config::RawSim,
+    pub sim: crate::config::sim::RawSim,
 }
 
 /// The validated configuration.
@@ -142,7 +145,7 @@ pub struct Config {
     /// The residual GP's `[gp]` section.
     pub gp: crate::gp::GpConfig,
     /// The daemon's sections (`tetherloc run`).
-    pub daemon: crate::daemon::config::DaemonConfig,
+    pub daemon: crate::config::daemon::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
     pub sim: crate::sim::SimConfig,
 }
@@ -179,7 +182,7 @@ impl Config {
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator { file: path };
         let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
-        let daemon = crate::daemon::config::DaemonConfig::from_raw(&raw, path)?;
+        let daemon = crate::config::daemon::DaemonConfig::from_raw(&raw, path)?;
         let sim = raw.sim.validate().map_err(|e| ConfigError::Invalid {
             file: path.to_path_buf(),
             key: format!("sim.{}", e.key),
@@ -196,7 +199,7 @@ impl Config {
         let solve = SolveOptions {
             impossible_sigma: v.positive("estimator.impossible_sigma", e.impossible_sigma)?,
         };
-        let model_error = crate::pipeline::ModelError {
+        let model_error = crate::estimator::pipeline::ModelError {
             floor_m: v.range("estimator.model_error_m", e.model_error_m, 0.0, 10.0)?,
             per_length: v.range("estimator.model_error_per_m", e.model_error_per_m, 0.0, 1.0)?,
         };
@@ -280,7 +283,7 @@ mod tests {
 
     #[test]
     fn shipped_config_parses_and_equals_defaults() {
-        let text = include_str!("../config.toml");
+        let text = include_str!("../../config.toml");
         let cfg = parse(text).unwrap();
         assert_eq!(cfg.pipeline, Config::default().pipeline);
     }

@@ -3,7 +3,7 @@
 //! consistency as the normalised estimation error squared (NEES = eᵀ Σ⁻¹ e, expected 3)
 //! and the fraction of samples inside the 95 % χ²(3) ellipsoid.
 
-use crate::pipeline::Estimate;
+use crate::estimator::pipeline::Estimate;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 

@@ -4,11 +4,11 @@
 //! an optional residual corrector (the sparse GP of `gp.rs`) and the base → NED frame
 //! change. Pure: no I/O, no clock.
 
-use crate::catenary::{
+use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
-use crate::frames::{self, BaseFrame};
-use crate::log::{Gimbal, LogRow};
+use crate::estimator::frames::{self, BaseFrame};
+use crate::flightlog::{Gimbal, LogRow};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -356,7 +356,7 @@ fn attitude(q: &[f64; 4]) -> Result<UnitQuaternion<f64>, Rejection> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frames::{gimbal_from_tangent, tangent_from_angles};
+    use crate::estimator::frames::{gimbal_from_tangent, tangent_from_angles};
 
     fn sample(drone: DroneSide) -> Sample {
         Sample {

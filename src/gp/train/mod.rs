@@ -21,14 +21,14 @@
 // Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
 #![allow(clippy::needless_range_loop)]
 
-use crate::catenary::TetherMeasurement;
+use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::pipeline::{Pipeline, Sample};
+use crate::flightlog::LogRow;
 use crate::gp::{
     CalibrationFile, CoverageFile, CvFlight, Gate, GateFile, GpModel, KernelKind, ModelFile,
     OutputFile, TrainingMeta, EARTH_GRAVITY_MPS2, FORMAT, INPUT_DIM, INPUT_NAMES, OUTPUT_DIM,
     VERSION,
 };
-use crate::log::LogRow;
-use crate::pipeline::{Pipeline, Sample};
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

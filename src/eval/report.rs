@@ -6,7 +6,7 @@
 //! The figures are plain SVG written by hand (no plotting dependency): every function
 //! returns the document as a `String`; only [`write_plots`] touches the file system.
 
-use crate::eval::{FlightEval, TracePoint};
+use crate::eval::metrics::{FlightEval, TracePoint};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 

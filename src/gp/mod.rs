@@ -65,8 +65,10 @@
 // Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
 #![allow(clippy::needless_range_loop)]
 
+pub mod train;
+
 use crate::config::ConfigError;
-use crate::pipeline::{Correction, CorrectionInput, ResidualCorrector};
+use crate::estimator::pipeline::{Correction, CorrectionInput, ResidualCorrector};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, MatrixView, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -436,7 +438,10 @@ pub fn gp_input(input: &CorrectionInput) -> [f64; INPUT_DIM] {
 
 /// `[x, y, z, alpha_o, beta_o, beta_d, L]` from a catenary position and its measurement:
 /// the one definition training and prediction share.
-pub fn input_vector(p: &Vector3<f64>, m: &crate::catenary::TetherMeasurement) -> [f64; INPUT_DIM] {
+pub fn input_vector(
+    p: &Vector3<f64>,
+    m: &crate::estimator::catenary::TetherMeasurement,
+) -> [f64; INPUT_DIM] {
     [
         p.x,
         p.y,

@@ -2,11 +2,11 @@
 //! returns `anyhow::Result` for the binary to print once; output goes to the given writer
 //! so tests can capture it.
 
-use crate::catenary::{self, TetherMeasurement};
 use crate::config::Config;
-use crate::eval::{ErrorStats, FlightEval};
-use crate::log::{read_log, LogRow};
-use crate::pipeline::{Estimate, Pipeline, Sample};
+use crate::estimator::catenary::{self, TetherMeasurement};
+use crate::estimator::pipeline::{Estimate, Pipeline, Sample};
+use crate::eval::metrics::{ErrorStats, FlightEval};
+use crate::flightlog::{read_log, LogRow};
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use std::fmt::Write as _;
@@ -268,12 +268,12 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         rmses.iter().sum::<f64>() / rmses.len() as f64
     };
     if let Some(dir) = &args.plot {
-        let files = crate::report::write_plots(dir, &flights, &overall)
+        let files = crate::eval::report::write_plots(dir, &flights, &overall)
             .with_context(|| format!("cannot write figures to {}", dir.display()))?;
         tracing::info!("wrote {} figures to {}", files.len(), dir.display());
     }
     if let Some(path) = &args.markdown {
-        let md = crate::report::markdown(&flights, &overall, mean_flight_rmse);
+        let md = crate::eval::report::markdown(&flights, &overall, mean_flight_rmse);
         if path.as_os_str() == "-" {
             write!(out, "{md}")?;
         } else {

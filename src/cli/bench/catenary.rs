@@ -6,10 +6,10 @@
 //! * replay of a 150 000-row log end to end (read, parse, estimate, write CSV), in process
 //!   and as a child `tetherloc replay` process, against just reading the file's bytes.
 
-use crate::catenary::{self, SensorSigmas, SolveOptions, TetherMeasurement};
-use crate::cli::{estimate_rows, write_replay};
-use crate::log::{read_log, Gimbal, LogRow, LogWriter};
-use crate::pipeline::{Pipeline, PipelineParams};
+use crate::cli::offline::{estimate_rows, write_replay};
+use crate::estimator::catenary::{self, SensorSigmas, SolveOptions, TetherMeasurement};
+use crate::estimator::pipeline::{Pipeline, PipelineParams};
+use crate::flightlog::{read_log, Gimbal, LogRow, LogWriter};
 use anyhow::{Context, Result};
 use nalgebra::{Matrix3, Matrix3x4, UnitQuaternion};
 use std::hint::black_box;
@@ -112,9 +112,14 @@ fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
             let beta_d_rad = match (r.beta_d_rad, r.gimbal, r.q_wxyz) {
                 (Some(b), _, _) => b,
                 (None, Some(g), Some(q)) => {
-                    let q = crate::frames::quaternion_wxyz(q[0], q[1], q[2], q[3])?;
-                    crate::frames::drone_tether_angle(g.a_rad, g.b_rad, &q, r.alpha_o_rad)
-                        .beta_d_rad
+                    let q = crate::estimator::frames::quaternion_wxyz(q[0], q[1], q[2], q[3])?;
+                    crate::estimator::frames::drone_tether_angle(
+                        g.a_rad,
+                        g.b_rad,
+                        &q,
+                        r.alpha_o_rad,
+                    )
+                    .beta_d_rad
                 }
                 _ => return None,
             };
@@ -158,8 +163,8 @@ fn write_bench_log(path: &std::path::Path, rows: usize) -> Result<()> {
         let p = catenary::position(m);
         let (gimbal, q_wxyz, beta_d_rad) = if i % 2 == 0 {
             let q = UnitQuaternion::from_euler_angles(0.05, -0.03, 0.001 * i as f64);
-            let t = crate::frames::tangent_from_angles(m.alpha_o_rad, m.beta_d_rad);
-            let (a, b) = crate::frames::gimbal_from_tangent(&t, &q);
+            let t = crate::estimator::frames::tangent_from_angles(m.alpha_o_rad, m.beta_d_rad);
+            let (a, b) = crate::estimator::frames::gimbal_from_tangent(&t, &q);
             (
                 Some(Gimbal { a_rad: a, b_rad: b }),
                 Some([q.w, q.i, q.j, q.k]),

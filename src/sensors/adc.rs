@@ -8,7 +8,7 @@
 //! with OS=1, the channel's single-ended MUX, the gain (PGA) and the data rate; after one
 //! conversion time the conversion register (0x00) is read (big-endian two's complement).
 
-use crate::daemon::calib::{LinearCal, OutOfRange};
+use crate::sensors::calib::{LinearCal, OutOfRange};
 use std::time::Duration;
 
 /// Full-scale ranges of the PGA (V), index = register code.

@@ -2,8 +2,8 @@
 //! the speed benchmark (`--bench`). The only part of the simulator with I/O and a clock;
 //! progress bars go to stderr.
 
-use super::{simulate, FlightSpec, Shape, SimConfig};
-use crate::log::{LogRow, LogWriter};
+use crate::flightlog::{LogRow, LogWriter};
+use crate::sim::{simulate, FlightSpec, Shape, SimConfig};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
@@ -311,7 +311,7 @@ fn bench(cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
         ..FlightSpec::default()
     };
     // Scale the laps so the flight lasts 180 s.
-    let d1 = super::FlightSim::new(&spec, cfg).duration_s();
+    let d1 = crate::sim::FlightSim::new(&spec, cfg).duration_s();
     let lap = std::f64::consts::TAU * spec.size_m / spec.speed_mps;
     spec.laps = (1.0 + (180.0 - d1) / lap).max(0.1);
     let start = Instant::now();

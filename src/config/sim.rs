@@ -2,11 +2,11 @@
 //! optional, `deny_unknown_fields`), [`RawSim::validate`] turns it into a [`SimConfig`] or
 //! an error naming the key. Defaults are [`SimConfig::default`].
 
-use super::drone::DroneParams;
-use super::sensors::SensorParams;
-use super::tether::TetherParams;
-use super::winch::{TensionControllerParams, WinchParams};
-use super::SimConfig;
+use crate::sim::drone::DroneParams;
+use crate::sim::sensors::SensorParams;
+use crate::sim::tether::TetherParams;
+use crate::sim::winch::{TensionControllerParams, WinchParams};
+use crate::sim::SimConfig;
 use serde::Deserialize;
 
 /// A bad `[sim]` value: the dotted key (below `sim.`) and what is wrong.

@@ -4,7 +4,7 @@
 //! are [`ConfigError::Invalid`] naming the file and the dotted key.
 
 use crate::config::ConfigError;
-use crate::daemon::calib::{LinearCal, TetherCal};
+use crate::sensors::calib::{LinearCal, TetherCal};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -285,7 +285,7 @@ pub struct AdcConfig {
     /// Rate (SPS), one of the chip's rates.
     pub rate_sps: u32,
     /// Channel and calibration per mapped axis.
-    pub scan: crate::adc::AdcScan,
+    pub scan: crate::sensors::adc::AdcScan,
 }
 
 /// Everything the daemon reads from the file, validated.
@@ -480,9 +480,9 @@ impl DaemonConfig {
             beta_o: v.axis("tms.beta_o", "beta_o", &t.beta_o)?,
         };
         let a = &r.adc;
-        crate::adc::config_word(0, a.full_scale_v, 860)
+        crate::sensors::adc::config_word(0, a.full_scale_v, 860)
             .map_err(|e| v.err("adc.full_scale_v", e.to_string()))?;
-        crate::adc::config_word(0, 4.096, a.rate_sps)
+        crate::sensors::adc::config_word(0, 4.096, a.rate_sps)
             .map_err(|e| v.err("adc.rate_sps", e.to_string()))?;
         let mut axes = Vec::new();
         for (key, name, ax) in [
@@ -558,7 +558,7 @@ impl DaemonConfig {
                 address: a.address,
                 full_scale_v: a.full_scale_v,
                 rate_sps: a.rate_sps,
-                scan: crate::adc::AdcScan { axes },
+                scan: crate::sensors::adc::AdcScan { axes },
             },
         })
     }

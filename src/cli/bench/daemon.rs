@@ -10,7 +10,7 @@
 
 use crate::config::Config;
 use crate::daemon::{self, RunArgs};
-use crate::log::LogWriter;
+use crate::flightlog::LogWriter;
 use crate::sim::FlightSim;
 use anyhow::{Context, Result};
 use mavlink::dialects::common::MavMessage;
@@ -73,7 +73,7 @@ async fn daemon_latency(cfg: &Config, log: &Path, seconds: f64) -> Result<(Vec<f
     let sock = tokio::net::UdpSocket::bind("127.0.0.1:0").await?;
     let addr = sock.local_addr()?;
     let mut cfg = cfg.clone();
-    cfg.daemon.output_rate_hz = crate::daemon::config::MAX_OUTPUT_RATE_HZ;
+    cfg.daemon.output_rate_hz = crate::config::daemon::MAX_OUTPUT_RATE_HZ;
     let args = RunArgs {
         replay: Some(log.to_path_buf()),
         mavlink: Some(format!("udpout:{addr}")),

@@ -15,11 +15,11 @@
 //! timesync has converged, so `usec` and our TIMESYNC `tc1` come from the same clock
 //! ([`crate::daemon::Clock`]).
 
-use crate::daemon::assembly::{Counters, RateLimiter, Reading};
-use crate::daemon::config::{MavlinkConfig, OutputMessage};
+use crate::config::daemon::{MavlinkConfig, OutputMessage};
 use crate::daemon::{Clock, Input, Output, ShutdownRx};
-use crate::frames::{quaternion_wxyz, BaseFrame};
-use crate::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
+use crate::estimator::assembly::{Counters, RateLimiter, Reading};
+use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
+use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
     ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA, TIMESYNC_DATA,
@@ -142,8 +142,8 @@ pub fn vision_position_estimate(out: &Output, reset_counter: u8) -> MavMessage {
 /// clamped to the nearest possible chain, scaled by `0.5 + 0.5 λ` when the GP gate applies.
 pub fn quality(out: &Output) -> i8 {
     let mut q = match out.estimate.status {
-        crate::catenary::SolveStatus::Ok => 100.0,
-        crate::catenary::SolveStatus::Clamped { .. } => 50.0,
+        crate::estimator::catenary::SolveStatus::Ok => 100.0,
+        crate::estimator::catenary::SolveStatus::Clamped { .. } => 50.0,
     };
     if let Some(l) = out.estimate.lambda {
         q *= 0.5 + 0.5 * l.clamp(0.0, 1.0);
@@ -565,7 +565,7 @@ mod tests {
     }
 
     fn output() -> Output {
-        use crate::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
+        use crate::estimator::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
         let mut params = PipelineParams::default();
         params.frame.psi_rad = 0.5;
         let estimate = Pipeline::new(params)
@@ -581,7 +581,7 @@ mod tests {
         Output {
             estimate,
             truth_ned_m: None,
-            gp: crate::gp_cli::GpUse::Off,
+            gp: crate::cli::train::GpUse::Off,
         }
     }
 
@@ -623,7 +623,7 @@ mod tests {
             ..Default::default()
         };
         let q = attitude_to_base(&frame, &a).unwrap();
-        let q = crate::frames::quaternion_wxyz(q[0], q[1], q[2], q[3]).unwrap();
+        let q = crate::estimator::frames::quaternion_wxyz(q[0], q[1], q[2], q[3]).unwrap();
         // Body up (FLU z) must be base up.
         let up = q * nalgebra::Vector3::z();
         assert!((up - nalgebra::Vector3::z()).norm() < 1e-9, "{up}");

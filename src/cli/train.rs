@@ -4,10 +4,10 @@
 //! a model into the pipeline for `evaluate` / `replay` with the configured fallback.
 
 use crate::config::Config;
+use crate::estimator::pipeline::Pipeline;
+use crate::flightlog::read_log;
+use crate::gp::train::{self as gp_train, TrainData, TrainOptions};
 use crate::gp::{self, Fallback, GpCorrector, GpModel, KernelKind, INPUT_DIM};
-use crate::gp_train::{self, TrainData, TrainOptions};
-use crate::log::read_log;
-use crate::pipeline::Pipeline;
 use anyhow::{Context, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};

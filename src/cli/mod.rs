@@ -1,0 +1,6 @@
+//! The subcommands: one file each. The only modules that use clap and anyhow.
+
+pub mod bench;
+pub mod offline;
+pub mod sim;
+pub mod train;
