@@ -1,11 +1,12 @@
 //! The `tetherloc` binary: parses the command line, sets up tracing, loads the
-//! configuration and hands over to the library. Errors are printed once, as one line.
+//! configuration and hands over to the subcommand in `tetherloc::cli`. Errors are printed
+//! once, as one line.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use tetherloc::cli::offline;
+use tetherloc::cli;
 use tetherloc::config::Config;
 
 #[derive(Debug, Parser)]
@@ -24,27 +25,24 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Solve one measurement: position and covariance in the base frame.
-    Solve(offline::SolveArgs),
-    /// Run the pipeline over a flight log, one output row per sample.
-    Replay(offline::ReplayArgs),
-    /// Accuracy and covariance consistency against ground truth.
-    Evaluate(offline::EvaluateArgs),
-    /// Train the residual GP on flight logs with ground truth.
-    Train(tetherloc::cli::train::TrainArgs),
-    /// Time GP prediction (fast vs naive) and model loading.
-    BenchGp(tetherloc::cli::train::BenchGpArgs),
-    /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
-    Bench(tetherloc::cli::bench::catenary::BenchArgs),
     /// The daemon: sensors (or --sim / --replay) → estimator → PX4 over MAVLink (or --dry-run).
     Run(tetherloc::daemon::RunArgs),
-    /// Benchmark the daemon against a mock autopilot: latency, memory, CPU.
-    BenchDaemon(tetherloc::cli::bench::daemon::BenchDaemonArgs),
-    /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
-    Sim(tetherloc::cli::sim::SimArgs),
     /// Close the loop on PX4 SITL: its true state moves the simulated tether, the daemon's
     /// estimate goes back as VISION_POSITION_ESTIMATE.
     Sitl(tetherloc::sim::sitl::SitlArgs),
+    /// Solve one measurement: position and covariance in the base frame.
+    Solve(cli::solve::SolveArgs),
+    /// Run the pipeline over a flight log, one output row per sample.
+    Replay(cli::replay::ReplayArgs),
+    /// Accuracy and covariance consistency against ground truth.
+    Evaluate(cli::evaluate::EvaluateArgs),
+    /// Train the residual GP on flight logs with ground truth.
+    Train(cli::train::TrainArgs),
+    /// Simulate a tethered flight, or the paper's campaign.
+    Sim(cli::sim::SimArgs),
+    /// Time a part against a baseline measured in the same run
+    /// (catenary, replay, gp, daemon, sim).
+    Bench(cli::bench::BenchArgs),
 }
 
 /// sysexits.h EX_CONFIG: `tetherloc run` exits with it on a configuration error, so
@@ -62,37 +60,28 @@ fn run(cli: Cli) -> Result<()> {
         Some(path) => Config::load(path)?,
         None => Config::default(),
     };
-    if let Command::Run(a) = &cli.command {
-        tetherloc::daemon::main_run(cfg, a.clone())?;
-        return Ok(());
-    }
-    if let Command::Sitl(a) = &cli.command {
-        let args = a
-            .run_args()
-            .map_err(tetherloc::daemon::DaemonError::Usage)?;
-        tetherloc::daemon::main_run(cfg, args)?;
-        return Ok(());
-    }
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match &cli.command {
-        Command::Solve(a) => offline::solve(a, &cfg, &mut out),
-        Command::Replay(a) => offline::replay(
-            a,
-            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
-            &mut out,
-        ),
-        Command::Evaluate(a) => offline::evaluate(
-            a,
-            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
-            &mut out,
-        ),
-        Command::Train(a) => tetherloc::cli::train::train(a, &cfg, &mut out),
-        Command::BenchGp(a) => tetherloc::cli::train::bench_gp(a, &mut out),
-        Command::Bench(a) => tetherloc::cli::bench::catenary::run(a, &mut out),
-        Command::Run(_) | Command::Sitl(_) => unreachable!("handled above"),
-        Command::BenchDaemon(a) => tetherloc::cli::bench::daemon::run(a, &cfg, &mut out),
-        Command::Sim(a) => tetherloc::cli::sim::run(a, &cfg.sim, &mut out),
+        Command::Run(a) => {
+            drop(out);
+            tetherloc::daemon::main_run(cfg, a.clone())?;
+            Ok(())
+        }
+        Command::Sitl(a) => {
+            drop(out);
+            let args = a
+                .run_args()
+                .map_err(tetherloc::daemon::DaemonError::Usage)?;
+            tetherloc::daemon::main_run(cfg, args)?;
+            Ok(())
+        }
+        Command::Solve(a) => cli::solve::run(a, &cfg, &mut out),
+        Command::Replay(a) => cli::replay::run(a, &cfg, &mut out),
+        Command::Evaluate(a) => cli::evaluate::run(a, &cfg, &mut out),
+        Command::Train(a) => cli::train::run(a, &cfg, &mut out),
+        Command::Sim(a) => cli::sim::run(a, &cfg.sim, &mut out),
+        Command::Bench(a) => cli::bench::run(a, &cfg, &mut out),
     }
 }
 

@@ -6,7 +6,7 @@
 //! (`--nocapture`); the test also requires that this unprotected GP does make at least
 //! one of them worse, so the held-out set keeps exercising the mechanism.
 
-use tetherloc::cli::offline::estimate_rows;
+use tetherloc::cli::replay::estimate_rows;
 use tetherloc::estimator::pipeline::{Pipeline, PipelineParams};
 use tetherloc::eval::metrics::FlightEval;
 use tetherloc::flightlog::LogRow;

@@ -1,6 +1,9 @@
-//! The subcommands: one file each. The only modules that use clap and anyhow.
+//! The subcommands, one file each: clap arguments and the command's work over the
+//! library. The only modules that use clap and anyhow (the binary prints the error once).
 
 pub mod bench;
-pub mod offline;
+pub mod evaluate;
+pub mod replay;
 pub mod sim;
+pub mod solve;
 pub mod train;

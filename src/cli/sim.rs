@@ -1,5 +1,5 @@
-//! `tetherloc sim`: one flight to a log v1 file, the paper's campaign to a directory, or
-//! the speed benchmark (`--bench`). The only part of the simulator with I/O and a clock;
+//! `tetherloc sim`: one flight to a log v1 file, or the paper's campaign to a directory
+//! (the speed benchmark is `tetherloc bench sim`). The only part of the simulator with I/O and a clock;
 //! progress bars go to stderr.
 
 use crate::flightlog::{LogRow, LogWriter};
@@ -16,7 +16,7 @@ use std::time::Instant;
 #[derive(Debug, Clone, clap::Args)]
 pub struct FlightArgs {
     /// Trajectory shape.
-    #[arg(long, value_enum, default_value_t = Shape::Circle)]
+    #[arg(long, default_value = "circle", value_parser = shape_parser())]
     pub shape: Shape,
     /// Characteristic size (m): radius (circle, sine), side (triangle), half-width
     /// (eight), disc radius (waypoints).
@@ -82,6 +82,13 @@ impl FlightArgs {
     }
 }
 
+/// `--shape`: one of the simulator's shape names.
+fn shape_parser() -> impl clap::builder::TypedValueParser<Value = Shape> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Shape::ALL.map(|s| s.as_str()))
+        .map(|name: String| Shape::from_name(&name).expect("a possible value is a shape name"))
+}
+
 /// `tetherloc sim` arguments.
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
@@ -89,14 +96,11 @@ pub struct SimArgs {
     #[command(flatten)]
     pub flight: FlightArgs,
     /// Output log file (single flight).
-    #[arg(short = 'o', long, required_unless_present_any = ["campaign", "bench"])]
+    #[arg(short = 'o', long, required_unless_present = "campaign")]
     pub output: Option<PathBuf>,
     /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["output", "bench"])]
+    #[arg(long, value_name = "DIR", conflicts_with = "output")]
     pub campaign: Option<PathBuf>,
-    /// Time a 3-minute flight and print the speed against real time.
-    #[arg(long)]
-    pub bench: bool,
 }
 
 /// Rejects flights the simulator cannot fly sensibly.
@@ -128,9 +132,6 @@ fn check_spec(s: &FlightSpec) -> Result<()> {
 
 /// Runs `tetherloc sim`; messages go to `out`, progress bars to stderr.
 pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
-    if args.bench {
-        return bench(cfg, out);
-    }
     if let Some(dir) = &args.campaign {
         return campaign(dir, args.flight.seed, cfg, out);
     }
@@ -295,38 +296,6 @@ fn campaign(dir: &Path, seed: u64, cfg: &SimConfig, out: &mut dyn Write) -> Resu
             .count(),
         total,
         start.elapsed().as_secs_f64()
-    )?;
-    Ok(())
-}
-
-/// The benchmark: a circle of 2.5 m at 3.5 m height with as many laps as make a
-/// 3-minute flight, timed against real time (the baseline a live source must keep up
-/// with). Prints seconds and the real-time factor; never asserts.
-fn bench(cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
-    let mut spec = FlightSpec {
-        shape: Shape::Circle,
-        size_m: 2.5,
-        height_m: 3.5,
-        laps: 1.0,
-        ..FlightSpec::default()
-    };
-    // Scale the laps so the flight lasts 180 s.
-    let d1 = crate::sim::FlightSim::new(&spec, cfg).duration_s();
-    let lap = std::f64::consts::TAU * spec.size_m / spec.speed_mps;
-    spec.laps = (1.0 + (180.0 - d1) / lap).max(0.1);
-    let start = Instant::now();
-    let rows = simulate(&spec, cfg, &mut |_| {});
-    let wall = start.elapsed().as_secs_f64();
-    let flight = rows.last().map_or(0.0, |r| r.t_s);
-    writeln!(
-        out,
-        "bench-sim: {:.1} s flight ({} samples, {} segments) simulated in {:.2} s wall = {:.0}x real time ({:.2} s per simulated minute)",
-        flight,
-        rows.len(),
-        cfg.segments,
-        wall,
-        flight / wall.max(1e-9),
-        wall / flight.max(1e-9) * 60.0
     )?;
     Ok(())
 }

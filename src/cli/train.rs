@@ -1,13 +1,12 @@
-//! The GP's command-line side: `tetherloc train` (logs → model file, progress bar, date
-//! stamped here, not in the pure trainer), `tetherloc bench-gp` (prediction time against
-//! the naive per-sample triangular solve, and model load time), and the helper that puts
-//! a model into the pipeline for `evaluate` / `replay` with the configured fallback.
+//! `tetherloc train`: logs → model file (progress bar, date stamped here, not in the pure
+//! trainer), and the helper that puts a model into the pipeline for `evaluate` /
+//! `replay` with the configured fallback.
 
 use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::read_log;
 use crate::gp::train::{self as gp_train, TrainData, TrainOptions};
-use crate::gp::{self, Fallback, GpCorrector, GpModel, KernelKind, INPUT_DIM};
+use crate::gp::{self, Fallback, GpCorrector, KernelKind};
 use anyhow::{Context, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -94,7 +93,7 @@ fn check_gravity_arg(g: f64) -> Result<()> {
 }
 
 /// Runs `train`.
-pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
+pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let pipe = Pipeline::new(cfg.pipeline);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
@@ -298,107 +297,6 @@ pub fn pipeline_and_use(
     }
     pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
     Ok((pipe, GpUse::On))
-}
-
-/// `tetherloc bench-gp`: prediction and load time.
-#[derive(Debug, clap::Args)]
-pub struct BenchGpArgs {
-    /// Model to time (default: a synthetic model with `--inducing` points).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Inducing points of the synthetic model.
-    #[arg(long, default_value_t = 300)]
-    pub inducing: usize,
-    /// Predictions per timing.
-    #[arg(long, default_value_t = 20_000)]
-    pub samples: usize,
-}
-
-/// Runs `bench-gp`.
-pub fn bench_gp(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
-    let text = match &args.model {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
-        }
-        None => {
-            serde_json::to_string(&gp::synthetic_model(args.inducing, 7, KernelKind::Matern52))?
-        }
-    };
-    let loads = 5;
-    let t0 = Instant::now();
-    let mut model: Option<GpModel> = None;
-    for _ in 0..loads {
-        model = Some(GpModel::from_json(&text, "bench")?);
-    }
-    let load_ms = t0.elapsed().as_secs_f64() * 1e3 / loads as f64;
-    let t1 = Instant::now();
-    for _ in 0..loads {
-        let f: gp::ModelFile = serde_json::from_str(&text)?;
-        std::hint::black_box(&f);
-    }
-    let parse_ms = t1.elapsed().as_secs_f64() * 1e3 / loads as f64;
-    let model = model.expect("loaded at least once");
-    let f = &model.file;
-    // Inputs spread around the normalisation centre (±2 sd).
-    let xs: Vec<[f64; INPUT_DIM]> = (0..args.samples.max(1))
-        .map(|i| {
-            std::array::from_fn(|d| {
-                let t = ((i * 7919 + d * 104_729) % 1000) as f64 / 1000.0;
-                f.input_mean[d] + (4.0 * t - 2.0) * f.input_scale[d]
-            })
-        })
-        .collect();
-    let time = |fun: &dyn Fn(&[f64; INPUT_DIM]) -> gp::Prediction| -> (f64, f64) {
-        let t = Instant::now();
-        let mut acc = 0.0;
-        for x in &xs {
-            let p = fun(x);
-            acc += p.mean_m.sum() + p.var_m2.sum();
-        }
-        (t.elapsed().as_secs_f64() * 1e6 / xs.len() as f64, acc)
-    };
-    let _ = time(&|x| model.predict(x)); // warm-up
-    let (fast_us, a) = time(&|x| model.predict(x));
-    let (naive_us, b) = time(&|x| model.predict_naive(x));
-    let (mean_us, _) = time(&|x| gp::Prediction {
-        mean_m: model.predict_mean(x),
-        var_m2: nalgebra::Vector3::zeros(),
-        coverage: 0.0,
-    });
-    let mut max_rel = 0.0f64;
-    for x in xs.iter().take(1000) {
-        let (p, q) = (model.predict(x), model.predict_naive(x));
-        for j in 0..3 {
-            max_rel = max_rel.max((p.mean_m[j] - q.mean_m[j]).abs() / q.mean_m[j].abs().max(1e-9));
-            max_rel = max_rel.max((p.var_m2[j] - q.var_m2[j]).abs() / q.var_m2[j].abs().max(1e-12));
-        }
-    }
-    writeln!(
-        out,
-        "model: {} inducing points x 3 outputs, {} inputs, {} KiB JSON",
-        model.inducing(0),
-        INPUT_DIM,
-        text.len() / 1024
-    )?;
-    writeln!(
-        out,
-        "load (parse + validate + factorise): {load_ms:.1} ms, of which JSON parsing {parse_ms:.1} ms"
-    )?;
-    writeln!(
-        out,
-        "predict mean+variance, 3 outputs: fast {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
-        naive_us / fast_us
-    )?;
-    writeln!(
-        out,
-        "  of which kernel vectors + mean: {mean_us:.2} us/sample, variance quadratic forms: {:.2} us/sample",
-        fast_us - mean_us
-    )?;
-    writeln!(
-        out,
-        "agreement fast vs naive: max relative difference {max_rel:.1e} (checksums {a:.6e} / {b:.6e})"
-    )?;
-    Ok(())
 }
 
 #[cfg(test)]

@@ -3,10 +3,10 @@
 //! optional with the shipped default) and their validation into [`DaemonConfig`]. Errors
 //! are [`ConfigError::Invalid`] naming the file and the dotted key.
 
-use crate::config::ConfigError;
+use crate::config::validate::{ConfigError, Validator};
 use crate::sensors::calib::{LinearCal, TetherCal};
 use serde::Deserialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Highest VISION_POSITION_ESTIMATE rate we send (Hz); EKF2 gains nothing above it.
 pub const MAX_OUTPUT_RATE_HZ: f64 = 50.0;
@@ -288,6 +288,21 @@ pub struct AdcConfig {
     pub scan: crate::sensors::adc::AdcScan,
 }
 
+/// The raw sections [`DaemonConfig::from_raw`] validates together.
+#[derive(Debug, Clone, Copy)]
+pub struct RawSections<'a> {
+    /// `[daemon]`.
+    pub daemon: &'a RawDaemon,
+    /// `[sources]`.
+    pub sources: &'a RawSources,
+    /// `[mavlink]`.
+    pub mavlink: &'a RawMavlink,
+    /// `[tms]`.
+    pub tms: &'a RawTms,
+    /// `[adc]`.
+    pub adc: &'a RawAdc,
+}
+
 /// Everything the daemon reads from the file, validated.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DaemonConfig {
@@ -319,48 +334,27 @@ pub struct DaemonConfig {
     pub adc: AdcConfig,
 }
 
-struct V<'a> {
-    file: &'a Path,
-}
-
-impl V<'_> {
-    fn err(&self, key: &str, message: impl Into<String>) -> ConfigError {
-        ConfigError::Invalid {
-            file: self.file.to_path_buf(),
-            key: key.to_string(),
-            message: message.into(),
-        }
+/// One calibrated axis of `[tms]` / `[adc]`.
+fn axis(
+    v: &Validator,
+    key: &str,
+    axis: &'static str,
+    a: &RawAxis,
+) -> Result<LinearCal, ConfigError> {
+    let c = LinearCal {
+        axis,
+        offset_rad: v.finite(&format!("{key}.offset_rad"), a.offset_rad)?,
+        rad_per_count: v.finite(&format!("{key}.rad_per_count"), a.rad_per_count)?,
+        min_counts: v.finite(&format!("{key}.min_counts"), a.min_counts)?,
+        max_counts: v.finite(&format!("{key}.max_counts"), a.max_counts)?,
+    };
+    if c.rad_per_count == 0.0 {
+        return Err(v.invalid(&format!("{key}.rad_per_count"), "must not be 0"));
     }
-    fn range(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
-        if x.is_finite() && (lo..=hi).contains(&x) {
-            Ok(x)
-        } else {
-            Err(self.err(key, format!("must be within [{lo}, {hi}], got {x}")))
-        }
+    if c.min_counts > c.max_counts {
+        return Err(v.invalid(&format!("{key}.max_counts"), "must be ≥ min_counts"));
     }
-    fn finite(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
-        if x.is_finite() {
-            Ok(x)
-        } else {
-            Err(self.err(key, format!("must be a finite number, got {x}")))
-        }
-    }
-    fn axis(&self, key: &str, axis: &'static str, a: &RawAxis) -> Result<LinearCal, ConfigError> {
-        let c = LinearCal {
-            axis,
-            offset_rad: self.finite(&format!("{key}.offset_rad"), a.offset_rad)?,
-            rad_per_count: self.finite(&format!("{key}.rad_per_count"), a.rad_per_count)?,
-            min_counts: self.finite(&format!("{key}.min_counts"), a.min_counts)?,
-            max_counts: self.finite(&format!("{key}.max_counts"), a.max_counts)?,
-        };
-        if c.rad_per_count == 0.0 {
-            return Err(self.err(&format!("{key}.rad_per_count"), "must not be 0"));
-        }
-        if c.min_counts > c.max_counts {
-            return Err(self.err(&format!("{key}.max_counts"), "must be ≥ min_counts"));
-        }
-        Ok(c)
-    }
+    Ok(c)
 }
 
 /// Checks the syntax of a MAVLink address without opening anything.
@@ -383,18 +377,17 @@ fn parse_key(text: &str) -> Option<[u8; 32]> {
 }
 
 impl DaemonConfig {
-    /// Validates the raw sections; `file` names the configuration in errors.
-    pub fn from_raw(r: &crate::config::RawConfig, file: &Path) -> Result<Self, ConfigError> {
-        let v = V { file };
-        let d = &r.daemon;
-        let s = &r.sources;
-        let m = &r.mavlink;
-        check_address(&m.address).map_err(|e| v.err("mavlink.address", e))?;
+    /// Validates the raw sections.
+    pub fn from_raw(r: RawSections, v: &Validator) -> Result<Self, ConfigError> {
+        let d = r.daemon;
+        let s = r.sources;
+        let m = r.mavlink;
+        check_address(&m.address).map_err(|e| v.invalid("mavlink.address", e))?;
         let message = match m.message.as_str() {
             "vision_position_estimate" => OutputMessage::VisionPositionEstimate,
             "odometry" => OutputMessage::Odometry,
             other => {
-                return Err(v.err(
+                return Err(v.invalid(
                     "mavlink.message",
                     format!("must be \"vision_position_estimate\" or \"odometry\", got {other:?}"),
                 ))
@@ -404,13 +397,13 @@ impl DaemonConfig {
             None
         } else {
             let text = std::fs::read_to_string(&m.signing_key_file).map_err(|e| {
-                v.err(
+                v.invalid(
                     "mavlink.signing_key_file",
                     format!("{}: {e}", m.signing_key_file),
                 )
             })?;
             let key = parse_key(&text).ok_or_else(|| {
-                v.err(
+                v.invalid(
                     "mavlink.signing_key_file",
                     "must hold 64 hexadecimal digits (32 bytes)",
                 )
@@ -418,12 +411,12 @@ impl DaemonConfig {
             Some((key, m.signing_link_id))
         };
         if m.component_id == 0 {
-            return Err(v.err("mavlink.component_id", "must be 1..=255"));
+            return Err(v.invalid("mavlink.component_id", "must be 1..=255"));
         }
         if m.system_id == 0 {
-            return Err(v.err("mavlink.system_id", "must be 1..=255"));
+            return Err(v.invalid("mavlink.system_id", "must be 1..=255"));
         }
-        let t = &r.tms;
+        let t = r.tms;
         let transport = match t.transport.as_str() {
             "udp" => TmsTransport::Udp(t.udp_listen.clone()),
             "serial" => TmsTransport::Serial {
@@ -431,28 +424,28 @@ impl DaemonConfig {
                 baud: t.serial_baud,
             },
             other => {
-                return Err(v.err(
+                return Err(v.invalid(
                     "tms.transport",
                     format!("must be \"udp\" or \"serial\", got {other:?}"),
                 ))
             }
         };
         if t.udp_listen.parse::<std::net::SocketAddr>().is_err() {
-            return Err(v.err(
+            return Err(v.invalid(
                 "tms.udp_listen",
                 format!("not HOST:PORT: {:?}", t.udp_listen),
             ));
         }
         let cpm = v.finite("tms.counts_per_m", t.counts_per_m)?;
         if cpm == 0.0 {
-            return Err(v.err("tms.counts_per_m", "must not be 0"));
+            return Err(v.invalid("tms.counts_per_m", "must not be 0"));
         }
         let lr = [
             v.finite("tms.length_range_m[0]", t.length_range_m[0])?,
             v.finite("tms.length_range_m[1]", t.length_range_m[1])?,
         ];
         if !(lr[0] > 0.0 && lr[1] > lr[0]) {
-            return Err(v.err(
+            return Err(v.invalid(
                 "tms.length_range_m",
                 "must be [min, max] with 0 < min < max",
             ));
@@ -465,7 +458,7 @@ impl DaemonConfig {
             v.finite("tms.tension_raw_range[1]", t.tension_raw_range[1])?,
         ];
         if tr[1] < tr[0] {
-            return Err(v.err("tms.tension_raw_range", "must be [min, max] with min ≤ max"));
+            return Err(v.invalid("tms.tension_raw_range", "must be [min, max] with min ≤ max"));
         }
         let tms = TmsConfig {
             transport,
@@ -476,31 +469,31 @@ impl DaemonConfig {
                 tension_coeffs: t.tension_coeffs,
                 tension_raw_range: (tr[0], tr[1]),
             },
-            alpha_o: v.axis("tms.alpha_o", "alpha_o", &t.alpha_o)?,
-            beta_o: v.axis("tms.beta_o", "beta_o", &t.beta_o)?,
+            alpha_o: axis(v, "tms.alpha_o", "alpha_o", &t.alpha_o)?,
+            beta_o: axis(v, "tms.beta_o", "beta_o", &t.beta_o)?,
         };
-        let a = &r.adc;
+        let a = r.adc;
         crate::sensors::adc::config_word(0, a.full_scale_v, 860)
-            .map_err(|e| v.err("adc.full_scale_v", e.to_string()))?;
+            .map_err(|e| v.invalid("adc.full_scale_v", e.to_string()))?;
         crate::sensors::adc::config_word(0, 4.096, a.rate_sps)
-            .map_err(|e| v.err("adc.rate_sps", e.to_string()))?;
+            .map_err(|e| v.invalid("adc.rate_sps", e.to_string()))?;
         let mut axes = Vec::new();
         for (key, name, ax) in [
             ("adc.gimbal_a", "gimbal_a", &a.gimbal_a),
             ("adc.gimbal_b", "gimbal_b", &a.gimbal_b),
         ] {
-            let cal = v.axis(key, name, ax)?;
+            let cal = axis(v, key, name, ax)?;
             let ch = ax
                 .channel
-                .ok_or_else(|| v.err(&format!("{key}.channel"), "is required"))?;
+                .ok_or_else(|| v.invalid(&format!("{key}.channel"), "is required"))?;
             if ch > 3 {
-                return Err(v.err(
+                return Err(v.invalid(
                     &format!("{key}.channel"),
                     format!("must be 0..=3, got {ch}"),
                 ));
             }
             if axes.iter().any(|(c, _)| *c == ch) {
-                return Err(v.err(
+                return Err(v.invalid(
                     &format!("{key}.channel"),
                     format!("channel {ch} is used twice"),
                 ));

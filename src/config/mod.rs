@@ -5,6 +5,10 @@
 
 pub mod daemon;
 pub mod sim;
+pub mod validate;
+
+pub use validate::ConfigError;
+use validate::Validator;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::frames::BaseFrame;
@@ -12,37 +16,6 @@ use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
-
-/// A configuration error: which file, which key, what is wrong.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("{file}: {source}")]
-    Io {
-        /// Path of the file.
-        file: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
-    },
-    /// The TOML is malformed, or a key is unknown or of the wrong type.
-    #[error("{file}: {message}")]
-    Parse {
-        /// Path of the file.
-        file: PathBuf,
-        /// The parser's message (names the key, line and column).
-        message: String,
-    },
-    /// A value is out of its valid range.
-    #[error("{file}: key `{key}`: {message}")]
-    Invalid {
-        /// Path of the file.
-        file: PathBuf,
-        /// Dotted key.
-        key: String,
-        /// What is wrong.
-        message: String,
-    },
-}
 
 /// `[sensors]`: measurement noise (std-devs), defaults from the paper's Table II.
 #[derive(Debug, Clone, Deserialize)]
@@ -180,14 +153,19 @@ impl Config {
 
     /// Validates raw values.
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
-        let v = Validator { file: path };
+        let v = Validator::new(path);
         let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
-        let daemon = crate::config::daemon::DaemonConfig::from_raw(&raw, path)?;
-        let sim = raw.sim.validate().map_err(|e| ConfigError::Invalid {
-            file: path.to_path_buf(),
-            key: format!("sim.{}", e.key),
-            message: e.message,
-        })?;
+        let daemon = daemon::DaemonConfig::from_raw(
+            daemon::RawSections {
+                daemon: &raw.daemon,
+                sources: &raw.sources,
+                mavlink: &raw.mavlink,
+                tms: &raw.tms,
+                adc: &raw.adc,
+            },
+            &v,
+        )?;
+        let sim = raw.sim.validate(&v)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive("sensors.sigma_alpha_o_rad", s.sigma_alpha_o_rad)?,
@@ -234,42 +212,6 @@ impl Config {
             daemon,
             sim,
         })
-    }
-}
-
-/// Range checks that name the file and key.
-struct Validator<'a> {
-    file: &'a Path,
-}
-
-impl Validator<'_> {
-    fn invalid(&self, key: &str, message: String) -> ConfigError {
-        ConfigError::Invalid {
-            file: self.file.to_path_buf(),
-            key: key.to_string(),
-            message,
-        }
-    }
-    fn finite(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
-        if x.is_finite() {
-            Ok(x)
-        } else {
-            Err(self.invalid(key, format!("must be a finite number, got {x}")))
-        }
-    }
-    fn positive(&self, key: &str, x: f64) -> Result<f64, ConfigError> {
-        if self.finite(key, x)? > 0.0 {
-            Ok(x)
-        } else {
-            Err(self.invalid(key, format!("must be > 0, got {x}")))
-        }
-    }
-    fn range(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
-        if (lo..=hi).contains(&self.finite(key, x)?) {
-            Ok(x)
-        } else {
-            Err(self.invalid(key, format!("must be within [{lo}, {hi}], got {x}")))
-        }
     }
 }
 

@@ -2,6 +2,7 @@
 //! optional, `deny_unknown_fields`), [`RawSim::validate`] turns it into a [`SimConfig`] or
 //! an error naming the key. Defaults are [`SimConfig::default`].
 
+use crate::config::validate::{ConfigError, Validator};
 use crate::sim::drone::DroneParams;
 use crate::sim::sensors::SensorParams;
 use crate::sim::tether::TetherParams;
@@ -10,14 +11,6 @@ use crate::sim::SimConfig;
 use serde::Deserialize;
 
 /// A bad `[sim]` value: the dotted key (below `sim.`) and what is wrong.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("key `sim.{key}`: {message}")]
-pub struct SimConfigError {
-    /// Key below `sim.`, e.g. `tether.segments`.
-    pub key: String,
-    /// What is wrong.
-    pub message: String,
-}
 
 /// `[sim]`: rates and flight protocol.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -280,104 +273,85 @@ impl Default for RawSensorErrors {
     }
 }
 
-/// Range checks naming the key.
-fn check(key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, SimConfigError> {
-    if x.is_finite() && (lo..=hi).contains(&x) {
-        Ok(x)
-    } else {
-        Err(SimConfigError {
-            key: key.to_string(),
-            message: format!("must be a finite number within [{lo}, {hi}], got {x}"),
-        })
-    }
-}
-
-/// Strictly positive and at most `hi`.
-fn positive(key: &str, x: f64, hi: f64) -> Result<f64, SimConfigError> {
-    if x.is_finite() && x > 0.0 && x <= hi {
-        Ok(x)
-    } else {
-        Err(SimConfigError {
-            key: key.to_string(),
-            message: format!("must be > 0 and <= {hi}, got {x}"),
-        })
-    }
-}
-
 impl RawSim {
     /// Validates into a [`SimConfig`].
-    pub fn validate(&self) -> Result<SimConfig, SimConfigError> {
+    pub fn validate(&self, v: &Validator) -> Result<SimConfig, ConfigError> {
+        let v = v.section("sim");
         let t = &self.tether;
         if t.segments < 20 || t.segments > 400 {
-            return Err(SimConfigError {
-                key: "tether.segments".into(),
-                message: format!("must be within [20, 400], got {}", t.segments),
-            });
+            return Err(v.invalid(
+                "tether.segments",
+                format!("must be within [20, 400], got {}", t.segments),
+            ));
         }
         let w = &self.winch;
         let d = &self.drone;
         let s = &self.sensors;
         let rad = |x: f64| x.to_radians();
-        for (i, v) in self.pad_m.iter().enumerate() {
-            check(&format!("pad_m[{i}]"), *v, -100.0, 100.0)?;
+        for (i, x) in self.pad_m.iter().enumerate() {
+            v.range(&format!("pad_m[{i}]"), *x, -100.0, 100.0)?;
         }
         if self.pad_m[2] <= 0.05 {
-            return Err(SimConfigError {
-                key: "pad_m[2]".into(),
-                message: format!(
+            return Err(v.invalid(
+                "pad_m[2]",
+                format!(
                     "the pad must be above the base exit (> 0.05 m), got {}",
                     self.pad_m[2]
                 ),
-            });
+            ));
         }
-        for (i, v) in self.wind_mps.iter().enumerate() {
-            check(&format!("wind_mps[{i}]"), *v, -30.0, 30.0)?;
+        for (i, x) in self.wind_mps.iter().enumerate() {
+            v.range(&format!("wind_mps[{i}]"), *x, -30.0, 30.0)?;
         }
-        for (i, v) in s.nonlinearity_rad.iter().enumerate() {
-            check(&format!("sensors.nonlinearity_rad[{i}]"), *v, 0.0, 0.2)?;
+        for (i, x) in s.nonlinearity_rad.iter().enumerate() {
+            v.range(&format!("sensors.nonlinearity_rad[{i}]"), *x, 0.0, 0.2)?;
         }
-        for (i, v) in s.angle_scale_errors.iter().enumerate() {
-            check(&format!("sensors.angle_scale_errors[{i}]"), *v, -0.2, 0.2)?;
+        for (i, x) in s.angle_scale_errors.iter().enumerate() {
+            v.range(&format!("sensors.angle_scale_errors[{i}]"), *x, -0.2, 0.2)?;
         }
-        for (i, v) in s.gimbal_misalignment_deg.iter().enumerate() {
-            check(
+        for (i, x) in s.gimbal_misalignment_deg.iter().enumerate() {
+            v.range(
                 &format!("sensors.gimbal_misalignment_deg[{i}]"),
-                *v,
+                *x,
                 -20.0,
                 20.0,
             )?;
         }
         Ok(SimConfig {
-            sample_rate_hz: positive("sample_rate_hz", self.sample_rate_hz, 1000.0)?,
-            control_rate_hz: positive("control_rate_hz", self.control_rate_hz, 10_000.0)?,
+            sample_rate_hz: v.positive_max("sample_rate_hz", self.sample_rate_hz, 1000.0)?,
+            control_rate_hz: v.positive_max("control_rate_hz", self.control_rate_hz, 10_000.0)?,
             segments: t.segments,
             tether: TetherParams {
-                linear_density_kg_m: positive(
+                linear_density_kg_m: v.positive_max(
                     "tether.linear_density_kg_m",
                     t.linear_density_kg_m,
                     10.0,
                 )?,
-                axial_stiffness_n: positive("tether.axial_stiffness_n", t.axial_stiffness_n, 1e7)?,
-                axial_damping_ratio: check(
+                axial_stiffness_n: v.positive_max(
+                    "tether.axial_stiffness_n",
+                    t.axial_stiffness_n,
+                    1e7,
+                )?,
+                axial_damping_ratio: v.range(
                     "tether.axial_damping_ratio",
                     t.axial_damping_ratio,
                     0.0,
                     5.0,
                 )?,
-                bending_stiffness_nm2: check(
+                bending_stiffness_nm2: v.range(
                     "tether.bending_stiffness_nm2",
                     t.bending_stiffness_nm2,
                     0.0,
                     1.0,
                 )?,
-                diameter_m: positive("tether.diameter_m", t.diameter_m, 0.1)?,
-                drag_coefficient_normal: check(
+                diameter_m: v.positive_max("tether.diameter_m", t.diameter_m, 0.1)?,
+                drag_coefficient_normal: v.range(
                     "tether.drag_coefficient",
                     t.drag_coefficient,
                     0.0,
                     5.0,
                 )?,
-                air_density_kg_m3: check(
+                air_density_kg_m3: v.range(
                     "tether.air_density_kg_m3",
                     t.air_density_kg_m3,
                     0.0,
@@ -386,18 +360,26 @@ impl RawSim {
                 ..TetherParams::default()
             },
             controller: TensionControllerParams {
-                setpoint_n: positive("winch.setpoint_n", w.setpoint_n, 100.0)?,
-                kp_rad_s_per_n2: check("winch.kp_rad_s_per_n2", w.kp_rad_s_per_n2, 0.0, 1e4)?,
-                kd_rad_per_n: check("winch.kd_rad_per_n", w.kd_rad_per_n, 0.0, 1e3)?,
-                lowpass_hz: positive("winch.lowpass_hz", w.lowpass_hz, 1e3)?,
-                max_speed_rad_s: positive("winch.max_speed_rad_s", w.max_speed_rad_s, 1e3)?,
+                setpoint_n: v.positive_max("winch.setpoint_n", w.setpoint_n, 100.0)?,
+                kp_rad_s_per_n2: v.range("winch.kp_rad_s_per_n2", w.kp_rad_s_per_n2, 0.0, 1e4)?,
+                kd_rad_per_n: v.range("winch.kd_rad_per_n", w.kd_rad_per_n, 0.0, 1e3)?,
+                lowpass_hz: v.positive_max("winch.lowpass_hz", w.lowpass_hz, 1e3)?,
+                max_speed_rad_s: v.positive_max("winch.max_speed_rad_s", w.max_speed_rad_s, 1e3)?,
             },
             winch: WinchParams {
-                drum_radius_m: positive("winch.drum_radius_m", w.drum_radius_m, 1.0)?,
-                max_accel_rad_s2: positive("winch.max_accel_rad_s2", w.max_accel_rad_s2, 1e5)?,
-                arm_stiffness_n_m: positive("winch.arm_stiffness_n_m", w.arm_stiffness_n_m, 1e5)?,
-                arm_travel_m: positive("winch.arm_travel_m", w.arm_travel_m, 10.0)?,
-                exit_friction_coefficient: check(
+                drum_radius_m: v.positive_max("winch.drum_radius_m", w.drum_radius_m, 1.0)?,
+                max_accel_rad_s2: v.positive_max(
+                    "winch.max_accel_rad_s2",
+                    w.max_accel_rad_s2,
+                    1e5,
+                )?,
+                arm_stiffness_n_m: v.positive_max(
+                    "winch.arm_stiffness_n_m",
+                    w.arm_stiffness_n_m,
+                    1e5,
+                )?,
+                arm_travel_m: v.positive_max("winch.arm_travel_m", w.arm_travel_m, 10.0)?,
+                exit_friction_coefficient: v.range(
                     "winch.exit_friction_coefficient",
                     w.exit_friction_coefficient,
                     0.0,
@@ -406,48 +388,63 @@ impl RawSim {
                 ..WinchParams::default()
             },
             drone: DroneParams {
-                mass_kg: positive("drone.mass_kg", d.mass_kg, 100.0)?,
-                thrust_lag_s: positive("drone.thrust_lag_s", d.thrust_lag_s, 2.0)?,
-                max_tilt_rad: rad(positive("drone.max_tilt_deg", d.max_tilt_deg, 80.0)?),
+                mass_kg: v.positive_max("drone.mass_kg", d.mass_kg, 100.0)?,
+                thrust_lag_s: v.positive_max("drone.thrust_lag_s", d.thrust_lag_s, 2.0)?,
+                max_tilt_rad: rad(v.positive_max("drone.max_tilt_deg", d.max_tilt_deg, 80.0)?),
                 ..DroneParams::default()
             },
             sensors: SensorParams {
                 noise: s.noise,
-                sigma_alpha_o_rad: check(
+                sigma_alpha_o_rad: v.range(
                     "sensors.sigma_alpha_o_rad",
                     s.sigma_alpha_o_rad,
                     0.0,
                     1.0,
                 )?,
-                sigma_beta_o_rad: check("sensors.sigma_beta_o_rad", s.sigma_beta_o_rad, 0.0, 1.0)?,
-                sigma_gimbal_rad: check("sensors.sigma_gimbal_rad", s.sigma_gimbal_rad, 0.0, 1.0)?,
-                sigma_length_m: check("sensors.sigma_length_m", s.sigma_length_m, 0.0, 1.0)?,
-                sigma_tension_n: check("sensors.sigma_tension_n", s.sigma_tension_n, 0.0, 10.0)?,
+                sigma_beta_o_rad: v.range(
+                    "sensors.sigma_beta_o_rad",
+                    s.sigma_beta_o_rad,
+                    0.0,
+                    1.0,
+                )?,
+                sigma_gimbal_rad: v.range(
+                    "sensors.sigma_gimbal_rad",
+                    s.sigma_gimbal_rad,
+                    0.0,
+                    1.0,
+                )?,
+                sigma_length_m: v.range("sensors.sigma_length_m", s.sigma_length_m, 0.0, 1.0)?,
+                sigma_tension_n: v.range(
+                    "sensors.sigma_tension_n",
+                    s.sigma_tension_n,
+                    0.0,
+                    10.0,
+                )?,
                 quantisation: s.quantisation,
-                angle_lsb_rad: check("sensors.angle_lsb_rad", s.angle_lsb_rad, 0.0, 0.1)?,
-                length_lsb_m: check("sensors.length_lsb_m", s.length_lsb_m, 0.0, 0.1)?,
-                tension_lsb_n: check("sensors.tension_lsb_n", s.tension_lsb_n, 0.0, 1.0)?,
+                angle_lsb_rad: v.range("sensors.angle_lsb_rad", s.angle_lsb_rad, 0.0, 0.1)?,
+                length_lsb_m: v.range("sensors.length_lsb_m", s.length_lsb_m, 0.0, 0.1)?,
+                tension_lsb_n: v.range("sensors.tension_lsb_n", s.tension_lsb_n, 0.0, 1.0)?,
                 friction: s.friction,
-                static_friction_n: check(
+                static_friction_n: v.range(
                     "sensors.static_friction_n",
                     s.static_friction_n,
                     0.0,
                     10.0,
                 )?,
-                kinetic_friction_ratio: check(
+                kinetic_friction_ratio: v.range(
                     "sensors.kinetic_friction_ratio",
                     s.kinetic_friction_ratio,
                     0.0,
                     1.0,
                 )?,
                 calibration_errors: s.calibration_errors,
-                base_tilt_rad: rad(check(
+                base_tilt_rad: rad(v.range(
                     "sensors.base_tilt_deg",
                     s.base_tilt_deg,
                     -20.0,
                     20.0,
                 )?),
-                base_tilt_azimuth_rad: rad(check(
+                base_tilt_azimuth_rad: rad(v.range(
                     "sensors.base_tilt_azimuth_deg",
                     s.base_tilt_azimuth_deg,
                     -360.0,
@@ -456,39 +453,44 @@ impl RawSim {
                 nonlinearity_rad: s.nonlinearity_rad,
                 angle_scale_errors: s.angle_scale_errors,
                 gimbal_misalignment_rad: s.gimbal_misalignment_deg.map(rad),
-                length_scale_error: check(
+                length_scale_error: v.range(
                     "sensors.length_scale_error",
                     s.length_scale_error,
                     -0.2,
                     0.2,
                 )?,
-                tension_scale_error: check(
+                tension_scale_error: v.range(
                     "sensors.tension_scale_error",
                     s.tension_scale_error,
                     -0.5,
                     0.5,
                 )?,
-                tension_offset_n: check("sensors.tension_offset_n", s.tension_offset_n, -5.0, 5.0)?,
+                tension_offset_n: v.range(
+                    "sensors.tension_offset_n",
+                    s.tension_offset_n,
+                    -5.0,
+                    5.0,
+                )?,
                 attitude_error: s.attitude_error,
-                sigma_attitude_tilt_rad: rad(check(
+                sigma_attitude_tilt_rad: rad(v.range(
                     "sensors.sigma_attitude_tilt_deg",
                     s.sigma_attitude_tilt_deg,
                     0.0,
                     20.0,
                 )?),
-                sigma_attitude_yaw_rad: rad(check(
+                sigma_attitude_yaw_rad: rad(v.range(
                     "sensors.sigma_attitude_yaw_deg",
                     s.sigma_attitude_yaw_deg,
                     0.0,
                     90.0,
                 )?),
-                attitude_error_tau_s: positive(
+                attitude_error_tau_s: v.positive_max(
                     "sensors.attitude_error_tau_s",
                     s.attitude_error_tau_s,
                     1e4,
                 )?,
                 attitude_delay: s.attitude_delay,
-                attitude_delay_s: check(
+                attitude_delay_s: v.range(
                     "sensors.attitude_delay_ms",
                     s.attitude_delay_ms,
                     0.0,
@@ -496,18 +498,22 @@ impl RawSim {
                 )? * 1e-3,
             },
             pad_m: self.pad_m,
-            vertical_speed_mps: positive("vertical_speed_mps", self.vertical_speed_mps, 5.0)?,
-            pad_time_s: check("pad_time_s", self.pad_time_s, 0.0, 600.0)?,
-            preroll_s: check("preroll_s", self.preroll_s, 0.0, 600.0)?,
-            yaw_amplitude_rad: rad(check(
+            vertical_speed_mps: v.positive_max(
+                "vertical_speed_mps",
+                self.vertical_speed_mps,
+                5.0,
+            )?,
+            pad_time_s: v.range("pad_time_s", self.pad_time_s, 0.0, 600.0)?,
+            preroll_s: v.range("preroll_s", self.preroll_s, 0.0, 600.0)?,
+            yaw_amplitude_rad: rad(v.range(
                 "yaw_amplitude_deg",
                 self.yaw_amplitude_deg,
                 0.0,
                 180.0,
             )?),
-            yaw_period_s: positive("yaw_period_s", self.yaw_period_s, 1e5)?,
+            yaw_period_s: v.positive_max("yaw_period_s", self.yaw_period_s, 1e5)?,
             wind_mps: self.wind_mps,
-            sine_periods_per_lap: positive(
+            sine_periods_per_lap: v.positive_max(
                 "sine_periods_per_lap",
                 self.sine_periods_per_lap,
                 100.0,
@@ -520,9 +526,13 @@ impl RawSim {
 mod tests {
     use super::*;
 
+    fn v() -> Validator<'static> {
+        Validator::new(std::path::Path::new("t.toml"))
+    }
+
     #[test]
     fn defaults_validate_to_the_default_config() {
-        let c = RawSim::default().validate().unwrap();
+        let c = RawSim::default().validate(&v()).unwrap();
         let d = SimConfig::default();
         assert_eq!(c.segments, d.segments);
         assert_eq!(c.controller, d.controller);
@@ -538,7 +548,7 @@ mod tests {
     fn shipped_config_section_equals_the_defaults() {
         let table: toml::Table = toml::from_str(include_str!("../../config.toml")).unwrap();
         let raw: RawSim = table["sim"].clone().try_into().unwrap();
-        let c = raw.validate().unwrap();
+        let c = raw.validate(&v()).unwrap();
         let d = SimConfig::default();
         assert_eq!(c.tether, d.tether);
         assert_eq!(c.controller, d.controller);
@@ -562,13 +572,14 @@ mod tests {
     fn bad_values_name_the_key() {
         let mut r = RawSim::default();
         r.tether.segments = 10;
-        assert_eq!(r.validate().unwrap_err().key, "tether.segments");
+        assert!(matches!(r.validate(&v()).unwrap_err(),
+            ConfigError::Invalid { key, .. } if key == "sim.tether.segments"));
         let mut r = RawSim::default();
         r.winch.lowpass_hz = 0.0;
-        let e = r.validate().unwrap_err();
+        let e = r.validate(&v()).unwrap_err();
         assert_eq!(
             e.to_string(),
-            "key `sim.winch.lowpass_hz`: must be > 0 and <= 1000, got 0"
+            "t.toml: key `sim.winch.lowpass_hz`: must be > 0 and <= 1000, got 0"
         );
     }
 }

@@ -13,6 +13,7 @@
 //! clock starting at process start); MAVLink `usec` and our TIMESYNC answers use the same
 //! clock. Tests run the whole daemon with `tokio::time::pause()`.
 
+pub mod i2c;
 pub mod mavlink;
 pub mod notify;
 pub mod sources;

@@ -10,11 +10,12 @@
 //! The MAVLink attitude source lives with the link in [`crate::daemon::mavlink`].
 
 use crate::config::daemon::{AdcConfig, TmsConfig, TmsTransport};
+use crate::daemon::i2c::I2cDev;
 use crate::daemon::{Clock, Input, ShutdownRx};
 use crate::estimator::assembly::Reading;
 use crate::estimator::pipeline::Sample;
 use crate::flightlog::{Gimbal, LogRow};
-use crate::sensors::adc::{read_channel, I2cDev};
+use crate::sensors::adc::read_channel;
 use crate::sensors::tms::{self, TmsFrame};
 use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
 use std::net::SocketAddr;

@@ -1,8 +1,8 @@
-//! The ADS1115 16-bit ADC over Linux i2c-dev, reading the potentiometers of the drone's
-//! tether gimbal (and, if wired there, the base angles). The register maths is pure
-//! ([`config_word`], [`decode_conversion`], [`AdcScan::calibrate`]); [`I2cDev`] is the
-//! thin blocking I/O layer (`open` + `ioctl(I2C_SLAVE)` + `write`/`read`), generic over the
-//! [`I2cBus`] trait so the scan loop is tested without hardware.
+//! The ADS1115 16-bit ADC, reading the potentiometers of the drone's tether gimbal (and,
+//! if wired there, the base angles). The register maths is pure ([`config_word`],
+//! [`decode_conversion`], [`AdcScan::calibrate`]); the scan talks to any [`I2cBus`], so it
+//! is tested without hardware. The Linux i2c-dev device (`open` + `ioctl(I2C_SLAVE)` +
+//! `write`/`read`) is `crate::daemon::i2c::I2cDev`.
 //!
 //! Single-shot conversions: for each mapped channel the config register (0x01) is written
 //! with OS=1, the channel's single-ended MUX, the gain (PGA) and the data rate; after one
@@ -128,45 +128,6 @@ pub fn read_channel(
     let mut b = [0u8; 2];
     bus.read(&mut b)?;
     Ok(decode_conversion(b))
-}
-
-/// A Linux i2c-dev device (`/dev/i2c-N`) bound to one slave address.
-pub struct I2cDev {
-    /// The open character device.
-    file: std::fs::File,
-}
-
-impl I2cDev {
-    /// Opens `path` and selects the slave `address` (7-bit).
-    pub fn open(path: &std::path::Path, address: u8) -> std::io::Result<Self> {
-        use std::os::unix::io::AsRawFd;
-        const I2C_SLAVE: libc::c_ulong = 0x0703;
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .open(path)?;
-        // SAFETY: plain ioctl on a file descriptor we own, integer argument.
-        let rc = unsafe {
-            libc::ioctl(
-                file.as_raw_fd(),
-                I2C_SLAVE as _,
-                libc::c_ulong::from(address),
-            )
-        };
-        if rc < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        Ok(Self { file })
-    }
-}
-
-impl I2cBus for I2cDev {
-    fn write(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        std::io::Write::write_all(&mut self.file, bytes)
-    }
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<()> {
-        std::io::Read::read_exact(&mut self.file, buf)
-    }
 }
 
 #[cfg(test)]

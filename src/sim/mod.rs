@@ -11,8 +11,9 @@
 //!
 //! * [`tether`]: the cable; [`winch`]: tension controller and winch; [`trajectory`]: the
 //!   reference paths; [`drone`]: the vehicle and its position controller; [`sensors`]:
-//!   the measurement chain; [`config`]: the `[sim]` configuration section; [`cli`]: the
-//!   `sim` and `bench-sim` subcommands (the only part with I/O).
+//!   the measurement chain; [`sitl`]: the pure part of the PX4 SITL coupling. The `[sim]`
+//!   configuration section is `crate::config::sim`; the `sim` and `bench sim` subcommands
+//!   (the only part with I/O) are in `crate::cli`.
 //!
 //! Time: the physics advances in sub-steps of [`tether::Tether::stable_dt_s`] between
 //! sensor samples at [`SimConfig::sample_rate_hz`]; the winch controller runs at

@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// Trajectory shape.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Shape {
     /// Circle of radius `size_m`.
     Circle,
@@ -36,6 +36,18 @@ pub enum Shape {
 }
 
 impl Shape {
+    /// Every shape, in the order of the command line's help.
+    pub const ALL: [Shape; 5] = [
+        Shape::Circle,
+        Shape::Triangle,
+        Shape::Eight,
+        Shape::Sine,
+        Shape::Waypoints,
+    ];
+    /// The shape of a lower-case name (`as_str`'s inverse).
+    pub fn from_name(name: &str) -> Option<Shape> {
+        Shape::ALL.into_iter().find(|s| s.as_str() == name)
+    }
     /// Lower-case name as on the command line.
     pub fn as_str(&self) -> &'static str {
         match self {

@@ -1,30 +1,21 @@
-//! `tetherloc bench`: timings of the core estimator, each printed beside a baseline
-//! measured in the same run (never asserted anywhere):
-//!
-//! * solve + Jacobian + covariance per sample, against the paper's formula evaluated
-//!   literally (`a, b, c`, cosh) with its printed partial derivatives and `J Σ Jᵀ`;
-//! * replay of a 150 000-row log end to end (read, parse, estimate, write CSV), in process
-//!   and as a child `tetherloc replay` process, against just reading the file's bytes.
+//! `tetherloc bench catenary`: solve + Jacobian + covariance per sample, against the
+//! paper's formula evaluated literally (`a, b, c`, cosh) with its printed partial
+//! derivatives and `J Σ Jᵀ`, measured in the same run (never asserted anywhere).
 
-use crate::cli::offline::{estimate_rows, write_replay};
+use super::timing::time;
 use crate::estimator::catenary::{self, SensorSigmas, SolveOptions, TetherMeasurement};
-use crate::estimator::pipeline::{Pipeline, PipelineParams};
-use crate::flightlog::{read_log, Gimbal, LogRow, LogWriter};
-use anyhow::{Context, Result};
-use nalgebra::{Matrix3, Matrix3x4, UnitQuaternion};
+use anyhow::Result;
+use nalgebra::{Matrix3, Matrix3x4};
 use std::hint::black_box;
 use std::io::Write;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-/// Options of `tetherloc bench`.
+/// Options of `tetherloc bench catenary`.
 #[derive(Debug, clap::Args)]
-pub struct BenchArgs {
-    /// Measurements per timing of the per-sample benchmark.
+pub struct CatenaryArgs {
+    /// Measurements per timing.
     #[arg(long, default_value_t = 1_000_000)]
     pub samples: usize,
-    /// Rows of the replay benchmark's log.
-    #[arg(long, default_value_t = 150_000)]
-    pub rows: usize,
     /// Repetitions; the median is reported.
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
@@ -74,7 +65,7 @@ fn paper_solve(m: &TetherMeasurement, sig: &SensorSigmas) -> ([f64; 3], Matrix3<
 /// `steep = false` keeps both ends more than ~17° from vertical (the first-order
 /// covariance path, as in cruise), `steep = true` puts the drone end within it (the
 /// second-order path, as at take-off, landing and over the base).
-fn measurements(n: usize, steep: bool) -> Vec<TetherMeasurement> {
+pub fn measurements(n: usize, steep: bool) -> Vec<TetherMeasurement> {
     let mut s: u64 = 0x9E37_79B9_7F4A_7C15;
     let mut next = move || {
         s = s
@@ -135,62 +126,8 @@ fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
     one.iter().cycle().take(take).copied().collect()
 }
 
-fn median(mut v: Vec<Duration>) -> Duration {
-    v.sort();
-    v[v.len() / 2]
-}
-
-fn time<F: FnMut()>(repeat: usize, mut f: F) -> Duration {
-    f(); // warm-up
-    median(
-        (0..repeat.max(1))
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed()
-            })
-            .collect(),
-    )
-}
-
-/// Writes a synthetic log with `rows` rows: half with `beta_d`, half with gimbal +
-/// attitude (so the replay exercises attitude compensation), all with ground truth.
-fn write_bench_log(path: &std::path::Path, rows: usize) -> Result<()> {
-    let f =
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut w = LogWriter::new(std::io::BufWriter::new(f))?;
-    for (i, m) in measurements(rows, false).iter().enumerate() {
-        let p = catenary::position(m);
-        let (gimbal, q_wxyz, beta_d_rad) = if i % 2 == 0 {
-            let q = UnitQuaternion::from_euler_angles(0.05, -0.03, 0.001 * i as f64);
-            let t = crate::estimator::frames::tangent_from_angles(m.alpha_o_rad, m.beta_d_rad);
-            let (a, b) = crate::estimator::frames::gimbal_from_tangent(&t, &q);
-            (
-                Some(Gimbal { a_rad: a, b_rad: b }),
-                Some([q.w, q.i, q.j, q.k]),
-                None,
-            )
-        } else {
-            (None, None, Some(m.beta_d_rad))
-        };
-        w.write(&LogRow {
-            t_s: 0.02 * i as f64,
-            alpha_o_rad: m.alpha_o_rad,
-            beta_o_rad: m.beta_o_rad,
-            beta_d_rad,
-            gimbal,
-            q_wxyz,
-            length_m: m.length_m,
-            tension_n: Some(3.5),
-            gt_m: Some([p.x + 0.01, p.y, p.z]),
-        })?;
-    }
-    w.finish()?.flush()?;
-    Ok(())
-}
-
-/// Runs the benchmarks and prints the figures.
-pub fn run(args: &BenchArgs, out: &mut dyn Write) -> Result<()> {
+/// Runs the benchmark and prints the figures.
+pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     let sig = SensorSigmas::TABLE_II;
     let opts = SolveOptions::default();
     writeln!(
@@ -242,82 +179,5 @@ pub fn run(args: &BenchArgs, out: &mut dyn Write) -> Result<()> {
             ours.as_secs_f64() / paper.as_secs_f64()
         )?;
     }
-
-    let dir = std::env::temp_dir().join(format!("tetherloc-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let log = dir.join("bench.csv");
-    let outp = dir.join("replay.csv");
-    write_bench_log(&log, args.rows)?;
-    let pipe = Pipeline::new(PipelineParams::default());
-    let raw = time(args.repeat, || {
-        black_box(std::fs::read(&log).map(|b| b.len()).unwrap_or(0));
-    });
-    let mut failure = None;
-    let in_process = time(args.repeat, || {
-        let r = (|| -> Result<()> {
-            let rows = read_log(&log)?;
-            let est = estimate_rows(&pipe, &rows);
-            let mut w = std::io::BufWriter::with_capacity(1 << 16, std::fs::File::create(&outp)?);
-            write_replay(&rows, &est, &mut w)?;
-            w.flush()?;
-            Ok(())
-        })();
-        if let Err(e) = r {
-            failure = Some(e);
-        }
-    });
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    let exe = std::env::current_exe()?;
-    let mut child_failure = None;
-    let child = time(args.repeat, || {
-        let st = std::process::Command::new(&exe)
-            .arg("replay")
-            .arg(&log)
-            .arg("-o")
-            .arg(&outp)
-            .status();
-        if !matches!(st, Ok(s) if s.success()) {
-            child_failure = Some(format!("{st:?}"));
-        }
-    });
-    if let Some(e) = child_failure {
-        anyhow::bail!("child replay failed: {e}");
-    }
-    let bytes = std::fs::metadata(&log)?.len();
-    writeln!(
-        out,
-        "replay of a {}-row log ({:.1} MB), median of {}:",
-        args.rows,
-        bytes as f64 / 1e6,
-        args.repeat
-    )?;
-    writeln!(
-        out,
-        "  in process (read+parse+estimate+write) {:8.3} s",
-        in_process.as_secs_f64()
-    )?;
-    writeln!(
-        out,
-        "  `tetherloc replay` child process       {:8.3} s",
-        child.as_secs_f64()
-    )?;
-    writeln!(
-        out,
-        "  baseline: read the file's bytes        {:8.3} s",
-        raw.as_secs_f64()
-    )?;
-    writeln!(
-        out,
-        "  ratio child / baseline                 {:8.1}",
-        child.as_secs_f64() / raw.as_secs_f64()
-    )?;
-    writeln!(
-        out,
-        "  throughput (child)                     {:8.0} rows/s",
-        args.rows as f64 / child.as_secs_f64()
-    )?;
-    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

@@ -1,4 +1,4 @@
-//! `tetherloc bench-daemon`: the daemon against a mock autopilot on loopback.
+//! `tetherloc bench daemon`: the daemon against a mock autopilot on loopback.
 //!
 //! * Latency: a 200 Hz log (from the simulator) replayed into the daemon in-process, output
 //!   at the 50 Hz maximum; latency = mock arrival time − the sample's arrival stamp, both on
@@ -18,7 +18,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-/// Options of `bench-daemon`.
+/// Options of `tetherloc bench daemon`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchDaemonArgs {
     /// Seconds per measurement.

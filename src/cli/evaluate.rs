@@ -1,182 +1,18 @@
-//! The offline subcommands over the pure pipeline: `solve`, `replay`, `evaluate`. Each
-//! returns `anyhow::Result` for the binary to print once; output goes to the given writer
-//! so tests can capture it.
+//! `tetherloc evaluate`: accuracy (RMSE, mean, p95, max) and covariance consistency
+//! (NEES, coverage of the 95 % ellipsoid) against ground truth, per flight and pooled;
+//! text, JSON, Markdown and SVG figures.
 
+use crate::cli::replay::estimate_rows;
+use crate::cli::train::pipeline_with_model;
 use crate::config::Config;
-use crate::estimator::catenary::{self, TetherMeasurement};
-use crate::estimator::pipeline::{Estimate, Pipeline, Sample};
+use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
-use crate::flightlog::{read_log, LogRow};
+use crate::flightlog::read_log;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-
-/// `tetherloc solve`: one measurement, printed in the base frame.
-#[derive(Debug, clap::Args)]
-pub struct SolveArgs {
-    /// Base azimuth αo (rad).
-    #[arg(long, allow_hyphen_values = true)]
-    pub alpha_o: f64,
-    /// Base elevation βo (rad).
-    #[arg(long, allow_hyphen_values = true)]
-    pub beta_o: f64,
-    /// Drone-side elevation βd (rad).
-    #[arg(long, allow_hyphen_values = true)]
-    pub beta_d: f64,
-    /// Tether length L (m).
-    #[arg(long, allow_hyphen_values = true)]
-    pub length: f64,
-    /// Print one JSON object instead of text.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Runs `solve`.
-pub fn solve(args: &SolveArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
-    let m = TetherMeasurement {
-        alpha_o_rad: args.alpha_o,
-        beta_o_rad: args.beta_o,
-        beta_d_rad: args.beta_d,
-        length_m: args.length,
-    };
-    let p = &cfg.pipeline;
-    let s = catenary::solve(&m, &p.sigmas, &p.solve)?;
-    let pos = s.position_m;
-    let c = s.covariance_m2;
-    if args.json {
-        let cov: Vec<Vec<f64>> = (0..3)
-            .map(|i| (0..3).map(|j| c[(i, j)]).collect())
-            .collect();
-        let v = json!({"x_m": pos.x, "y_m": pos.y, "z_m": pos.z, "cov_m2": cov, "status": s.status.as_str()});
-        writeln!(out, "{v}")?;
-    } else {
-        writeln!(
-            out,
-            "position (base frame, m): x = {:.5}  y = {:.5}  z = {:.5}",
-            pos.x, pos.y, pos.z
-        )?;
-        writeln!(
-            out,
-            "std-dev (m):              x = {:.5}  y = {:.5}  z = {:.5}",
-            c[(0, 0)].sqrt(),
-            c[(1, 1)].sqrt(),
-            c[(2, 2)].sqrt()
-        )?;
-        writeln!(out, "covariance (m^2):")?;
-        for i in 0..3 {
-            writeln!(
-                out,
-                "  [{:+.6e} {:+.6e} {:+.6e}]",
-                c[(i, 0)],
-                c[(i, 1)],
-                c[(i, 2)]
-            )?;
-        }
-        match s.params() {
-            Some(pr) => writeln!(
-                out,
-                "catenary: a = {:.5} m  b = {:.5} m  c = {:.5} m",
-                pr.a_m, pr.b_m, pr.c_m
-            )?,
-            None => writeln!(out, "catenary: straight (taut) tether")?,
-        }
-        writeln!(out, "status: {}", s.status.as_str())?;
-    }
-    Ok(())
-}
-
-/// `tetherloc replay`: the pipeline over one log, one output row per input row.
-#[derive(Debug, clap::Args)]
-pub struct ReplayArgs {
-    /// Flight log (format v1).
-    pub log: PathBuf,
-    /// Output CSV (default: standard output).
-    #[arg(short, long)]
-    pub output: Option<PathBuf>,
-    /// GP model for the residual correction (overrides `[gp] model`).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Gravity the flight was flown at (m/s², overrides `[gp] gravity_mps2`); a GP
-    /// trained at another gravity is refused (catenary-only).
-    #[arg(long)]
-    pub gravity: Option<f64>,
-}
-
-/// Header of replay's output.
-pub const REPLAY_HEADER: &str = "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status";
-
-/// Runs every row of a log through the pipeline.
-pub fn estimate_rows(pipe: &Pipeline, rows: &[LogRow]) -> Vec<Result<Estimate, &'static str>> {
-    rows.iter()
-        .map(|row| match Sample::from_log_row(row) {
-            Some(s) => pipe.estimate(&s).map_err(|r| r.reason()),
-            None => Err("no_drone_angle"),
-        })
-        .collect()
-}
-
-/// Writes replay rows for estimates (empty cells and the reason for rejected rows).
-pub fn write_replay(
-    rows: &[LogRow],
-    est: &[Result<Estimate, &'static str>],
-    out: &mut dyn Write,
-) -> Result<()> {
-    let mut line = String::with_capacity(256);
-    writeln!(out, "{REPLAY_HEADER}")?;
-    for (row, e) in rows.iter().zip(est) {
-        line.clear();
-        match e {
-            Ok(e) => {
-                let (p, c) = (e.position_m, e.covariance_m2);
-                let _ = write!(
-                    line,
-                    "{},{},{},{},{},{},{},{},{},{},{}",
-                    row.t_s,
-                    p.x,
-                    p.y,
-                    p.z,
-                    c[(0, 0)],
-                    c[(0, 1)],
-                    c[(0, 2)],
-                    c[(1, 1)],
-                    c[(1, 2)],
-                    c[(2, 2)],
-                    e.status.as_str()
-                );
-            }
-            Err(reason) => {
-                let _ = write!(line, "{},,,,,,,,,,rejected:{reason}", row.t_s);
-            }
-        }
-        line.push('\n');
-        out.write_all(line.as_bytes())?;
-    }
-    Ok(())
-}
-
-/// Runs `replay`.
-pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Result<()> {
-    let rows = read_log(&args.log)?;
-    let est = estimate_rows(pipe, &rows);
-    match &args.output {
-        Some(path) => {
-            let f = std::fs::File::create(path)
-                .with_context(|| format!("cannot create {}", path.display()))?;
-            let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
-            write_replay(&rows, &est, &mut w)?;
-            w.flush()
-                .with_context(|| format!("cannot write {}", path.display()))?;
-        }
-        None => {
-            let mut w = std::io::BufWriter::new(stdout);
-            write_replay(&rows, &est, &mut w)?;
-            w.flush()?;
-        }
-    }
-    Ok(())
-}
 
 /// `tetherloc evaluate`: accuracy and consistency against ground truth.
 #[derive(Debug, clap::Args)]
@@ -247,7 +83,13 @@ pub fn flight_json(fe: &FlightEval) -> serde_json::Map<String, Value> {
     m
 }
 
-/// Runs `evaluate` over many logs.
+/// Runs `tetherloc evaluate`: the pipeline with the model of `--model` or `[gp] model`.
+pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
+    let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    evaluate(args, &pipe, out)
+}
+
+/// Evaluates `args.logs` through `pipe`.
 pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Result<()> {
     let mut flights = Vec::with_capacity(args.logs.len());
     for path in &args.logs {

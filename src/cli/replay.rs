@@ -1,0 +1,108 @@
+//! `tetherloc replay`: the estimation pipeline over one flight log, one output row per
+//! input row (base frame; rejected rows have empty cells and `rejected:<reason>`).
+
+use crate::cli::train::pipeline_with_model;
+use crate::config::Config;
+use crate::estimator::pipeline::{Estimate, Pipeline, Sample};
+use crate::flightlog::{read_log, LogRow};
+use anyhow::{Context, Result};
+use std::fmt::Write as _;
+use std::io::Write;
+use std::path::PathBuf;
+
+/// `tetherloc replay`: the pipeline over one log, one output row per input row.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// Flight log (format v1).
+    pub log: PathBuf,
+    /// Output CSV (default: standard output).
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    /// GP model for the residual correction (overrides `[gp] model`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Gravity the flight was flown at (m/s², overrides `[gp] gravity_mps2`); a GP
+    /// trained at another gravity is refused (catenary-only).
+    #[arg(long)]
+    pub gravity: Option<f64>,
+}
+
+/// Header of replay's output.
+pub const REPLAY_HEADER: &str = "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status";
+
+/// Runs every row of a log through the pipeline.
+pub fn estimate_rows(pipe: &Pipeline, rows: &[LogRow]) -> Vec<Result<Estimate, &'static str>> {
+    rows.iter()
+        .map(|row| match Sample::from_log_row(row) {
+            Some(s) => pipe.estimate(&s).map_err(|r| r.reason()),
+            None => Err("no_drone_angle"),
+        })
+        .collect()
+}
+
+/// Writes replay rows for estimates (empty cells and the reason for rejected rows).
+pub fn write_replay(
+    rows: &[LogRow],
+    est: &[Result<Estimate, &'static str>],
+    out: &mut dyn Write,
+) -> Result<()> {
+    let mut line = String::with_capacity(256);
+    writeln!(out, "{REPLAY_HEADER}")?;
+    for (row, e) in rows.iter().zip(est) {
+        line.clear();
+        match e {
+            Ok(e) => {
+                let (p, c) = (e.position_m, e.covariance_m2);
+                let _ = write!(
+                    line,
+                    "{},{},{},{},{},{},{},{},{},{},{}",
+                    row.t_s,
+                    p.x,
+                    p.y,
+                    p.z,
+                    c[(0, 0)],
+                    c[(0, 1)],
+                    c[(0, 2)],
+                    c[(1, 1)],
+                    c[(1, 2)],
+                    c[(2, 2)],
+                    e.status.as_str()
+                );
+            }
+            Err(reason) => {
+                let _ = write!(line, "{},,,,,,,,,,rejected:{reason}", row.t_s);
+            }
+        }
+        line.push('\n');
+        out.write_all(line.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
+pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
+    let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    replay(args, &pipe, stdout)
+}
+
+/// Replays `args.log` through `pipe`.
+pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Result<()> {
+    let rows = read_log(&args.log)?;
+    let est = estimate_rows(pipe, &rows);
+    match &args.output {
+        Some(path) => {
+            let f = std::fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?;
+            let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
+            write_replay(&rows, &est, &mut w)?;
+            w.flush()
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+        None => {
+            let mut w = std::io::BufWriter::new(stdout);
+            write_replay(&rows, &est, &mut w)?;
+            w.flush()?;
+        }
+    }
+    Ok(())
+}
