@@ -1,4 +1,4 @@
-//! Flight logs, format v1 (DESIGN.md "Log format v1"): CSV with a header row, SI units,
+//! Flight logs, format v1 (`docs/flightlog.md`): CSV with a header row, SI units,
 //! one row per sample. Column order is free, names are exact, unknown columns are ignored.
 //!
 //! Reading is `read_log(path)` → `parse_log(reader, name)` so tests feed literals. Every
@@ -33,7 +33,7 @@ pub const COLUMNS: [&str; 15] = [
 /// Columns every log must have.
 const REQUIRED: [&str; 4] = ["t_s", "alpha_o_rad", "beta_o_rad", "length_m"];
 
-/// Raw drone gimbal reading (body frame, DESIGN.md convention).
+/// Raw drone gimbal reading (body frame, the convention of `docs/frames.md`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gimbal {
     /// Gimbal angle `a` (rad).

@@ -20,7 +20,7 @@
 //! through `D = 0` (then `r = L cos β`, `z = L sin β`), and they are symmetric in
 //! `(βo, βd)`. For elevations beyond `π/2` (the tether leaning back over the base) they
 //! give the same catenary mirrored to azimuth `αo + π` (negative `r`), which is what the
-//! elevation convention in DESIGN.md means.
+//! elevation convention in `docs/frames.md` means.
 //!
 //! # Validity rule
 //!

@@ -1,4 +1,4 @@
-//! Frames and the drone-side tether angle (DESIGN.md "Frames"). Pure math.
+//! Frames and the drone-side tether angle (`docs/frames.md`). Pure math.
 //!
 //! * Base frame: origin at the base sensor's tether exit, z up, x the base sensor's zero
 //!   azimuth, azimuth counter-clockwise seen from above.

@@ -26,7 +26,7 @@ pub enum DroneSide {
         /// Attitude quaternion `(w, x, y, z)`.
         q_wxyz: [f64; 4],
     },
-    /// Both: `beta_d` is used, the gimbal serves the planarity check (DESIGN.md).
+    /// Both: `beta_d` is used, the gimbal serves the planarity check (`docs/frames.md`).
     Both {
         /// Drone-side elevation (rad).
         beta_d_rad: f64,
