@@ -7,6 +7,8 @@
 //! components, time going backwards) is a [`LogError`] naming the file, the line and the
 //! column. Writing is [`LogWriter`], used by the simulator and by tests.
 
+use crate::estimator::frames::Gimbal;
+use crate::estimator::pipeline::{DroneSide, Sample};
 use std::fmt::Write as _;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
@@ -33,15 +35,6 @@ pub const COLUMNS: [&str; 15] = [
 /// Columns every log must have.
 const REQUIRED: [&str; 4] = ["t_s", "alpha_o_rad", "beta_o_rad", "length_m"];
 
-/// Raw drone gimbal reading (body frame, the convention of `docs/frames.md`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gimbal {
-    /// Gimbal angle `a` (rad).
-    pub a_rad: f64,
-    /// Gimbal angle `b` (rad).
-    pub b_rad: f64,
-}
-
 /// One sample of a flight log.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LogRow {
@@ -63,6 +56,32 @@ pub struct LogRow {
     pub tension_n: Option<f64>,
     /// Ground-truth drone position in the base frame (m), if known for this row.
     pub gt_m: Option<[f64; 3]>,
+}
+
+impl LogRow {
+    /// The pipeline sample of this row (`None` if the row has neither `beta_d` nor
+    /// gimbal + attitude, which the log reader already rejects).
+    pub fn sample(&self) -> Option<Sample> {
+        let row = self;
+        let drone = match (row.beta_d_rad, row.gimbal, row.q_wxyz) {
+            (Some(beta_d_rad), Some(gimbal), Some(q_wxyz)) => DroneSide::Both {
+                beta_d_rad,
+                gimbal,
+                q_wxyz,
+            },
+            (Some(beta_d_rad), _, _) => DroneSide::Elevation { beta_d_rad },
+            (None, Some(gimbal), Some(q_wxyz)) => DroneSide::Gimbal { gimbal, q_wxyz },
+            _ => return None,
+        };
+        Some(Sample {
+            t_s: row.t_s,
+            alpha_o_rad: row.alpha_o_rad,
+            beta_o_rad: row.beta_o_rad,
+            drone,
+            length_m: row.length_m,
+            tension_n: row.tension_n,
+        })
+    }
 }
 
 /// What is wrong with a log, and where.

@@ -14,7 +14,7 @@ use std::time::Duration;
 use tetherloc::config::Config;
 use tetherloc::daemon::sources::Outage;
 use tetherloc::daemon::{self, RunArgs};
-use tetherloc::estimator::pipeline::{Pipeline, Sample};
+use tetherloc::estimator::pipeline::Pipeline;
 use tetherloc::flightlog::LogRow;
 use tetherloc::sim::FlightSim;
 use tokio::net::UdpSocket;
@@ -227,7 +227,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     for (_, v) in &vpe {
         let k = (v.usec as f64 / 1e6 * 50.0).round() as usize;
         let row = &rows[k];
-        let e = pipe.estimate(&Sample::from_log_row(row).unwrap()).unwrap();
+        let e = pipe.estimate(&row.sample().unwrap()).unwrap();
         let p = Vector3::new(v.x as f64, v.y as f64, v.z as f64);
         assert!(
             (p - e.position_ned_m).norm() < 1e-4,

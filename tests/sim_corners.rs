@@ -10,7 +10,7 @@
 use nalgebra::Vector3;
 use tetherloc::cli::sim::campaign_flights;
 use tetherloc::config::Config;
-use tetherloc::estimator::pipeline::{Pipeline, Sample};
+use tetherloc::estimator::pipeline::Pipeline;
 use tetherloc::sim::{FlightSim, FlightSpec, Shape, SimConfig};
 
 /// Mean free-span (true base) tension in `[t − 3 s, t − 1 s]` and `[t + 1 s, t + 3 s]`
@@ -154,7 +154,7 @@ fn turn_stats(spec: &FlightSpec, cfg: &SimConfig, pipe: &Pipeline, window_s: f64
         if row.t_s < t0 || row.t_s > t1 {
             continue;
         }
-        let Some(est) = Sample::from_log_row(&row).and_then(|x| pipe.estimate(&x).ok()) else {
+        let Some(est) = row.sample().and_then(|x| pipe.estimate(&x).ok()) else {
             continue;
         };
         let gt = Vector3::from(row.gt_m.expect("the simulator logs truth"));

@@ -3,7 +3,7 @@
 
 use crate::cli::train::pipeline_with_model;
 use crate::config::Config;
-use crate::estimator::pipeline::{Estimate, Pipeline, Sample};
+use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{read_log, LogRow};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
@@ -33,7 +33,7 @@ pub const REPLAY_HEADER: &str = "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov
 /// Runs every row of a log through the pipeline.
 pub fn estimate_rows(pipe: &Pipeline, rows: &[LogRow]) -> Vec<Result<Estimate, &'static str>> {
     rows.iter()
-        .map(|row| match Sample::from_log_row(row) {
+        .map(|row| match row.sample() {
             Some(s) => pipe.estimate(&s).map_err(|r| r.reason()),
             None => Err("no_drone_angle"),
         })

@@ -13,8 +13,8 @@ use crate::config::daemon::{AdcConfig, TmsConfig, TmsTransport};
 use crate::daemon::i2c::I2cDev;
 use crate::daemon::{Clock, Input, ShutdownRx};
 use crate::estimator::assembly::Reading;
-use crate::estimator::pipeline::Sample;
-use crate::flightlog::{Gimbal, LogRow};
+use crate::estimator::frames::Gimbal;
+use crate::flightlog::LogRow;
 use crate::sensors::adc::read_channel;
 use crate::sensors::tms::{self, TmsFrame};
 use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
@@ -65,7 +65,7 @@ pub struct RowPacing {
 /// Sends a row as one complete sample (with its truth) stamped now on the daemon clock:
 /// `Some(true)` sent, `Some(false)` unusable (counted), `None` once the estimator is gone.
 async fn send_row(row: &LogRow, clock: Clock, tx: &mpsc::Sender<Input>) -> Option<bool> {
-    let Some(mut sample) = Sample::from_log_row(row) else {
+    let Some(mut sample) = row.sample() else {
         return tx
             .send(Input::Bad("no_drone_angle"))
             .await

@@ -8,8 +8,8 @@
 //! than its configured maximum age; otherwise the sample is refused as `stale_<part>`.
 //! The simulator and log replay deliver complete samples.
 
+use crate::estimator::frames::Gimbal;
 use crate::estimator::pipeline::{DroneSide, Sample};
-use crate::flightlog::Gimbal;
 use std::collections::BTreeMap;
 
 /// One reading from a source.

@@ -11,6 +11,15 @@
 
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
+/// Raw drone gimbal reading (body frame, the convention of `docs/frames.md`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gimbal {
+    /// Gimbal angle `a` (rad).
+    pub a_rad: f64,
+    /// Gimbal angle `b` (rad).
+    pub b_rad: f64,
+}
+
 /// Placement of the base frame in PX4's local NED frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaseFrame {

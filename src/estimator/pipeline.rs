@@ -7,8 +7,7 @@
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
-use crate::estimator::frames::{self, BaseFrame};
-use crate::flightlog::{Gimbal, LogRow};
+use crate::estimator::frames::{self, BaseFrame, Gimbal};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -52,31 +51,6 @@ pub struct Sample {
     pub length_m: f64,
     /// Tether tension (N), if measured.
     pub tension_n: Option<f64>,
-}
-
-impl Sample {
-    /// The sample of a log row (`None` if the row has neither `beta_d` nor gimbal +
-    /// attitude, which the log reader already rejects).
-    pub fn from_log_row(row: &LogRow) -> Option<Sample> {
-        let drone = match (row.beta_d_rad, row.gimbal, row.q_wxyz) {
-            (Some(beta_d_rad), Some(gimbal), Some(q_wxyz)) => DroneSide::Both {
-                beta_d_rad,
-                gimbal,
-                q_wxyz,
-            },
-            (Some(beta_d_rad), _, _) => DroneSide::Elevation { beta_d_rad },
-            (None, Some(gimbal), Some(q_wxyz)) => DroneSide::Gimbal { gimbal, q_wxyz },
-            _ => return None,
-        };
-        Some(Sample {
-            t_s: row.t_s,
-            alpha_o_rad: row.alpha_o_rad,
-            beta_o_rad: row.beta_o_rad,
-            drone,
-            length_m: row.length_m,
-            tension_n: row.tension_n,
-        })
-    }
 }
 
 /// Why a sample produced no estimate.

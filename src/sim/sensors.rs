@@ -31,7 +31,8 @@
 //! Every error source has its own switch ([`SensorParams`]).
 
 use crate::estimator::frames::gimbal_from_tangent;
-use crate::flightlog::{Gimbal, LogRow};
+use crate::estimator::frames::Gimbal;
+use crate::flightlog::LogRow;
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;

@@ -22,7 +22,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::estimator::catenary::TetherMeasurement;
-use crate::estimator::pipeline::{Pipeline, Sample};
+use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::LogRow;
 use crate::gp::{
     CalibrationFile, CoverageFile, CvFlight, Gate, GateFile, GpModel, KernelKind, ModelFile,
@@ -130,7 +130,7 @@ impl TrainData {
     pub fn extend_from_log(&mut self, name: &str, rows: &[LogRow], pipe: &Pipeline) {
         self.start_flight(name);
         for row in rows {
-            let (Some(gt), Some(s)) = (row.gt_m, Sample::from_log_row(row)) else {
+            let (Some(gt), Some(s)) = (row.gt_m, row.sample()) else {
                 continue;
             };
             let Ok(e) = pipe.estimate(&s) else { continue };
