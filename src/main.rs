@@ -79,12 +79,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Solve(a) => offline::solve(a, &cfg, &mut out),
         Command::Replay(a) => offline::replay(
             a,
-            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
+            &tetherloc::gp::load::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
         Command::Evaluate(a) => offline::evaluate(
             a,
-            &tetherloc::cli::train::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
+            &tetherloc::gp::load::pipeline_with_model(&cfg, a.model.as_deref(), a.gravity)?,
             &mut out,
         ),
         Command::Train(a) => tetherloc::cli::train::train(a, &cfg, &mut out),

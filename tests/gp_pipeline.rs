@@ -3,9 +3,9 @@
 //! catenary-only (or fails) as configured; a model of another version is refused by name.
 
 use std::path::{Path, PathBuf};
-use tetherloc::cli::train::pipeline_with_model;
 use tetherloc::config::Config;
 use tetherloc::estimator::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
+use tetherloc::gp::load::pipeline_with_model;
 use tetherloc::gp::{self, GpCorrector, KernelKind};
 
 fn tmp(name: &str) -> PathBuf {

@@ -1,16 +1,17 @@
 //! The GP's command-line side: `tetherloc train` (logs → model file, progress bar, date
-//! stamped here, not in the pure trainer), `tetherloc bench-gp` (prediction time against
-//! the naive per-sample triangular solve, and model load time), and the helper that puts
-//! a model into the pipeline for `evaluate` / `replay` with the configured fallback.
+//! stamped here, not in the pure trainer) and `tetherloc bench-gp` (prediction time
+//! against the naive per-sample triangular solve, and model load time). Putting a model
+//! into the pipeline for `evaluate` / `replay` is `gp::load`'s.
 
 use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::read_log;
+use crate::gp::load::check_gravity_arg;
 use crate::gp::train::{self as gp_train, TrainData, TrainOptions};
-use crate::gp::{self, Fallback, GpCorrector, GpModel, KernelKind, INPUT_DIM};
+use crate::gp::{self, GpModel, KernelKind, INPUT_DIM};
 use anyhow::{Context, Result};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// Kernel choice on the command line.
@@ -83,14 +84,6 @@ pub fn iso8601_utc(unix_s: u64) -> String {
         (sod / 60) % 60,
         sod % 60
     )
-}
-
-/// `--gravity` must be a gravity (the `[gp] gravity_mps2` range).
-fn check_gravity_arg(g: f64) -> Result<()> {
-    if !(g.is_finite() && g > 0.0 && g <= 100.0) {
-        anyhow::bail!("--gravity must be within (0, 100] m/s², got {g}");
-    }
-    Ok(())
 }
 
 /// Runs `train`.
@@ -209,95 +202,6 @@ pub fn train(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
         text.len()
     )?;
     Ok(())
-}
-
-/// Whether estimates carry the GP correction.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum GpUse {
-    /// No model configured: catenary-only by configuration.
-    #[default]
-    Off,
-    /// The model is loaded; each estimate's gate λ says how much of it was applied.
-    On,
-    /// The configured model was refused at start (`fallback = "catenary_only"`): every
-    /// estimate is catenary-only, and says so.
-    Refused,
-}
-
-impl GpUse {
-    /// Name in status lines and JSON: `off`, `on`, `refused`.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            GpUse::Off => "off",
-            GpUse::On => "on",
-            GpUse::Refused => "refused",
-        }
-    }
-}
-
-/// The pipeline for `evaluate` / `replay`: with the model given on the command line (an
-/// error if it cannot be loaded), else with `[gp] model` from the config (falling back
-/// to catenary-only with a warning when `fallback = "catenary_only"`), else without GP.
-/// See [`pipeline_and_use`] (the daemon's, which also says whether the GP is used).
-pub fn pipeline_with_model(
-    cfg: &Config,
-    model: Option<&Path>,
-    gravity_mps2: Option<f64>,
-) -> Result<Pipeline> {
-    Ok(pipeline_and_use(cfg, model, gravity_mps2)?.0)
-}
-
-/// The pipeline and whether its GP is used.
-///
-/// A model trained at another gravity than `gravity_mps2` (`--gravity`, else `[gp]
-/// gravity_mps2`) is not broken but does not apply: it follows `fallback` in both cases.
-/// A model without calibration (version 1), or calibrated with other gate thresholds
-/// than the configured ones, is used with a warning.
-pub fn pipeline_and_use(
-    cfg: &Config,
-    model: Option<&Path>,
-    gravity_mps2: Option<f64>,
-) -> Result<(Pipeline, GpUse)> {
-    let mut pipe = Pipeline::new(cfg.pipeline);
-    let gate = cfg.gp.gate;
-    let gravity = gravity_mps2.unwrap_or(cfg.gp.gravity_mps2);
-    check_gravity_arg(gravity)?;
-    let (path, explicit) = match (model, &cfg.gp.model) {
-        (Some(p), _) => (p, true),
-        (None, Some(p)) => (p.as_path(), false),
-        (None, None) => return Ok((pipe, GpUse::Off)),
-    };
-    let loaded = match gp::load_model(path) {
-        Ok(m) => m,
-        Err(e) if !explicit && cfg.gp.fallback == Fallback::CatenaryOnly => {
-            tracing::warn!("GP model refused, running catenary-only: {e}");
-            return Ok((pipe, GpUse::Refused));
-        }
-        Err(e) => return Err(e.into()),
-    };
-    if let Err(e) = loaded.check_gravity(gravity, &path.display().to_string()) {
-        if cfg.gp.fallback == Fallback::Fail {
-            return Err(e.into());
-        }
-        tracing::warn!("GP model refused, running catenary-only: {e}");
-        return Ok((pipe, GpUse::Refused));
-    }
-    match loaded.calibrated_gate() {
-        None => tracing::warn!(
-            "{}: model has no leave-one-flight-out calibration (format version 1): no-harm shrinkage not applied; retrain with this tetherloc",
-            path.display()
-        ),
-        Some(g) if !g.same_thresholds(&gate) => tracing::warn!(
-            "{}: model was calibrated with gate s_min {} m, s_max {} m, coverage margin {}; the configured gate differs, so its no-harm calibration does not hold",
-            path.display(),
-            g.s_min_m,
-            g.s_max_m,
-            g.coverage_margin
-        ),
-        Some(_) => {}
-    }
-    pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
-    Ok((pipe, GpUse::On))
 }
 
 /// `tetherloc bench-gp`: prediction and load time.

@@ -4,6 +4,7 @@
 //! key (`sensors.sigma_beta_o_rad`).
 
 pub mod daemon;
+pub mod gp;
 pub mod sim;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
@@ -120,7 +121,7 @@ pub struct RawConfig {
     /// `[frame]`
     pub frame: RawFrame,
     /// `[gp]` (see `gp::RawGp`)
-    pub gp: crate::gp::RawGp,
+    pub gp: crate::config::gp::RawGp,
     /// `[daemon]` (see `daemon::config`)
     pub daemon: crate::config::daemon::RawDaemon,
     /// `[sources]`
@@ -143,7 +144,7 @@ pub struct Config {
     /// Pipeline parameters.
     pub pipeline: PipelineParams,
     /// The residual GP's `[gp]` section.
-    pub gp: crate::gp::GpConfig,
+    pub gp: crate::config::gp::GpConfig,
     /// The daemon's sections (`tetherloc run`).
     pub daemon: crate::config::daemon::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
@@ -181,7 +182,13 @@ impl Config {
     /// Validates raw values.
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator { file: path };
-        let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
+        let gp = crate::config::gp::GpConfig::from_raw(raw.gp.clone(), path).map_err(|e| {
+            ConfigError::Invalid {
+                file: path.to_path_buf(),
+                key: format!("gp.{}", e.key),
+                message: e.message,
+            }
+        })?;
         let daemon = crate::config::daemon::DaemonConfig::from_raw(&raw, path)?;
         let sim = raw.sim.validate().map_err(|e| ConfigError::Invalid {
             file: path.to_path_buf(),

@@ -581,7 +581,7 @@ mod tests {
         Output {
             estimate,
             truth_ned_m: None,
-            gp: crate::cli::train::GpUse::Off,
+            gp: crate::gp::load::GpUse::Off,
         }
     }
 

@@ -17,11 +17,11 @@ pub mod mavlink;
 pub mod notify;
 pub mod sources;
 
-use crate::cli::train::GpUse;
 use crate::config::{Config, ConfigError};
 use crate::estimator::assembly::{Assembler, Counters, MaxAges, RateLimiter, Reading};
 use crate::estimator::pipeline::Estimate;
 use crate::flightlog::LogRow;
+use crate::gp::load::GpUse;
 use crate::sim::sitl::{GroundTruth, SitlOptions, SitlTether};
 use crate::sim::{FlightSim, SimConfig};
 use mavlink::LinkParams;
@@ -533,7 +533,7 @@ pub async fn start(
         (None, true) => Some(args.sim_args.gravity),
         (None, false) => None,
     };
-    let (pipe, gp) = crate::cli::train::pipeline_and_use(&cfg, None, gravity).map_err(|e| {
+    let (pipe, gp) = crate::gp::load::pipeline_and_use(&cfg, None, gravity).map_err(|e| {
         DaemonError::Config(ConfigError::Invalid {
             file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
             key: "gp.model".into(),

@@ -1,0 +1,533 @@
+//! The model file (JSON, versioned): what it holds ([`ModelFile`] and its parts, in
+//! normalised units), the GP's inputs ([`INPUT_NAMES`], [`input_vector`]), the kernel
+//! families, the errors of reading one ([`GpError`]) and the checks of its header and
+//! fields. Pure: text in, values or typed errors out; reading the file is `load`'s job.
+//! The layout of a model and how it is used are in the `gp` module docs.
+
+use crate::estimator::catenary::TetherMeasurement;
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Number of GP inputs: `[x, y, z, alpha_o, beta_o, beta_d, L]`.
+pub const INPUT_DIM: usize = 7;
+/// Number of outputs (residual along base x, y, z).
+pub const OUTPUT_DIM: usize = 3;
+/// The `format` string of a model file.
+pub const FORMAT: &str = "tetherloc-gp";
+/// The model-file version this build writes. Version 2 added the training gravity and
+/// the leave-one-flight-out calibration ([`CalibrationFile`]); version 1 files still load
+/// (gravity taken as Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 2;
+/// The oldest model-file version this build reads.
+pub const MIN_VERSION: u32 = 1;
+/// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
+pub const EARTH_GRAVITY_MPS2: f64 = 9.81;
+/// Largest relative difference between the gravity a model was trained at and the
+/// run-time gravity that still counts as "the same" (Earth's gravity varies by 0.5 %
+/// between equator and poles; Mars and the Moon are 60–80 % off).
+pub const GRAVITY_REL_TOL: f64 = 0.01;
+/// Whether `g_mps2` is a gravity a run or a training may be at (m/s²): finite, within
+/// (0, 100] (the `[gp] gravity_mps2` and `--gravity` range).
+pub fn is_valid_gravity(g_mps2: f64) -> bool {
+    g_mps2.is_finite() && g_mps2 > 0.0 && g_mps2 <= 100.0
+}
+/// Names of the inputs, in order (stored in the file and checked at load).
+pub const INPUT_NAMES: [&str; INPUT_DIM] = [
+    "x_m",
+    "y_m",
+    "z_m",
+    "alpha_o_rad",
+    "beta_o_rad",
+    "beta_d_rad",
+    "length_m",
+];
+
+/// Why a model could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum GpError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The model file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid JSON or does not match the documented layout.
+    #[error("{name}: not a tetherloc GP model: {message}")]
+    Parse {
+        /// File name (or `<memory>`).
+        name: String,
+        /// What the parser said.
+        message: String,
+    },
+    /// The file's version is not the one this build reads.
+    #[error("{name}: model format version {found} is not supported (this build reads versions {MIN_VERSION} to {supported}); retrain with this tetherloc")]
+    Version {
+        /// File name.
+        name: String,
+        /// Version in the file.
+        found: u32,
+        /// Newest version this build reads.
+        supported: u32,
+    },
+    /// The model was trained at another gravity than the one configured for this run:
+    /// the residual it learned does not transfer (README, "No harm out of the training
+    /// regime").
+    #[error("{name}: model trained at gravity {model_mps2} m/s², this run is at {run_mps2} m/s² (more than {tol} % apart); retrain at this gravity (`tetherloc train --gravity {run_mps2}`)", tol = GRAVITY_REL_TOL * 100.0)]
+    Gravity {
+        /// File name.
+        name: String,
+        /// Gravity the model was trained at (m/s²).
+        model_mps2: f64,
+        /// Gravity of this run (m/s²).
+        run_mps2: f64,
+    },
+    /// The model's input dimension does not match the pipeline's.
+    #[error("{name}: model has {found} inputs, tetherloc needs {expected} ({names})", names = INPUT_NAMES.join(", "))]
+    InputDim {
+        /// File name.
+        name: String,
+        /// Input dimension in the file.
+        found: usize,
+        /// Required input dimension.
+        expected: usize,
+    },
+    /// A field has the wrong size, a non-finite or out-of-range value.
+    #[error("{name}: field `{field}`: {message}")]
+    Invalid {
+        /// File name.
+        name: String,
+        /// Dotted path of the field (`outputs[1].lengthscales[3]`).
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A matrix that must be positive definite is not.
+    #[error("{name}: {what} is not positive definite")]
+    NotPositiveDefinite {
+        /// File name.
+        name: String,
+        /// Which matrix (`outputs[0]: K_uu + jitter I`).
+        what: String,
+    },
+}
+
+/// Kernel family of one output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KernelKind {
+    /// ARD squared exponential `s² exp(−u/2)`, `u = Σ_d (Δ_d/ℓ_d)²`.
+    Se,
+    /// ARD Matérn 5/2 `s² (1 + r + r²/3) exp(−r)`, `r = sqrt(5u)`.
+    Matern52,
+}
+
+impl KernelKind {
+    /// `f(u)` with `k = s² f(u)`.
+    #[inline(always)]
+    pub fn f(self, u: f64) -> f64 {
+        match self {
+            KernelKind::Se => (-0.5 * u).exp(),
+            KernelKind::Matern52 => {
+                let r = (5.0 * u).sqrt();
+                (1.0 + r + r * r / 3.0) * (-r).exp()
+            }
+        }
+    }
+
+    /// `f'(u)` (derivative with respect to the squared scaled distance; finite at 0).
+    #[inline(always)]
+    pub fn df(self, u: f64) -> f64 {
+        match self {
+            KernelKind::Se => -0.5 * (-0.5 * u).exp(),
+            KernelKind::Matern52 => {
+                let r = (5.0 * u).sqrt();
+                -5.0 / 6.0 * (1.0 + r) * (-r).exp()
+            }
+        }
+    }
+}
+
+/// One output's GP as stored in the model file (normalised units).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputFile {
+    /// Which residual axis (`"x"`, `"y"`, `"z"`).
+    pub name: String,
+    /// Output normalisation: residual (m) = `output_mean + output_scale · f`.
+    pub output_mean: f64,
+    /// See `output_mean` (m, > 0).
+    pub output_scale: f64,
+    /// Kernel family.
+    pub kernel: KernelKind,
+    /// Kernel signal variance `s²` (normalised units², > 0).
+    pub variance: f64,
+    /// ARD length-scales over the normalised inputs (7, > 0).
+    pub lengthscales: Vec<f64>,
+    /// Constant prior mean `c` (normalised units).
+    pub mean_constant: f64,
+    /// Gaussian observation-noise variance (normalised units², ≥ 0); not part of the
+    /// latent variance the gate uses, kept for evaluation and the metadata.
+    pub noise_variance: f64,
+    /// Jitter added to the diagonal of `K_uu` before its Cholesky factor (≥ 0).
+    pub jitter: f64,
+    /// Jitter added to the prior variance `k(x, x)` at prediction (GPyTorch adds its
+    /// jitter there too; GPy and our trainer use 0).
+    pub predictive_jitter: f64,
+    /// Inducing inputs `Z`, `m` rows of 7 normalised inputs.
+    pub inducing: Vec<Vec<f64>>,
+    /// Whitened variational mean `m` (length `m`).
+    pub q_mean: Vec<f64>,
+    /// Lower Cholesky factor `L_S` of the whitened variational covariance, row by row:
+    /// row `i` holds its `i + 1` entries `L_S[i][0..=i]`; diagonal > 0.
+    pub q_chol: Vec<Vec<f64>>,
+    /// Largest |residual| along this axis in the training data (m); the predicted mean is
+    /// clamped to ±this before it is applied (bounded correction). `None`: no clamp.
+    pub max_abs_residual_m: Option<f64>,
+}
+
+/// Coverage map of the training inputs (module docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoverageFile {
+    /// k-means centres in normalised input space (rows of 7).
+    pub centres: Vec<Vec<f64>>,
+    /// Radius of each centre's cluster (normalised units, > 0).
+    pub radii: Vec<f64>,
+}
+
+/// The gate parameters a calibration was made with (`Gate` without the shrinkage).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateFile {
+    /// `s_min` (m).
+    pub s_min_m: f64,
+    /// `s_max` (m).
+    pub s_max_m: f64,
+    /// Coverage ramp width.
+    pub coverage_margin: f64,
+}
+
+/// One training flight as the leave-one-flight-out calibration saw it: predicted by a
+/// model whose `q(u)` and coverage map were built without it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvFlight {
+    /// The log it came from (file name).
+    pub source: String,
+    /// Samples of the flight.
+    pub samples: usize,
+    /// Catenary-only 3-D RMSE (m).
+    pub catenary_rmse_m: f64,
+    /// Corrected 3-D RMSE with the calibrated shrinkage (m).
+    pub gp_rmse_m: f64,
+    /// The flight's own best shrinkage `Σ λe·μ / Σ λ²|μ|²` (uncapped; `null` when the
+    /// gate withheld everything).
+    pub best_shrinkage: Option<f64>,
+    /// Mean gate `λ` with the calibrated shrinkage.
+    pub lambda_mean: f64,
+}
+
+/// Leave-one-flight-out calibration of the correction (module docs, "Calibration").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFile {
+    /// How it was computed (free text).
+    pub method: String,
+    /// The gate the calibration was computed with.
+    pub gate: GateFile,
+    /// The shrinkage `κ ∈ [0, 1]` that multiplies the gate: the smallest of the flights'
+    /// best shrinkages, capped at 1.
+    pub shrinkage: f64,
+    /// Every training flight, held out in turn.
+    pub flights: Vec<CvFlight>,
+}
+
+/// How the model was trained (metadata, not used for prediction).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingMeta {
+    /// Hex FNV-1a 64 hash of the training inputs and targets (as f64 bit patterns).
+    pub data_hash: String,
+    /// Training samples used.
+    pub samples: usize,
+    /// Inducing points per output.
+    pub inducing: usize,
+    /// Adam steps (each a full pass over the hyper-parameter subsample).
+    pub epochs: usize,
+    /// Subsample size used for the hyper-parameter optimisation.
+    pub batch: usize,
+    /// RNG seed.
+    pub seed: u64,
+    /// Final collapsed ELBO on all training data, summed over the three outputs (nats,
+    /// normalised units).
+    pub final_elbo: f64,
+    /// Training date as given by the caller (UTC, ISO 8601); never read inside pure code.
+    pub date: String,
+    /// Objective and optimiser, free text (`"collapsed Titsias bound, Adam"`, or the
+    /// library that produced a fixture).
+    pub objective: String,
+    /// Training logs (file names).
+    pub sources: Vec<String>,
+}
+
+/// The model file (JSON). Versioned: [`FORMAT`], [`VERSION`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelFile {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Always [`VERSION`] for files this build writes.
+    pub version: u32,
+    /// Input names, must equal [`INPUT_NAMES`].
+    pub input_names: Vec<String>,
+    /// Input normalisation: `x_n = (x − input_mean) / input_scale` (7 each).
+    pub input_mean: Vec<f64>,
+    /// See `input_mean` (> 0).
+    pub input_scale: Vec<f64>,
+    /// The three outputs, x, y, z.
+    pub outputs: Vec<OutputFile>,
+    /// Coverage map; `None` disables the coverage gate (`λ_cov = 1`).
+    pub coverage: Option<CoverageFile>,
+    /// Gravity of the training flights (m/s²); required from version 2 on (version 1:
+    /// absent, taken as [`EARTH_GRAVITY_MPS2`]). A run at another gravity refuses the
+    /// model ([`GpError::Gravity`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gravity_mps2: Option<f64>,
+    /// Leave-one-flight-out calibration; required from version 2 on (version 1: absent,
+    /// shrinkage 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationFile>,
+    /// Training metadata.
+    pub training: TrainingMeta,
+}
+
+/// Just enough of a file to check the format and version before the full parse.
+#[derive(Deserialize)]
+struct Header {
+    format: Option<String>,
+    version: Option<u32>,
+    input_names: Option<Vec<String>>,
+}
+
+impl ModelFile {
+    /// Parses JSON text and checks its header (format, version, input count); `name` is
+    /// used in messages. The values are checked when the model is built from it
+    /// (`GpModel::from_file`).
+    pub fn from_json(text: &str, name: &str) -> Result<ModelFile, GpError> {
+        let parse_err = |e: serde_json::Error| GpError::Parse {
+            name: name.to_string(),
+            message: e.to_string(),
+        };
+        // One full parse; the header alone is parsed only when that fails, to report a
+        // wrong format, version or input count rather than the first field that differs.
+        // A file that parses fully has a header that parses, with the same values.
+        match serde_json::from_str::<ModelFile>(text) {
+            Ok(file) => {
+                check_header(
+                    Some(&file.format),
+                    Some(file.version),
+                    Some(&file.input_names),
+                    name,
+                )?;
+                Ok(file)
+            }
+            Err(full) => {
+                let h: Header = serde_json::from_str(text).map_err(parse_err)?;
+                check_header(h.format.as_ref(), h.version, h.input_names.as_ref(), name)?;
+                Err(parse_err(full))
+            }
+        }
+    }
+}
+
+/// The checks on a file's header, in the order they are reported.
+fn check_header(
+    format: Option<&String>,
+    version: Option<u32>,
+    input_names: Option<&Vec<String>>,
+    name: &str,
+) -> Result<(), GpError> {
+    if format.map(String::as_str) != Some(FORMAT) {
+        return Err(GpError::Parse {
+            name: name.to_string(),
+            message: format!("`format` must be \"{FORMAT}\", got {format:?}"),
+        });
+    }
+    match version {
+        Some(MIN_VERSION..=VERSION) => {}
+        Some(found) => {
+            return Err(GpError::Version {
+                name: name.to_string(),
+                found,
+                supported: VERSION,
+            })
+        }
+        None => {
+            return Err(GpError::Parse {
+                name: name.to_string(),
+                message: "missing `version`".into(),
+            })
+        }
+    }
+    if let Some(names) = input_names {
+        if names.len() != INPUT_DIM {
+            return Err(GpError::InputDim {
+                name: name.to_string(),
+                found: names.len(),
+                expected: INPUT_DIM,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `[x, y, z, alpha_o, beta_o, beta_d, L]` from a catenary position and its measurement:
+/// the one definition training and prediction share.
+pub fn input_vector(p: &Vector3<f64>, m: &TetherMeasurement) -> [f64; INPUT_DIM] {
+    [
+        p.x,
+        p.y,
+        p.z,
+        m.alpha_o_rad,
+        m.beta_o_rad,
+        m.beta_d_rad,
+        m.length_m,
+    ]
+}
+
+/// Field checks that name the file and the field (`outputs[1].lengthscales[3]`).
+pub(super) struct Check<'a> {
+    /// File name (or `<memory>`), for messages.
+    pub(super) name: &'a str,
+}
+
+impl Check<'_> {
+    pub(super) fn invalid(&self, field: impl Into<String>, message: impl Into<String>) -> GpError {
+        GpError::Invalid {
+            name: self.name.to_string(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+    pub(super) fn finite(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if x.is_finite() {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be finite, got {x}")))
+        }
+    }
+    pub(super) fn positive(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if self.finite(field, x)? > 0.0 {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be > 0, got {x}")))
+        }
+    }
+    pub(super) fn nonneg(&self, field: &str, x: f64) -> Result<f64, GpError> {
+        if self.finite(field, x)? >= 0.0 {
+            Ok(x)
+        } else {
+            Err(self.invalid(field, format!("must be >= 0, got {x}")))
+        }
+    }
+    /// Whether `v` has `len` entries, all finite (the test [`Check::vector`] makes,
+    /// without building field names: a model has ~10⁵ numbers).
+    pub(super) fn is_finite_vector(v: &[f64], len: usize) -> bool {
+        v.len() == len && v.iter().all(|x| x.is_finite())
+    }
+    pub(super) fn vector(&self, field: &str, v: &[f64], len: usize) -> Result<(), GpError> {
+        if v.len() != len {
+            return Err(self.invalid(field, format!("has {} entries, expected {len}", v.len())));
+        }
+        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(self.invalid(format!("{field}[{i}]"), format!("must be finite, got {x}")));
+        }
+        Ok(())
+    }
+    pub(super) fn rows(
+        &self,
+        field: &str,
+        rows: &[Vec<f64>],
+        width: usize,
+    ) -> Result<Vec<f64>, GpError> {
+        let mut flat = Vec::with_capacity(rows.len() * width);
+        for (i, r) in rows.iter().enumerate() {
+            if !Self::is_finite_vector(r, width) {
+                self.vector(&format!("{field}[{i}]"), r, width)?;
+            }
+            flat.extend_from_slice(r);
+        }
+        Ok(flat)
+    }
+}
+
+/// A random but valid model with `m` inducing points per output (benchmarks and tests).
+pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let outputs = ["x", "y", "z"]
+        .iter()
+        .map(|name| OutputFile {
+            name: name.to_string(),
+            output_mean: rng.random_range(-0.05..0.05),
+            output_scale: rng.random_range(0.01..0.1),
+            kernel: kind,
+            variance: rng.random_range(0.5..2.0),
+            lengthscales: (0..INPUT_DIM).map(|_| rng.random_range(0.5..3.0)).collect(),
+            mean_constant: rng.random_range(-0.1..0.1),
+            noise_variance: 0.01,
+            jitter: 1e-6,
+            predictive_jitter: 0.0,
+            inducing: (0..m)
+                .map(|_| {
+                    (0..INPUT_DIM)
+                        .map(|_| rng.random_range(-2.0..2.0))
+                        .collect()
+                })
+                .collect(),
+            q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            q_chol: (0..m)
+                .map(|i| {
+                    (0..=i)
+                        .map(|j| {
+                            if i == j {
+                                rng.random_range(0.05..0.3)
+                            } else {
+                                rng.random_range(-0.02..0.02)
+                            }
+                        })
+                        .collect()
+                })
+                .collect(),
+            max_abs_residual_m: Some(0.3),
+        })
+        .collect();
+    ModelFile {
+        format: FORMAT.into(),
+        version: VERSION,
+        input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
+        input_mean: vec![0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0],
+        input_scale: vec![2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0],
+        outputs,
+        coverage: Some(CoverageFile {
+            centres: vec![vec![0.0; INPUT_DIM]],
+            radii: vec![3.0],
+        }),
+        gravity_mps2: Some(EARTH_GRAVITY_MPS2),
+        calibration: Some(CalibrationFile {
+            method: "none (synthetic model)".into(),
+            gate: GateFile {
+                s_min_m: 0.015,
+                s_max_m: 0.065,
+                coverage_margin: 0.5,
+            },
+            shrinkage: 1.0,
+            flights: Vec::new(),
+        }),
+        training: TrainingMeta::default(),
+    }
+}

@@ -1,0 +1,575 @@
+//! The loaded model ([`GpModel`]): built from a parsed file ([`GpModel::from_file`]:
+//! every field checked, the factors computed, the three outputs on three threads), it
+//! predicts the residual's mean and latent variance and the coverage distance
+//! ([`GpModel::predict`]); the textbook per-sample triangular solve is kept as
+//! [`GpModel::predict_naive`] for the tests and the benchmark. [`Gate`] turns a
+//! [`Prediction`] into the applied fraction `λ = κ·λ_σ·λ_cov` and the correction (`gp`
+//! module docs). Pure: no clock, no files.
+
+use crate::estimator::pipeline::Correction;
+use crate::gp::factors::OutputModel;
+use crate::gp::model::{
+    Check, GpError, ModelFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM, INPUT_NAMES,
+    MIN_VERSION, OUTPUT_DIM, VERSION,
+};
+use crate::gp::simd::{dot, AlignedF64};
+use nalgebra::{DVector, Matrix3, Vector3};
+
+/// A loaded, validated model with its factorisations.
+#[derive(Debug, Clone)]
+pub struct GpModel {
+    input_mean: [f64; INPUT_DIM],
+    input_inv_scale: [f64; INPUT_DIM],
+    outputs: Vec<OutputModel>,
+    coverage: Option<(Vec<f64>, Vec<f64>)>,
+    /// Gravity the model was trained at (m/s²).
+    gravity_mps2: f64,
+    /// Calibrated shrinkage `κ` (1 for an uncalibrated version-1 model).
+    shrinkage: f64,
+    /// The file it came from (metadata kept for status reports).
+    pub file: ModelFile,
+}
+
+/// One prediction in metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Predicted residual `gt − catenary` (m, base frame), before clamping.
+    pub mean_m: Vector3<f64>,
+    /// Latent predictive variance per axis (m²).
+    pub var_m2: Vector3<f64>,
+    /// Coverage distance `ρ` (≤ 1 inside the training cloud; 0 without a coverage map).
+    pub coverage: f64,
+}
+
+impl GpModel {
+    /// Parses and validates a model from JSON text; `name` is used in messages.
+    pub fn from_json(text: &str, name: &str) -> Result<GpModel, GpError> {
+        Self::from_file(ModelFile::from_json(text, name)?, name)
+    }
+
+    /// Validates a parsed model file and computes the prediction factors.
+    pub fn from_file(file: ModelFile, name: &str) -> Result<GpModel, GpError> {
+        let c = Check { name };
+        if file.format != FORMAT {
+            return Err(c.invalid("format", format!("must be \"{FORMAT}\"")));
+        }
+        if !(MIN_VERSION..=VERSION).contains(&file.version) {
+            return Err(GpError::Version {
+                name: name.to_string(),
+                found: file.version,
+                supported: VERSION,
+            });
+        }
+        if file.input_names.len() != INPUT_DIM
+            || file.input_mean.len() != INPUT_DIM
+            || file.input_scale.len() != INPUT_DIM
+        {
+            let found = [
+                file.input_names.len(),
+                file.input_mean.len(),
+                file.input_scale.len(),
+            ]
+            .into_iter()
+            .find(|n| *n != INPUT_DIM)
+            .unwrap_or(INPUT_DIM);
+            return Err(GpError::InputDim {
+                name: name.to_string(),
+                found,
+                expected: INPUT_DIM,
+            });
+        }
+        for (i, (got, want)) in file.input_names.iter().zip(INPUT_NAMES).enumerate() {
+            if got != want {
+                return Err(c.invalid(
+                    format!("input_names[{i}]"),
+                    format!("is \"{got}\", expected \"{want}\""),
+                ));
+            }
+        }
+        let mut input_mean = [0.0; INPUT_DIM];
+        let mut input_inv_scale = [0.0; INPUT_DIM];
+        for d in 0..INPUT_DIM {
+            input_mean[d] = c.finite(&format!("input_mean[{d}]"), file.input_mean[d])?;
+            input_inv_scale[d] =
+                1.0 / c.positive(&format!("input_scale[{d}]"), file.input_scale[d])?;
+        }
+        if file.outputs.len() != OUTPUT_DIM {
+            return Err(c.invalid(
+                "outputs",
+                format!("has {} outputs, expected {OUTPUT_DIM}", file.outputs.len()),
+            ));
+        }
+        // The three factorisations are independent: one thread each.
+        let outputs = std::thread::scope(|scope| {
+            let handles: Vec<_> = file
+                .outputs
+                .iter()
+                .enumerate()
+                .map(|(j, o)| {
+                    let c = &c;
+                    scope.spawn(move || OutputModel::new(o, &format!("outputs[{j}]"), c))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("factorisation thread panicked"))
+                .collect::<Result<Vec<_>, _>>()
+        })?;
+        let coverage = match &file.coverage {
+            None => None,
+            Some(cov) => {
+                let centres = c.rows("coverage.centres", &cov.centres, INPUT_DIM)?;
+                if cov.radii.len() != cov.centres.len() || cov.radii.is_empty() {
+                    return Err(c.invalid(
+                        "coverage.radii",
+                        format!(
+                            "has {} entries for {} centres (need ≥ 1, one per centre)",
+                            cov.radii.len(),
+                            cov.centres.len()
+                        ),
+                    ));
+                }
+                let mut inv_r = Vec::with_capacity(cov.radii.len());
+                for (i, r) in cov.radii.iter().enumerate() {
+                    inv_r.push(1.0 / c.positive(&format!("coverage.radii[{i}]"), *r)?);
+                }
+                Some((centres, inv_r))
+            }
+        };
+        let gravity_mps2 = match (file.gravity_mps2, file.version) {
+            (Some(g), _) => c.positive("gravity_mps2", g)?,
+            (None, 1) => EARTH_GRAVITY_MPS2,
+            (None, _) => {
+                return Err(c.invalid("gravity_mps2", "missing (required from version 2 on)"))
+            }
+        };
+        let shrinkage = match (&file.calibration, file.version) {
+            (Some(cal), _) => {
+                let k = c.finite("calibration.shrinkage", cal.shrinkage)?;
+                if !(0.0..=1.0).contains(&k) {
+                    return Err(c.invalid(
+                        "calibration.shrinkage",
+                        format!("must be within [0, 1], got {k}"),
+                    ));
+                }
+                c.positive("calibration.gate.s_min_m", cal.gate.s_min_m)?;
+                c.positive("calibration.gate.s_max_m", cal.gate.s_max_m)?;
+                c.positive("calibration.gate.coverage_margin", cal.gate.coverage_margin)?;
+                k
+            }
+            (None, 1) => 1.0,
+            (None, _) => {
+                return Err(c.invalid("calibration", "missing (required from version 2 on)"))
+            }
+        };
+        Ok(GpModel {
+            input_mean,
+            input_inv_scale,
+            outputs,
+            coverage,
+            gravity_mps2,
+            shrinkage,
+            file,
+        })
+    }
+
+    /// Gravity the model was trained at (m/s²; Earth's for a version-1 file).
+    pub fn gravity_mps2(&self) -> f64 {
+        self.gravity_mps2
+    }
+
+    /// Refuses the model for a run at another gravity ([`GRAVITY_REL_TOL`]).
+    pub fn check_gravity(&self, run_mps2: f64, name: &str) -> Result<(), GpError> {
+        if (self.gravity_mps2 - run_mps2).abs() <= GRAVITY_REL_TOL * run_mps2.abs() {
+            Ok(())
+        } else {
+            Err(GpError::Gravity {
+                name: name.to_string(),
+                model_mps2: self.gravity_mps2,
+                run_mps2,
+            })
+        }
+    }
+
+    /// The calibrated shrinkage `κ` (module docs); 1 for an uncalibrated model.
+    pub fn shrinkage(&self) -> f64 {
+        self.shrinkage
+    }
+
+    /// The gate the model's calibration was computed with, if it has one.
+    pub fn calibrated_gate(&self) -> Option<Gate> {
+        self.file.calibration.as_ref().map(|c| Gate {
+            s_min_m: c.gate.s_min_m,
+            s_max_m: c.gate.s_max_m,
+            coverage_margin: c.gate.coverage_margin,
+            shrinkage: c.shrinkage,
+        })
+    }
+
+    /// Number of inducing points of output `j`.
+    pub fn inducing(&self, j: usize) -> usize {
+        self.outputs[j].points.m
+    }
+
+    /// Observation-noise variance per axis (m²).
+    pub fn noise_var_m2(&self) -> Vector3<f64> {
+        Vector3::from_fn(|j, _| {
+            let o = &self.outputs[j];
+            o.noise_variance * o.output_scale * o.output_scale
+        })
+    }
+
+    /// Largest |residual| per axis seen in training (m), `∞` where not stored.
+    pub fn max_abs_residual_m(&self) -> Vector3<f64> {
+        Vector3::from_fn(|j, _| self.outputs[j].max_abs_residual_m.unwrap_or(f64::INFINITY))
+    }
+
+    fn normalise(&self, x: &[f64; INPUT_DIM]) -> [f64; INPUT_DIM] {
+        std::array::from_fn(|d| (x[d] - self.input_mean[d]) * self.input_inv_scale[d])
+    }
+
+    /// Coverage distance `ρ` of a normalised input (module docs); 0 without a map.
+    fn coverage_of(&self, xn: &[f64; INPUT_DIM]) -> f64 {
+        let Some((centres, inv_r)) = &self.coverage else {
+            return 0.0;
+        };
+        let mut best = f64::INFINITY;
+        for (cj, ir) in centres.chunks_exact(INPUT_DIM).zip(inv_r) {
+            let mut d2 = 0.0;
+            for d in 0..INPUT_DIM {
+                let t = xn[d] - cj[d];
+                d2 += t * t;
+            }
+            best = best.min(d2 * ir * ir);
+        }
+        best.sqrt()
+    }
+
+    /// Predictive mean and latent variance (m, m²) with the precomputed factors.
+    pub fn predict(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        let xn = self.normalise(x);
+        let mut mean_m = Vector3::zeros();
+        let mut var_m2 = Vector3::zeros();
+        let mut k = AlignedF64::default();
+        for (j, o) in self.outputs.iter().enumerate() {
+            let (mu, var) = o.predict(&xn, &mut k);
+            mean_m[j] = o.output_mean + o.output_scale * mu;
+            var_m2[j] = o.output_scale * o.output_scale * var;
+        }
+        Prediction {
+            mean_m,
+            var_m2,
+            coverage: self.coverage_of(&xn),
+        }
+    }
+
+    /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
+    /// variance (the benchmark uses it to split the cost).
+    pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
+        let xn = self.normalise(x);
+        let mut k = AlignedF64::default();
+        Vector3::from_fn(|j, _| {
+            let o = &self.outputs[j];
+            o.kernel_vector(&xn, &mut k);
+            o.output_mean + o.output_scale * (o.mean_constant + dot(&k, &o.alpha))
+        })
+    }
+
+    /// The same prediction the textbook way (per-sample triangular solves, DESIGN.md's
+    /// whitened formula); for tests and the benchmark baseline.
+    pub fn predict_naive(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        let xn = self.normalise(x);
+        let mut mean_m = Vector3::zeros();
+        let mut var_m2 = Vector3::zeros();
+        for (j, o) in self.outputs.iter().enumerate() {
+            let p = &o.points;
+            let k = DVector::from_fn(p.m, |i, _| {
+                let z = &p.z_scaled[i * INPUT_DIM..(i + 1) * INPUT_DIM];
+                let u: f64 = (0..INPUT_DIM)
+                    .map(|d| (z[d] - xn[d] * p.inv_ls[d]).powi(2))
+                    .sum();
+                p.variance * p.kind.f(u)
+            });
+            let a = o
+                .chol_kuu
+                .solve_lower_triangular(&k)
+                .expect("factor checked at load");
+            let mu = o.mean_constant + a.dot(&o.q_mean);
+            let sa = o.q_chol.tr_mul(&a);
+            let var = o.prior_var - a.dot(&a) + sa.dot(&sa);
+            mean_m[j] = o.output_mean + o.output_scale * mu;
+            var_m2[j] = o.output_scale * o.output_scale * var.max(0.0);
+        }
+        Prediction {
+            mean_m,
+            var_m2,
+            coverage: self.coverage_of(&xn),
+        }
+    }
+}
+
+/// The paper's variance gate (eq. in section III-C).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gate {
+    /// Below this `σ_GP` the correction is fully applied (m).
+    pub s_min_m: f64,
+    /// Above this `σ_GP` the correction is withheld (m).
+    pub s_max_m: f64,
+    /// Width of the coverage ramp: `λ_cov` falls from 1 at `ρ = 1` to 0 at `ρ = 1 + margin`.
+    pub coverage_margin: f64,
+    /// Shrinkage `κ ∈ [0, 1]` multiplying `λ_σ·λ_cov`: the model's leave-one-flight-out
+    /// calibration ([`GpModel::shrinkage`]), never set from the configuration.
+    pub shrinkage: f64,
+}
+
+impl Default for Gate {
+    fn default() -> Self {
+        Self {
+            s_min_m: 0.015,
+            s_max_m: 0.065,
+            coverage_margin: 0.5,
+            shrinkage: 1.0,
+        }
+    }
+}
+
+impl Gate {
+    /// `λ_σ = 1 − (clamp(σ, s_min, s_max) − s_min)/(s_max − s_min)`.
+    pub fn lambda_sigma(&self, sigma_m: f64) -> f64 {
+        if !sigma_m.is_finite() {
+            return 0.0;
+        }
+        1.0 - (sigma_m.clamp(self.s_min_m, self.s_max_m) - self.s_min_m)
+            / (self.s_max_m - self.s_min_m)
+    }
+
+    /// `λ_cov` for a coverage distance `ρ`.
+    pub fn lambda_coverage(&self, rho: f64) -> f64 {
+        if !rho.is_finite() {
+            return 0.0;
+        }
+        (1.0 - (rho - 1.0) / self.coverage_margin).clamp(0.0, 1.0)
+    }
+
+    /// Whether two gates have the same thresholds (the shrinkage aside).
+    pub fn same_thresholds(&self, other: &Gate) -> bool {
+        self.s_min_m == other.s_min_m
+            && self.s_max_m == other.s_max_m
+            && self.coverage_margin == other.coverage_margin
+    }
+
+    /// `λ = κ·λ_σ·λ_cov` of a prediction.
+    pub fn lambda(&self, p: &Prediction) -> f64 {
+        let sigma = p.var_m2.sum().sqrt();
+        self.shrinkage * self.lambda_sigma(sigma) * self.lambda_coverage(p.coverage)
+    }
+
+    /// The correction for one prediction: `λ = κ·λ_σ·λ_cov`, `delta = λ·μ_clamped`,
+    /// added covariance `diag(v + n) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` (`n`)
+    /// is the GP's observation-noise variance per axis beyond the sensor noise.
+    pub fn apply(
+        &self,
+        p: &Prediction,
+        max_abs_m: &Vector3<f64>,
+        noise_var_m2: &Vector3<f64>,
+    ) -> Correction {
+        let lambda = self.lambda(p);
+        let mu = Vector3::from_fn(|j, _| p.mean_m[j].clamp(-max_abs_m[j], max_abs_m[j]));
+        let w = 1.0 - lambda;
+        Correction {
+            delta_m: mu * lambda,
+            added_cov_m2: Matrix3::from_diagonal(&(p.var_m2 + noise_var_m2))
+                + mu * mu.transpose() * (w * w),
+            lambda,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gp::model::{synthetic_model, KernelKind};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+        synthetic_model(m, seed, kind)
+    }
+
+    #[test]
+    fn fast_prediction_equals_naive() {
+        // Sizes around the 4-lane packing and the 64-wide factorisation tiles.
+        for m in [1, 2, 3, 4, 5, 17, 40, 63, 64, 65, 130] {
+            for kind in [KernelKind::Se, KernelKind::Matern52] {
+                let model = GpModel::from_file(random_model(m, 1 + m as u64, kind), "t").unwrap();
+                let mut rng = ChaCha8Rng::seed_from_u64(9);
+                for _ in 0..50 {
+                    let x: [f64; 7] = std::array::from_fn(|d| {
+                        model.input_mean[d] + rng.random_range(-3.0..3.0) / model.input_inv_scale[d]
+                    });
+                    let a = model.predict(&x);
+                    let b = model.predict_naive(&x);
+                    for j in 0..3 {
+                        assert!(
+                            (a.mean_m[j] - b.mean_m[j]).abs() <= 1e-10 * (1.0 + b.mean_m[j].abs()),
+                            "m = {m}, {kind:?}: mean {} vs {}",
+                            a.mean_m[j],
+                            b.mean_m[j]
+                        );
+                        assert!(
+                            (a.var_m2[j] - b.var_m2[j]).abs() <= 1e-9 * b.var_m2[j].max(1e-8),
+                            "m = {m}, {kind:?}: variance {} vs {}",
+                            a.var_m2[j],
+                            b.var_m2[j]
+                        );
+                    }
+                    assert_eq!(a.coverage, b.coverage);
+                    // The portable path (no SIMD) gives the same prediction.
+                    let xn = model.normalise(&x);
+                    for (j, o) in model.outputs.iter().enumerate() {
+                        let (mu, var) = o.predict_generic(&xn);
+                        let (mu, var) = (
+                            o.output_mean + o.output_scale * mu,
+                            o.output_scale * o.output_scale * var,
+                        );
+                        assert!((mu - a.mean_m[j]).abs() <= 1e-12 * (1.0 + mu.abs()));
+                        assert!((var - a.var_m2[j]).abs() <= 1e-10 * var.max(1e-8));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn far_from_data_reverts_to_prior() {
+        let model = GpModel::from_file(random_model(20, 2, KernelKind::Se), "t").unwrap();
+        let p = model.predict(&[1e3; 7]);
+        for (j, o) in model.outputs.iter().enumerate() {
+            let mean = o.output_mean + o.output_scale * o.mean_constant;
+            assert!((p.mean_m[j] - mean).abs() < 1e-12);
+            assert!((p.var_m2[j] - o.output_scale.powi(2) * o.points.variance).abs() < 1e-12);
+        }
+        assert!(p.coverage > 100.0);
+    }
+
+    #[test]
+    fn gate_matches_the_paper_and_covariance_accounts_for_withheld_part() {
+        let g = Gate::default();
+        assert_eq!(g.lambda_sigma(0.01), 1.0);
+        assert_eq!(g.lambda_sigma(0.1), 0.0);
+        assert!((g.lambda_sigma(0.04) - 0.5).abs() < 1e-12);
+        assert_eq!(g.lambda_sigma(f64::NAN), 0.0);
+        assert_eq!(g.lambda_coverage(0.5), 1.0);
+        assert!((g.lambda_coverage(1.25) - 0.5).abs() < 1e-12);
+        assert_eq!(g.lambda_coverage(2.0), 0.0);
+        // σ_GP = sqrt(3·(0.04²/3)) = 0.04 → λ = 0.5.
+        let p = Prediction {
+            mean_m: Vector3::new(0.1, -0.2, 0.05),
+            var_m2: Vector3::repeat(0.04f64.powi(2) / 3.0),
+            coverage: 0.0,
+        };
+        let noise = Vector3::new(1e-4, 2e-4, 3e-4);
+        let c = g.apply(&p, &Vector3::new(1.0, 0.1, 1.0), &noise);
+        assert!((c.lambda - 0.5).abs() < 1e-12);
+        let mu = Vector3::new(0.1, -0.1, 0.05); // y clamped to ±0.1
+        assert!((c.delta_m - mu * 0.5).norm() < 1e-15);
+        let want = Matrix3::from_diagonal(&(p.var_m2 + noise)) + mu * mu.transpose() * 0.25;
+        assert!((c.added_cov_m2 - want).norm() < 1e-15);
+    }
+
+    #[test]
+    fn loading_names_what_is_wrong() {
+        let good = random_model(5, 3, KernelKind::Matern52);
+        let text = serde_json::to_string(&good).unwrap();
+        assert!(GpModel::from_json(&text, "m.json").is_ok());
+
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["version"] = 3.into();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("version 3 is not supported"), "{e}");
+
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["input_names"].as_array_mut().unwrap().pop();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model has 6 inputs, tetherloc needs 7"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[1].lengthscales[3] = f64::NAN;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("outputs[1].lengthscales[3]"), "{e}");
+
+        let mut bad = good.clone();
+        bad.outputs[2].inducing[4].push(0.0);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("outputs[2].inducing[4]") && e.contains("expected 7"),
+            "{e}"
+        );
+
+        let mut bad = good.clone();
+        bad.outputs[0].inducing[1] = bad.outputs[0].inducing[0].clone();
+        bad.outputs[0].jitter = 0.0;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("not positive definite") && e.contains("K_uu"),
+            "{e}"
+        );
+
+        let mut bad = good.clone();
+        bad.outputs[0].q_chol[2][2] = -1.0;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("variational covariance"), "{e}");
+
+        let e = GpModel::from_json("{\"format\":\"x\"}", "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a tetherloc GP model"), "{e}");
+    }
+
+    #[test]
+    fn version_1_loads_as_earth_uncalibrated_and_version_2_needs_both() {
+        let good = random_model(5, 3, KernelKind::Se);
+        let mut v1 = good.clone();
+        v1.version = 1;
+        v1.gravity_mps2 = None;
+        v1.calibration = None;
+        let m = GpModel::from_file(v1, "old.json").unwrap();
+        assert_eq!(m.gravity_mps2(), EARTH_GRAVITY_MPS2);
+        assert_eq!(m.shrinkage(), 1.0);
+        assert!(m.calibrated_gate().is_none());
+
+        let mut bad = good.clone();
+        bad.gravity_mps2 = None;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("gravity_mps2") && e.contains("version 2"), "{e}");
+        let mut bad = good.clone();
+        bad.calibration = None;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("`calibration`") && e.contains("version 2"),
+            "{e}"
+        );
+        let mut bad = good.clone();
+        bad.calibration.as_mut().unwrap().shrinkage = 1.5;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("calibration.shrinkage") && e.contains("[0, 1]"),
+            "{e}"
+        );
+        let mut bad = good.clone();
+        bad.gravity_mps2 = Some(-1.0);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("gravity_mps2") && e.contains("> 0"), "{e}");
+        // A typo in the new fields is a parse error naming the field.
+        let mut v = serde_json::to_value(&good).unwrap();
+        v["gravity"] = 9.81.into();
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `gravity`"), "{e}");
+    }
+}

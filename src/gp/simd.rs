@@ -1,0 +1,650 @@
+//! The prediction's hot loops, hand-vectorised for AVX2/FMA with portable fallbacks: the
+//! kernel vector `k(Z, x)` ([`kernel_vector`], with a 4-lane `exp`), and the quadratic
+//! form `kᵀ Q k` over `Q`'s upper triangle packed in 4 × 4 tiles ([`pack_upper`],
+//! [`packed_quad`]), in cache-line aligned buffers ([`AlignedF64`]). The CPU is asked once
+//! (the standard library caches it); the vector paths stay within a few ulp of the scalar
+//! ones (the tests print the worst distance).
+
+// Index loops mirror the formulas (sums over d, j, k); iterator chains would hide them.
+#![allow(clippy::needless_range_loop)]
+
+use crate::gp::model::{KernelKind, INPUT_DIM};
+use nalgebra::DMatrix;
+
+/// One output's kernel and its inducing points divided by the length-scales, in the two
+/// layouts the kernel vector reads.
+#[derive(Debug, Clone)]
+pub(super) struct KernelPoints {
+    /// Kernel family.
+    pub(super) kind: KernelKind,
+    /// Signal variance `s²` (normalised units²).
+    pub(super) variance: f64,
+    /// `1/ℓ_d`.
+    pub(super) inv_ls: [f64; INPUT_DIM],
+    /// `Z/ℓ`, row-major `m × 7` (the scalar kernel vector and the naive path).
+    pub(super) z_scaled: Vec<f64>,
+    /// `Z/ℓ` column-major, `7 × m_pad` (`z_t[d·m_pad + i]`, zero past `m`): four inducing
+    /// points per vector load in the SIMD kernel vector.
+    pub(super) z_t: AlignedF64,
+    /// Inducing points.
+    pub(super) m: usize,
+}
+
+impl KernelPoints {
+    /// From the inducing inputs `z` (row-major, `m` rows of 7 normalised inputs).
+    pub(super) fn new(
+        kind: KernelKind,
+        variance: f64,
+        inv_ls: [f64; INPUT_DIM],
+        z: &[f64],
+    ) -> KernelPoints {
+        let m = z.len() / INPUT_DIM;
+        let z_scaled: Vec<f64> = z
+            .chunks_exact(INPUT_DIM)
+            .flat_map(|r| (0..INPUT_DIM).map(move |d| r[d] * inv_ls[d]))
+            .collect();
+        let m_pad = m.div_ceil(4) * 4;
+        let mut z_t = AlignedF64::zeros(INPUT_DIM * m_pad);
+        for (i, zi) in z_scaled.chunks_exact(INPUT_DIM).enumerate() {
+            for d in 0..INPUT_DIM {
+                z_t[d * m_pad + i] = zi[d];
+            }
+        }
+        KernelPoints {
+            kind,
+            variance,
+            inv_ls,
+            z_scaled,
+            z_t,
+            m,
+        }
+    }
+
+    /// `m` padded to a multiple of 4: the length of a kernel vector.
+    pub(super) fn m_pad(&self) -> usize {
+        self.m.div_ceil(4) * 4
+    }
+}
+
+/// `k(Z, x)` into `k` (`k.len()` = `m_pad`) for the scaled input `xs = x_n/ℓ`: `m` kernel
+/// values, then zeros; AVX2/FMA when the CPU has it.
+pub(super) fn kernel_vector(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        unsafe { kernel_vector_avx2(o, xs, k) };
+        return;
+    }
+    kernel_vector_generic(o, xs, k);
+}
+
+/// Packs the upper triangle of the symmetric `m × m` `q` for [`packed_quad`]: the
+/// off-diagonal entries as they are, the diagonal halved, zeros below the diagonal and
+/// past `m`, so that `kᵀ q k = 2 Σ_{i ≤ j} q'_ij k_i k_j`. Rows go in blocks of four
+/// (rows `4b .. 4b+4`, `m` padded to a multiple of 4); a block holds columns `4b ..
+/// m_pad` as 4-column tiles, and a tile is the four rows' four entries, row after row:
+/// one sequential stream in the order the quadratic form reads it.
+pub(super) fn pack_upper(q: &DMatrix<f64>, m: usize) -> AlignedF64 {
+    let nb = m.div_ceil(4);
+    let mut packed = AlignedF64::zeros(packed_len(4 * nb));
+    let mut at = 0;
+    for b in 0..nb {
+        for tile in b..nb {
+            for i in 4 * b..4 * b + 4 {
+                for jj in 4 * tile..4 * tile + 4 {
+                    packed[at] = match jj {
+                        _ if i >= m || jj >= m || jj < i => 0.0,
+                        _ if jj == i => 0.5 * q[(i, i)],
+                        _ => q[(i, jj)],
+                    };
+                    at += 1;
+                }
+            }
+        }
+    }
+    packed
+}
+
+/// One cache line of `f64`: the storage unit of [`AlignedF64`].
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([f64; 8]);
+
+/// A buffer of `f64` that starts on a 64-byte (cache-line) boundary, so that no 4-lane
+/// load at a multiple of 4 straddles two lines (a `Vec<f64>` from the allocator is only
+/// 16-byte aligned: half such loads would be split, which costs the bandwidth-bound
+/// quadratic form about a fifth of its speed).
+#[derive(Debug, Clone, Default)]
+pub(super) struct AlignedF64 {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedF64 {
+    /// `len` zeros.
+    pub(super) fn zeros(len: usize) -> AlignedF64 {
+        let mut a = AlignedF64::default();
+        a.reset(len);
+        a
+    }
+
+    /// Makes it `len` zeros, keeping the allocation when it is large enough.
+    pub(super) fn reset(&mut self, len: usize) {
+        self.lines.clear();
+        self.lines.resize(len.div_ceil(8), Line([0.0; 8]));
+        self.len = len;
+    }
+}
+
+impl std::ops::Deref for AlignedF64 {
+    type Target = [f64];
+    fn deref(&self) -> &[f64] {
+        // SAFETY: `Line` is `repr(C)` around `[f64; 8]` (size 64, no padding), so the
+        // lines are 8·lines.len() ≥ len contiguous, initialised `f64`.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f64>(), self.len) }
+    }
+}
+
+impl std::ops::DerefMut for AlignedF64 {
+    fn deref_mut(&mut self) -> &mut [f64] {
+        // SAFETY: as in `deref`, and the slice borrows `self` mutably.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f64>(), self.len) }
+    }
+}
+
+/// Whether the AVX2/FMA kernels can run (the result is cached by the standard library).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// The kernel vector with the scalar `exp` (and the row-major inducing points).
+pub(super) fn kernel_vector_generic(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    for (kv, z) in k.iter_mut().zip(o.z_scaled.chunks_exact(INPUT_DIM)) {
+        let mut u = 0.0;
+        for d in 0..INPUT_DIM {
+            let t = z[d] - xs[d];
+            u += t * t;
+        }
+        *kv = o.variance * o.kind.f(u);
+    }
+}
+
+/// `1/n!`, the Taylor coefficients of `exp` up to degree 13 ([`exp_avx2`]).
+const INV_FACTORIAL: [f64; 14] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5040.0,
+    1.0 / 40320.0,
+    1.0 / 362880.0,
+    1.0 / 3628800.0,
+    1.0 / 39916800.0,
+    1.0 / 479001600.0,
+    1.0 / 6227020800.0,
+];
+
+/// Largest `|x|` [`exp_avx2`] handles; outside (and for NaN) the scalar `exp` is used.
+/// `e^-700 ≈ 1e-304` is still a normal number.
+const EXP_SIMD_MAX_ABS: f64 = 700.0;
+
+/// `e^x` on four lanes, all of which have `|x| ≤ EXP_SIMD_MAX_ABS` (the caller checks):
+/// `x = n ln2 + r` with `n` the nearest integer to `x/ln2` and `ln2` split in two parts
+/// (the products are exact in the FMA), `|r| ≤ ln2/2`; `e^r` by its Taylor series to
+/// degree 13 (truncation ≤ 6e-18 relative) in Horner form, `1 + (r + r²·p(r))` last;
+/// times `2^n` built in the exponent bits. The tests find it within 1 ulp of the scalar
+/// `exp` (they allow 2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    const LN2_HI: f64 = std::f64::consts::LN_2;
+    // ln 2 − LN2_HI.
+    const LN2_LO: f64 = 2.319_046_813_846_299_6e-17;
+    // 1.5·2^52: adding it rounds to an integer and leaves the integer in the low bits.
+    const ROUND: f64 = 6755399441055744.0;
+    let shifted = _mm256_fmadd_pd(
+        x,
+        _mm256_set1_pd(std::f64::consts::LOG2_E),
+        _mm256_set1_pd(ROUND),
+    );
+    let n = _mm256_sub_pd(shifted, _mm256_set1_pd(ROUND));
+    let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_HI), x);
+    let r = _mm256_fnmadd_pd(n, _mm256_set1_pd(LN2_LO), r);
+    let mut p = _mm256_set1_pd(INV_FACTORIAL[13]);
+    for &c in INV_FACTORIAL[2..13].iter().rev() {
+        p = _mm256_fmadd_pd(p, r, _mm256_set1_pd(c));
+    }
+    let y = _mm256_add_pd(
+        _mm256_fmadd_pd(p, _mm256_mul_pd(r, r), r),
+        _mm256_set1_pd(1.0),
+    );
+    // 2^n: (n + 1023) in the exponent field (n + 1023 ∈ [13, 2033] for |x| ≤ 700).
+    let two_n = _mm256_slli_epi64::<52>(_mm256_add_epi64(
+        _mm256_castpd_si256(shifted),
+        _mm256_set1_epi64x(1023),
+    ));
+    _mm256_mul_pd(y, _mm256_castsi256_pd(two_n))
+}
+
+/// Whether every lane has `|x| ≤ EXP_SIMD_MAX_ABS` (false for NaN).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2_in_range(x: std::arch::x86_64::__m256d) -> bool {
+    use std::arch::x86_64::*;
+    let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
+    let ok = _mm256_cmp_pd::<_CMP_LE_OQ>(abs, _mm256_set1_pd(EXP_SIMD_MAX_ABS));
+    _mm256_movemask_pd(ok) == 0b1111
+}
+
+/// Four kernel values `k(z_c.., x)`, `c .. c + 4`, from the column-major inducing points
+/// (`z_t`; lanes past `m` are not zeroed), with [`exp_avx2`]. The squared distance and the
+/// Matérn polynomial are the scalar code's operations in the scalar code's order; only
+/// `exp` differs (≈ 1 ulp). A group with an argument out of the vector `exp`'s range (an
+/// input far from these inducing points, or not finite) is done by the scalar code.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn kernel_group_avx2(
+    o: &KernelPoints,
+    xv: &[std::arch::x86_64::__m256d; INPUT_DIM],
+    m_pad: usize,
+    c: usize,
+) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    debug_assert!(c + 4 <= m_pad && o.z_t.len() == INPUT_DIM * m_pad);
+    let zp = o.z_t.as_ptr();
+    let mut u = _mm256_setzero_pd();
+    for d in 0..INPUT_DIM {
+        // SAFETY (caller): c + 4 ≤ m_pad and z_t has INPUT_DIM·m_pad entries.
+        let t = _mm256_sub_pd(_mm256_loadu_pd(zp.add(d * m_pad + c)), xv[d]);
+        u = _mm256_add_pd(u, _mm256_mul_pd(t, t));
+    }
+    let f = match o.kind {
+        KernelKind::Se => {
+            let x = _mm256_mul_pd(_mm256_set1_pd(-0.5), u);
+            exp_avx2_in_range(x).then(|| exp_avx2(x))
+        }
+        KernelKind::Matern52 => {
+            let r = _mm256_sqrt_pd(_mm256_mul_pd(_mm256_set1_pd(5.0), u));
+            let x = _mm256_xor_pd(r, _mm256_set1_pd(-0.0));
+            exp_avx2_in_range(x).then(|| {
+                let poly = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_set1_pd(1.0), r),
+                    _mm256_div_pd(_mm256_mul_pd(r, r), _mm256_set1_pd(3.0)),
+                );
+                _mm256_mul_pd(poly, exp_avx2(x))
+            })
+        }
+    };
+    match f {
+        Some(f) => _mm256_mul_pd(_mm256_set1_pd(o.variance), f),
+        None => {
+            let mut lanes = [0.0; 4];
+            _mm256_storeu_pd(lanes.as_mut_ptr(), u);
+            for v in &mut lanes {
+                *v = o.variance * o.kind.f(*v);
+            }
+            _mm256_loadu_pd(lanes.as_ptr())
+        }
+    }
+}
+
+/// `xs` in every lane, one vector per input.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn broadcast_inputs(xs: &[f64; INPUT_DIM]) -> [std::arch::x86_64::__m256d; INPUT_DIM] {
+    use std::arch::x86_64::*;
+    let mut xv = [_mm256_setzero_pd(); INPUT_DIM];
+    for d in 0..INPUT_DIM {
+        xv[d] = _mm256_set1_pd(xs[d]);
+    }
+    xv
+}
+
+/// The kernel vector with [`kernel_group_avx2`] (`k.len()` = `m_pad`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_vector_avx2(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    let xv = broadcast_inputs(xs);
+    for (c, out) in (0..m_pad).step_by(4).zip(k.chunks_exact_mut(4)) {
+        // SAFETY: c + 4 ≤ m_pad (asserted layout); `out` has four entries.
+        _mm256_storeu_pd(out.as_mut_ptr(), kernel_group_avx2(o, &xv, m_pad, c));
+    }
+    for kv in &mut k[o.m..] {
+        *kv = 0.0;
+    }
+}
+
+/// How far ahead (in `f64`, 2 KiB) the quadratic form prefetches `Q` into L1. The loop
+/// is bound by the L2 → L1 bandwidth (`Q` is ~365 KB per output, beyond L1, within L2),
+/// and the hardware prefetchers alone leave part of it unused.
+#[cfg(target_arch = "x86_64")]
+const QUAD_PREFETCH_AHEAD: usize = 256;
+
+/// Block `b` of the quadratic form (rows `4b .. 4b+4`, tiles `b .. nb`) read from `qp`
+/// on: `tot[r] += k_{4b+r} · (row 4b+r of Q')·k`, lane-wise. Each 4-lane load of `k` serves
+/// the four rows' tiles, and two tiles per step keep eight independent FMA chains in
+/// flight (one chain per row would be bound by the FMA latency). Returns the pointer past
+/// the block.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn quad_block_avx2(
+    qp: *const f64,
+    k: &[f64],
+    b: usize,
+    tot: &mut [std::arch::x86_64::__m256d; 4],
+) -> *const f64 {
+    use std::arch::x86_64::*;
+    // SAFETY (caller): `qp` points at block b, 16·(nb − b) readable entries; k has 4·nb.
+    let nb = k.len() / 4;
+    let kp = k.as_ptr();
+    let mut qp = qp;
+    let mut a = [_mm256_setzero_pd(); 8];
+    let mut c = b;
+    while c + 2 <= nb {
+        for line in 0..4 {
+            // A prefetch never faults; the address may lie past the end of `Q`.
+            _mm_prefetch::<_MM_HINT_T0>(
+                qp.wrapping_add(QUAD_PREFETCH_AHEAD + 8 * line) as *const i8
+            );
+        }
+        let k0 = _mm256_loadu_pd(kp.add(4 * c));
+        let k1 = _mm256_loadu_pd(kp.add(4 * c + 4));
+        for r in 0..4 {
+            a[r] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(4 * r)), k0, a[r]);
+            a[r + 4] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(16 + 4 * r)), k1, a[r + 4]);
+        }
+        qp = qp.add(32);
+        c += 2;
+    }
+    if c < nb {
+        let k0 = _mm256_loadu_pd(kp.add(4 * c));
+        for r in 0..4 {
+            a[r] = _mm256_fmadd_pd(_mm256_loadu_pd(qp.add(4 * r)), k0, a[r]);
+        }
+        qp = qp.add(16);
+    }
+    for r in 0..4 {
+        tot[r] = _mm256_fmadd_pd(
+            _mm256_set1_pd(k[4 * b + r]),
+            _mm256_add_pd(a[r], a[r + 4]),
+            tot[r],
+        );
+    }
+    qp
+}
+
+/// The horizontal sum of four vectors.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn hsum4_avx2(v: &[std::arch::x86_64::__m256d; 4]) -> f64 {
+    use std::arch::x86_64::*;
+    let t = _mm256_add_pd(_mm256_add_pd(v[0], v[1]), _mm256_add_pd(v[2], v[3]));
+    let mut lanes = [0.0f64; 4];
+    _mm256_storeu_pd(lanes.as_mut_ptr(), t);
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3])
+}
+
+/// `kᵀ Q k` block by block with [`quad_block_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn packed_quad_avx2(q: &[f64], k: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && q.len() == packed_len(m_pad));
+    let mut qp = q.as_ptr();
+    let mut tot = [_mm256_setzero_pd(); 4];
+    for b in 0..m_pad / 4 {
+        // SAFETY: the blocks are read in their packed order and add up to q.len().
+        qp = quad_block_avx2(qp, k, b, &mut tot);
+    }
+    2.0 * hsum4_avx2(&tot)
+}
+
+/// Number of `f64` in [`pack_upper`]'s layout for `k.len() = m_pad`.
+fn packed_len(m_pad: usize) -> usize {
+    let nb = m_pad / 4;
+    8 * nb * (nb + 1)
+}
+
+/// `kᵀ Q k` block by block, portable (the same tiles as [`quad_block_avx2`]).
+pub(super) fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
+    let nb = k.len() / 4;
+    assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
+    let mut tiles = q.chunks_exact(16);
+    let mut acc = 0.0;
+    for b in 0..nb {
+        let mut rows = [0.0; 4];
+        for kt in k[4 * b..].chunks_exact(4) {
+            let tile = tiles.next().expect("length checked");
+            for (r, row) in rows.iter_mut().zip(tile.chunks_exact(4)) {
+                *r += dot4(row, kt);
+            }
+        }
+        acc += dot4(&rows, &k[4 * b..4 * b + 4]);
+    }
+    2.0 * acc
+}
+
+#[inline(always)]
+fn dot4(a: &[f64], b: &[f64]) -> f64 {
+    (a[0] * b[0] + a[1] * b[1]) + (a[2] * b[2] + a[3] * b[3])
+}
+
+/// `kᵀ Q k` for `Q` packed by [`pack_upper`] (`k` zero-padded to a multiple of 4);
+/// AVX2/FMA when the CPU has it.
+pub(super) fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        return unsafe { packed_quad_avx2(q, k) };
+    }
+    packed_quad_generic(q, k)
+}
+
+/// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`), four partial sums.
+pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = [0.0; 4];
+    for (x, y) in a.chunks_exact(4).zip(b.chunks_exact(4)) {
+        for l in 0..4 {
+            s[l] += x[l] * y[l];
+        }
+    }
+    let tail: f64 = a
+        .chunks_exact(4)
+        .remainder()
+        .iter()
+        .zip(b.chunks_exact(4).remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gp::model::synthetic_model;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// How many representable doubles apart two finite doubles of the same sign are.
+    fn ulps(a: f64, b: f64) -> u64 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn exp4(x: [f64; 4]) -> ([f64; 4], bool) {
+        use std::arch::x86_64::*;
+        let v = _mm256_loadu_pd(x.as_ptr());
+        let mut y = [0.0; 4];
+        _mm256_storeu_pd(y.as_mut_ptr(), exp_avx2(v));
+        (y, exp_avx2_in_range(v))
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_exp_is_within_two_ulp_of_the_scalar_exp() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let ln2 = std::f64::consts::LN_2;
+        let lim = EXP_SIMD_MAX_ABS;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut xs = vec![0.0, -0.0, 1e-300, -1e-300, 1e-17, -1e-17, lim, -lim];
+        // The ends of the reduction interval, where |r| is largest.
+        for n in -1010..=1010 {
+            for x in [(n as f64 + 0.5) * ln2, n as f64 * ln2]
+                .into_iter()
+                .filter(|x| *x != 0.0)
+            {
+                for y in [
+                    x,
+                    f64::from_bits(x.to_bits() + 1),
+                    f64::from_bits(x.to_bits() - 1),
+                ] {
+                    if y.abs() <= lim {
+                        xs.push(y);
+                    }
+                }
+            }
+        }
+        xs.extend((0..200_000).map(|_| rng.random_range(-lim..=lim)));
+        // The kernels' typical arguments.
+        xs.extend((0..200_000).map(|_| rng.random_range(-20.0..=0.0)));
+        let mut worst = 0;
+        for chunk in xs.chunks(4) {
+            let mut x = [0.0; 4];
+            x[..chunk.len()].copy_from_slice(chunk);
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            let (y, in_range) = unsafe { exp4(x) };
+            assert!(in_range);
+            for l in 0..chunk.len() {
+                worst = worst.max(ulps(y[l], x[l].exp()));
+            }
+        }
+        println!("SIMD exp: worst {worst} ulp from the scalar exp");
+        assert!(worst <= 2, "SIMD exp is {worst} ulp from the scalar exp");
+        // Out-of-range and NaN lanes send the group to the scalar code.
+        for bad in [-lim * 1.001, lim * 1.001, f64::NAN, f64::NEG_INFINITY] {
+            // SAFETY: as above.
+            let (_, in_range) = unsafe { exp4([0.0, bad, -1.0, -2.0]) };
+            assert!(!in_range, "{bad}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_kernel_vector_matches_the_scalar_one() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let mut worst = 0;
+        for m in [1, 2, 3, 4, 5, 17, 300] {
+            for kind in [KernelKind::Se, KernelKind::Matern52] {
+                // The outputs' kernels as loading the file builds them.
+                let points: Vec<KernelPoints> = synthetic_model(m, 11 + m as u64, kind)
+                    .outputs
+                    .iter()
+                    .map(|o| {
+                        let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
+                        KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
+                    })
+                    .collect();
+                let mut rng = ChaCha8Rng::seed_from_u64(m as u64);
+                for trial in 0..40 {
+                    // Far inputs take the scalar fallback for some or all groups.
+                    let xn: [f64; INPUT_DIM] = match trial {
+                        0 => [1e3; INPUT_DIM],
+                        1 => [40.0; INPUT_DIM],
+                        2 => [25.0; INPUT_DIM],
+                        3 => [f64::NAN; INPUT_DIM],
+                        _ => std::array::from_fn(|_| rng.random_range(-3.0..3.0)),
+                    };
+                    for o in &points {
+                        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * o.inv_ls[d]);
+                        let mut a = vec![1.0; o.m_pad()];
+                        let mut b = vec![0.0; o.m_pad()];
+                        // SAFETY: the CPU has AVX2 and FMA (checked above).
+                        unsafe { kernel_vector_avx2(o, &xs, &mut a) };
+                        kernel_vector_generic(o, &xs, &mut b);
+                        for i in 0..o.m {
+                            if b[i].is_nan() {
+                                assert!(a[i].is_nan());
+                            } else {
+                                worst = worst.max(ulps(a[i], b[i]));
+                            }
+                        }
+                        assert!(a[o.m..].iter().all(|v| *v == 0.0));
+                    }
+                }
+            }
+        }
+        println!("SIMD kernel vector: worst {worst} ulp from the scalar one");
+        assert!(
+            worst <= 4,
+            "SIMD kernel vector is {worst} ulp from the scalar one"
+        );
+    }
+
+    #[test]
+    fn packed_quad_matches_the_dense_form() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for m in [1, 2, 3, 4, 5, 7, 8, 9, 16, 17, 31, 33, 64, 65, 100, 300] {
+            let a = DMatrix::from_fn(m, m, |_, _| rng.random_range(-1.0..1.0));
+            let q = &a + a.transpose();
+            let m_pad = m.div_ceil(4) * 4;
+            let packed = pack_upper(&q, m);
+            assert_eq!(packed.len(), packed_len(m_pad));
+            let mut k: Vec<f64> = (0..m).map(|_| rng.random_range(-1.0..1.0)).collect();
+            k.resize(m_pad, 0.0);
+            let (mut dense, mut scale) = (0.0, 0.0);
+            for i in 0..m {
+                for j in 0..m {
+                    let t = k[i] * q[(i, j)] * k[j];
+                    dense += t;
+                    scale += t.abs();
+                }
+            }
+            let generic = packed_quad_generic(&packed, &k);
+            assert!(
+                (generic - dense).abs() <= 1e-13 * scale,
+                "m = {m}: {generic} vs {dense}"
+            );
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA.
+                let simd = unsafe { packed_quad_avx2(&packed, &k) };
+                assert!(
+                    (simd - dense).abs() <= 1e-13 * scale,
+                    "m = {m}: {simd} vs {dense}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn aligned_buffer_is_cache_line_aligned_and_zeroed() {
+        let mut a = AlignedF64::zeros(13);
+        assert_eq!(a.len(), 13);
+        assert_eq!(a.as_ptr() as usize % 64, 0);
+        a[12] = 3.0;
+        a.reset(5);
+        assert_eq!(&a[..], &[0.0; 5]);
+        a.reset(300);
+        assert!(a.iter().all(|v| *v == 0.0) && a.len() == 300);
+        assert_eq!(a.as_ptr() as usize % 64, 0);
+        assert!(AlignedF64::default().is_empty());
+    }
+}
