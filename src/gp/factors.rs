@@ -257,7 +257,7 @@ fn transposed(a: &DMatrix<f64>) -> MatrixView<'_, f64, Dyn, Dyn, Dyn, Dyn> {
     MatrixView::from_slice_with_strides_generic(a.as_slice(), Dyn(m), Dyn(m), Dyn(m), Dyn(1))
 }
 
-/// `Q = XᵀX − TᵀT` with `X = L⁻¹`, `T = L_Sᵀ X` (module docs: `Q = L⁻ᵀ (I − S) L⁻¹`),
+/// `Q = XᵀX − TᵀT` with `X = L⁻¹`, `T = L_Sᵀ X` (`gp` module docs: `Q = L⁻ᵀ (I − S) L⁻¹`),
 /// from `U = Xᵀ` (upper triangular) and `L_S` (lower): `Q = U Uᵀ − W Wᵀ` with `W = Tᵀ =
 /// U L_S`. Block products on [`FACTOR_BLOCK`]² tiles, each one GEMM, skipping the tiles
 /// that the triangular shapes make zero, and only the tiles of `Q` on and above the

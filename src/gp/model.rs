@@ -190,7 +190,7 @@ pub struct OutputFile {
     pub max_abs_residual_m: Option<f64>,
 }
 
-/// Coverage map of the training inputs (module docs).
+/// Coverage map of the training inputs (`gp` module docs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CoverageFile {
@@ -232,7 +232,7 @@ pub struct CvFlight {
     pub lambda_mean: f64,
 }
 
-/// Leave-one-flight-out calibration of the correction (module docs, "Calibration").
+/// Leave-one-flight-out calibration of the correction (`gp` module docs, "Calibration").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationFile {

@@ -191,7 +191,7 @@ impl GpModel {
         }
     }
 
-    /// The calibrated shrinkage `κ` (module docs); 1 for an uncalibrated model.
+    /// The calibrated shrinkage `κ` (`gp` module docs); 1 for an uncalibrated model.
     pub fn shrinkage(&self) -> f64 {
         self.shrinkage
     }
@@ -228,7 +228,7 @@ impl GpModel {
         std::array::from_fn(|d| (x[d] - self.input_mean[d]) * self.input_inv_scale[d])
     }
 
-    /// Coverage distance `ρ` of a normalised input (module docs); 0 without a map.
+    /// Coverage distance `ρ` of a normalised input (`gp` module docs); 0 without a map.
     fn coverage_of(&self, xn: &[f64; INPUT_DIM]) -> f64 {
         let Some((centres, inv_r)) = &self.coverage else {
             return 0.0;
@@ -365,7 +365,7 @@ impl Gate {
     }
 
     /// The correction for one prediction: `λ = κ·λ_σ·λ_cov`, `delta = λ·μ_clamped`,
-    /// added covariance `diag(v + n) + (1 − λ)² μ μᵀ` (module docs); `noise_var_m2` (`n`)
+    /// added covariance `diag(v + n) + (1 − λ)² μ μᵀ` (`gp` module docs); `noise_var_m2` (`n`)
     /// is the GP's observation-noise variance per axis beyond the sensor noise.
     pub fn apply(
         &self,

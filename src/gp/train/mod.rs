@@ -19,7 +19,7 @@
 //! whitened form (`L⁻ᵀ(·)L⁻¹` of small matrices) and chained through the kernel.
 //!
 //! The steps, one file each: [`data`] (log rows → residual samples, flight by flight),
-//! [`kmeans`] (initial inducing points, coverage map), [`bound`] (the bound, its
+//! [`kmeans`](mod@kmeans) (initial inducing points, coverage map), [`bound`] (the bound, its
 //! gradient, Adam, the optimal `q(u)`), [`calibration`] (the held-out flights and the
 //! shrinkage); [`train`] here runs them in that order, with [`options`].
 
