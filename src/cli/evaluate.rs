@@ -3,11 +3,11 @@
 //! text, JSON, Markdown and SVG figures.
 
 use crate::cli::replay::estimate_rows;
-use crate::cli::train::pipeline_with_model;
 use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
 use crate::flightlog::read_log;
+use crate::gp::load::pipeline_with_model;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use std::fmt::Write as _;

@@ -1,10 +1,10 @@
 //! `tetherloc replay`: the estimation pipeline over one flight log, one output row per
 //! input row (base frame; rejected rows have empty cells and `rejected:<reason>`).
 
-use crate::cli::train::pipeline_with_model;
 use crate::config::Config;
 use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{read_log, LogRow};
+use crate::gp::load::pipeline_with_model;
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::io::Write;

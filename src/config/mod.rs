@@ -4,6 +4,7 @@
 //! key (`sensors.sigma_beta_o_rad`).
 
 pub mod daemon;
+pub mod gp;
 pub mod sim;
 pub mod validate;
 
@@ -93,7 +94,7 @@ pub struct RawConfig {
     /// `[frame]`
     pub frame: RawFrame,
     /// `[gp]` (see `gp::RawGp`)
-    pub gp: crate::gp::RawGp,
+    pub gp: crate::config::gp::RawGp,
     /// `[daemon]` (see `daemon::config`)
     pub daemon: crate::config::daemon::RawDaemon,
     /// `[sources]`
@@ -116,7 +117,7 @@ pub struct Config {
     /// Pipeline parameters.
     pub pipeline: PipelineParams,
     /// The residual GP's `[gp]` section.
-    pub gp: crate::gp::GpConfig,
+    pub gp: crate::config::gp::GpConfig,
     /// The daemon's sections (`tetherloc run`).
     pub daemon: crate::config::daemon::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
@@ -154,7 +155,7 @@ impl Config {
     /// Validates raw values.
     pub fn from_raw(raw: RawConfig, path: &Path) -> Result<Config, ConfigError> {
         let v = Validator::new(path);
-        let gp = crate::gp::GpConfig::from_raw(raw.gp.clone(), path)?;
+        let gp = gp::GpConfig::from_raw(raw.gp.clone(), &v)?;
         let daemon = daemon::DaemonConfig::from_raw(
             daemon::RawSections {
                 daemon: &raw.daemon,
