@@ -37,14 +37,14 @@ enum Command {
     /// Time the estimator (per sample, and a 150 000-row replay) against baselines.
     Bench(tetherloc::cli::bench::catenary::BenchArgs),
     /// The daemon: sensors (or --sim / --replay) → estimator → PX4 over MAVLink (or --dry-run).
-    Run(tetherloc::daemon::RunArgs),
+    Run(tetherloc::cli::run::RunArgs),
     /// Benchmark the daemon against a mock autopilot: latency, memory, CPU.
     BenchDaemon(tetherloc::cli::bench::daemon::BenchDaemonArgs),
     /// Simulate a tethered flight (or the paper's campaign, or time the simulator).
     Sim(tetherloc::cli::sim::SimArgs),
     /// Close the loop on PX4 SITL: its true state moves the simulated tether, the daemon's
     /// estimate goes back as VISION_POSITION_ESTIMATE.
-    Sitl(tetherloc::sim::sitl::SitlArgs),
+    Sitl(tetherloc::cli::sitl::SitlArgs),
 }
 
 /// sysexits.h EX_CONFIG: `tetherloc run` exits with it on a configuration error, so
@@ -63,14 +63,11 @@ fn run(cli: Cli) -> Result<()> {
         None => Config::default(),
     };
     if let Command::Run(a) = &cli.command {
-        tetherloc::daemon::main_run(cfg, a.clone())?;
+        tetherloc::cli::run::run(a, cfg)?;
         return Ok(());
     }
     if let Command::Sitl(a) = &cli.command {
-        let args = a
-            .run_args()
-            .map_err(tetherloc::daemon::DaemonError::Usage)?;
-        tetherloc::daemon::main_run(cfg, args)?;
+        tetherloc::cli::sitl::run(a, cfg)?;
         return Ok(());
     }
     let stdout = std::io::stdout();

@@ -11,9 +11,11 @@ use nalgebra::Vector3;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tetherloc::cli::run::RunArgs;
 use tetherloc::config::Config;
 use tetherloc::daemon::sources::Outage;
-use tetherloc::daemon::{self, RunArgs};
+use tetherloc::daemon::{self, Plan};
+use tetherloc::estimator::assembly::Counter;
 use tetherloc::estimator::pipeline::{Pipeline, Sample};
 use tetherloc::flightlog::LogRow;
 use tetherloc::sim::FlightSim;
@@ -96,6 +98,11 @@ async fn mock_autopilot(
     }
 }
 
+/// The plan of `run --sim` with these options, for `cfg`.
+fn sim_plan(cfg: &Config, duration_s: f64, address: String) -> Plan {
+    sim_args(duration_s, vec![], address).plan(cfg).unwrap()
+}
+
 fn sim_args(duration_s: f64, outages: Vec<Outage>, address: String) -> RunArgs {
     RunArgs {
         sim: true,
@@ -131,7 +138,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     let rows = sim_rows(&cfg, &args);
     let summary = daemon::run(
         cfg.clone(),
-        args,
+        args.plan(&cfg).unwrap(),
         Box::new(std::io::sink()),
         std::future::pending(),
     )
@@ -262,8 +269,8 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     errs.sort_by(f64::total_cmp);
     let median = errs[errs.len() / 2];
     assert!(median < 0.3, "median error vs truth {median} m");
-    assert_eq!(c.get("sent"), vpe.len() as u64);
-    assert!(c.get("timesync_answered") > 100);
+    assert_eq!(c.get(Counter::Sent), vpe.len() as u64);
+    assert!(c.get(Counter::TimesyncAnswered) > 100);
 }
 
 #[tokio::test(start_paused = true)]
@@ -274,13 +281,11 @@ async fn survives_the_autopilot_going_away_and_coming_back() {
     let log = Arc::new(Mutex::new(MockLog::default()));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
-    let running = daemon::start(
-        bearing30_config(),
-        sim_args(14.0, vec![], format!("udpout:{addr}")),
-        Box::new(std::io::sink()),
-    )
-    .await
-    .unwrap();
+    let cfg = bearing30_config();
+    let plan = sim_plan(&cfg, 14.0, format!("udpout:{addr}"));
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
+        .await
+        .unwrap();
     // Autopilot gone from 5 s to 9 s (socket closed: datagrams to it are refused).
     tokio::time::sleep(Duration::from_secs(5)).await;
     let _ = stop_tx.send(true);
@@ -318,7 +323,8 @@ async fn malformed_tms_lines_are_counted_and_survived() {
         dry_run: true,
         ..RunArgs::default()
     };
-    let running = daemon::start(cfg, args, Box::new(std::io::sink()))
+    let plan = args.plan(&cfg).unwrap();
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
         .await
         .unwrap();
     let to = running.tms_addr.unwrap();
@@ -350,12 +356,12 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     let s = running.join().await;
     let c = &s.counters;
     eprintln!("counters: {}", c.summary());
-    assert_eq!(c.get("tms_bad_checksum"), 1);
-    assert_eq!(c.get("tms_malformed"), 2);
-    assert_eq!(c.get("tms_overlong"), 1);
+    assert_eq!(c.get(Counter::TmsBadChecksum), 1);
+    assert_eq!(c.get(Counter::TmsMalformed), 2);
+    assert_eq!(c.get(Counter::TmsOverlong), 1);
     // Every good line after the bad ones was decoded and reached assembly (no gimbal
     // reading exists here, so each is refused as stale_gimbal).
-    assert_eq!(c.get("stale_gimbal"), 11);
+    assert_eq!(c.get(Counter::StaleGimbal), 11);
 }
 
 /// Counts VISION_POSITION_ESTIMATEs on a mock's connection for `secs` (virtual) seconds.
@@ -376,13 +382,11 @@ async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
         l.local_addr().unwrap().port()
     };
     let addr = format!("127.0.0.1:{port}");
-    let running = daemon::start(
-        bearing30_config(),
-        sim_args(30.0, vec![], format!("tcpout:{addr}")),
-        Box::new(std::io::sink()),
-    )
-    .await
-    .unwrap();
+    let cfg = bearing30_config();
+    let plan = sim_plan(&cfg, 30.0, format!("tcpout:{addr}"));
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_secs(3)).await;
     let first = mavlink::connect_async::<MavMessage>(&format!("tcpin:{addr}"))
         .await
@@ -398,7 +402,7 @@ async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
     let s = running.join().await;
     eprintln!("counters: {}", s.counters.summary());
     assert!(n1 > 60 && n2 > 60, "VPE before {n1}, after {n2}");
-    assert!(s.counters.get("link_lost") >= 1);
+    assert!(s.counters.get(Counter::LinkLost) >= 1);
 }
 
 #[tokio::test(start_paused = true)]
@@ -414,13 +418,10 @@ async fn frames_are_signed_when_a_key_is_configured() {
     let cfg = Config::parse(&text, std::path::Path::new("sign.toml")).unwrap();
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let addr = sock.local_addr().unwrap();
-    let running = daemon::start(
-        cfg,
-        sim_args(3.0, vec![], format!("udpout:{addr}")),
-        Box::new(std::io::sink()),
-    )
-    .await
-    .unwrap();
+    let plan = sim_plan(&cfg, 3.0, format!("udpout:{addr}"));
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
+        .await
+        .unwrap();
     let mut buf = [0u8; 512];
     let mut signed = 0;
     for _ in 0..20 {

@@ -13,9 +13,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tetherloc::cli::sitl::SitlArgs;
 use tetherloc::config::Config;
 use tetherloc::daemon;
-use tetherloc::sim::sitl::SitlArgs;
 use tokio::net::UdpSocket;
 use tokio::time::Instant;
 
@@ -183,10 +183,12 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     let gap = (30.0, 1.0);
     let mock = tokio::spawn(mock_px4(sock, log.clone(), base, dir0, gap, true, stop_rx));
 
-    let args = sitl_args(format!("udpout:{addr}"), 60.0)
+    let plan = sitl_args(format!("udpout:{addr}"), 60.0)
         .run_args()
+        .unwrap()
+        .plan(&cfg)
         .unwrap();
-    let summary = daemon::run(cfg, args, Box::new(std::io::sink()), std::future::pending())
+    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
         .await
         .unwrap();
     let _ = stop_tx.send(true);
@@ -261,17 +263,14 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     );
 }
 
-#[tokio::test(start_paused = true)]
-async fn sitl_refuses_other_sources() {
+#[test]
+fn sitl_refuses_other_sources() {
     let cfg = Config::default();
     let mut args = sitl_args("udpout:127.0.0.1:9".into(), 1.0)
         .run_args()
         .unwrap();
     args.dry_run = true;
-    let e = daemon::run(cfg, args, Box::new(std::io::sink()), std::future::pending())
-        .await
-        .err()
-        .unwrap();
+    let e = args.plan(&cfg).err().unwrap();
     assert!(e.is_config() && e.to_string().contains("SITL"), "{e}");
 }
 

@@ -2,5 +2,7 @@
 
 pub mod bench;
 pub mod offline;
+pub mod run;
 pub mod sim;
+pub mod sitl;
 pub mod train;

@@ -3,21 +3,27 @@
 //! * Pure parts: [`OutputGate`] (rate decimation, `reset_counter`, never-stale rule),
 //!   [`covariance_upper_triangle`] and the message builders ([`vision_position_estimate`],
 //!   [`odometry`], [`heartbeat`], [`timesync_reply`], [`set_message_interval`]).
+//! * What a received message means, pure: [`OnMessage::on_message`] turns one message
+//!   into [`Action`]s. [`AutopilotLink`] (the link of `run` and `sitl`) answers TIMESYNC
+//!   requests, requests ATTITUDE_QUATERNION (and, in SITL, HIL_STATE_QUATERNION) with
+//!   MAV_CMD_SET_MESSAGE_INTERVAL once an autopilot heartbeat is seen, and forwards the
+//!   autopilot's attitudes (and true states); [`AttitudeListener`] (dry run on the real
+//!   sensors) only forwards attitudes. Which one, and whether true states are forwarded,
+//!   is decided when the link is built.
 //! * I/O: [`run_link`] owns the connection (address from `[mavlink] address` or
 //!   `--mavlink`), reconnecting when a stream transport drops, and runs two loops: the
-//!   receiver (answers TIMESYNC requests at once, requests ATTITUDE_QUATERNION with
-//!   MAV_CMD_SET_MESSAGE_INTERVAL once an autopilot heartbeat is seen, forwards attitudes)
-//!   and the sender (HEARTBEAT at 1 Hz, position messages as estimates arrive).
+//!   receiver (executes the actions) and the sender (HEARTBEAT at 1 Hz, position messages
+//!   as estimates arrive). [`run_listener`] runs the receiver alone and sends nothing.
 //!
 //! Facts from PX4 this relies on (DESIGN.md): EKF2 reads VISION_POSITION_ESTIMATE as
 //! local NED with the row-major upper triangle of the 6×6 pose covariance (NaN = unknown);
 //! a `reset_counter` change resets EKF2 to the vision position; `usec` is used once PX4's
 //! timesync has converged, so `usec` and our TIMESYNC `tc1` come from the same clock
-//! ([`crate::daemon::Clock`]).
+//! ([`crate::daemon::runtime::Clock`]).
 
-use crate::config::daemon::{MavlinkConfig, OutputMessage};
-use crate::daemon::{Clock, Input, Output, ShutdownRx};
-use crate::estimator::assembly::{Counters, RateLimiter, Reading};
+use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
+use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
+use crate::estimator::assembly::{Counter, Counters, RateLimiter, Reading};
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
 use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
@@ -229,10 +235,10 @@ pub fn attitude_to_base(frame: &BaseFrame, a: &ATTITUDE_QUATERNION_DATA) -> Opti
 
 type Conn = mavlink::AsyncConnection<MavMessage>;
 
-/// What [`run_link`] needs.
-#[derive(Debug, Clone)]
+/// What the link needs besides its channels.
+#[derive(Debug, Clone, PartialEq)]
 pub struct LinkParams {
-    /// Validated `[mavlink]`.
+    /// Validated `[mavlink]`, with `--mavlink` applied.
     pub mavlink: MavlinkConfig,
     /// Output rate (Hz).
     pub output_rate_hz: f64,
@@ -244,135 +250,101 @@ pub struct LinkParams {
     pub log_interval_s: f64,
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
-    /// Send nothing at all (dry-run with hardware sources: the link only brings PX4's
-    /// attitude in, which PX4 must then stream on its own).
-    pub listen_only: bool,
-    /// SITL: PX4's true states (HIL_STATE_QUATERNION, requested at 50 Hz) go here.
-    pub truth: Option<mpsc::Sender<GroundTruth>>,
+}
+
+impl LinkParams {
+    /// From the validated `[daemon]`, the `[mavlink]` to use and the base frame.
+    pub fn new(d: &DaemonConfig, mavlink: MavlinkConfig, frame: BaseFrame) -> Self {
+        Self {
+            mavlink,
+            output_rate_hz: d.output_rate_hz,
+            max_latency_s: d.max_latency_s,
+            gap_reset_s: d.gap_reset_s,
+            log_interval_s: d.log_interval_s,
+            frame,
+        }
+    }
 }
 
 /// Rate at which HIL_STATE_QUATERNION is requested from PX4 SITL (Hz).
 pub const TRUTH_RATE_HZ: f64 = 50.0;
 
-async fn connect(p: &MavlinkConfig) -> std::io::Result<Conn> {
-    let mut c: Conn = mavlink::connect_async(&p.address).await?;
-    c.set_protocol_version(MavlinkVersion::V2);
-    c.set_allow_recv_any_version(true);
-    if let Some((key, link_id)) = p.signing {
-        c.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, true)));
-    }
-    Ok(c)
+/// What the receiver does about one message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// Answer a TIMESYNC request (counted `timesync_answered` once sent).
+    Reply(MavMessage),
+    /// Ask the autopilot for a stream (counted under `counter` once sent).
+    Request {
+        /// The SET_MESSAGE_INTERVAL command.
+        msg: MavMessage,
+        /// `attitude_requested` or `truth_requested`.
+        counter: Counter,
+    },
+    /// Pass an attitude reading to the estimator (`input_queue_full` when it cannot).
+    Attitude(Reading),
+    /// Pass PX4's true state to the SITL source (`truth_queue_full` when it cannot).
+    Truth(GroundTruth),
+    /// Count a message that was refused.
+    Count(Counter),
 }
 
-/// Runs the link until shutdown: returns its counters (`sent`, `send_error`, …).
-pub async fn run_link(
-    p: LinkParams,
-    clock: Clock,
-    inputs: mpsc::Sender<Input>,
-    mut estimates: mpsc::Receiver<Output>,
-    shutdown: ShutdownRx,
-) -> Counters {
-    let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Conn>>>(None);
-    let rx_task = tokio::spawn(receive_loop(
-        p.clone(),
-        clock,
-        conn_tx,
-        inputs,
-        shutdown.clone(),
-    ));
-    let header = MavHeader {
-        system_id: p.mavlink.system_id.into(),
-        component_id: p.mavlink.component_id,
-        sequence: 0,
-    };
-    let mut counters = Counters::default();
-    let mut limiter = RateLimiter::new(p.log_interval_s);
-    let mut gate = OutputGate::new(p.output_rate_hz, p.max_latency_s, p.gap_reset_s);
-    let mut hb = tokio::time::interval(Duration::from_secs(1));
-    hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut sd = shutdown.clone();
-    loop {
-        let msg = tokio::select! {
-            biased;
-            _ = sd.wait() => break,
-            o = estimates.recv() => {
-                let Some(o) = o else { break };
-                match gate.offer(o.estimate.t_s, clock.now_s()) {
-                    Verdict::Send(rc) => match p.mavlink.message {
-                        OutputMessage::VisionPositionEstimate => vision_position_estimate(&o, rc),
-                        OutputMessage::Odometry => odometry(&o, rc),
-                    },
-                    Verdict::NotDue => continue,
-                    Verdict::Stale => { counters.bump("stale_at_send"); continue }
-                }
-            }
-            _ = hb.tick(), if !p.listen_only => heartbeat(),
-        };
-        let conn = conn_rx.borrow().clone();
-        let Some(conn) = conn else {
-            counters.bump("no_link");
-            continue;
-        };
-        match conn.send(&header, &msg).await {
-            Ok(0) => {
-                // udpin before any peer has spoken: nowhere to send yet.
-                counters.bump("no_peer");
-            }
-            Ok(_) => {
-                counters.bump(if msg.message_id() == 0 {
-                    "sent_heartbeat"
-                } else {
-                    "sent"
-                });
-            }
-            Err(e) => {
-                counters.bump("send_error");
-                if let Some(n) = limiter.check("send_error", clock.now_s()) {
-                    tracing::warn!("mavlink send failed: {e} ({n} more suppressed)");
-                }
-            }
-        }
-    }
-    match rx_task.await {
-        Ok(c) => counters.merge(&c),
-        Err(e) => tracing::error!("mavlink receiver task failed: {e}"),
-    }
-    counters
+/// What the receiver makes of each message: pure, one value per connection (a new
+/// connection starts from a clone of the initial state).
+pub trait OnMessage: Clone + Send + 'static {
+    /// The actions for `msg` from `hdr`, received at `now_s` (`now_ns`, for TIMESYNC).
+    fn on_message(
+        &mut self,
+        hdr: &MavHeader,
+        msg: &MavMessage,
+        now_s: f64,
+        now_ns: i64,
+    ) -> Vec<Action>;
 }
 
-fn forward_attitude(
-    p: &LinkParams,
-    a: &ATTITUDE_QUATERNION_DATA,
-    now: f64,
-    inputs: &mpsc::Sender<Input>,
-    counters: &mut Counters,
-) {
-    match attitude_to_base(&p.frame, a) {
-        Some(q_wxyz) => {
-            let r = Reading::Attitude { t_s: now, q_wxyz };
-            if inputs.try_send(Input::Reading(r)).is_err() {
-                counters.bump("input_queue_full");
-            }
-        }
-        None => {
-            counters.bump("bad_attitude_message");
+/// An attitude message as a reading for the estimator, or the counter refusing it.
+fn attitude_action(frame: &BaseFrame, a: &ATTITUDE_QUATERNION_DATA, now_s: f64) -> Action {
+    match attitude_to_base(frame, a) {
+        Some(q_wxyz) => Action::Attitude(Reading::Attitude { t_s: now_s, q_wxyz }),
+        None => Action::Count(Counter::BadAttitudeMessage),
+    }
+}
+
+/// The receiver of a link that sends nothing (dry run with hardware sources): it only
+/// brings PX4's attitude in, from any sender, which PX4 must then stream on its own.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttitudeListener {
+    /// Base frame, for converting PX4 attitudes.
+    pub frame: BaseFrame,
+}
+
+impl OnMessage for AttitudeListener {
+    fn on_message(&mut self, _: &MavHeader, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
+        match msg {
+            MavMessage::ATTITUDE_QUATERNION(a) => vec![attitude_action(&self.frame, a, now_s)],
+            _ => vec![],
         }
     }
 }
 
 /// A stream requested from the autopilot with SET_MESSAGE_INTERVAL (at its heartbeat)
 /// while it does not flow: at most every 5 s, and only after 2 s without the message.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct Wanted {
+    /// Message id.
     id: u32,
+    /// Requested rate (Hz).
     rate_hz: f64,
-    counter: &'static str,
+    /// Counted when a request was sent.
+    counter: Counter,
+    /// When the message was last received (s).
     last_seen_s: f64,
+    /// When it was last requested (s).
     last_request_s: f64,
 }
 
 impl Wanted {
-    fn new(id: u32, rate_hz: f64, counter: &'static str) -> Self {
+    fn new(id: u32, rate_hz: f64, counter: Counter) -> Self {
         Self {
             id,
             rate_hz,
@@ -391,20 +363,277 @@ impl Wanted {
     }
 }
 
-async fn receive_loop(
+/// The receiver of the full link: the first autopilot heartbeat names the autopilot,
+/// whose attitude (and, in SITL, true state) is forwarded; a sender with another system
+/// id is ignored once the autopilot is known.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AutopilotLink {
+    /// Base frame, for converting PX4 attitudes.
+    frame: BaseFrame,
+    /// `(system, component)` of the last autopilot heartbeat.
+    autopilot: Option<(u8, u8)>,
+    /// ATTITUDE_QUATERNION, unless the attitude comes from elsewhere (SITL).
+    attitude: Option<Wanted>,
+    /// HIL_STATE_QUATERNION, only when there is a SITL source to forward it to.
+    truth: Option<Wanted>,
+}
+
+impl AutopilotLink {
+    /// The state of a new connection: attitude requested at `attitude_rate_hz` (none when
+    /// 0), true states requested and forwarded only when `forward_truth`.
+    pub fn new(frame: BaseFrame, attitude_rate_hz: f64, forward_truth: bool) -> Self {
+        Self {
+            frame,
+            autopilot: None,
+            attitude: (attitude_rate_hz > 0.0).then(|| {
+                Wanted::new(
+                    ATTITUDE_QUATERNION_ID,
+                    attitude_rate_hz,
+                    Counter::AttitudeRequested,
+                )
+            }),
+            truth: forward_truth.then(|| {
+                Wanted::new(
+                    HIL_STATE_QUATERNION_ID,
+                    TRUTH_RATE_HZ,
+                    Counter::TruthRequested,
+                )
+            }),
+        }
+    }
+
+    /// Whether `hdr` comes from another system than the known autopilot.
+    fn from_other_system(&self, hdr: &MavHeader) -> bool {
+        self.autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8)
+    }
+}
+
+impl OnMessage for AutopilotLink {
+    fn on_message(
+        &mut self,
+        hdr: &MavHeader,
+        msg: &MavMessage,
+        now_s: f64,
+        now_ns: i64,
+    ) -> Vec<Action> {
+        match msg {
+            MavMessage::TIMESYNC(t) => timesync_reply(t, hdr, now_ns)
+                .map(Action::Reply)
+                .into_iter()
+                .collect(),
+            MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
+                let target = (hdr.system_id as u8, hdr.component_id);
+                self.autopilot = Some(target);
+                [&mut self.attitude, &mut self.truth]
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|w| {
+                        w.due(now_s).then(|| Action::Request {
+                            msg: set_message_interval(target, w.id, w.rate_hz),
+                            counter: w.counter,
+                        })
+                    })
+                    .collect()
+            }
+            MavMessage::HIL_STATE_QUATERNION(h) => {
+                if self.truth.is_none() || self.from_other_system(hdr) {
+                    return vec![];
+                }
+                match GroundTruth::from_mavlink(h, now_s) {
+                    Some(g) => {
+                        if let Some(w) = &mut self.truth {
+                            w.last_seen_s = now_s;
+                        }
+                        vec![Action::Truth(g)]
+                    }
+                    None => vec![Action::Count(Counter::BadTruthMessage)],
+                }
+            }
+            MavMessage::ATTITUDE_QUATERNION(a) => {
+                if self.from_other_system(hdr) {
+                    return vec![];
+                }
+                if let Some(w) = &mut self.attitude {
+                    w.last_seen_s = now_s;
+                }
+                vec![attitude_action(&self.frame, a, now_s)]
+            }
+            _ => vec![],
+        }
+    }
+}
+
+async fn connect(p: &MavlinkConfig) -> std::io::Result<Conn> {
+    let mut c: Conn = mavlink::connect_async(&p.address).await?;
+    c.set_protocol_version(MavlinkVersion::V2);
+    c.set_allow_recv_any_version(true);
+    if let Some((key, link_id)) = p.signing {
+        c.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, true)));
+    }
+    Ok(c)
+}
+
+/// Our header: `[mavlink] system_id`, `component_id`.
+fn our_header(p: &MavlinkConfig) -> MavHeader {
+    MavHeader {
+        system_id: p.system_id.into(),
+        component_id: p.component_id,
+        sequence: 0,
+    }
+}
+
+/// Runs the full link until shutdown: returns its counters (`sent`, `send_error`, …).
+/// True states from PX4 go to `truth` when given (SITL), and are requested only then.
+pub async fn run_link(
+    p: LinkParams,
+    truth: Option<mpsc::Sender<GroundTruth>>,
+    clock: Clock,
+    inputs: mpsc::Sender<Input>,
+    mut estimates: mpsc::Receiver<Output>,
+    shutdown: ShutdownRx,
+) -> Counters {
+    let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Conn>>>(None);
+    let state = AutopilotLink::new(p.frame, p.mavlink.attitude_rate_hz, truth.is_some());
+    let exec = Executor {
+        header: our_header(&p.mavlink),
+        inputs,
+        truth,
+    };
+    let rx_task = tokio::spawn(receive_loop(
+        p.clone(),
+        state,
+        exec,
+        clock,
+        conn_tx,
+        shutdown.clone(),
+    ));
+    let header = our_header(&p.mavlink);
+    let mut counters = Counters::default();
+    let mut limiter = RateLimiter::new(p.log_interval_s);
+    let mut gate = OutputGate::new(p.output_rate_hz, p.max_latency_s, p.gap_reset_s);
+    let mut hb = tokio::time::interval(Duration::from_secs(1));
+    hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut sd = shutdown.clone();
+    loop {
+        let msg = tokio::select! {
+            biased;
+            _ = sd.wait() => break,
+            o = estimates.recv() => {
+                let Some(o) = o else { break };
+                match gate.offer(o.estimate.t_s, clock.now_s()) {
+                    Verdict::Send(rc) => match p.mavlink.message {
+                        OutputMessage::VisionPositionEstimate => vision_position_estimate(&o, rc),
+                        OutputMessage::Odometry => odometry(&o, rc),
+                    },
+                    Verdict::NotDue => continue,
+                    Verdict::Stale => { counters.bump(Counter::StaleAtSend); continue }
+                }
+            }
+            _ = hb.tick() => heartbeat(),
+        };
+        let conn = conn_rx.borrow().clone();
+        let Some(conn) = conn else {
+            counters.bump(Counter::NoLink);
+            continue;
+        };
+        match conn.send(&header, &msg).await {
+            Ok(0) => {
+                // udpin before any peer has spoken: nowhere to send yet.
+                counters.bump(Counter::NoPeer);
+            }
+            Ok(_) => {
+                counters.bump(if msg.message_id() == 0 {
+                    Counter::SentHeartbeat
+                } else {
+                    Counter::Sent
+                });
+            }
+            Err(e) => {
+                counters.bump(Counter::SendError);
+                if let Some(n) = limiter.check(Counter::SendError, clock.now_s()) {
+                    tracing::warn!("mavlink send failed: {e} ({n} more suppressed)");
+                }
+            }
+        }
+    }
+    let c = join_task("mavlink receiver", rx_task, &mut counters).await;
+    counters.merge(&c);
+    counters
+}
+
+/// Runs a link that sends nothing until shutdown (dry run on the real sensors): only
+/// PX4's attitude comes in.
+pub async fn run_listener(
     p: LinkParams,
     clock: Clock,
-    conn_tx: watch::Sender<Option<Arc<Conn>>>,
     inputs: mpsc::Sender<Input>,
+    shutdown: ShutdownRx,
+) -> Counters {
+    let (conn_tx, _) = watch::channel::<Option<Arc<Conn>>>(None);
+    let state = AttitudeListener { frame: p.frame };
+    let exec = Executor {
+        header: our_header(&p.mavlink),
+        inputs,
+        truth: None,
+    };
+    receive_loop(p, state, exec, clock, conn_tx, shutdown).await
+}
+
+/// Carries out the receiver's [`Action`]s.
+struct Executor {
+    /// Our header, for replies and requests.
+    header: MavHeader,
+    /// The estimator's input channel (attitudes).
+    inputs: mpsc::Sender<Input>,
+    /// The SITL source's channel; only an [`AutopilotLink`] built for it makes
+    /// [`Action::Truth`].
+    truth: Option<mpsc::Sender<GroundTruth>>,
+}
+
+impl Executor {
+    async fn execute(&self, conn: &Conn, action: Action, counters: &mut Counters) {
+        match action {
+            Action::Reply(msg) => {
+                if conn.send(&self.header, &msg).await.is_ok() {
+                    counters.bump(Counter::TimesyncAnswered);
+                }
+            }
+            Action::Request { msg, counter } => {
+                if conn.send(&self.header, &msg).await.is_ok() {
+                    counters.bump(counter);
+                }
+            }
+            Action::Attitude(r) => {
+                if self.inputs.try_send(Input::Reading(r)).is_err() {
+                    counters.bump(Counter::InputQueueFull);
+                }
+            }
+            Action::Truth(g) => {
+                if let Some(tx) = &self.truth {
+                    if tx.try_send(g).is_err() {
+                        counters.bump(Counter::TruthQueueFull);
+                    }
+                }
+            }
+            Action::Count(c) => {
+                counters.bump(c);
+            }
+        }
+    }
+}
+
+/// Connects (and reconnects), publishes the connection to the sender through `conn_tx`
+/// and hands every message to a fresh clone of `initial`, executing its actions.
+async fn receive_loop<H: OnMessage>(
+    p: LinkParams,
+    initial: H,
+    exec: Executor,
+    clock: Clock,
+    conn_tx: watch::Sender<Option<Arc<Conn>>>,
     mut shutdown: ShutdownRx,
 ) -> Counters {
     let mut counters = Counters::default();
     let mut limiter = RateLimiter::new(p.log_interval_s);
-    let header = MavHeader {
-        system_id: p.mavlink.system_id.into(),
-        component_id: p.mavlink.component_id,
-        sequence: 0,
-    };
     let mut backoff = Duration::from_millis(200);
     'connect: loop {
         let conn = tokio::select! {
@@ -414,8 +643,8 @@ async fn receive_loop(
         let conn = match conn {
             Ok(c) => Arc::new(c),
             Err(e) => {
-                counters.bump("connect_error");
-                if let Some(n) = limiter.check("connect_error", clock.now_s()) {
+                counters.bump(Counter::ConnectError);
+                if let Some(n) = limiter.check(Counter::ConnectError, clock.now_s()) {
                     tracing::warn!(
                         "mavlink {}: {e}; retrying ({n} more suppressed)",
                         p.mavlink.address
@@ -432,18 +661,7 @@ async fn receive_loop(
         tracing::info!("mavlink link open: {}", p.mavlink.address);
         backoff = Duration::from_millis(200);
         conn_tx.send_replace(Some(conn.clone()));
-        let mut autopilot: Option<(u8, u8)> = None;
-        let mut attitude_req = (p.mavlink.attitude_rate_hz > 0.0).then(|| {
-            Wanted::new(
-                ATTITUDE_QUATERNION_ID,
-                p.mavlink.attitude_rate_hz,
-                "attitude_requested",
-            )
-        });
-        let mut truth_req = p
-            .truth
-            .is_some()
-            .then(|| Wanted::new(HIL_STATE_QUATERNION_ID, TRUTH_RATE_HZ, "truth_requested"));
+        let mut state = initial.clone();
         loop {
             let r = tokio::select! {
                 _ = shutdown.wait() => break 'connect,
@@ -452,7 +670,7 @@ async fn receive_loop(
             let (hdr, msg) = match r {
                 Ok(x) => x,
                 Err(mavlink::error::MessageReadError::Io(e)) => {
-                    counters.bump("link_lost");
+                    counters.bump(Counter::LinkLost);
                     tracing::warn!("mavlink {}: {e}; reconnecting", p.mavlink.address);
                     conn_tx.send_replace(None);
                     tokio::select! {
@@ -462,65 +680,13 @@ async fn receive_loop(
                     continue 'connect;
                 }
                 Err(_) => {
-                    counters.bump("mavlink_bad_frame");
+                    counters.bump(Counter::MavlinkBadFrame);
                     continue;
                 }
             };
-            let now = clock.now_s();
-            match &msg {
-                _ if p.listen_only => {
-                    if let MavMessage::ATTITUDE_QUATERNION(a) = &msg {
-                        forward_attitude(&p, a, now, &inputs, &mut counters);
-                    }
-                }
-                MavMessage::TIMESYNC(t) => {
-                    if let Some(reply) = timesync_reply(t, &hdr, clock.now_ns()) {
-                        if conn.send(&header, &reply).await.is_ok() {
-                            counters.bump("timesync_answered");
-                        }
-                    }
-                }
-                MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
-                    autopilot = Some((hdr.system_id as u8, hdr.component_id));
-                    for w in [&mut attitude_req, &mut truth_req].into_iter().flatten() {
-                        if w.due(now) {
-                            let target = (hdr.system_id as u8, hdr.component_id);
-                            let cmd = set_message_interval(target, w.id, w.rate_hz);
-                            if conn.send(&header, &cmd).await.is_ok() {
-                                counters.bump(w.counter);
-                            }
-                        }
-                    }
-                }
-                MavMessage::HIL_STATE_QUATERNION(h) => {
-                    let Some(tx) = &p.truth else { continue };
-                    if autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8) {
-                        continue;
-                    }
-                    match GroundTruth::from_mavlink(h, now) {
-                        Some(g) => {
-                            if let Some(w) = &mut truth_req {
-                                w.last_seen_s = now;
-                            }
-                            if tx.try_send(g).is_err() {
-                                counters.bump("truth_queue_full");
-                            }
-                        }
-                        None => {
-                            counters.bump("bad_truth_message");
-                        }
-                    }
-                }
-                MavMessage::ATTITUDE_QUATERNION(a) => {
-                    if autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8) {
-                        continue;
-                    }
-                    if let Some(w) = &mut attitude_req {
-                        w.last_seen_s = now;
-                    }
-                    forward_attitude(&p, a, now, &inputs, &mut counters);
-                }
-                _ => {}
+            let now_s = clock.now_s();
+            for action in state.on_message(&hdr, &msg, now_s, clock.now_ns()) {
+                exec.execute(&conn, action, &mut counters).await;
             }
         }
     }

@@ -7,15 +7,15 @@
 //!   (decoder in [`crate::sensors::tms`]);
 //! * [`run_adc`]: the ADS1115 on a blocking thread (register maths in [`crate::sensors::adc`]).
 //!
-//! The MAVLink attitude source lives with the link in [`crate::daemon::mavlink`].
+//! The MAVLink attitude source lives with the link (`mavlink.rs`).
 
 use crate::config::daemon::{AdcConfig, TmsConfig, TmsTransport};
-use crate::daemon::{Clock, Input, ShutdownRx};
-use crate::estimator::assembly::Reading;
+use crate::daemon::runtime::{Clock, Input, ShutdownRx};
+use crate::estimator::assembly::{Counter, Reading};
 use crate::estimator::pipeline::Sample;
 use crate::flightlog::{Gimbal, LogRow};
 use crate::sensors::adc::{read_channel, I2cDev};
-use crate::sensors::tms::{self, TmsFrame};
+use crate::sensors::tms::{self, TmsErrorKind, TmsFrame};
 use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -66,7 +66,7 @@ pub struct RowPacing {
 async fn send_row(row: &LogRow, clock: Clock, tx: &mpsc::Sender<Input>) -> Option<bool> {
     let Some(mut sample) = Sample::from_log_row(row) else {
         return tx
-            .send(Input::Bad("no_drone_angle"))
+            .send(Input::Bad(Counter::NoDroneAngle))
             .await
             .ok()
             .map(|_| false);
@@ -103,7 +103,7 @@ pub async fn run_sitl(
                 break;
             }
             Err(Skip::NotNewer) => {
-                let _ = tx.send(Input::Bad("truth_not_newer")).await;
+                let _ = tx.send(Input::Bad(Counter::TruthNotNewer)).await;
                 continue;
             }
         };
@@ -161,24 +161,33 @@ pub async fn run_rows<I: Iterator<Item = LogRow> + Send>(
     sent
 }
 
-/// Calibrates one TMS frame into a tether reading, or the counter name of the failure.
-pub fn calibrate_tms(f: &TmsFrame, cal: &TmsConfig, t_s: f64) -> Result<Reading, &'static str> {
+/// The counter of a refused TMS line (named as [`TmsErrorKind::reason`]).
+fn tms_counter(kind: TmsErrorKind) -> Counter {
+    match kind {
+        TmsErrorKind::BadChecksum => Counter::TmsBadChecksum,
+        TmsErrorKind::Overlong => Counter::TmsOverlong,
+        TmsErrorKind::Malformed(_) => Counter::TmsMalformed,
+    }
+}
+
+/// Calibrates one TMS frame into a tether reading, or the counter of the failure.
+pub fn calibrate_tms(f: &TmsFrame, cal: &TmsConfig, t_s: f64) -> Result<Reading, Counter> {
     let length_m = cal
         .tether
         .length_m(f.length_counts as f64)
-        .map_err(|_| "tms_out_of_range")?;
+        .map_err(|_| Counter::TmsOutOfRange)?;
     let tension_n = cal
         .tether
         .tension_n(f64::from(f.tension_raw))
-        .map_err(|_| "tms_out_of_range")?;
+        .map_err(|_| Counter::TmsOutOfRange)?;
     let base_rad = match f.base_angles_raw {
         Some((a, b)) => Some((
             cal.alpha_o
                 .apply(f64::from(a))
-                .map_err(|_| "tms_out_of_range")?,
+                .map_err(|_| Counter::TmsOutOfRange)?,
             cal.beta_o
                 .apply(f64::from(b))
-                .map_err(|_| "tms_out_of_range")?,
+                .map_err(|_| Counter::TmsOutOfRange)?,
         )),
         None => None,
     };
@@ -205,7 +214,7 @@ fn drain_lines(buf: &mut Vec<u8>, cal: &TmsConfig, t_s: f64, out: &mut Vec<Input
             Ok(None) => break,
             Err(e) => {
                 at += e.consumed;
-                out.push(Input::Bad(e.kind.reason()));
+                out.push(Input::Bad(tms_counter(e.kind)));
             }
         }
     }
@@ -336,7 +345,7 @@ pub async fn run_adc(cfg: AdcConfig, clock: Clock, tx: mpsc::Sender<Input>, shut
                     Ok(d) => dev.insert(d),
                     Err(e) => {
                         tracing::warn!("adc {}: {e}; retrying in 1 s", cfg.device.display());
-                        let _ = tx.blocking_send(Input::Bad("adc_io_error"));
+                        let _ = tx.blocking_send(Input::Bad(Counter::AdcIoError));
                         // Retry after 1 s, checking for shutdown every 50 ms.
                         for _ in 0..20 {
                             if shutdown.is_set() {
@@ -364,7 +373,7 @@ pub async fn run_adc(cfg: AdcConfig, clock: Clock, tx: mpsc::Sender<Input>, shut
             }
             if failed {
                 dev = None;
-                if tx.blocking_send(Input::Bad("adc_io_error")).is_err() {
+                if tx.blocking_send(Input::Bad(Counter::AdcIoError)).is_err() {
                     return;
                 }
                 continue;
@@ -376,9 +385,9 @@ pub async fn run_adc(cfg: AdcConfig, clock: Clock, tx: mpsc::Sender<Input>, shut
                         t_s,
                         gimbal: Gimbal { a_rad, b_rad },
                     }),
-                    _ => Input::Bad("adc_unmapped"),
+                    _ => Input::Bad(Counter::AdcUnmapped),
                 },
-                Err(_) => Input::Bad("adc_out_of_range"),
+                Err(_) => Input::Bad(Counter::AdcOutOfRange),
             };
             if tx.blocking_send(input).is_err() {
                 return;
@@ -467,9 +476,9 @@ mod tests {
         );
         assert!(matches!(
             out[1],
-            Input::Bad("tms_bad_checksum") | Input::Bad("tms_malformed")
+            Input::Bad(Counter::TmsBadChecksum) | Input::Bad(Counter::TmsMalformed)
         ));
-        assert!(matches!(out[2], Input::Bad("tms_out_of_range")));
+        assert!(matches!(out[2], Input::Bad(Counter::TmsOutOfRange)));
         assert_eq!(
             "1.5:0.3".parse::<Outage>().unwrap(),
             Outage {
@@ -478,5 +487,16 @@ mod tests {
             }
         );
         assert!("1.5".parse::<Outage>().is_err());
+    }
+
+    #[test]
+    fn tms_counters_are_named_as_the_decoder_says() {
+        for k in [
+            TmsErrorKind::BadChecksum,
+            TmsErrorKind::Overlong,
+            TmsErrorKind::Malformed("x"),
+        ] {
+            assert_eq!(tms_counter(k).as_str(), k.reason());
+        }
     }
 }

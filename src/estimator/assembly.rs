@@ -1,14 +1,16 @@
 //! Sample assembly and health bookkeeping, pure: readings from the sources (each stamped
 //! by its source on the daemon's clock) are combined into pipeline [`Sample`]s, checking
 //! the age of every part; [`Counters`] counts every reason a reading or sample produced no
-//! estimate, and [`RateLimiter`] keeps the log readable when a reason repeats.
+//! estimate (and what the daemon did: `estimates`, `sent`, …), each named by a
+//! [`Counter`], and [`RateLimiter`] keeps the log readable when a reason repeats.
 //!
 //! The TMS reading (length, tension, maybe base angles) triggers a sample: it is combined
 //! with the newest base angles, drone gimbal reading and PX4 attitude when each is younger
 //! than its configured maximum age; otherwise the sample is refused as `stale_<part>`.
 //! The simulator and log replay deliver complete samples.
 
-use crate::estimator::pipeline::{DroneSide, Sample};
+use crate::estimator::catenary::CatenaryError;
+use crate::estimator::pipeline::{DroneSide, Rejection, Sample};
 use crate::flightlog::Gimbal;
 use std::collections::BTreeMap;
 
@@ -83,7 +85,20 @@ pub struct Assembler {
 }
 
 /// What a reading turned into.
-pub type Assembled = Option<Result<(Sample, Option<[f64; 3]>), &'static str>>;
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Assembled {
+    /// The reading only updated the newest value of its part.
+    Updated,
+    /// A complete sample for the pipeline.
+    Sample {
+        /// The sample.
+        sample: Sample,
+        /// Ground truth in the base frame (m), when the source knows it.
+        truth_base_m: Option<[f64; 3]>,
+    },
+    /// No sample could be made (a part too old or missing: `stale_<part>`).
+    Refused(Counter),
+}
 
 impl Assembler {
     /// An empty assembler.
@@ -101,8 +116,8 @@ impl Assembler {
         part.filter(|(t, _)| now - t <= max).map(|(_, v)| v)
     }
 
-    /// Feeds one reading: `None` when it only updates state, else a sample or the reason
-    /// none could be made.
+    /// Feeds one reading: [`Assembled::Updated`] when it only updates state, else a
+    /// sample or the reason none could be made.
     pub fn push(&mut self, r: Reading) -> Assembled {
         match r {
             Reading::Base {
@@ -111,29 +126,35 @@ impl Assembler {
                 beta_o_rad,
             } => {
                 self.base = Some((t_s, alpha_o_rad, beta_o_rad));
-                None
+                Assembled::Updated
             }
             Reading::Gimbal { t_s, gimbal } => {
                 self.gimbal = Some((t_s, gimbal));
-                None
+                Assembled::Updated
             }
             Reading::Attitude { t_s, q_wxyz } => {
                 self.attitude = Some((t_s, q_wxyz));
-                None
+                Assembled::Updated
             }
             Reading::Full {
                 sample,
                 truth_base_m,
-            } => Some(Ok((sample, truth_base_m))),
+            } => Assembled::Sample {
+                sample,
+                truth_base_m,
+            },
             Reading::Tether {
                 t_s,
                 length_m,
                 tension_n,
                 base_rad,
-            } => Some(
-                self.assemble(t_s, length_m, tension_n, base_rad)
-                    .map(|s| (s, None)),
-            ),
+            } => match self.assemble(t_s, length_m, tension_n, base_rad) {
+                Ok(sample) => Assembled::Sample {
+                    sample,
+                    truth_base_m: None,
+                },
+                Err(c) => Assembled::Refused(c),
+            },
         }
     }
 
@@ -143,7 +164,7 @@ impl Assembler {
         length_m: f64,
         tension_n: Option<f64>,
         base_rad: Option<(f64, f64)>,
-    ) -> Result<Sample, &'static str> {
+    ) -> Result<Sample, Counter> {
         let (alpha_o_rad, beta_o_rad) = match base_rad {
             Some(b) => b,
             None => Self::fresh(
@@ -151,11 +172,12 @@ impl Assembler {
                 t_s,
                 self.max_age.base_s,
             )
-            .ok_or("stale_base")?,
+            .ok_or(Counter::StaleBase)?,
         };
-        let gimbal = Self::fresh(self.gimbal, t_s, self.max_age.gimbal_s).ok_or("stale_gimbal")?;
-        let q_wxyz =
-            Self::fresh(self.attitude, t_s, self.max_age.attitude_s).ok_or("stale_attitude")?;
+        let gimbal =
+            Self::fresh(self.gimbal, t_s, self.max_age.gimbal_s).ok_or(Counter::StaleGimbal)?;
+        let q_wxyz = Self::fresh(self.attitude, t_s, self.max_age.attitude_s)
+            .ok_or(Counter::StaleAttitude)?;
         Ok(Sample {
             t_s,
             alpha_o_rad,
@@ -167,31 +189,172 @@ impl Assembler {
     }
 }
 
+/// Declares [`Counter`] with the name of each variant in summaries, status lines and JSON.
+macro_rules! counters {
+    ($($(#[$doc:meta])* $v:ident = $name:literal,)*) => {
+        /// The name of a count: why a reading or sample produced no estimate, or what the
+        /// daemon did. Its name ([`Counter::as_str`]) is what the summary line, the
+        /// systemd status and the tests see.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum Counter {
+            $($(#[$doc])* $v,)*
+        }
+
+        impl Counter {
+            /// Every counter, in declaration order.
+            pub const ALL: &'static [Counter] = &[$(Counter::$v,)*];
+
+            /// Its snake_case name (`stale_gimbal`, `sent`, …).
+            pub fn as_str(&self) -> &'static str {
+                match self {
+                    $(Counter::$v => $name,)*
+                }
+            }
+        }
+    };
+}
+
+counters! {
+    /// Estimates made.
+    Estimates = "estimates",
+    /// Estimates dropped because the sink's queue was full.
+    OutputQueueFull = "output_queue_full",
+    /// No fresh base angles for a tether reading.
+    StaleBase = "stale_base",
+    /// No fresh drone gimbal reading for a tether reading.
+    StaleGimbal = "stale_gimbal",
+    /// No fresh attitude for a tether reading.
+    StaleAttitude = "stale_attitude",
+    /// Pipeline: a non-finite measurement.
+    NonFinite = "non_finite",
+    /// Pipeline: tether length ≤ 0.
+    BadLength = "bad_length",
+    /// Pipeline: angles no catenary can have.
+    Impossible = "impossible",
+    /// Pipeline: a degenerate attitude quaternion.
+    BadAttitude = "bad_attitude",
+    /// Pipeline: tension below the threshold.
+    Slack = "slack",
+    /// Pipeline: the tether leaves the base's vertical plane.
+    NonPlanar = "non_planar",
+    /// A replayed or simulated row without a drone-side angle.
+    NoDroneAngle = "no_drone_angle",
+    /// SITL: a true state from PX4 not newer than the previous one.
+    TruthNotNewer = "truth_not_newer",
+    /// TMS: a value outside its calibrated range.
+    TmsOutOfRange = "tms_out_of_range",
+    /// TMS: a line whose checksum does not match.
+    TmsBadChecksum = "tms_bad_checksum",
+    /// TMS: a line longer than the maximum.
+    TmsOverlong = "tms_overlong",
+    /// TMS: a malformed line.
+    TmsMalformed = "tms_malformed",
+    /// ADC: the I²C device failed.
+    AdcIoError = "adc_io_error",
+    /// ADC: the gimbal axes are not mapped to channels.
+    AdcUnmapped = "adc_unmapped",
+    /// ADC: a reading outside its calibrated range.
+    AdcOutOfRange = "adc_out_of_range",
+    /// Dry run: estimates printed.
+    Printed = "printed",
+    /// Dry run: standard output failed (printing stopped).
+    PrintError = "print_error",
+    /// The `--trace` file failed (tracing stopped).
+    TraceError = "trace_error",
+    /// MAVLink: position messages sent.
+    Sent = "sent",
+    /// MAVLink: heartbeats sent.
+    SentHeartbeat = "sent_heartbeat",
+    /// MAVLink: an estimate too old when it was due.
+    StaleAtSend = "stale_at_send",
+    /// MAVLink: nothing to send on (the link is not open).
+    NoLink = "no_link",
+    /// MAVLink: `udpin` before any peer has spoken.
+    NoPeer = "no_peer",
+    /// MAVLink: a send failed.
+    SendError = "send_error",
+    /// MAVLink: the connection could not be opened.
+    ConnectError = "connect_error",
+    /// MAVLink: a stream transport dropped (reconnecting).
+    LinkLost = "link_lost",
+    /// MAVLink: a frame that does not decode.
+    MavlinkBadFrame = "mavlink_bad_frame",
+    /// MAVLink: TIMESYNC requests answered.
+    TimesyncAnswered = "timesync_answered",
+    /// MAVLink: ATTITUDE_QUATERNION requested from the autopilot.
+    AttitudeRequested = "attitude_requested",
+    /// MAVLink: HIL_STATE_QUATERNION requested from PX4 SITL.
+    TruthRequested = "truth_requested",
+    /// MAVLink: an ATTITUDE_QUATERNION with a degenerate quaternion.
+    BadAttitudeMessage = "bad_attitude_message",
+    /// MAVLink: a HIL_STATE_QUATERNION that must not move the tether.
+    BadTruthMessage = "bad_truth_message",
+    /// MAVLink: an attitude dropped because the estimator's queue was full.
+    InputQueueFull = "input_queue_full",
+    /// SITL: a true state dropped because the SITL source's queue was full.
+    TruthQueueFull = "truth_queue_full",
+    /// A daemon task panicked or was cancelled (logged with its name).
+    TaskFailed = "task_failed",
+}
+
+/// Counters sort by name, so summaries list them alphabetically.
+impl Ord for Counter {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.as_str().cmp(other.as_str())
+    }
+}
+
+impl PartialOrd for Counter {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl std::fmt::Display for Counter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The pipeline's rejection counts under its reason ([`Rejection::reason`]).
+impl From<&Rejection> for Counter {
+    fn from(r: &Rejection) -> Self {
+        match r {
+            Rejection::Catenary(CatenaryError::NonFinite { .. }) => Counter::NonFinite,
+            Rejection::Catenary(CatenaryError::NonPositiveLength { .. }) => Counter::BadLength,
+            Rejection::Catenary(CatenaryError::Impossible { .. }) => Counter::Impossible,
+            Rejection::BadAttitude => Counter::BadAttitude,
+            Rejection::Slack { .. } => Counter::Slack,
+            Rejection::NonPlanar { .. } => Counter::NonPlanar,
+        }
+    }
+}
+
 /// Counts by reason (`stale_gimbal`, `slack`, `tms_bad_checksum`, `sent`, …).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Counters {
-    /// Count per reason.
-    pub by_reason: BTreeMap<&'static str, u64>,
+    /// Count per counter, in name order.
+    pub by_reason: BTreeMap<Counter, u64>,
 }
 
 impl Counters {
-    /// Adds one to `reason`.
-    pub fn bump(&mut self, reason: &'static str) -> u64 {
-        let c = self.by_reason.entry(reason).or_insert(0);
+    /// Adds one to `counter`; returns its new count.
+    pub fn bump(&mut self, counter: Counter) -> u64 {
+        let c = self.by_reason.entry(counter).or_insert(0);
         *c += 1;
         *c
     }
-    /// The count of `reason`.
-    pub fn get(&self, reason: &str) -> u64 {
-        self.by_reason.get(reason).copied().unwrap_or(0)
+    /// The count of `counter`.
+    pub fn get(&self, counter: Counter) -> u64 {
+        self.by_reason.get(&counter).copied().unwrap_or(0)
     }
     /// Adds another set of counts.
     pub fn merge(&mut self, other: &Counters) {
         for (k, v) in &other.by_reason {
-            *self.by_reason.entry(k).or_insert(0) += v;
+            *self.by_reason.entry(*k).or_insert(0) += v;
         }
     }
-    /// `reason=count` pairs, space-separated.
+    /// `name=count` pairs, space-separated, by name.
     pub fn summary(&self) -> String {
         let v: Vec<String> = self
             .by_reason
@@ -207,8 +370,8 @@ impl Counters {
 pub struct RateLimiter {
     /// Minimum interval (s).
     interval_s: f64,
-    /// Per reason: last logged time and occurrences since.
-    last: BTreeMap<&'static str, (f64, u64)>,
+    /// Per counter: last logged time and occurrences since.
+    last: BTreeMap<Counter, (f64, u64)>,
 }
 
 impl RateLimiter {
@@ -220,8 +383,8 @@ impl RateLimiter {
         }
     }
     /// `Some(suppressed_since_last_line)` when a line for `reason` may be logged at `now_s`.
-    pub fn check(&mut self, reason: &'static str, now_s: f64) -> Option<u64> {
-        match self.last.get_mut(reason) {
+    pub fn check(&mut self, reason: Counter, now_s: f64) -> Option<u64> {
+        match self.last.get_mut(&reason) {
             Some((t, n)) if now_s - *t < self.interval_s => {
                 *n += 1;
                 None
@@ -264,7 +427,7 @@ mod tests {
         let mut a = Assembler::new(AGES);
         assert_eq!(
             a.push(tether(0.0, Some((1.0, 0.8)))),
-            Some(Err("stale_gimbal"))
+            Assembled::Refused(Counter::StaleGimbal)
         );
         let g = Gimbal {
             a_rad: 0.1,
@@ -275,17 +438,21 @@ mod tests {
                 t_s: 0.0,
                 gimbal: g
             }),
-            None
+            Assembled::Updated
         );
         assert_eq!(
             a.push(tether(0.05, Some((1.0, 0.8)))),
-            Some(Err("stale_attitude"))
+            Assembled::Refused(Counter::StaleAttitude)
         );
         a.push(Reading::Attitude {
             t_s: 0.02,
             q_wxyz: [1.0, 0.0, 0.0, 0.0],
         });
-        let Some(Ok((s, None))) = a.push(tether(0.1, Some((1.0, 0.8)))) else {
+        let Assembled::Sample {
+            sample: s,
+            truth_base_m: None,
+        } = a.push(tether(0.1, Some((1.0, 0.8))))
+        else {
             panic!()
         };
         assert_eq!(
@@ -299,15 +466,18 @@ mod tests {
         // The gimbal is now 0.15 s old.
         assert_eq!(
             a.push(tether(0.15, Some((1.0, 0.8)))),
-            Some(Err("stale_gimbal"))
+            Assembled::Refused(Counter::StaleGimbal)
         );
-        assert_eq!(a.push(tether(0.05, None)), Some(Err("stale_base")));
+        assert_eq!(
+            a.push(tether(0.05, None)),
+            Assembled::Refused(Counter::StaleBase)
+        );
         a.push(Reading::Base {
             t_s: 0.04,
             alpha_o_rad: 2.0,
             beta_o_rad: 0.5,
         });
-        let Some(Ok((s, _))) = a.push(tether(0.05, None)) else {
+        let Assembled::Sample { sample: s, .. } = a.push(tether(0.05, None)) else {
             panic!()
         };
         assert_eq!((s.alpha_o_rad, s.beta_o_rad), (2.0, 0.5));
@@ -316,10 +486,55 @@ mod tests {
     #[test]
     fn rate_limiter_reports_suppressed() {
         let mut r = RateLimiter::new(5.0);
-        assert_eq!(r.check("slack", 0.0), Some(0));
-        assert_eq!(r.check("slack", 1.0), None);
-        assert_eq!(r.check("slack", 2.0), None);
-        assert_eq!(r.check("stale_base", 2.0), Some(0));
-        assert_eq!(r.check("slack", 5.0), Some(2));
+        assert_eq!(r.check(Counter::Slack, 0.0), Some(0));
+        assert_eq!(r.check(Counter::Slack, 1.0), None);
+        assert_eq!(r.check(Counter::Slack, 2.0), None);
+        assert_eq!(r.check(Counter::StaleBase, 2.0), Some(0));
+        assert_eq!(r.check(Counter::Slack, 5.0), Some(2));
+    }
+
+    #[test]
+    fn counter_names_are_unique_snake_case_and_sorted_by_name() {
+        let mut names: Vec<&str> = Counter::ALL.iter().map(|c| c.as_str()).collect();
+        assert!(names
+            .iter()
+            .all(|n| !n.is_empty() && n.chars().all(|c| c.is_ascii_lowercase() || c == '_')));
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), Counter::ALL.len());
+        let mut c = Counters::default();
+        c.bump(Counter::Sent);
+        c.bump(Counter::Estimates);
+        c.bump(Counter::Sent);
+        assert_eq!(c.summary(), "estimates=1 sent=2");
+    }
+
+    #[test]
+    fn rejections_count_under_the_pipeline_reason() {
+        let all = [
+            Rejection::Catenary(CatenaryError::NonFinite {
+                name: "length_m",
+                value: f64::NAN,
+            }),
+            Rejection::Catenary(CatenaryError::NonPositiveLength { length_m: 0.0 }),
+            Rejection::Catenary(CatenaryError::Impossible {
+                beta_o_rad: 1.0,
+                beta_d_rad: 1.0,
+                violation_sigma: 9.0,
+                limit_sigma: 4.0,
+            }),
+            Rejection::BadAttitude,
+            Rejection::Slack {
+                tension_n: 0.1,
+                min_n: 0.5,
+            },
+            Rejection::NonPlanar {
+                out_of_plane: 0.3,
+                max: 0.1,
+            },
+        ];
+        for r in all {
+            assert_eq!(Counter::from(&r).as_str(), r.reason());
+        }
     }
 }

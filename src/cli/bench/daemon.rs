@@ -8,8 +8,10 @@
 //!   to a loopback sink): resident memory and CPU from `/proc`, against the same child
 //!   idle (a sensor outage over the whole run: timers and heartbeat only).
 
+use crate::cli::run::RunArgs;
 use crate::config::Config;
-use crate::daemon::{self, RunArgs};
+use crate::daemon;
+use crate::estimator::assembly::Counter;
 use crate::flightlog::LogWriter;
 use crate::sim::FlightSim;
 use anyhow::{Context, Result};
@@ -81,7 +83,8 @@ async fn daemon_latency(cfg: &Config, log: &Path, seconds: f64) -> Result<(Vec<f
         pace: 1.0,
         ..RunArgs::default()
     };
-    let running = daemon::start(cfg, args, Box::new(std::io::sink())).await?;
+    let plan = args.plan(&cfg)?;
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink())).await?;
     let clock = running.clock;
     let mut lat = Vec::new();
     let mut buf = vec![0u8; 2048];
@@ -101,7 +104,7 @@ async fn daemon_latency(cfg: &Config, log: &Path, seconds: f64) -> Result<(Vec<f
             }
         }
     };
-    Ok((lat, summary.counters.get("estimates")))
+    Ok((lat, summary.counters.get(Counter::Estimates)))
 }
 
 /// `(rss_kib, hwm_kib, cpu_fraction_of_one_core)` of a child daemon over `seconds`.

@@ -1,0 +1,120 @@
+//! The estimator task: the single owner of the estimator state (sample [`Assembler`] +
+//! the pure [`Pipeline`]). It turns [`Input`]s into [`Output`]s, counts and rate-limits
+//! every reason a reading produced no estimate, ticks every 250 ms for the watchdog's
+//! [`Liveness`] and the periodic status line, and ends when the last input sender is gone.
+
+use crate::cli::train::GpUse;
+use crate::daemon::notify::Notifier;
+use crate::daemon::runtime::{Clock, Input, Liveness, Output};
+use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
+use crate::estimator::pipeline::Pipeline;
+use nalgebra::Vector3;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::mpsc;
+
+/// What the estimator task owns.
+pub struct EstimatorParams {
+    /// The pure pipeline (with the GP corrector when one is used).
+    pub pipe: Pipeline,
+    /// Whether the GP is part of the estimates (copied into every [`Output`]).
+    pub gp: GpUse,
+    /// Sample assembly from the hardware sources' readings.
+    pub asm: Assembler,
+    /// At most one log line per reason per this interval (s).
+    pub log_interval_s: f64,
+    /// Interval of the status line (and systemd `STATUS=`) (s).
+    pub status_interval_s: f64,
+    /// systemd notifications, when started by systemd.
+    pub notifier: Option<Arc<Notifier>>,
+    /// Ticks of the loop, read by the watchdog task.
+    pub live: Arc<Liveness>,
+}
+
+/// Runs until every input sender is gone; returns the counters.
+pub async fn estimator(
+    p: EstimatorParams,
+    mut rx: mpsc::Receiver<Input>,
+    out: mpsc::Sender<Output>,
+    clock: Clock,
+) -> Counters {
+    let EstimatorParams {
+        pipe,
+        gp,
+        mut asm,
+        log_interval_s,
+        status_interval_s,
+        notifier,
+        live,
+    } = p;
+    let mut counters = Counters::default();
+    let mut limiter = RateLimiter::new(log_interval_s);
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut next_status_s = status_interval_s;
+    let mut reject = |counters: &mut Counters, reason: Counter, detail: &dyn std::fmt::Display| {
+        let n = counters.bump(reason);
+        if let Some(suppressed) = limiter.check(reason, clock.now_s()) {
+            tracing::warn!("no estimate: {reason}: {detail} (total {n}, {suppressed} not logged)");
+        }
+    };
+    loop {
+        let input = tokio::select! {
+            biased;
+            i = rx.recv() => match i { Some(i) => i, None => break },
+            _ = tick.tick() => {
+                live.ticks.fetch_add(1, Ordering::Relaxed);
+                let now = clock.now_s();
+                if now >= next_status_s {
+                    next_status_s = now + status_interval_s;
+                    let status = format!("t={now:.0} s {}", counters.summary());
+                    tracing::info!("status: {status}");
+                    if let Some(n) = &notifier {
+                        n.notify(&format!("STATUS={status}"));
+                    }
+                }
+                continue;
+            }
+        };
+        let (sample, truth) = match input {
+            Input::Bad(reason) => {
+                reject(&mut counters, reason, &"bad reading");
+                continue;
+            }
+            Input::Reading(r) => match asm.push(r) {
+                Assembled::Updated => continue,
+                Assembled::Refused(reason) => {
+                    reject(
+                        &mut counters,
+                        reason,
+                        &"part of the sample too old or missing",
+                    );
+                    continue;
+                }
+                Assembled::Sample {
+                    sample,
+                    truth_base_m,
+                } => (sample, truth_base_m),
+            },
+        };
+        match pipe.estimate(&sample) {
+            Ok(estimate) => {
+                counters.bump(Counter::Estimates);
+                let truth_ned_m = truth.map(|g| pipe.params.frame.point_to_ned(&Vector3::from(g)));
+                if out
+                    .try_send(Output {
+                        estimate,
+                        truth_ned_m,
+                        gp,
+                    })
+                    .is_err()
+                {
+                    counters.bump(Counter::OutputQueueFull);
+                }
+            }
+            Err(rej) => reject(&mut counters, Counter::from(&rej), &rej),
+        }
+    }
+    counters
+}

@@ -1,0 +1,123 @@
+//! Where estimates go besides MAVLink: the dry-run [`printer`] (one [`format_text`] or
+//! [`format_json`] line per estimate on standard output) and the [`tee`] between the
+//! estimator and the sink, which accumulates [`TruthStats`] and writes the `--trace`
+//! file. The MAVLink sink is [`crate::daemon::mavlink`].
+
+use crate::cli::train::GpUse;
+use crate::daemon::runtime::{Output, TruthStats};
+use crate::estimator::assembly::{Counter, Counters};
+use std::io::Write;
+use tokio::sync::mpsc;
+
+/// Dry-run output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Format {
+    /// One human-readable line per estimate.
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// Text line for one estimate.
+pub fn format_text(o: &Output) -> String {
+    let e = &o.estimate;
+    let p = e.position_ned_m;
+    let c = e.covariance_ned_m2;
+    let gate = match (e.lambda, o.gp) {
+        (Some(l), _) => format!("{l:.2}"),
+        (None, GpUse::Refused) => "off".to_string(),
+        (None, _) => "-".to_string(),
+    };
+    let mut s = format!(
+        "t={:9.3} s  ned=[{:+8.3} {:+8.3} {:+8.3}] m  sd=[{:.3} {:.3} {:.3}] m  gate={gate:<4}  status={:<7}",
+        e.t_s,
+        p.x,
+        p.y,
+        p.z,
+        c[(0, 0)].sqrt(),
+        c[(1, 1)].sqrt(),
+        c[(2, 2)].sqrt(),
+        e.status.as_str()
+    );
+    if let Some(t) = o.truth_ned_m {
+        s.push_str(&format!(
+            "  truth=[{:+8.3} {:+8.3} {:+8.3}] m  err={:.3} m",
+            t.x,
+            t.y,
+            t.z,
+            (p - t).norm()
+        ));
+    }
+    s
+}
+
+/// JSON line for one estimate.
+pub fn format_json(o: &Output) -> String {
+    let e = &o.estimate;
+    let p = e.position_ned_m;
+    let c = e.covariance_ned_m2;
+    let mut v = serde_json::json!({
+        "t_s": e.t_s,
+        "ned_m": [p.x, p.y, p.z],
+        "sd_m": [c[(0, 0)].sqrt(), c[(1, 1)].sqrt(), c[(2, 2)].sqrt()],
+        "cov_ned_m2": [[c[(0,0)], c[(0,1)], c[(0,2)]], [c[(1,0)], c[(1,1)], c[(1,2)]], [c[(2,0)], c[(2,1)], c[(2,2)]]],
+        "gate": e.lambda,
+        "gp": o.gp.as_str(),
+        "status": e.status.as_str(),
+    });
+    if let Some(t) = o.truth_ned_m {
+        v["truth_ned_m"] = serde_json::json!([t.x, t.y, t.z]);
+        v["err_m"] = serde_json::json!((p - t).norm());
+    }
+    v.to_string()
+}
+
+/// The dry-run sink: one line per estimate until the estimator is gone (or `w` fails).
+pub async fn printer(
+    mut rx: mpsc::Receiver<Output>,
+    format: Format,
+    mut w: Box<dyn Write + Send>,
+) -> Counters {
+    let mut c = Counters::default();
+    while let Some(o) = rx.recv().await {
+        let line = match format {
+            Format::Text => format_text(&o),
+            Format::Json => format_json(&o),
+        };
+        if writeln!(w, "{line}").and_then(|_| w.flush()).is_err() {
+            c.bump(Counter::PrintError);
+            break;
+        }
+        c.bump(Counter::Printed);
+    }
+    c
+}
+
+/// Between the estimator and the sink: accumulates [`TruthStats`] and writes the trace.
+pub async fn tee(
+    mut rx: mpsc::Receiver<Output>,
+    tx: mpsc::Sender<Output>,
+    mut trace: Option<Box<dyn Write + Send>>,
+) -> (Counters, TruthStats) {
+    let (mut c, mut stats) = (Counters::default(), TruthStats::default());
+    while let Some(o) = rx.recv().await {
+        stats.add(&o);
+        if let Some(w) = &mut trace {
+            if writeln!(w, "{}", format_json(&o)).is_err() {
+                c.bump(Counter::TraceError);
+                tracing::error!("trace file: write failed; trace stopped");
+                trace = None;
+            }
+        }
+        if tx.send(o).await.is_err() {
+            break;
+        }
+    }
+    if let Some(mut w) = trace {
+        if w.flush().is_err() {
+            c.bump(Counter::TraceError);
+        }
+    }
+    (c, stats)
+}
