@@ -403,7 +403,7 @@ impl AutopilotLink {
     }
 
     /// Whether `hdr` comes from another system than the known autopilot.
-    fn from_other_system(&self, hdr: &MavHeader) -> bool {
+    fn is_from_another_system(&self, hdr: &MavHeader) -> bool {
         self.autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8)
     }
 }
@@ -436,7 +436,7 @@ impl OnMessage for AutopilotLink {
                     .collect()
             }
             MavMessage::HIL_STATE_QUATERNION(h) => {
-                if self.truth.is_none() || self.from_other_system(hdr) {
+                if self.truth.is_none() || self.is_from_another_system(hdr) {
                     return vec![];
                 }
                 match GroundTruth::from_mavlink(h, now_s) {
@@ -450,7 +450,7 @@ impl OnMessage for AutopilotLink {
                 }
             }
             MavMessage::ATTITUDE_QUATERNION(a) => {
-                if self.from_other_system(hdr) {
+                if self.is_from_another_system(hdr) {
                     return vec![];
                 }
                 if let Some(w) = &mut self.attitude {
@@ -815,5 +815,209 @@ mod tests {
         };
         assert_eq!((r.tc1, r.ts1, r.target_system), (1234, 77, 1));
         assert!(timesync_reply(&TIMESYNC_DATA { tc1: 5, ..req }, &h, 1).is_none());
+    }
+
+    fn from(system_id: u8, component_id: u8) -> MavHeader {
+        MavHeader {
+            system_id: system_id.into(),
+            component_id,
+            sequence: 0,
+        }
+    }
+
+    fn px4_heartbeat() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            ..heartbeat_data()
+        })
+    }
+
+    fn heartbeat_data() -> HEARTBEAT_DATA {
+        let MavMessage::HEARTBEAT(h) = heartbeat() else {
+            unreachable!()
+        };
+        h
+    }
+
+    fn level() -> MavMessage {
+        MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            q1: 1.0,
+            ..Default::default()
+        })
+    }
+
+    fn hil_state() -> MavMessage {
+        MavMessage::HIL_STATE_QUATERNION(mavlink::dialects::common::HIL_STATE_QUATERNION_DATA {
+            attitude_quaternion: [1.0, 0.0, 0.0, 0.0],
+            lat: 473_977_420,
+            lon: 85_455_940,
+            alt: 488_000,
+            ..Default::default()
+        })
+    }
+
+    /// The (message id, param1 = requested id, target) of every request in `actions`.
+    fn requests(actions: &[Action]) -> Vec<(f32, u8, u8, Counter)> {
+        actions
+            .iter()
+            .filter_map(|a| match a {
+                Action::Request {
+                    msg: MavMessage::COMMAND_LONG(c),
+                    counter,
+                } => Some((c.param1, c.target_system, c.target_component, *counter)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn timesync_requests_are_answered_on_our_clock() {
+        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        let req = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1: 77,
+            target_system: 0,
+            target_component: 0,
+        });
+        let a = s.on_message(&from(1, 1), &req, 2.0, 2_000_000_123);
+        let [Action::Reply(MavMessage::TIMESYNC(r))] = a.as_slice() else {
+            panic!("{a:?}")
+        };
+        assert_eq!((r.tc1, r.ts1, r.target_system), (2_000_000_123, 77, 1));
+        // A reply from the other side is not a request.
+        let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 5,
+            ts1: 77,
+            target_system: 0,
+            target_component: 0,
+        });
+        assert!(s.on_message(&from(1, 1), &reply, 2.0, 1).is_empty());
+    }
+
+    #[test]
+    fn autopilot_heartbeat_requests_the_attitude_at_most_every_5_s() {
+        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        // Our own kind of heartbeat (no autopilot) names nobody and requests nothing.
+        let gcs = MavMessage::HEARTBEAT(heartbeat_data());
+        assert!(s.on_message(&from(255, 190), &gcs, 0.0, 1).is_empty());
+        let a = s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(requests(&a), vec![(31.0, 1, 1, Counter::AttitudeRequested)]);
+        let Action::Request {
+            msg: MavMessage::COMMAND_LONG(c),
+            ..
+        } = &a[0]
+        else {
+            unreachable!()
+        };
+        assert_eq!(
+            (c.command, c.param2),
+            (MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 20_000.0)
+        );
+        assert!(s
+            .on_message(&from(1, 1), &px4_heartbeat(), 2.0, 1)
+            .is_empty());
+        assert_eq!(
+            requests(&s.on_message(&from(1, 1), &px4_heartbeat(), 6.5, 1)).len(),
+            1
+        );
+        // Flowing: no more requests.
+        s.on_message(&from(1, 1), &level(), 12.0, 1);
+        assert!(s
+            .on_message(&from(1, 1), &px4_heartbeat(), 13.0, 1)
+            .is_empty());
+        // No attitude wanted (SITL): nothing requested.
+        let mut quiet = AutopilotLink::new(BaseFrame::default(), 0.0, false);
+        assert!(quiet
+            .on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1)
+            .is_empty());
+    }
+
+    #[test]
+    fn attitude_is_forwarded_from_the_autopilot_only() {
+        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        // Before any autopilot heartbeat, from anyone.
+        let a = s.on_message(&from(9, 1), &level(), 0.5, 1);
+        let [Action::Attitude(Reading::Attitude { t_s, q_wxyz })] = a.as_slice() else {
+            panic!("{a:?}")
+        };
+        assert_eq!(*t_s, 0.5);
+        let want = attitude_to_base(
+            &BaseFrame::default(),
+            &ATTITUDE_QUATERNION_DATA {
+                q1: 1.0,
+                ..Default::default()
+            },
+        );
+        assert_eq!(Some(*q_wxyz), want);
+        s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        assert!(s.on_message(&from(9, 1), &level(), 1.1, 1).is_empty());
+        assert_eq!(s.on_message(&from(1, 7), &level(), 1.2, 1).len(), 1);
+        let degenerate = MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA::default());
+        assert_eq!(
+            s.on_message(&from(1, 1), &degenerate, 1.3, 1),
+            vec![Action::Count(Counter::BadAttitudeMessage)]
+        );
+    }
+
+    #[test]
+    fn true_states_are_requested_and_forwarded_only_in_sitl() {
+        let mut run = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        assert!(run.on_message(&from(1, 1), &hil_state(), 1.0, 1).is_empty());
+
+        let mut sitl = AutopilotLink::new(BaseFrame::default(), 0.0, true);
+        let a = sitl.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(requests(&a), vec![(115.0, 1, 1, Counter::TruthRequested)]);
+        let a = sitl.on_message(&from(1, 1), &hil_state(), 1.5, 1);
+        let [Action::Truth(g)] = a.as_slice() else {
+            panic!("{a:?}")
+        };
+        assert_eq!(g.arrival_s, 1.5);
+        // From another system than the autopilot: ignored; a bad one: counted.
+        assert!(sitl
+            .on_message(&from(2, 1), &hil_state(), 1.6, 1)
+            .is_empty());
+        let bad = MavMessage::HIL_STATE_QUATERNION(Default::default());
+        assert_eq!(
+            sitl.on_message(&from(1, 1), &bad, 1.7, 1),
+            vec![Action::Count(Counter::BadTruthMessage)]
+        );
+        // While it flows it is not requested again; once it stops, it is.
+        sitl.on_message(&from(1, 1), &hil_state(), 6.5, 1);
+        assert!(sitl
+            .on_message(&from(1, 1), &px4_heartbeat(), 7.0, 1)
+            .is_empty());
+        assert_eq!(
+            requests(&sitl.on_message(&from(1, 1), &px4_heartbeat(), 9.0, 1)).len(),
+            1
+        );
+    }
+
+    #[test]
+    fn a_listener_only_forwards_attitudes_from_anyone_and_answers_nothing() {
+        let mut l = AttitudeListener {
+            frame: BaseFrame::default(),
+        };
+        assert!(l
+            .on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1)
+            .is_empty());
+        let req = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1: 1,
+            target_system: 0,
+            target_component: 0,
+        });
+        assert!(l.on_message(&from(1, 1), &req, 0.0, 1).is_empty());
+        assert!(l.on_message(&from(1, 1), &hil_state(), 0.0, 1).is_empty());
+        for sys in [1, 9] {
+            let a = l.on_message(&from(sys, 1), &level(), 0.2, 1);
+            assert!(matches!(a.as_slice(), [Action::Attitude(_)]), "{a:?}");
+        }
+    }
+
+    #[test]
+    fn other_messages_are_ignored() {
+        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, true);
+        let other = vision_position_estimate(&output(), 1);
+        assert!(s.on_message(&from(1, 1), &other, 0.0, 1).is_empty());
     }
 }

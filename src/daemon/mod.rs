@@ -72,6 +72,8 @@ impl Running {
 }
 
 /// A source with its resources open, ready to be spawned.
+// One value per run, moved once: the size of its variants does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Opened {
     /// Simulator or log rows.
     Rows(Box<dyn Iterator<Item = LogRow> + Send>, RowPacing),
