@@ -817,6 +817,16 @@ mod tests {
         assert!(timesync_reply(&TIMESYNC_DATA { tc1: 5, ..req }, &h, 1).is_none());
     }
 
+    /// A TIMESYNC message as PX4 sends it (`tc1 == 0`: a request).
+    fn timesync(tc1: i64, ts1: i64) -> MavMessage {
+        MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1,
+            ts1,
+            target_system: 0,
+            target_component: 0,
+        })
+    }
+
     fn from(system_id: u8, component_id: u8) -> MavHeader {
         MavHeader {
             system_id: system_id.into(),
@@ -873,24 +883,14 @@ mod tests {
     #[test]
     fn timesync_requests_are_answered_on_our_clock() {
         let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
-        let req = MavMessage::TIMESYNC(TIMESYNC_DATA {
-            tc1: 0,
-            ts1: 77,
-            target_system: 0,
-            target_component: 0,
-        });
+        let req = timesync(0, 77);
         let a = s.on_message(&from(1, 1), &req, 2.0, 2_000_000_123);
         let [Action::Reply(MavMessage::TIMESYNC(r))] = a.as_slice() else {
             panic!("{a:?}")
         };
         assert_eq!((r.tc1, r.ts1, r.target_system), (2_000_000_123, 77, 1));
         // A reply from the other side is not a request.
-        let reply = MavMessage::TIMESYNC(TIMESYNC_DATA {
-            tc1: 5,
-            ts1: 77,
-            target_system: 0,
-            target_component: 0,
-        });
+        let reply = timesync(5, 77);
         assert!(s.on_message(&from(1, 1), &reply, 2.0, 1).is_empty());
     }
 
@@ -1000,12 +1000,7 @@ mod tests {
         assert!(l
             .on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1)
             .is_empty());
-        let req = MavMessage::TIMESYNC(TIMESYNC_DATA {
-            tc1: 0,
-            ts1: 1,
-            target_system: 0,
-            target_component: 0,
-        });
+        let req = timesync(0, 1);
         assert!(l.on_message(&from(1, 1), &req, 0.0, 1).is_empty());
         assert!(l.on_message(&from(1, 1), &hil_state(), 0.0, 1).is_empty());
         for sys in [1, 9] {
