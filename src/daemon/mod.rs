@@ -270,76 +270,116 @@ pub async fn start(
     };
     drop(in_tx);
 
-    // The watchdog is fed only while the estimator loop keeps ticking.
-    let watchdog = notify::Notifier::watchdog_interval()
-        .filter(|_| notifier.enabled())
-        .map(|every| {
-            let (n, live, mut sd) = (notifier.clone(), live.clone(), sd_rx.clone());
-            tokio::spawn(async move {
-                let mut gate = WatchdogGate::default();
-                let mut t = tokio::time::interval(every);
-                loop {
-                    tokio::select! {
-                        _ = sd.wait() => return,
-                        _ = t.tick() => {}
-                    }
-                    let ticks = live.ticks.load(Ordering::Relaxed);
-                    if gate.feed(ticks, clock.now_s()) {
-                        n.notify("WATCHDOG=1");
-                    } else {
-                        tracing::error!("estimator stalled: not feeding the watchdog");
-                    }
-                }
-            })
-        });
+    let watchdog = spawn_watchdog(&notifier, &live, clock, &sd_rx);
     notifier.notify("READY=1");
     tracing::info!("{running_line}");
 
-    let sd_for_finite = shutdown.clone();
-    let mut sd_wait = sd_rx.clone();
-    let (finite, hardware) = (source.finite, source.hardware);
-    let handle = tokio::spawn(async move {
-        let mut counters = Counters::default();
-        match finite {
-            Some(f) => {
-                join_task("source", f, &mut counters).await;
-                sd_for_finite.trigger();
-            }
-            None => sd_wait.wait().await,
-        }
-        notifier.notify("STOPPING=1");
-        for t in hardware {
-            join_task("sensor source", t, &mut counters).await;
-        }
-        let c = join_task("estimator", est, &mut counters).await;
-        counters.merge(&c);
-        let (c, truth) = join_task("trace/truth tee", tee_task, &mut counters).await;
-        counters.merge(&c);
-        if let Some(l) = listener {
-            let c = join_task("mavlink listener", l, &mut counters).await;
-            counters.merge(&c);
-        }
-        let c = join_task("sink", sink, &mut counters).await;
-        counters.merge(&c);
-        if let Some(w) = watchdog {
-            join_task("watchdog", w, &mut counters).await;
-        }
-        if truth.n > 0 {
-            tracing::info!(
-                "{} estimates against the truth: RMSE {:.3} m, {:.1} % inside their 95 % ellipsoid",
-                truth.n,
-                truth.rmse_m(),
-                100.0 * truth.in95_fraction()
-            );
-        }
-        RunSummary { counters, truth }
-    });
+    let tasks = Tasks {
+        finite: source.finite,
+        hardware: source.hardware,
+        estimator: est,
+        tee: tee_task,
+        listener,
+        sink,
+        watchdog,
+    };
+    let handle = tokio::spawn(supervise(tasks, shutdown.clone(), sd_rx, notifier));
     Ok(Running {
         shutdown,
         tms_addr,
         clock,
         handle,
     })
+}
+
+/// Feeds the systemd watchdog (when systemd asks for it) only while the estimator loop
+/// keeps ticking.
+fn spawn_watchdog(
+    notifier: &Arc<notify::Notifier>,
+    live: &Arc<Liveness>,
+    clock: Clock,
+    sd: &ShutdownRx,
+) -> Option<JoinHandle<()>> {
+    let every = notify::Notifier::watchdog_interval().filter(|_| notifier.enabled())?;
+    let (n, live, mut sd) = (notifier.clone(), live.clone(), sd.clone());
+    Some(tokio::spawn(async move {
+        let mut gate = WatchdogGate::default();
+        let mut t = tokio::time::interval(every);
+        loop {
+            tokio::select! {
+                _ = sd.wait() => return,
+                _ = t.tick() => {}
+            }
+            let ticks = live.ticks.load(Ordering::Relaxed);
+            if gate.feed(ticks, clock.now_s()) {
+                n.notify("WATCHDOG=1");
+            } else {
+                tracing::error!("estimator stalled: not feeding the watchdog");
+            }
+        }
+    }))
+}
+
+/// Every task of a started daemon, in the order they are joined.
+struct Tasks {
+    /// A finite source (rows, SITL): its end triggers shutdown.
+    finite: Option<JoinHandle<()>>,
+    /// The hardware sources.
+    hardware: Vec<JoinHandle<()>>,
+    /// The estimator.
+    estimator: JoinHandle<Counters>,
+    /// The truth statistics and trace writer.
+    tee: JoinHandle<(Counters, TruthStats)>,
+    /// The attitude-only link of a dry run on the real sensors.
+    listener: Option<JoinHandle<Counters>>,
+    /// The printer or the MAVLink link.
+    sink: JoinHandle<Counters>,
+    /// The systemd watchdog feeder.
+    watchdog: Option<JoinHandle<()>>,
+}
+
+/// Waits for the end of the finite source (then triggers shutdown) or for shutdown, then
+/// joins every task in pipeline order, so the last estimate is out; logs a failed task.
+async fn supervise(
+    tasks: Tasks,
+    shutdown: Shutdown,
+    mut sd: ShutdownRx,
+    notifier: Arc<notify::Notifier>,
+) -> RunSummary {
+    let mut counters = Counters::default();
+    match tasks.finite {
+        Some(f) => {
+            join_task("source", f, &mut counters).await;
+            shutdown.trigger();
+        }
+        None => sd.wait().await,
+    }
+    notifier.notify("STOPPING=1");
+    for t in tasks.hardware {
+        join_task("sensor source", t, &mut counters).await;
+    }
+    let c = join_task("estimator", tasks.estimator, &mut counters).await;
+    counters.merge(&c);
+    let (c, truth) = join_task("trace/truth tee", tasks.tee, &mut counters).await;
+    counters.merge(&c);
+    if let Some(l) = tasks.listener {
+        let c = join_task("mavlink listener", l, &mut counters).await;
+        counters.merge(&c);
+    }
+    let c = join_task("sink", tasks.sink, &mut counters).await;
+    counters.merge(&c);
+    if let Some(w) = tasks.watchdog {
+        join_task("watchdog", w, &mut counters).await;
+    }
+    if truth.n > 0 {
+        tracing::info!(
+            "{} estimates against the truth: RMSE {:.3} m, {:.1} % inside their 95 % ellipsoid",
+            truth.n,
+            truth.rmse_m(),
+            100.0 * truth.in95_fraction()
+        );
+    }
+    RunSummary { counters, truth }
 }
 
 /// Runs until `stop` resolves or a finite source ends; returns the summary.
