@@ -26,10 +26,10 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// The daemon: sensors (or --sim / --replay) → estimator → PX4 over MAVLink (or --dry-run).
-    Run(tetherloc::daemon::RunArgs),
+    Run(cli::run::RunArgs),
     /// Close the loop on PX4 SITL: its true state moves the simulated tether, the daemon's
     /// estimate goes back as VISION_POSITION_ESTIMATE.
-    Sitl(tetherloc::sim::sitl::SitlArgs),
+    Sitl(cli::sitl::SitlArgs),
     /// Solve one measurement: position and covariance in the base frame.
     Solve(cli::solve::SolveArgs),
     /// Run the pipeline over a flight log, one output row per sample.
@@ -65,15 +65,12 @@ fn run(cli: Cli) -> Result<()> {
     match &cli.command {
         Command::Run(a) => {
             drop(out);
-            tetherloc::daemon::main_run(cfg, a.clone())?;
+            cli::run::run(a, cfg)?;
             Ok(())
         }
         Command::Sitl(a) => {
             drop(out);
-            let args = a
-                .run_args()
-                .map_err(tetherloc::daemon::DaemonError::Usage)?;
-            tetherloc::daemon::main_run(cfg, args)?;
+            cli::sitl::run(a, cfg)?;
             Ok(())
         }
         Command::Solve(a) => cli::solve::run(a, &cfg, &mut out),

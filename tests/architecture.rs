@@ -374,6 +374,16 @@ fn clap_and_anyhow_only_in_the_command_line() {
     }
 }
 
+/// Whether `code` names `word` as a whole identifier (`File::` but not `ModelFile::`).
+fn names(code: &str, word: &str) -> bool {
+    code.match_indices(word).any(|(k, _)| {
+        code[..k]
+            .chars()
+            .last()
+            .is_none_or(|c| !(c.is_alphanumeric() || c == '_'))
+    })
+}
+
 /// Files of the pure layer that may touch the filesystem, and why.
 const FILE_IO_ALLOWED: &[(&str, &str)] = &[
     (
@@ -384,7 +394,7 @@ const FILE_IO_ALLOWED: &[(&str, &str)] = &[
         "src/config/daemon.rs",
         "reads the signing key named by `mavlink.signing_key_file`, so a bad key is a config error at start",
     ),
-    ("src/gp/model.rs", "the model file's load and save"),
+    ("src/gp/load.rs", "reads the model file"),
     ("src/eval/report.rs", "writes the SVG figures it draws"),
 ];
 
@@ -417,7 +427,7 @@ fn pure_modules_use_no_tokio_no_clock_no_files() {
         }
         let io_ok = FILE_IO_ALLOWED.iter().any(|(r, _)| *r == f.rel);
         let fs = paths_in(&f.code).iter().any(|p| p.starts_with("std::fs"));
-        if !io_ok && (fs || f.code.contains("File::") || f.code.contains("OpenOptions")) {
+        if !io_ok && (fs || names(&f.code, "File::") || names(&f.code, "OpenOptions")) {
             bad.push(format!("{} does file I/O", f.rel));
         }
     }

@@ -4,6 +4,8 @@
 pub mod bench;
 pub mod evaluate;
 pub mod replay;
+pub mod run;
 pub mod sim;
+pub mod sitl;
 pub mod solve;
 pub mod train;

@@ -10,8 +10,6 @@ use crate::sim::winch::{TensionControllerParams, WinchParams};
 use crate::sim::SimConfig;
 use serde::Deserialize;
 
-/// A bad `[sim]` value: the dotted key (below `sim.`) and what is wrong.
-
 /// `[sim]`: rates and flight protocol.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
