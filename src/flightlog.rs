@@ -393,7 +393,8 @@ impl<W: Write> LogWriter<W> {
             }
             l.push(',');
         };
-        put(Some(row.t_s));
+        // `+ 0.0` writes a negative zero (a sample at t = -0) as `0`.
+        put(Some(row.t_s + 0.0));
         put(Some(row.alpha_o_rad));
         put(Some(row.beta_o_rad));
         put(row.beta_d_rad);

@@ -82,6 +82,33 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// The error and its causes on one line, each cause once: many library errors already
+/// print their cause (`file: No such file or directory`), which anyhow's `{:#}` would
+/// repeat.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let c = cause.to_string();
+        if line.ends_with(&c) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&c);
+    }
+    line
+}
+
+/// Whether the error is a closed standard output (`tetherloc replay LOG | head`): the
+/// reader has all it wanted, which is no failure.
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
@@ -93,8 +120,9 @@ fn main() -> ExitCode {
     let is_run = matches!(cli.command, Command::Run(_) | Command::Sitl(_));
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("tetherloc: error: {e:#}");
+            eprintln!("tetherloc: error: {}", one_line(&e));
             if is_run && is_config_error(&e) {
                 ExitCode::from(EX_CONFIG)
             } else {

@@ -278,3 +278,77 @@ fn config_typo_names_key_and_file() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
+
+#[test]
+fn a_missing_config_file_is_one_error_naming_it_once() {
+    let o = run(&[
+        "--config",
+        "/nonexistent/tetherloc.toml",
+        "sim",
+        "-o",
+        "/dev/null",
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert_eq!(e.lines().count(), 1, "{e}");
+    assert!(e.contains("/nonexistent/tetherloc.toml"), "{e}");
+    assert_eq!(e.matches("No such file or directory").count(), 1, "{e}");
+}
+
+#[test]
+fn sim_to_stdout_with_dash_and_no_negative_zero_time() {
+    let dir = scratch("sim-dash");
+    let o = bin()
+        .args(["sim", "--laps", "0.2", "-o", "-"])
+        .current_dir(&dir)
+        .output()
+        .expect("binary runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!dir.join("-").exists(), "wrote a file named -");
+    let text = stdout(&o);
+    let mut lines = text.lines();
+    assert!(lines.next().unwrap().starts_with("t_s,alpha_o_rad,"));
+    let first = lines.next().expect("a data row");
+    assert!(first.starts_with("0,"), "first row: {first}");
+    assert!(text.lines().count() > 100);
+}
+
+#[test]
+fn a_closed_stdout_ends_replay_quietly() {
+    let dir = scratch("pipe");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 20_000, [0.0; 3]);
+    let mut child = bin()
+        .args(["replay", log.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("binary runs");
+    // Read one line, then close the pipe as `head -1` does.
+    let mut out = child.stdout.take().unwrap();
+    let mut buf = [0u8; 64];
+    let _ = std::io::Read::read(&mut out, &mut buf).unwrap();
+    drop(out);
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "status {:?}: {}", o.status, stderr(&o));
+    assert!(!stderr(&o).contains("Broken pipe"), "{}", stderr(&o));
+}
+
+#[test]
+fn evaluate_markdown_to_stdout_is_the_only_output() {
+    let dir = scratch("md");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 200, [0.01, 0.0, 0.0]);
+    let l = log.to_str().unwrap();
+    let o = run(&["evaluate", l, "--markdown", "-"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("| "), "no Markdown table:\n{text}");
+    assert!(
+        !text.contains("mean of flight RMSEs"),
+        "the text table was printed too:\n{text}"
+    );
+    let o = run(&["evaluate", l, "--markdown", "-", "--json"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--markdown"), "{}", stderr(&o));
+}

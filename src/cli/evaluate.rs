@@ -34,7 +34,8 @@ pub struct EvaluateArgs {
     /// Write the figures (SVG: error over time, error map, paths, distributions) here.
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,
-    /// Also write the summary table as Markdown to this file (`-` for stdout).
+    /// Also write the summary table as Markdown to this file; `-` prints it on standard
+    /// output instead of the text table (not with `--json`).
     #[arg(long, value_name = "FILE")]
     pub markdown: Option<PathBuf>,
 }
@@ -85,6 +86,9 @@ pub fn flight_json(fe: &FlightEval) -> serde_json::Map<String, Value> {
 
 /// Runs `tetherloc evaluate`: the pipeline with the model of `--model` or `[gp] model`.
 pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
+    if args.json && args.markdown.as_ref().is_some_and(|p| p.as_os_str() == "-") {
+        anyhow::bail!("--json and --markdown - both want standard output: give --markdown a file");
+    }
     let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
     evaluate(args, &pipe, out)
 }
@@ -118,6 +122,7 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         let md = crate::eval::report::markdown(&flights, &overall, mean_flight_rmse);
         if path.as_os_str() == "-" {
             write!(out, "{md}")?;
+            return Ok(());
         } else {
             std::fs::write(path, md).with_context(|| format!("cannot write {}", path.display()))?;
         }

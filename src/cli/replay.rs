@@ -50,13 +50,15 @@ pub fn write_replay(
     writeln!(out, "{REPLAY_HEADER}")?;
     for (row, e) in rows.iter().zip(est) {
         line.clear();
+        // `+ 0.0`: a sample at t = -0 is written as `0`.
+        let t_s = row.t_s + 0.0;
         match e {
             Ok(e) => {
                 let (p, c) = (e.position_m, e.covariance_m2);
                 let _ = write!(
                     line,
                     "{},{},{},{},{},{},{},{},{},{},{}",
-                    row.t_s,
+                    t_s,
                     p.x,
                     p.y,
                     p.z,
@@ -70,7 +72,7 @@ pub fn write_replay(
                 );
             }
             Err(reason) => {
-                let _ = write!(line, "{},,,,,,,,,,rejected:{reason}", row.t_s);
+                let _ = write!(line, "{t_s},,,,,,,,,,rejected:{reason}");
             }
         }
         line.push('\n');

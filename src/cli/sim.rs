@@ -95,7 +95,7 @@ pub struct SimArgs {
     /// The flight.
     #[command(flatten)]
     pub flight: FlightArgs,
-    /// Output log file (single flight).
+    /// Output log file (single flight; `-` for standard output).
     #[arg(short = 'o', long, required_unless_present = "campaign")]
     pub output: Option<PathBuf>,
     /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
@@ -140,14 +140,20 @@ pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
     let bar = bar(1, "simulating");
     let rows = simulate(&spec, cfg, &mut |f| bar.set_position((f * 1000.0) as u64));
     bar.finish_and_clear();
-    write_log(path, &rows)?;
-    writeln!(
-        out,
+    let summary = format!(
         "{}: {} samples, {:.1} s of flight",
         path.display(),
         rows.len(),
         rows.last().map_or(0.0, |r| r.t_s)
-    )?;
+    );
+    if path.as_os_str() == "-" {
+        // The log itself goes to standard output; the summary to stderr.
+        write_rows(LogWriter::new(out)?, &rows).context("writing the log to standard output")?;
+        eprintln!("{summary}");
+    } else {
+        write_log(path, &rows)?;
+        writeln!(out, "{summary}")?;
+    }
     Ok(())
 }
 
@@ -169,15 +175,17 @@ pub fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
     }
     let file =
         std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut w = LogWriter::new(BufWriter::new(file))
+    let w = LogWriter::new(BufWriter::new(file))
         .with_context(|| format!("writing {}", path.display()))?;
+    write_rows(w, rows).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes `rows` and flushes.
+fn write_rows<W: Write>(mut w: LogWriter<W>, rows: &[LogRow]) -> std::io::Result<()> {
     for r in rows {
-        w.write(r)
-            .with_context(|| format!("writing {}", path.display()))?;
+        w.write(r)?;
     }
-    w.finish()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    w.finish().map(|_| ())
 }
 
 /// One flight of a campaign: file stem and spec.
