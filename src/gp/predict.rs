@@ -263,6 +263,25 @@ impl GpModel {
         }
     }
 
+    /// [`GpModel::predict`] on the portable path (no SIMD): the code a CPU without
+    /// AVX2/FMA runs, such as an ARM companion computer (`tetherloc bench gp` times it).
+    pub fn predict_portable(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        let xn = self.normalise(x);
+        let mut mean_m = Vector3::zeros();
+        let mut var_m2 = Vector3::zeros();
+        let mut k = AlignedF64::default();
+        for (j, o) in self.outputs.iter().enumerate() {
+            let (mu, var) = o.predict_generic(&xn, &mut k);
+            mean_m[j] = o.output_mean + o.output_scale * mu;
+            var_m2[j] = o.output_scale * o.output_scale * var;
+        }
+        Prediction {
+            mean_m,
+            var_m2,
+            coverage: self.coverage_of(&xn),
+        }
+    }
+
     /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
     /// variance (the benchmark uses it to split the cost).
     pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
@@ -425,13 +444,9 @@ mod tests {
                     }
                     assert_eq!(a.coverage, b.coverage);
                     // The portable path (no SIMD) gives the same prediction.
-                    let xn = model.normalise(&x);
-                    for (j, o) in model.outputs.iter().enumerate() {
-                        let (mu, var) = o.predict_generic(&xn);
-                        let (mu, var) = (
-                            o.output_mean + o.output_scale * mu,
-                            o.output_scale * o.output_scale * var,
-                        );
+                    let p = model.predict_portable(&x);
+                    for j in 0..3 {
+                        let (mu, var) = (p.mean_m[j], p.var_m2[j]);
                         assert!((mu - a.mean_m[j]).abs() <= 1e-12 * (1.0 + mu.abs()));
                         assert!((var - a.var_m2[j]).abs() <= 1e-10 * var.max(1e-8));
                     }

@@ -67,6 +67,7 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let _ = time(&|x| model.predict(x)); // warm-up
     let (fast_us, a) = time(&|x| model.predict(x));
     let (naive_us, b) = time(&|x| model.predict_naive(x));
+    let (portable_us, _) = time(&|x| model.predict_portable(x));
     let (mean_us, _) = time(&|x| gp::Prediction {
         mean_m: model.predict_mean(x),
         var_m2: nalgebra::Vector3::zeros(),
@@ -100,6 +101,12 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         out,
         "  of which kernel vectors + mean: {mean_us:.2} us/sample, variance quadratic forms: {:.2} us/sample",
         fast_us - mean_us
+    )?;
+    writeln!(
+        out,
+        "  portable path (no AVX2/FMA: what an ARM companion computer runs): {portable_us:.2} us/sample, x{:.2} the fast path, speed-up x{:.1} over naive",
+        portable_us / fast_us,
+        naive_us / portable_us
     )?;
     writeln!(
         out,
