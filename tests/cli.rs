@@ -352,3 +352,23 @@ fn evaluate_markdown_to_stdout_is_the_only_output() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--markdown"), "{}", stderr(&o));
 }
+
+#[test]
+fn logs_are_plain_text_when_stderr_is_not_a_terminal() {
+    let dir = scratch("ansi");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 50, [0.0; 3]);
+    let o = run(&[
+        "evaluate",
+        log.to_str().unwrap(),
+        "--plot",
+        dir.join("fig").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("wrote"), "expected an info line: {e}");
+    assert!(
+        !e.contains('\u{1b}'),
+        "ANSI escape codes in a non-terminal log: {e:?}"
+    );
+}
