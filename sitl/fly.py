@@ -9,7 +9,17 @@ to OFFBOARD and streams SET_POSITION_TARGET_LOCAL_NED: vertical take-off to --he
 The shapes are those of tetherloc's simulator (src/sim/trajectory.rs), drawn in the base
 frame and turned into PX4's local NED with the base bearing --bearing (config key
 frame.base_bearing_deg): circle of radius SIZE, equilateral triangle of side SIZE
-(centroid at the centre), figure-eight x = SIZE sin t, y = SIZE sin t cos t.
+(centroid at the centre), figure-eight x = SIZE sin t, y = SIZE sin t cos t, sine (the
+circle with the height h + A sin(k t)) and waypoints (4 per lap, seeded random points in
+the disc of radius SIZE and a height band around h: the same ChaCha8 sequence as
+`tetherloc sim --shape waypoints --seed SEED`).
+
+A flight ends early, with Land mode and a non-zero exit status, when the truth is more
+than --abort-distance from the setpoint for --abort-time ("diverged", 2), when the path
+clock was held for the vehicle's lag longer than --max-hold ("stuck", 3), when the flight
+takes longer than --timeout ("timeout", 3) or when PX4 leaves OFFBOARD ("left-offboard",
+5); a vehicle still armed 60 s after the Land command is disarmed ("not-landed", 4).
+Setup failures exit with 1. --json FILE writes the outcome and the summary.
 
 About once a second it prints whether EKF2 fuses EV position and height (cs_ev_pos /
 cs_ev_hgt of uORB estimator_status_flags, read with `listener` over the MAVLink shell;
@@ -20,6 +30,7 @@ the setpoint path and against the truth, and of the truth against the setpoint p
 
 import argparse
 import csv
+import json
 import math
 import os
 import re
@@ -42,15 +53,26 @@ TYPE_MASK_POS_VEL_YAW = (
     | m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
 EARTH_RADIUS_M = 6371000.0
+SHAPES = ["circle", "triangle", "eight", "sine", "waypoints"]
+EXIT = {"completed": 0, "setup": 1, "diverged": 2, "stuck": 3, "timeout": 3,
+        "not-landed": 4, "left-offboard": 5, "interrupted": 6}
 
 
 def parse_args():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--url", default="udpin:0.0.0.0:14550",
                    help="MAVLink address of PX4 (default: SITL GCS link, udpin:0.0.0.0:14550)")
-    p.add_argument("--shape", choices=["circle", "triangle", "eight"], default="circle")
+    p.add_argument("--shape", choices=SHAPES, default="circle")
     p.add_argument("--size", type=float, default=1.5,
-                   help="radius (circle), side (triangle), half-width (eight), m (default 1.5)")
+                   help="radius (circle, sine), side (triangle), half-width (eight), disc "
+                        "radius (waypoints), m (default 1.5)")
+    p.add_argument("--sine-amplitude", type=float, default=0.4,
+                   help="sine: height amplitude A, m (default 0.4, as tetherloc sim)")
+    p.add_argument("--sine-periods", type=float, default=3.0,
+                   help="sine: height periods per lap k (default 3, config.toml "
+                        "sim.sine_periods_per_lap)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="waypoints: seed of the sequence, as `tetherloc sim --seed` (default 0)")
     p.add_argument("--height", type=float, default=2.0,
                    help="flight height above the base, m (local NED down = -HEIGHT; default 2)")
     p.add_argument("--center", type=float, nargs=2, default=[0.0, 0.0], metavar=("N", "E"),
@@ -71,6 +93,18 @@ def parse_args():
                         "simulator's truth in the base's frame (default 0.1 0 -0.4: "
                         "tetherloc's pad [0.1, 0, 0.3] and the attachment 0.10 m below "
                         "the centre of gravity)")
+    p.add_argument("--abort-distance", type=float, default=1.5,
+                   help="end the flight (Land, exit 2, 'diverged') when the truth is farther "
+                        "than this from the setpoint for --abort-time, m (default 1.5; 0: off)")
+    p.add_argument("--abort-time", type=float, default=2.0,
+                   help="seconds beyond --abort-distance before the flight ends (default 2)")
+    p.add_argument("--max-hold", type=float, default=30.0,
+                   help="end the flight (Land, exit 3, 'stuck') when the path clock has been "
+                        "held for the lag this many seconds in a row (default 30)")
+    p.add_argument("--timeout", type=float, default=0.0,
+                   help="end the flight (Land, exit 3, 'timeout') after this many wall-clock "
+                        "seconds in OFFBOARD (default 0: twice the path's duration + 60 s)")
+    p.add_argument("--json", help="write the outcome and the summary to this JSON file")
     p.add_argument("--wait", type=float, default=60.0,
                    help="seconds to wait for EV fusion before giving up (default 60)")
     p.add_argument("--log", help="write every sample to this CSV file")
@@ -79,22 +113,81 @@ def parse_args():
 
 # ---------------------------------------------------------------- the setpoint path
 
-def shape_points(shape, size, laps):
-    """Vertices of the shape in the base frame (x, y), as in src/sim/trajectory.rs."""
+def rust_round(x):
+    """f64::round: halves away from zero (Python's round() rounds them to even)."""
+    return math.floor(abs(x) + 0.5) * (1 if x >= 0 else -1)
+
+
+class ChaCha8:
+    """rand_chacha 0.9's ChaCha8Rng::seed_from_u64 and rand 0.9's random::<f64>(), to
+    draw the same waypoints as src/sim/trajectory.rs."""
+
+    M32 = 0xFFFFFFFF
+
+    def __init__(self, seed):
+        st, key = seed & 0xFFFFFFFFFFFFFFFF, []
+        for _ in range(8):  # rand_core's seed_from_u64: PCG32 fills the 32-byte key
+            st = (st * 6364136223846793005 + 11634580027462260723) & 0xFFFFFFFFFFFFFFFF
+            xs, rot = (((st >> 18) ^ st) >> 27) & self.M32, st >> 59
+            key.append(((xs >> rot) | (xs << ((32 - rot) & 31))) & self.M32)
+        self.key, self.counter, self.buf = key, 0, []
+
+    def _block(self):
+        m32 = self.M32
+        s0 = [0x61707865, 0x3320646E, 0x79622D32, 0x6B206574, *self.key,
+              self.counter & m32, self.counter >> 32, 0, 0]
+        x = list(s0)
+
+        def qr(a, b, c, d):
+            for (p, q, r, n) in ((a, b, d, 16), (c, d, b, 12), (a, b, d, 8), (c, d, b, 7)):
+                x[p] = (x[p] + x[q]) & m32
+                v = x[r] ^ x[p]
+                x[r] = ((v << n) | (v >> (32 - n))) & m32
+
+        for _ in range(4):  # 8 rounds
+            qr(0, 4, 8, 12), qr(1, 5, 9, 13), qr(2, 6, 10, 14), qr(3, 7, 11, 15)
+            qr(0, 5, 10, 15), qr(1, 6, 11, 12), qr(2, 7, 8, 13), qr(3, 4, 9, 14)
+        self.counter += 1
+        self.buf += [(x[i] + s0[i]) & m32 for i in range(16)]
+
+    def random(self):
+        while len(self.buf) < 2:
+            self._block()
+        lo, hi = self.buf[0], self.buf[1]
+        del self.buf[:2]
+        return ((lo | (hi << 32)) >> 11) * (1.0 / (1 << 53))
+
+
+def shape_points(args):
+    """Vertices of the shape in the base frame (x, y, z above the flight height), as in
+    src/sim/trajectory.rs."""
+    shape, size, laps, h = args.shape, args.size, max(args.laps, 0.0), args.height
     if shape == "triangle":
         r = size / math.sqrt(3.0)
         corners = [(r * math.cos(math.pi / 2 + k * 2 * math.pi / 3),
-                    r * math.sin(math.pi / 2 + k * 2 * math.pi / 3)) for k in range(3)]
-        n = max(1, round(3 * laps))
+                    r * math.sin(math.pi / 2 + k * 2 * math.pi / 3), 0.0) for k in range(3)]
+        n = max(1, rust_round(3 * laps))
         return [corners[i % 3] for i in range(n + 1)]
+    if shape == "waypoints":
+        rng = ChaCha8(args.seed ^ 0x57415950)
+        pts = []
+        for _ in range(max(2, rust_round(4 * laps))):
+            rad = size * math.sqrt(rng.random())
+            az = rng.random() * 2 * math.pi
+            dz = (rng.random() - 0.5) * 0.6 * min(h, 2.0)
+            pts.append((rad * math.cos(az), rad * math.sin(az), dz))
+        return pts
     n = max(2, math.ceil(720 * laps))
     pts = []
     for i in range(n + 1):
         th = i / n * laps * 2 * math.pi
         if shape == "circle":
-            pts.append((size * math.cos(th), size * math.sin(th)))
+            pts.append((size * math.cos(th), size * math.sin(th), 0.0))
+        elif shape == "sine":
+            pts.append((size * math.cos(th), size * math.sin(th),
+                        args.sine_amplitude * math.sin(args.sine_periods * th)))
         else:  # eight (lemniscate of Gerono)
-            pts.append((size * math.sin(th), size * math.sin(th) * math.cos(th)))
+            pts.append((size * math.sin(th), size * math.sin(th) * math.cos(th), 0.0))
     return pts
 
 
@@ -106,8 +199,8 @@ class Path:
         cn, ce = args.center
         down = -args.height
         ned = [(cn + x * math.cos(psi) + y * math.sin(psi),
-                ce + x * math.sin(psi) - y * math.cos(psi), down)
-               for x, y in shape_points(args.shape, args.size, args.laps)]
+                ce + x * math.sin(psi) - y * math.cos(psi), down - z)
+               for x, y, z in shape_points(args)]
         above = (start[0], start[1], down)
         land = (start[0], start[1], start[2] - args.land_height)
         legs = [("takeoff", [above], args.vspeed), ("transfer", [ned[0]], args.speed),
@@ -160,6 +253,8 @@ class Px4:
         self.yaw = None
         self.shell_buf = ""
         self.on_truth = None
+        self.on_flags = None                   # callback(ev_pos, ev_hgt) per printout
+        self.on_aid = None                     # callback(rejected, fused, max test ratio)
         self.clock0 = None                     # first (PX4 boot time, wall time), s
 
     def wait_autopilot(self, timeout=30.0):
@@ -230,13 +325,33 @@ class Px4:
                       f"{res.name if res else msg.result}")
             elif t == "SERIAL_CONTROL" and msg.count:
                 self.shell_buf = (self.shell_buf + bytes(msg.data[:msg.count]).decode(
-                    "utf-8", "replace"))[-4000:]
-                pos = re.findall(r"cs_ev_pos: (True|False)", self.shell_buf)
-                hgt = re.findall(r"cs_ev_hgt: (True|False)", self.shell_buf)
-                if pos and hgt:
-                    self.ev_pos, self.ev_hgt = pos[-1] == "True", hgt[-1] == "True"
-                    self.ev_t = time.time()
-                    self.shell_buf = ""
+                    "utf-8", "replace"))[-8000:]
+                self._parse_shell()
+
+    FLAGS_RE = re.compile(r"TOPIC: estimator_status_flags.*?cs_ev_pos: (True|False)"
+                          r".*?cs_ev_hgt: (True|False)", re.S)
+    AID_RE = re.compile(r"TOPIC: estimator_aid_src_ev_pos.*?test_ratio: \[([^\]]*)\]"
+                        r".*?innovation_rejected: (True|False)\s+fused: (True|False)", re.S)
+
+    def _parse_shell(self):
+        """Take the complete `listener` printouts out of the shell's output."""
+        end = 0
+        for mt in self.FLAGS_RE.finditer(self.shell_buf):
+            self.ev_pos, self.ev_hgt = mt.group(1) == "True", mt.group(2) == "True"
+            self.ev_t = time.time()
+            end = max(end, mt.end())
+            if self.on_flags:
+                self.on_flags(self.ev_pos, self.ev_hgt)
+        for mt in self.AID_RE.finditer(self.shell_buf):
+            try:
+                ratio = max(float(v) for v in mt.group(1).split(","))
+            except ValueError:
+                ratio = float("nan")
+            end = max(end, mt.end())
+            if self.on_aid:
+                self.on_aid(mt.group(2) == "True", mt.group(3) == "True", ratio)
+        if end:
+            self.shell_buf = self.shell_buf[end:]
 
     def _truth(self, msg):
         lat, lon, alt = msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3
@@ -283,8 +398,27 @@ def rmse(errs):
     return math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else float("nan")
 
 
+class Result:
+    """Outcome and figures of a flight, for the summary and --json."""
+
+    def __init__(self, args):
+        self.args = args
+        self.data = {"shape": args.shape, "size_m": args.size, "height_m": args.height,
+                     "laps": args.laps, "outcome": None, "reason": "", "landed": False}
+
+    def finish(self, outcome, reason=""):
+        self.data["outcome"], self.data["reason"] = outcome, reason
+        if self.args.json:
+            with open(self.args.json, "w") as f:
+                json.dump(self.data, f, indent=1, default=float)
+        if outcome != "completed":
+            print(f"flight result: {outcome}" + (f" ({reason})" if reason else ""))
+        sys.exit(EXIT[outcome])
+
+
 def main():
     args = parse_args()
+    res = Result(args)
     px4 = Px4(args.url)
     print(f"waiting for PX4 on {args.url} ...")
     px4.wait_autopilot()
@@ -312,16 +446,20 @@ def main():
             if ev_pos and ev_hgt and px4.lpos and px4.yaw is not None:
                 break
             if now - t_wait > args.wait:
-                sys.exit("EKF2 does not fuse EV position and height: is `tetherloc sitl` "
-                         "running and were the parameters of sitl/tether.params set?")
+                print("EKF2 does not fuse EV position and height: is `tetherloc sitl` "
+                      "running and were the parameters of sitl/tether.params set?")
+                res.finish("setup", "no EV fusion")
         time.sleep(0.01)
     print(f"EV position and height fused after {time.time() - t_wait:.1f} s of waiting")
+    res.data["ev_wait_s"] = time.time() - t_wait
 
     start = (px4.lpos.x, px4.lpos.y, px4.lpos.z)
     yaw = px4.yaw
     path = Path(args, start)
+    timeout = args.timeout if args.timeout > 0 else 2 * path.duration + 60.0
     print(f"start (EKF) {fmt3(start)}, {args.shape} size {args.size} m at {args.height} m, "
-          f"{args.laps:g} laps, {path.duration:.0f} s of setpoints")
+          f"{args.laps:g} laps, {path.duration:.0f} s of setpoints (timeout {timeout:.0f} s)")
+    res.data["path_s"] = path.duration
 
     log = None
     if args.log:
@@ -333,6 +471,24 @@ def main():
     t0 = None        # wall time of the start of the path
     t_path = 0.0     # time along the path (s): stops while the vehicle lags behind
     truth_off = None
+    cur = {"phase": "wait"}          # the phase the shell's answers are counted in
+    flags_n = {}                     # phase -> [printouts, with cs_ev_pos and cs_ev_hgt]
+    aid_n = {}                       # phase -> [printouts, rejected, fused, max ratio]
+
+    def on_flags(ev_pos, ev_hgt):
+        c = flags_n.setdefault(cur["phase"], [0, 0])
+        c[0] += 1
+        c[1] += bool(ev_pos and ev_hgt)
+
+    def on_aid(rejected, fused, ratio):
+        c = aid_n.setdefault(cur["phase"], [0, 0, 0, 0.0])
+        c[0] += 1
+        c[1] += rejected
+        c[2] += fused
+        if ratio == ratio:
+            c[3] = max(c[3], ratio)
+
+    px4.on_flags, px4.on_aid = on_flags, on_aid
 
     def on_truth():
         nonlocal truth_off
@@ -371,41 +527,73 @@ def main():
         if main_mode == PX4_MAIN_OFFBOARD and armed:
             break
         if time.time() - t_arm > 20:
-            sys.exit("could not switch to OFFBOARD and arm (see the PX4 messages above)")
+            print("could not switch to OFFBOARD and arm (see the PX4 messages above)")
+            res.finish("setup", "could not arm in OFFBOARD")
         time.sleep(0.25)
     print("armed in OFFBOARD")
 
     # ---- fly the path
     t0 = time.time()
     last_print = t_last = 0.0
-    held = 0.0
+    held = 0.0           # total time the path clock was held
+    held_run = 0.0       # ... in a row, now
+    off_since = None     # wall time since which the truth is beyond --abort-distance
+    max_off = 0.0        # largest truth-setpoint distance in flight
+    outcome, reason = "completed", ""
     try:
         while True:
             t = time.time() - t0
             px4.poll()
             # The path's clock runs only while EKF2's position is within --max-lag of the
             # setpoint: a setpoint far ahead would have PX4 fly at its speed limits in all
-            # axes at once, faster than the winch pays out (see tether.params).
+            # axes at once, faster than the winch pays out (see tether.params). It is held
+            # at most --max-hold s in a row, and the whole flight at most --timeout s.
             lag = (math.dist((px4.lpos.x, px4.lpos.y, px4.lpos.z), path.at(t_path)[0])
                    if px4.lpos else 0.0)
             if lag <= args.max_lag:
                 t_path += t - t_last
+                held_run = 0.0
             else:
                 held += t - t_last
+                held_run += t - t_last
             t_last = t
             sp, vel, phase = path.at(t_path)
+            cur["phase"] = phase
             send_setpoint(sp, vel if lag <= args.max_lag else (0.0, 0.0, 0.0))
+            truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
+                     if px4.truth and truth_off else None)
+            off = math.dist(truth, sp) if truth else 0.0
+            max_off = max(max_off, off)
+            if args.abort_distance > 0 and off > args.abort_distance:
+                off_since = off_since or time.time()
+                if time.time() - off_since >= args.abort_time:
+                    outcome = "diverged"
+                    reason = (f"truth {off:.2f} m from the setpoint (more than "
+                              f"{args.abort_distance:g} m for {args.abort_time:g} s) at "
+                              f"t = {t:.1f} s in phase {phase}")
+                    break
+            else:
+                off_since = None
             (main_mode, _), armed = px4.mode()
             if not armed or main_mode != PX4_MAIN_OFFBOARD:
-                print(f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s")
+                outcome = "left-offboard"
+                reason = f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s"
+                break
+            if held_run > args.max_hold:
+                outcome = "stuck"
+                reason = (f"path held {held_run:.0f} s in a row for a lag of {lag:.2f} m "
+                          f"at t = {t:.1f} s in phase {phase}")
+                break
+            if t > timeout:
+                outcome = "timeout"
+                reason = f"{t:.0f} s in OFFBOARD, path at {t_path:.0f} of {path.duration:.0f} s"
                 break
             if t - last_print >= 1.0:
                 last_print = t
                 px4.shell("listener estimator_status_flags")
+                px4.shell("listener estimator_aid_src_ev_pos")
                 ev_pos, ev_hgt = px4.ev_fused()
                 ekf = (px4.lpos.x, px4.lpos.y, px4.lpos.z) if px4.lpos else None
-                truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
-                         if px4.truth and truth_off else None)
                 err = math.dist(ekf, truth) if ekf and truth else float("nan")
                 print(f"t {t:6.1f} {phase:8s}{'*' if lag > args.max_lag else ' '}EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
                       f"flags {px4.est_flags} | EKF NED {fmt3(ekf)} sp {fmt3(sp)} "
@@ -414,24 +602,30 @@ def main():
                 break
             time.sleep(0.05)
     except KeyboardInterrupt:
-        print("interrupted: landing")
+        outcome, reason = "interrupted", "Ctrl-C"
+    if outcome != "completed":
+        print(f"ending the flight: {outcome}: {reason}; landing")
 
     # ---- land and wait for the disarm
     px4.on_truth = None
+    cur["phase"] = "land"
     px4.set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
     t_land = time.time()
     while time.time() - t_land < 60:
         px4.poll()
         if not px4.mode()[1]:
             print(f"landed and disarmed {time.time() - t_land:.1f} s after the Land command")
+            res.data["landed"] = True
             break
         time.sleep(0.05)
     else:
         print("still armed 60 s after the Land command: disarming")
         px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        if outcome == "completed":
+            outcome, reason = "not-landed", "still armed 60 s after the Land command"
 
     # ---- summary
-    def report(label, keep):
+    def report(label, key, keep):
         rows = [s for s in samples if keep(s[0])]
         pairs = [s for s in rows if s[2] is not None]
         e_sp = [math.dist(s[2], s[1]) for s in pairs]
@@ -444,17 +638,40 @@ def main():
               f"EKF vs truth {rmse(e_tr):.3f} m (horiz {rmse(e_tr_xy):.3f}, "
               f"vert {rmse(e_tr_z):.3f}, mean EKF-truth down {mean_z:+.3f}) | "
               f"truth vs setpoint {rmse(t_sp):.3f} m")
+        res.data[key] = {"samples": len(rows), "ekf_vs_setpoint_m": rmse(e_sp),
+                         "ekf_vs_truth_m": rmse(e_tr), "ekf_vs_truth_horiz_m": rmse(e_tr_xy),
+                         "ekf_vs_truth_vert_m": rmse(e_tr_z), "ekf_minus_truth_down_m": mean_z,
+                         "truth_vs_setpoint_m": rmse(t_sp)}
+
+    def ev_share(label, key, keep):
+        f = [sum(c[i] for ph, c in flags_n.items() if keep(ph)) for i in range(2)]
+        a = [sum(c[i] for ph, c in aid_n.items() if keep(ph)) for i in range(3)]
+        ratio = max([c[3] for ph, c in aid_n.items() if keep(ph)] or [float("nan")])
+        share = lambda k, n: k / n if n else float("nan")  # noqa: E731
+        print(f"  {label:22s} EV pos+hgt fused in {f[1]}/{f[0]} listener polls "
+              f"({100 * share(f[1], f[0]):.0f} %); estimator_aid_src_ev_pos: fused "
+              f"{a[2]}/{a[0]}, innovation_rejected {a[1]}/{a[0]}, max test ratio {ratio:.2f}")
+        res.data[key].update({"ev_polls": f[0], "ev_fused_share": share(f[1], f[0]),
+                              "aid_polls": a[0], "aid_fused_share": share(a[2], a[0]),
+                              "aid_rejected_share": share(a[1], a[0]),
+                              "aid_max_test_ratio": ratio})
 
     print(f"summary (3-D RMSE; truth = HIL_STATE_QUATERNION placed with --truth-start; "
-          f"path held {held:.1f} s for lag):")
-    report(f"{args.shape} only", lambda ph: ph == "shape")
-    report("whole flight", lambda ph: True)
+          f"path held {held:.1f} s for lag; largest truth-setpoint distance {max_off:.2f} m):")
+    in_flight = lambda ph: ph not in ("wait", "land")  # noqa: E731
+    report(f"{args.shape} only", "shape", lambda ph: ph == "shape")
+    report("whole flight", "flight", lambda ph: True)
+    ev_share(f"{args.shape} only", "shape", lambda ph: ph == "shape")
+    ev_share("whole flight", "flight", in_flight)
     rate = px4.clock_rate()
     print(f"  PX4 clock / wall clock: {rate:.3f}")
     if rate < 0.97:
         print("  note: PX4's time runs slower than real time (lockstep SITL on a busy "
               "machine): TIMESYNC does not settle, PX4 stamps EV samples by arrival "
               "(sitl/README.md, section 2)")
+    res.data.update({"held_s": held, "max_truth_setpoint_m": max_off, "clock_rate": rate,
+                     "flight_s": time.time() - t0})
+    res.finish(outcome, reason)
 
 
 if __name__ == "__main__":
