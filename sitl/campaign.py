@@ -238,7 +238,7 @@ def ulog_stats(rootfs):
     try:
         u = ULog(logs[-1], ["vehicle_land_detected", "estimator_aid_src_ev_pos",
                             "estimator_status_flags", "vehicle_visual_odometry",
-                            "estimator_aid_src_ev_hgt"])
+                            "estimator_aid_src_ev_hgt", "estimator_aid_src_rng_hgt"])
     except Exception as e:  # noqa: BLE001 - a broken log is reported, not fatal
         return {"error": str(e)}
     d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
@@ -260,7 +260,8 @@ def ulog_stats(rootfs):
         return any(a <= t <= b for a, b in air)
 
     out["air_s"] = sum(b - a for a, b in air) / 1e6
-    for topic, key in (("estimator_aid_src_ev_pos", "ev_pos"), ("estimator_aid_src_ev_hgt", "ev_hgt")):
+    for topic, key in (("estimator_aid_src_ev_pos", "ev_pos"), ("estimator_aid_src_ev_hgt", "ev_hgt"),
+                       ("estimator_aid_src_rng_hgt", "rng_hgt")):
         if topic in d:
             x = d[topic]
             idx = [i for i, t in enumerate(x["timestamp"]) if in_air(t)]
@@ -454,8 +455,8 @@ def table(args, recs, t0):
         lines += [args.note, ""]
     lines += ["| # | flight | laps | load avg (1 min) | result | landed | EKF2 vs truth | "
               "truth vs setpoint | tetherloc vs truth | beyond 3σ / in 95 % | "
-              "EV pos fused / rejected (in air) | EV rate | PX4 clock | path held |",
-              "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "EV pos fused / rejected (in air) | range hgt fused (in air) | EV rate | PX4 clock | path held |",
+              "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for k, r in enumerate(recs, 1):
         fl = r.get("fly") or {}
         sh = fl.get("shape") or {}
@@ -477,7 +478,8 @@ def table(args, recs, t0):
             f"{r['load_avg'][0]:.1f} | {res} | {'yes' if fl.get('landed') else 'no'} | "
             f"{cm(sh.get('ekf_vs_truth_m'))} | {cm(sh.get('truth_vs_setpoint_m'))} | "
             f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))} / {pct(tr.get('in_95'))} | "
-            f"{ev} | {'–' if rate is None else f'{rate:.1f} Hz'} | "
+            f"{ev} | {pct(ul.get('rng_hgt_fused', 0.0 if ul.get('ev_pos_samples') else None))} | "
+            f"{'–' if rate is None else f'{rate:.1f} Hz'} | "
             f"{'–' if clock is None or clock != clock else f'{clock:.2f}'} | "
             f"{'–' if fl.get('held_s') is None else '%.0f s' % fl['held_s']} |")
     n_ok = sum(r["outcome"] == "completed" and (r.get("fly") or {}).get("landed") for r in recs)
@@ -487,7 +489,7 @@ def table(args, recs, t0):
               "airborne (its trace), beyond 3σ = Mahalanobis distance with its covariance > 3 "
               "(2.9 % expected for a Gaussian), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "
-              "while airborne. EV rate: vehicle_visual_odometry in PX4's ULog. PX4 clock: "
+              "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: vehicle_visual_odometry in PX4's ULog. PX4 clock: "
               "PX4 time / wall time. Path held: time fly.py held the setpoint while EKF2 lagged "
               "more than 0.3 m."]
     return "\n".join(lines) + "\n"
