@@ -423,7 +423,7 @@ def machine():
 def command_line():
     """This campaign's command, with the machine's paths as placeholders."""
     holders = {"--px4-build": "$PX4_BUILD_DIR", "--out": "$OUT", "--python": "$PYTHON",
-               "--markdown": None, "--tetherloc": None, "--params": None}
+               "--markdown": None, "--tetherloc": None, "--params": None, "--note": "NOTE"}
     out, argv, i = [], sys.argv[1:], 0
     while i < len(argv):
         key, eq, val = argv[i].partition("=")
@@ -433,7 +433,9 @@ def command_line():
                 val = argv[i]
             if holders[key]:
                 val = holders[key]
-            elif os.path.isabs(val):
+                if key == "--note":
+                    val = "'…'"  # the note is printed below the command
+            elif os.path.isabs(val):  # --markdown, --tetherloc, --params
                 val = os.path.relpath(val, REPO) if val.startswith(REPO + os.sep) else "FILE"
             out.append(f"{key} {val}")
         else:
