@@ -59,6 +59,7 @@ fn stats_json(s: &ErrorStats, suffix: &str) -> serde_json::Map<String, Value> {
     m.insert(format!("max{suffix}_m"), num(s.max_m));
     m.insert(format!("nees_mean{suffix}"), num(s.nees_mean));
     m.insert(format!("nees_in95{suffix}"), num(s.nees_in95));
+    m.insert(format!("nees_beyond3s{suffix}"), num(s.nees_beyond3s));
     m
 }
 
@@ -144,21 +145,31 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
     }
     let gp = overall.corrected.is_some();
     let mut header = format!(
-        "{:<40} {:>8} {:>7} {:>7} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6}",
-        "flight", "dur_s", "samples", "eval", "rmse_m", "mean_m", "p95_m", "max_m", "nees", "in95"
+        "{:<40} {:>8} {:>7} {:>7} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6} {:>7}",
+        "flight",
+        "dur_s",
+        "samples",
+        "eval",
+        "rmse_m",
+        "mean_m",
+        "p95_m",
+        "max_m",
+        "nees",
+        "in95",
+        "gt3sig"
     );
     if gp {
         let _ = write!(
             header,
-            " {:>9} {:>7} {:>7} {:>7}",
-            "rmse_gp_m", "lambda", "nees_gp", "in95_gp"
+            " {:>9} {:>7} {:>7} {:>7} {:>9}",
+            "rmse_gp_m", "lambda", "nees_gp", "in95_gp", "gt3sig_gp"
         );
     }
     writeln!(out, "{header}")?;
     let line = |name: &str, f: &FlightEval, dur: f64| -> String {
         let s = f.catenary.stats();
         let mut l = format!(
-            "{:<40} {:>8.1} {:>7} {:>7} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>6.2} {:>6.3}",
+            "{:<40} {:>8.1} {:>7} {:>7} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>6.2} {:>6.3} {:>7.4}",
             name,
             dur,
             f.samples,
@@ -168,17 +179,19 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
             s.p95_m,
             s.max_m,
             s.nees_mean,
-            s.nees_in95
+            s.nees_in95,
+            s.nees_beyond3s
         );
         if let Some(c) = &f.corrected {
             let g = c.stats();
             let _ = write!(
                 l,
-                " {:>9.4} {:>7.3} {:>7.2} {:>7.3}",
+                " {:>9.4} {:>7.3} {:>7.2} {:>7.3} {:>9.4}",
                 g.rmse_m,
                 f.lambda_mean().unwrap_or(0.0),
                 g.nees_mean,
-                g.nees_in95
+                g.nees_in95,
+                g.nees_beyond3s
             );
         }
         l

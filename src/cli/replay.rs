@@ -1,7 +1,10 @@
 //! `tetherloc replay`: the estimation pipeline over one flight log, one output row per
-//! input row (base frame; rejected rows have empty cells and `rejected:<reason>`).
+//! input row (base frame; rejected rows have empty cells and `rejected:<reason>`, rows
+//! held back by the consistency monitor `rejected:held_<check>`). The covariance is the
+//! one the daemon would send: grown by the consistency monitor where it fired.
 
 use crate::config::Config;
+use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{read_log, LogRow};
 use crate::gp::load::pipeline_with_model;
@@ -30,11 +33,13 @@ pub struct ReplayArgs {
 /// Header of replay's output.
 pub const REPLAY_HEADER: &str = "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status";
 
-/// Runs every row of a log through the pipeline.
+/// Runs every row of a log (one flight) through the pipeline and a fresh consistency
+/// monitor, in order: what the daemon would have sent.
 pub fn estimate_rows(pipe: &Pipeline, rows: &[LogRow]) -> Vec<Result<Estimate, &'static str>> {
+    let mut monitor = Monitor::new(pipe.params.monitor);
     rows.iter()
         .map(|row| match row.sample() {
-            Some(s) => pipe.estimate(&s).map_err(|r| r.reason()),
+            Some(s) => monitor.estimate(pipe, &s).map_err(|r| r.reason()),
             None => Err("no_drone_angle"),
         })
         .collect()

@@ -12,6 +12,7 @@ pub use validate::ConfigError;
 use validate::Validator;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
+use crate::estimator::checks::MonitorParams;
 use crate::estimator::frames::BaseFrame;
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
@@ -58,17 +59,42 @@ pub struct RawEstimator {
     pub model_error_m: f64,
     /// Its part proportional to the tether length (m per m of tether).
     pub model_error_per_m: f64,
+    /// Run the consistency monitor (grows the covariance / holds estimates back).
+    pub monitor: bool,
+    /// Tether mass per length (kg/m), for the tension check.
+    pub tether_linear_density_kg_m: f64,
+    /// Relative std-dev of the tension reading (tension check).
+    pub tension_sigma_rel: f64,
+    /// Gate of the tension check (std-devs of the drone-side angle residual).
+    pub tension_gate_sigma: f64,
+    /// Tension above which estimates are held back (N).
+    pub max_tension_n: f64,
+    /// Out-of-plane component beyond which the covariance grows across the plane.
+    pub plane_gate: f64,
+    /// Fastest plausible drone speed (m/s), motion check.
+    pub max_speed_mps: f64,
+    /// How long a fired check keeps its effect (s).
+    pub monitor_latch_s: f64,
 }
 
 impl Default for RawEstimator {
     fn default() -> Self {
         let h = HealthLimits::default();
+        let m = MonitorParams::default();
         Self {
             impossible_sigma: SolveOptions::default().impossible_sigma,
             min_tension_n: h.min_tension_n,
             max_out_of_plane: h.max_out_of_plane,
             model_error_m: crate::estimator::pipeline::ModelError::default().floor_m,
             model_error_per_m: crate::estimator::pipeline::ModelError::default().per_length,
+            monitor: m.enabled,
+            tether_linear_density_kg_m: m.linear_density_kg_m,
+            tension_sigma_rel: m.tension_sigma_rel,
+            tension_gate_sigma: m.tension_gate_sigma,
+            max_tension_n: m.max_tension_n,
+            plane_gate: m.plane_gate,
+            max_speed_mps: m.max_speed_mps,
+            monitor_latch_s: m.latch_s,
         }
     }
 }
@@ -191,6 +217,40 @@ impl Config {
                 1.0,
             )?,
         };
+        let monitor = MonitorParams {
+            enabled: e.monitor,
+            linear_density_kg_m: v.positive_max(
+                "estimator.tether_linear_density_kg_m",
+                e.tether_linear_density_kg_m,
+                10.0,
+            )?,
+            // The flight's gravity: `[gp] gravity_mps2`, replaced by `--gravity` or the
+            // simulator's where those apply (gp::load).
+            gravity_mps2: gp.gravity_mps2,
+            tension_sigma_rel: v.positive_max(
+                "estimator.tension_sigma_rel",
+                e.tension_sigma_rel,
+                10.0,
+            )?,
+            tension_gate_sigma: v.positive_max(
+                "estimator.tension_gate_sigma",
+                e.tension_gate_sigma,
+                100.0,
+            )?,
+            max_tension_n: v.positive("estimator.max_tension_n", e.max_tension_n)?,
+            plane_gate: v.positive_max("estimator.plane_gate", e.plane_gate, 1.0)?,
+            max_speed_mps: v.positive_max("estimator.max_speed_mps", e.max_speed_mps, 100.0)?,
+            latch_s: v.range("estimator.monitor_latch_s", e.monitor_latch_s, 0.0, 60.0)?,
+        };
+        if monitor.max_tension_n <= health.min_tension_n {
+            return Err(v.invalid(
+                "estimator.max_tension_n",
+                format!(
+                    "must be above estimator.min_tension_n ({}), got {}",
+                    health.min_tension_n, monitor.max_tension_n
+                ),
+            ));
+        }
         let f = &raw.frame;
         let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
         for (i, c) in f.base_offset_ned_m.iter().enumerate() {
@@ -209,6 +269,7 @@ impl Config {
                 health,
                 model_error,
                 frame,
+                monitor,
             },
             daemon,
             sim,

@@ -1,11 +1,13 @@
-//! The estimator task: the single owner of the estimator state (sample [`Assembler`] +
-//! the pure [`Pipeline`]). It turns [`Input`]s into [`Output`]s, counts and rate-limits
+//! The estimator task: the single owner of the estimator state (sample [`Assembler`],
+//! the pure [`Pipeline`] and the consistency [`Monitor`], which follows it in sample
+//! order exactly as in `replay`/`evaluate`). It turns [`Input`]s into [`Output`]s, counts and rate-limits
 //! every reason a reading produced no estimate, ticks every 250 ms for the watchdog's
 //! [`Liveness`] and the periodic status line, and ends when the last input sender is gone.
 
 use crate::daemon::notify::Notifier;
 use crate::daemon::runtime::{Clock, Input, Liveness, Output};
 use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
+use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::Pipeline;
 use crate::gp::load::GpUse;
 use nalgebra::Vector3;
@@ -48,17 +50,20 @@ pub async fn estimator(
         notifier,
         live,
     } = p;
+    let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
     let mut limiter = RateLimiter::new(log_interval_s);
     let mut tick = tokio::time::interval(Duration::from_millis(250));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut next_status_s = status_interval_s;
-    let mut reject = |counters: &mut Counters, reason: Counter, detail: &dyn std::fmt::Display| {
-        let n = counters.bump(reason);
-        if let Some(suppressed) = limiter.check(reason, clock.now_s()) {
-            tracing::warn!("no estimate: {reason}: {detail} (total {n}, {suppressed} not logged)");
-        }
-    };
+    // Counts `reason` and logs it at most once per interval: `what` says what happened.
+    let mut note =
+        |counters: &mut Counters, what: &str, reason: Counter, detail: &dyn std::fmt::Display| {
+            let n = counters.bump(reason);
+            if let Some(suppressed) = limiter.check(reason, clock.now_s()) {
+                tracing::warn!("{what}: {reason}: {detail} (total {n}, {suppressed} not logged)");
+            }
+        };
     loop {
         let input = tokio::select! {
             biased;
@@ -79,14 +84,19 @@ pub async fn estimator(
         };
         let (sample, truth) = match input {
             Input::Bad(reason) => {
-                reject(&mut counters, reason, &"bad reading");
+                note(&mut counters, "no estimate", reason, &"bad reading");
+                continue;
+            }
+            Input::Event { counter, detail } => {
+                note(&mut counters, "source", counter, &detail);
                 continue;
             }
             Input::Reading(r) => match asm.push(r) {
                 Assembled::Updated => continue,
                 Assembled::Refused(reason) => {
-                    reject(
+                    note(
                         &mut counters,
+                        "no estimate",
                         reason,
                         &"part of the sample too old or missing",
                     );
@@ -98,9 +108,17 @@ pub async fn estimator(
                 } => (sample, truth_base_m),
             },
         };
-        match pipe.estimate(&sample) {
+        match monitor.estimate(&pipe, &sample) {
             Ok(estimate) => {
                 counters.bump(Counter::Estimates);
+                for check in estimate.checks.iter() {
+                    note(
+                        &mut counters,
+                        "covariance grown",
+                        Counter::inflated(check),
+                        &"the measurements disagree with the catenary model",
+                    );
+                }
                 let truth_ned_m = truth.map(|g| pipe.params.frame.point_to_ned(&Vector3::from(g)));
                 if out
                     .try_send(Output {
@@ -113,7 +131,7 @@ pub async fn estimator(
                     counters.bump(Counter::OutputQueueFull);
                 }
             }
-            Err(rej) => reject(&mut counters, Counter::from(&rej), &rej),
+            Err(rej) => note(&mut counters, "no estimate", Counter::from(&rej), &rej),
         }
     }
     counters

@@ -77,12 +77,21 @@ impl ShutdownRx {
 }
 
 /// What a source sends to the estimator.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Input {
     /// A reading.
     Reading(Reading),
     /// A reading that could not be used, and the counter it is counted under.
     Bad(Counter),
+    /// Something a source saw that is worth counting and logging but is not a reading
+    /// (the SITL tether pulled harder than the vehicle could): counted under `counter`,
+    /// logged rate-limited with `detail`.
+    Event {
+        /// What it is counted under.
+        counter: Counter,
+        /// What to log.
+        detail: String,
+    },
 }
 
 /// What the estimator sends to the sink.

@@ -19,7 +19,8 @@ pub enum Format {
     Json,
 }
 
-/// Text line for one estimate.
+/// Text line for one estimate; `chk=` names the consistency monitor's checks that grew
+/// its covariance (`-` for none).
 pub fn format_text(o: &Output) -> String {
     let e = &o.estimate;
     let p = e.position_ned_m;
@@ -30,7 +31,7 @@ pub fn format_text(o: &Output) -> String {
         (None, _) => "-".to_string(),
     };
     let mut s = format!(
-        "t={:9.3} s  ned=[{:+8.3} {:+8.3} {:+8.3}] m  sd=[{:.3} {:.3} {:.3}] m  gate={gate:<4}  status={:<7}",
+        "t={:9.3} s  ned=[{:+8.3} {:+8.3} {:+8.3}] m  sd=[{:.3} {:.3} {:.3}] m  gate={gate:<4}  status={:<7}  chk={}",
         e.t_s,
         p.x,
         p.y,
@@ -38,7 +39,8 @@ pub fn format_text(o: &Output) -> String {
         c[(0, 0)].sqrt(),
         c[(1, 1)].sqrt(),
         c[(2, 2)].sqrt(),
-        e.status.as_str()
+        e.status.as_str(),
+        e.checks.names()
     );
     if let Some(t) = o.truth_ned_m {
         s.push_str(&format!(
@@ -52,7 +54,8 @@ pub fn format_text(o: &Output) -> String {
     s
 }
 
-/// JSON line for one estimate.
+/// JSON line for one estimate; `checks` lists the consistency monitor's checks that
+/// grew its covariance.
 pub fn format_json(o: &Output) -> String {
     let e = &o.estimate;
     let p = e.position_ned_m;
@@ -65,6 +68,7 @@ pub fn format_json(o: &Output) -> String {
         "gate": e.lambda,
         "gp": o.gp.as_str(),
         "status": e.status.as_str(),
+        "checks": e.checks.iter().map(|c| c.as_str()).collect::<Vec<_>>(),
     });
     if let Some(t) = o.truth_ned_m {
         v["truth_ned_m"] = serde_json::json!([t.x, t.y, t.z]);

@@ -111,6 +111,19 @@ pub async fn run_sitl(
         if sent == 0 {
             tracing::info!("sitl: first true state from PX4; the tether follows the vehicle");
         }
+        if let Some(o) = tether.overpull() {
+            let detail = format!(
+                "the tether pulls {:.1} N on the vehicle (stretched {:.3} m beyond the paid-out length), more than the {:.1} N it could pull against: PX4's vehicle does not feel the tether and outruns the winch",
+                o.tension_n, o.stretch_m, o.limit_n
+            );
+            let event = Input::Event {
+                counter: Counter::SitlTetherOverpull,
+                detail,
+            };
+            if tx.send(event).await.is_err() {
+                break;
+            }
+        }
         match send_row(&row, clock, &tx).await {
             Some(true) => sent += 1,
             Some(false) => {}

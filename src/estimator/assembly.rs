@@ -10,6 +10,7 @@
 //! The simulator and log replay deliver complete samples.
 
 use crate::estimator::catenary::CatenaryError;
+use crate::estimator::checks::Check;
 use crate::estimator::frames::Gimbal;
 use crate::estimator::pipeline::{DroneSide, Rejection, Sample};
 use std::collections::BTreeMap;
@@ -237,6 +238,26 @@ counters! {
     Slack = "slack",
     /// Pipeline: the tether leaves the base's vertical plane.
     NonPlanar = "non_planar",
+    /// Consistency monitor: held back, the tension above the winch's normal range.
+    HeldOverTension = "held_over_tension",
+    /// Consistency monitor: held back by the tension check (not used by the default checks).
+    HeldTension = "held_tension",
+    /// Consistency monitor: held back by the plane check (not used by the default checks).
+    HeldPlane = "held_plane",
+    /// Consistency monitor: held back by the motion check (not used by the default checks).
+    HeldMotion = "held_motion",
+    /// Consistency monitor: covariance grown, drone-side angle against the tension.
+    InflatedTension = "inflated_tension",
+    /// Consistency monitor: covariance grown while the tension is too high (not used by
+    /// the default checks, which hold back).
+    InflatedOverTension = "inflated_over_tension",
+    /// Consistency monitor: covariance grown, drone-side tether out of the plane.
+    InflatedPlane = "inflated_plane",
+    /// Consistency monitor: covariance grown, a jump no drone can make.
+    InflatedMotion = "inflated_motion",
+    /// SITL: the simulated tether pulls harder than the vehicle could (PX4's SIH vehicle
+    /// does not feel the tether): a state a real flight cannot reach.
+    SitlTetherOverpull = "sitl_tether_overpull",
     /// A replayed or simulated row without a drone-side angle.
     NoDroneAngle = "no_drone_angle",
     /// SITL: a true state from PX4 not newer than the previous one.
@@ -316,6 +337,18 @@ impl std::fmt::Display for Counter {
     }
 }
 
+impl Counter {
+    /// The counter of an estimate whose covariance `check` grew.
+    pub fn inflated(check: Check) -> Counter {
+        match check {
+            Check::Tension => Counter::InflatedTension,
+            Check::OverTension => Counter::InflatedOverTension,
+            Check::Plane => Counter::InflatedPlane,
+            Check::Motion => Counter::InflatedMotion,
+        }
+    }
+}
+
 /// The pipeline's rejection counts under its reason ([`Rejection::reason`]).
 impl From<&Rejection> for Counter {
     fn from(r: &Rejection) -> Self {
@@ -326,6 +359,12 @@ impl From<&Rejection> for Counter {
             Rejection::BadAttitude => Counter::BadAttitude,
             Rejection::Slack { .. } => Counter::Slack,
             Rejection::NonPlanar { .. } => Counter::NonPlanar,
+            Rejection::Held { check } => match check {
+                Check::Tension => Counter::HeldTension,
+                Check::OverTension => Counter::HeldOverTension,
+                Check::Plane => Counter::HeldPlane,
+                Check::Motion => Counter::HeldMotion,
+            },
         }
     }
 }
@@ -532,7 +571,9 @@ mod tests {
                 out_of_plane: 0.3,
                 max: 0.1,
             },
-        ];
+        ]
+        .into_iter()
+        .chain(Check::ALL.map(|check| Rejection::Held { check }));
         for r in all {
             assert_eq!(Counter::from(&r).as_str(), r.reason());
         }

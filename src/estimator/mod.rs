@@ -1,9 +1,14 @@
 //! The pure estimation pipeline (no I/O, no clock: time is data): a [`pipeline::Sample`]
 //! from the sensors, the closed-form catenary and its covariance ([`catenary`]), the
 //! frames ([`frames`]), the daemon's assembly of asynchronous readings into samples
-//! ([`assembly`]), and the [`pipeline::Pipeline`] that ties them together.
+//! ([`assembly`]), the [`pipeline::Pipeline`] that ties them together, and the stateful
+//! [`consistency::Monitor`] that follows the pipeline in sample order and
+//! grows the covariance or holds an estimate back when the measurements say the model
+//! is failing ([`checks`] names its checks).
 
 pub mod assembly;
 pub mod catenary;
+pub mod checks;
+pub mod consistency;
 pub mod frames;
 pub mod pipeline;

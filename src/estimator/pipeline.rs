@@ -7,6 +7,7 @@
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
+use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::frames::{self, BaseFrame, Gimbal};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -78,6 +79,12 @@ pub enum Rejection {
         /// Threshold.
         max: f64,
     },
+    /// The consistency monitor held the estimate back (`consistency.rs`).
+    #[error("held back by the consistency monitor: {}", check.as_str())]
+    Held {
+        /// The check that held it.
+        check: Check,
+    },
 }
 
 impl Rejection {
@@ -90,6 +97,12 @@ impl Rejection {
             Rejection::BadAttitude => "bad_attitude",
             Rejection::Slack { .. } => "slack",
             Rejection::NonPlanar { .. } => "non_planar",
+            Rejection::Held { check } => match check {
+                Check::Tension => "held_tension",
+                Check::OverTension => "held_over_tension",
+                Check::Plane => "held_plane",
+                Check::Motion => "held_motion",
+            },
         }
     }
 }
@@ -186,6 +199,8 @@ pub struct PipelineParams {
     pub model_error: ModelError,
     /// Base frame placement in local NED.
     pub frame: BaseFrame,
+    /// The consistency monitor's thresholds (run by `consistency::Estimator`, not here).
+    pub monitor: MonitorParams,
 }
 
 /// One estimate.
@@ -214,6 +229,12 @@ pub struct Estimate {
     pub lambda: Option<f64>,
     /// Drone-side elevation that was used (rad).
     pub beta_d_rad: f64,
+    /// Out-of-plane component of the drone-side tangent (the planarity check's value),
+    /// when the gimbal and attitude were measured.
+    pub out_of_plane: Option<f64>,
+    /// The consistency monitor's checks that grew the covariance (none straight out of
+    /// the pipeline).
+    pub checks: Checks,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
@@ -251,6 +272,7 @@ impl Pipeline {
                 });
             }
         }
+        let mut out_of_plane = None;
         let beta_d_rad = match s.drone {
             DroneSide::Elevation { beta_d_rad } => beta_d_rad,
             DroneSide::Gimbal { gimbal, q_wxyz } | DroneSide::Both { gimbal, q_wxyz, .. } => {
@@ -270,6 +292,7 @@ impl Pipeline {
                         max: p.health.max_out_of_plane,
                     });
                 }
+                out_of_plane = Some(ang.out_of_plane);
                 match s.drone {
                     DroneSide::Both { beta_d_rad, .. } => beta_d_rad,
                     _ => ang.beta_d_rad,
@@ -314,6 +337,8 @@ impl Pipeline {
             status: sol.status,
             lambda,
             beta_d_rad,
+            out_of_plane,
+            checks: Checks::NONE,
         })
     }
 }

@@ -1,7 +1,8 @@
 //! Accuracy and consistency metrics over estimates with ground truth (pure). For each
 //! flight: duration, sample counts, 3-D error RMSE / mean / p95 / max, and covariance
 //! consistency as the normalised estimation error squared (NEES = eᵀ Σ⁻¹ e, expected 3)
-//! and the fraction of samples inside the 95 % χ²(3) ellipsoid.
+//! and the fraction of samples inside the 95 % χ²(3) ellipsoid and beyond the "3σ"
+//! one (χ²(3) at 99.73 %, the probability mass of ±3σ in one dimension).
 
 use crate::estimator::pipeline::Estimate;
 use nalgebra::{Matrix3, Vector3};
@@ -9,6 +10,10 @@ use serde::Serialize;
 
 /// 95 % quantile of the χ² distribution with 3 degrees of freedom.
 pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
+
+/// The "3σ" bound of a 3-D error: the χ²(3) quantile at `erf(3/√2)` = 99.730 %, the
+/// mass within ±3σ in one dimension. An honest covariance has 0.27 % of its errors beyond.
+pub const CHI2_3_3SIGMA: f64 = 14.156_413_609_126_755;
 
 /// Error statistics of one set of estimates.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
@@ -27,6 +32,9 @@ pub struct ErrorStats {
     pub nees_mean: f64,
     /// Fraction of samples with NEES inside the 95 % χ²(3) bound.
     pub nees_in95: f64,
+    /// Fraction of samples with NEES beyond the 3σ bound [`CHI2_3_3SIGMA`] (0.27 % for
+    /// an honest covariance): estimates that are confidently wrong.
+    pub nees_beyond3s: f64,
 }
 
 /// Accumulates errors and NEES values.
@@ -91,6 +99,7 @@ impl ErrorAccumulator {
                 finite_nees.iter().sum::<f64>() / finite_nees.len() as f64
             },
             nees_in95: self.nees.iter().filter(|v| **v <= CHI2_3_95).count() as f64 / nf,
+            nees_beyond3s: self.nees.iter().filter(|v| **v > CHI2_3_3SIGMA).count() as f64 / nf,
         }
     }
 }
@@ -229,9 +238,10 @@ mod tests {
         assert!((s.mean_m - 0.25).abs() < 1e-12);
         assert_eq!(s.max_m, 0.4);
         assert_eq!(s.p95_m, 0.4);
-        // NEES = e²/0.01: 1, 4, 9, 16 → mean 7.5, inside 7.81: 2 of 4.
+        // NEES = e²/0.01: 1, 4, 9, 16 → mean 7.5, inside 7.81: 2 of 4, beyond 14.16: 1.
         assert!((s.nees_mean - 7.5).abs() < 1e-9);
         assert_eq!(s.nees_in95, 0.5);
+        assert_eq!(s.nees_beyond3s, 0.25);
     }
 
     #[test]

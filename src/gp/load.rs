@@ -106,6 +106,8 @@ pub fn pipeline_and_use(
     let gate = cfg.gp.gate;
     let gravity = gravity_mps2.unwrap_or(cfg.gp.gravity_mps2);
     check_gravity_arg(gravity)?;
+    // The consistency monitor's tension check weighs the tether at the flight's gravity.
+    pipe.params.monitor.gravity_mps2 = gravity;
     let (path, explicit) = match (model, &cfg.gp.model) {
         (Some(p), _) => (p, true),
         (None, Some(p)) => (p.as_path(), false),

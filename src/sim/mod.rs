@@ -138,6 +138,41 @@ impl Default for SimConfig {
     }
 }
 
+/// A fault injected into a simulated flight, to measure how the estimator copes with a
+/// world its model does not describe ([`FlightSim::inject`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Fault {
+    /// The drone gimbal's potentiometer on `axis` (0 = `a`, 1 = `b`) reads the value it
+    /// had at `from_s` from then on (a seized bearing, a broken wiper).
+    StuckGimbal {
+        /// Gimbal axis: 0 = `a`, 1 = `b`.
+        axis: usize,
+        /// Simulation time the axis seizes (s).
+        from_s: f64,
+    },
+    /// Free cable node `node` (`1..segments`) is caught where it is at `from_s` (a snag on
+    /// an obstacle) and held there from then on.
+    Snag {
+        /// Cable node index (node 0 is the base exit).
+        node: usize,
+        /// Simulation time of the snag (s).
+        from_s: f64,
+    },
+}
+
+/// The tether carries more than any vehicle of `[sim.drone]` could pull against it: a
+/// state the simulated world reaches only when an external vehicle simulator that does
+/// not feel the tether (PX4 SIH) drags its end ([`FlightSim::overpull`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Overpull {
+    /// Axial force of the tether at the drone (N).
+    pub tension_n: f64,
+    /// The largest pull the vehicle can hold against: `m·g·tan(max_tilt)` (N).
+    pub limit_n: f64,
+    /// How much longer the cable is than the length the winch paid out (m).
+    pub stretch_m: f64,
+}
+
 /// How the drone end of the tether moves during a physics advance.
 #[derive(Debug, Clone, Copy)]
 enum DroneDrive {
@@ -185,6 +220,12 @@ pub struct FlightSim {
     external_q: Option<UnitQuaternion<f64>>,
     /// Samples emitted.
     samples: u64,
+    /// Injected faults not yet started.
+    faults: Vec<Fault>,
+    /// Frozen reading of each drone gimbal axis (rad), once its fault has started.
+    stuck_gimbal_rad: [Option<f64>; 2],
+    /// Axes whose seizure has started but whose value is not yet taken.
+    seizing: [bool; 2],
 }
 
 impl FlightSim {
@@ -246,6 +287,9 @@ impl FlightSim {
             yaw,
             external_q: None,
             samples: 0,
+            faults: Vec::new(),
+            stuck_gimbal_rad: [None; 2],
+            seizing: [false; 2],
         };
         let pre = sim.cfg.preroll_s;
         sim.t_s = -pre;
@@ -331,6 +375,43 @@ impl FlightSim {
         self.measure()
     }
 
+    /// Adds a fault; it starts at its own time (`from_s`, simulation time).
+    pub fn inject(&mut self, fault: Fault) {
+        self.faults.push(fault);
+    }
+
+    /// `Some` when the tether now pulls on the drone harder than the vehicle could pull
+    /// against it (see [`Overpull`]); with the built-in drone model, which feels the
+    /// tether, this does not happen in normal flight.
+    pub fn overpull(&self) -> Option<Overpull> {
+        let d = &self.cfg.drone;
+        let limit_n = d.mass_kg * self.cfg.tether.gravity_mps2 * d.max_tilt_rad.tan();
+        let tension_n = self.tether.drone_tension_n();
+        (tension_n > limit_n).then(|| Overpull {
+            tension_n,
+            limit_n,
+            stretch_m: self.tether.path_length_m() - self.tether.rest_length_m(),
+        })
+    }
+
+    /// Starts the faults whose time has come.
+    fn start_faults(&mut self) {
+        let t = self.t_s;
+        let tether = &mut self.tether;
+        let seizing = &mut self.seizing;
+        self.faults.retain(|f| match *f {
+            Fault::Snag { node, from_s } if t >= from_s => {
+                tether.pin_node(node);
+                false
+            }
+            Fault::StuckGimbal { axis, from_s } if t >= from_s => {
+                seizing[axis.min(1)] = true;
+                false
+            }
+            _ => true,
+        });
+    }
+
     /// Yaw of the drone at time `t_s` (rad).
     fn yaw_rad(&self, t_s: f64) -> f64 {
         self.yaw.0
@@ -377,6 +458,9 @@ impl FlightSim {
                 .step(self.command_rad_s, self.tether.base_tension_n(), wrap, dt);
             self.tether.set_rest_length_m(l);
             self.t_s = t_next;
+            if !self.faults.is_empty() {
+                self.start_faults();
+            }
         }
         if let DroneDrive::External { q, .. } = drive {
             self.external_q = Some(q);
@@ -407,6 +491,16 @@ impl FlightSim {
     fn measure(&mut self) -> LogRow {
         let truth = self.truth();
         let mut row = self.sensors.measure(&truth, &mut self.rng);
+        if let Some(g) = &mut row.gimbal {
+            for (axis, reading) in [&mut g.a_rad, &mut g.b_rad].into_iter().enumerate() {
+                if std::mem::take(&mut self.seizing[axis]) {
+                    self.stuck_gimbal_rad[axis] = Some(*reading);
+                }
+                if let Some(v) = self.stuck_gimbal_rad[axis] {
+                    *reading = v;
+                }
+            }
+        }
         // Round the time stamp to the sample grid (sub-step sums drift by ~1e-12).
         row.t_s = (row.t_s * 1e6).round() / 1e6;
         row

@@ -26,7 +26,7 @@
 
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
 use crate::flightlog::LogRow;
-use crate::sim::{FlightSim, FlightSpec, SimConfig};
+use crate::sim::{FlightSim, FlightSpec, Overpull, SimConfig};
 use mavlink::dialects::common::HIL_STATE_QUATERNION_DATA;
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -274,6 +274,14 @@ impl SitlTether {
         let (p_base, q_base) = self.placement.place(&cg, &g.q_frd_to_ned);
         self.last_t_s = Some(t_s);
         Ok(self.sim.step_to(t_s, p_base, q_base))
+    }
+
+    /// `Some` when, after the last step, the simulated tether pulls on the vehicle harder
+    /// than a vehicle of `[sim.drone]` could pull against it: PX4's SIH vehicle does not
+    /// feel the tether, so it can drag the tether's end where a real one could not go
+    /// (faster than the winch pays out). The readings then are of an unphysical world.
+    pub fn overpull(&self) -> Option<Overpull> {
+        self.sim.overpull()
     }
 }
 

@@ -93,6 +93,9 @@ pub struct Tether {
     rest_length_m: f64,
     /// Axial force of every segment after the last step (N).
     seg_tension_n: Vec<f64>,
+    /// A free node caught on an obstacle (a snag, a fault scenario): its index and where
+    /// it is held.
+    pinned: Option<(usize, Vector3<f64>)>,
 }
 
 impl Tether {
@@ -116,6 +119,7 @@ impl Tether {
             seg_tension_n: vec![0.0; n],
             pos,
             rest_length_m,
+            pinned: None,
         }
     }
 
@@ -133,6 +137,7 @@ impl Tether {
             seg_tension_n: vec![0.0; n],
             pos: nodes_m,
             rest_length_m,
+            pinned: None,
         }
     }
 
@@ -154,6 +159,19 @@ impl Tether {
     /// Sets the unstretched free length (the winch paid out or reeled in), m.
     pub fn set_rest_length_m(&mut self, length_m: f64) {
         self.rest_length_m = length_m;
+    }
+
+    /// Catches free node `node` (`1..N`) where it is now, as an obstacle would (a snag):
+    /// from now on it does not move. Out-of-range indices are ignored.
+    pub fn pin_node(&mut self, node: usize) {
+        if node >= 1 && node < self.segments() {
+            self.pinned = Some((node, self.pos[node]));
+        }
+    }
+
+    /// Length of the cable along its nodes (m): the rest length plus its stretch.
+    pub fn path_length_m(&self) -> f64 {
+        self.pos.windows(2).map(|w| (w[1] - w[0]).norm()).sum()
     }
 
     /// Node positions (m, base frame).
@@ -206,6 +224,10 @@ impl Tether {
             let a = self.force[i] * inv_m;
             self.vel[i] += a * dt_s;
             self.pos[i] += self.vel[i] * dt_s;
+        }
+        if let Some((i, p)) = self.pinned {
+            self.pos[i] = p;
+            self.vel[i] = Vector3::zeros();
         }
         self.pos[n] = end_m;
         self.vel[n] = end_vel_mps;

@@ -1,0 +1,390 @@
+//! The consistency monitor (issue 16): the estimate must know when it is wrong. The
+//! pipeline's covariance describes sensor noise and a model error sized for normal
+//! flight; when the measurements' own redundancy says the catenary model is failing
+//! (a drone pulling against the winch, a seized gimbal, a snagged tether), the
+//! [`Monitor`] grows the covariance to cover what the measurements disagree about, or
+//! holds the estimate back. Pure and stateful: time is the samples' `t_s`, no clock.
+//!
+//! Checks, each named by a [`Check`] (`docs/estimator.md`, "Consistency monitor"):
+//!
+//! * **tension**: the tension fixes the catenary. At the drone the tether's tension is the
+//!   base's tension vector plus the free tether's weight `μ g L`, so the drone-side angle
+//!   the tension predicts is `βd_T = atan2(T sin βo + μ g L, T cos βo)` (the paper's
+//!   `a = H/(μ g)` with `H = T cos βo`, in a form without `tan`). When the measured `βd`
+//!   is more than `tension_gate_sigma` std-devs from it (σ from `σβd`, `σβo` and
+//!   `tension_sigma_rel`), the covariance gains `δ δᵀ`, `δ` the difference between the
+//!   catenary positions at the two angles: it covers both readings.
+//! * **over_tension**: a tension above `max_tension_n` means the drone pulls harder than
+//!   the winch pays out (it outruns the winch): the length and the shape are not what the
+//!   model assumes, by an amount the saturating tension reading cannot tell. Held back.
+//! * **plane**: a drone-side tangent `o` (sine) out of the base's vertical plane, beyond
+//!   `plane_gate`, means a tether bent sideways; a bend growing along the tether puts the
+//!   drone about `o·L/2` off the plane, added as a variance across the plane.
+//! * **motion**: a jump from the previous estimate faster than `max_speed_mps` (after 3σ
+//!   of both estimates' sensor noise): the covariance gains the jump's outer product.
+//!
+//! A check that fired keeps its inflation (or hold) for `latch_s`, so an estimate that is
+//! wrong for more than a moment stays covered between firings. The inflation is added
+//! (positive semi-definite): the monitor never shrinks a covariance.
+//!
+//! [`Monitor::estimate`] is the pipeline followed by the monitor, in sample order: the one
+//! function the daemon's estimator task and `replay`/`evaluate` both run.
+
+use crate::estimator::catenary::{self, TetherMeasurement};
+use crate::estimator::checks::{Check, Checks, MonitorParams};
+use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
+use nalgebra::{Matrix3, Vector3};
+
+/// What the monitor decided for one estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Verdict {
+    /// Covariance to add (base frame, m²; positive semi-definite).
+    pub inflate_m2: Matrix3<f64>,
+    /// `Some(check)` when the estimate is held back.
+    pub hold: Option<Check>,
+    /// The checks that grew the covariance (or held the estimate).
+    pub reasons: Checks,
+}
+
+/// A check's latched effect: since when, and what it adds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Latched {
+    /// When the check last fired (s); it applies until `fired_s + latch_s`.
+    fired_s: f64,
+    /// Covariance it adds (m²), zero for a hold.
+    inflate_m2: Matrix3<f64>,
+}
+
+/// The monitor's state: the previous estimate and each check's latched effect.
+#[derive(Debug, Clone)]
+pub struct Monitor {
+    /// Thresholds.
+    params: MonitorParams,
+    /// Previous estimate passed on: time (s), position (m, base), sensor covariance (m²).
+    prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
+    /// Per check (in [`Check::ALL`] order), its latched effect.
+    latched: [Option<Latched>; 4],
+}
+
+/// Wraps an angle to `[−π/2, 3π/2)`, the catenary's elevation range.
+fn wrap_elevation(b: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, TAU};
+    (b + FRAC_PI_2).rem_euclid(TAU) - FRAC_PI_2
+}
+
+/// Wraps an angle difference to `(−π, π]`.
+fn wrap_pi(d: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let w = (d + PI).rem_euclid(TAU) - PI;
+    if w == -PI {
+        PI
+    } else {
+        w
+    }
+}
+
+/// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
+/// predicts for a free tether of weight `weight_n`, with its derivatives by the tension
+/// and by `beta_o`: the tension at the drone is the base's tension vector plus the
+/// tether's weight.
+pub fn predicted_beta_d(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> (f64, f64, f64) {
+    let (sb, cb) = beta_o_rad.sin_cos();
+    let (x, y) = (cb, sb + weight_n / tension_n);
+    let r2 = x * x + y * y;
+    let beta = wrap_elevation(y.atan2(x));
+    let d_tension = x / r2 * (-weight_n / (tension_n * tension_n));
+    let d_beta_o = (cb * cb + y * sb) / r2;
+    (beta, d_tension, d_beta_o)
+}
+
+impl Monitor {
+    /// A monitor with no history.
+    pub fn new(params: MonitorParams) -> Self {
+        Self {
+            params,
+            prev: None,
+            latched: [None; 4],
+        }
+    }
+
+    /// Its thresholds.
+    pub fn params(&self) -> &MonitorParams {
+        &self.params
+    }
+
+    /// The tension check: `Some(δ)` when it fires, `δ` the catenary position at the
+    /// measured drone-side angle minus the one at the angle the tension predicts.
+    fn tension(&self, s: &Sample, e: &Estimate, pp: &PipelineParams) -> Option<Vector3<f64>> {
+        let p = &self.params;
+        let t = s.tension_n.filter(|t| *t > 0.0)?;
+        let weight_n = p.linear_density_kg_m * p.gravity_mps2 * s.length_m;
+        let (beta_t, d_t, d_bo) = predicted_beta_d(s.beta_o_rad, t, weight_n);
+        let sig = &pp.sigmas;
+        let var = sig.beta_d_rad.powi(2)
+            + (d_bo * sig.beta_o_rad).powi(2)
+            + (d_t * p.tension_sigma_rel * t).powi(2);
+        let r = wrap_pi(e.beta_d_rad - beta_t);
+        if r * r <= p.tension_gate_sigma.powi(2) * var {
+            return None;
+        }
+        let m = TetherMeasurement {
+            alpha_o_rad: s.alpha_o_rad,
+            beta_o_rad: s.beta_o_rad,
+            beta_d_rad: beta_t,
+            length_m: s.length_m,
+        };
+        // If even the tension's angle has no catenary, the difference is the tether's
+        // whole length: the drone is somewhere within L of the base.
+        Some(match catenary::solve(&m, &pp.sigmas, &pp.solve) {
+            Ok(sol) => e.catenary_m - sol.position_m,
+            Err(_) => e.catenary_m.normalize() * s.length_m,
+        })
+    }
+
+    /// The plane check: `Some(variance across the plane)` when it fires.
+    fn plane(&self, s: &Sample, e: &Estimate) -> Option<Matrix3<f64>> {
+        let o = e.out_of_plane?;
+        if o.abs() <= self.params.plane_gate {
+            return None;
+        }
+        let n = Vector3::new(-s.alpha_o_rad.sin(), s.alpha_o_rad.cos(), 0.0);
+        let sd = o * s.length_m / 2.0;
+        Some(n * n.transpose() * (sd * sd))
+    }
+
+    /// The motion check: `Some(jump)` when the estimate moved faster than possible.
+    fn motion(&self, e: &Estimate) -> Option<Vector3<f64>> {
+        let (t0, p0, c0) = self.prev?;
+        let dt = e.t_s - t0;
+        if !(dt > 0.0 && dt <= 1.0) {
+            return None;
+        }
+        let jump = e.position_m - p0;
+        let noise = 3.0 * (c0.trace() + e.sensor_cov_m2.trace()).max(0.0).sqrt();
+        (jump.norm() > self.params.max_speed_mps * dt + noise).then_some(jump)
+    }
+
+    /// Checks one estimate of `pipeline` for sample `s` (in sample order).
+    pub fn check(&mut self, s: &Sample, e: &Estimate, pipeline: &PipelineParams) -> Verdict {
+        let mut v = Verdict {
+            inflate_m2: Matrix3::zeros(),
+            hold: None,
+            reasons: Checks::NONE,
+        };
+        if !self.params.enabled {
+            return v;
+        }
+        let fired: [Option<Matrix3<f64>>; 4] = [
+            self.tension(s, e, pipeline).map(|d| d * d.transpose()),
+            s.tension_n
+                .filter(|t| *t > self.params.max_tension_n)
+                .map(|_| Matrix3::zeros()),
+            self.plane(s, e),
+            self.motion(e).map(|d| d * d.transpose()),
+        ];
+        for (k, (check, now)) in Check::ALL.into_iter().zip(fired).enumerate() {
+            if let Some(m) = now {
+                self.latched[k] = Some(Latched {
+                    fired_s: e.t_s,
+                    inflate_m2: m,
+                });
+            }
+            let Some(l) = self.latched[k] else { continue };
+            if e.t_s > l.fired_s + self.params.latch_s || e.t_s < l.fired_s {
+                // Expired, or time went backwards (a new flight): forget it.
+                self.latched[k] = None;
+                continue;
+            }
+            v.reasons.insert(check);
+            if check == Check::OverTension {
+                v.hold = Some(check);
+            } else {
+                v.inflate_m2 += l.inflate_m2;
+            }
+        }
+        if v.hold.is_none() {
+            self.prev = Some((e.t_s, e.position_m, e.sensor_cov_m2));
+        }
+        v
+    }
+
+    /// One sample through `pipe` and then the monitor: the pipeline's estimate with its
+    /// covariance grown (base frame and NED, catenary-only and final), or the reason it
+    /// gives none. The one function every estimate that leaves tetherloc goes through:
+    /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
+    pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
+        let mut e = pipe.estimate(s)?;
+        let v = self.check(s, &e, &pipe.params);
+        if let Some(check) = v.hold {
+            return Err(Rejection::Held { check });
+        }
+        if !v.reasons.is_empty() {
+            e.catenary_cov_m2 += v.inflate_m2;
+            e.covariance_m2 += v.inflate_m2;
+            e.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&e.covariance_m2);
+            e.checks = v.reasons;
+        }
+        Ok(e)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimator::pipeline::DroneSide;
+    use proptest::prelude::*;
+
+    const MU_G: f64 = 0.022 * 9.81;
+
+    fn sample(t_s: f64, beta_o: f64, beta_d: f64, length_m: f64, tension_n: f64) -> Sample {
+        Sample {
+            t_s,
+            alpha_o_rad: 0.3,
+            beta_o_rad: beta_o,
+            drone: DroneSide::Elevation { beta_d_rad: beta_d },
+            length_m,
+            tension_n: Some(tension_n),
+        }
+    }
+
+    /// The pipeline and a fresh monitor.
+    struct Estimator {
+        pipe: Pipeline,
+        mon: Monitor,
+    }
+
+    impl Estimator {
+        fn new(pipe: Pipeline) -> Self {
+            let mon = Monitor::new(pipe.params.monitor);
+            Self { pipe, mon }
+        }
+        fn estimate(&mut self, s: &Sample) -> Result<Estimate, Rejection> {
+            self.mon.estimate(&self.pipe, s)
+        }
+    }
+
+    /// A sample whose drone-side angle is exactly the one its tension predicts.
+    fn consistent(t_s: f64, beta_o: f64, length_m: f64, tension_n: f64) -> Sample {
+        let (bd, _, _) = predicted_beta_d(beta_o, tension_n, MU_G * length_m);
+        sample(t_s, beta_o, bd, length_m, tension_n)
+    }
+
+    #[test]
+    fn predicted_angle_is_the_catenary_parameter() {
+        // tan βd − tan βo = L/a with a = T cos βo/(μ g) (paper III-A).
+        let (bo, t, l) = (0.7, 3.5, 3.0);
+        let (bd, d_t, d_bo) = predicted_beta_d(bo, t, MU_G * l);
+        let a = t * bo.cos() / MU_G;
+        assert!((bd.tan() - bo.tan() - l / a).abs() < 1e-12);
+        // Derivatives against central differences.
+        let h = 1e-6;
+        let f = |bo: f64, t: f64| predicted_beta_d(bo, t, MU_G * l).0;
+        assert!((d_t - (f(bo, t + h) - f(bo, t - h)) / (2.0 * h)).abs() < 1e-8);
+        assert!((d_bo - (f(bo + h, t) - f(bo - h, t)) / (2.0 * h)).abs() < 1e-8);
+        // Leaning back over the base (βo > π/2): the drone end is steeper, still > π/2.
+        let (bd, _, _) = predicted_beta_d(2.0, 3.5, MU_G * l);
+        assert!(bd > std::f64::consts::FRAC_PI_2 && bd < 2.0, "{bd}");
+    }
+
+    #[test]
+    fn a_seized_drone_angle_grows_the_covariance_to_cover_the_tension_one() {
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let good = consistent(0.0, 0.7, 3.0, 3.5);
+        let e0 = est.estimate(&good).unwrap();
+        assert!(e0.checks.is_empty());
+        // βd 0.2 rad off (≈ 7σ): the tension check fires.
+        let DroneSide::Elevation { beta_d_rad } = good.drone else {
+            unreachable!()
+        };
+        let mut bad = good;
+        bad.t_s = 0.02;
+        bad.drone = DroneSide::Elevation {
+            beta_d_rad: beta_d_rad + 0.2,
+        };
+        let e1 = est.estimate(&bad).unwrap();
+        assert!(e1.checks.contains(Check::Tension), "{:?}", e1.checks);
+        let plain = est.pipe.estimate(&bad).unwrap();
+        // The grown covariance covers the consistent estimate (NEES of the difference ≤ 1
+        // along δ: δᵀ (Σ + δδᵀ)⁻¹ δ < 1).
+        let d = e1.catenary_m - e0.catenary_m;
+        let nees = d.dot(&e1.covariance_m2.cholesky().unwrap().solve(&d));
+        assert!(nees < 1.0, "{nees}");
+        assert!(plain.covariance_m2.trace() < e1.covariance_m2.trace());
+        // Latched for latch_s, then gone.
+        let mut s = good;
+        s.t_s = 0.5;
+        assert!(est.estimate(&s).unwrap().checks.contains(Check::Tension));
+        s.t_s = 1.1;
+        assert!(est.estimate(&s).unwrap().checks.is_empty());
+    }
+
+    #[test]
+    fn over_tension_holds_back_and_disabled_monitor_does_nothing() {
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let s = consistent(0.0, 0.7, 3.0, 6.0);
+        assert_eq!(
+            est.estimate(&s).unwrap_err(),
+            Rejection::Held {
+                check: Check::OverTension
+            }
+        );
+        assert_eq!(
+            Rejection::Held {
+                check: Check::OverTension
+            }
+            .reason(),
+            "held_over_tension"
+        );
+        let mut params = PipelineParams::default();
+        params.monitor.enabled = false;
+        let mut off = Estimator::new(Pipeline::new(params));
+        let e = off.estimate(&s).unwrap();
+        assert_eq!(e, off.pipe.estimate(&s).unwrap());
+    }
+
+    #[test]
+    fn a_jump_no_drone_can_make_is_covered() {
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        est.estimate(&consistent(0.0, 0.7, 3.0, 3.5)).unwrap();
+        // 1 m farther out in 20 ms (50 m/s).
+        let e = est.estimate(&consistent(0.02, 0.7, 4.0, 3.5)).unwrap();
+        assert!(e.checks.contains(Check::Motion), "{:?}", e.checks);
+        // A slow move is not.
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        est.estimate(&consistent(0.0, 0.7, 3.0, 3.5)).unwrap();
+        let e = est.estimate(&consistent(0.02, 0.7, 3.004, 3.5)).unwrap();
+        assert!(e.checks.is_empty(), "{:?}", e.checks);
+    }
+
+    proptest! {
+        #[test]
+        fn never_shrinks_and_is_quiet_on_consistent_samples(
+            beta_o in 0.2f64..1.3,
+            length_m in 1.0f64..6.0,
+            tension_n in 2.0f64..5.0,
+            dbeta in -0.5f64..0.5,
+            n in 2usize..20,
+        ) {
+            let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+            // A clean stream: consistent samples of a drone climbing slowly.
+            for k in 0..n {
+                let t = k as f64 * 0.02;
+                let s = consistent(t, beta_o, length_m + 0.002 * k as f64, tension_n);
+                let e = est.estimate(&s).unwrap();
+                prop_assert!(e.checks.is_empty(), "{:?} at {k}", e.checks);
+                prop_assert_eq!(e.covariance_m2, est.pipe.estimate(&s).unwrap().covariance_m2);
+            }
+            // Any sample: the covariance is the pipeline's plus a PSD matrix.
+            let t = n as f64 * 0.02;
+            let mut s = consistent(t, beta_o, length_m, tension_n);
+            if let DroneSide::Elevation { beta_d_rad } = s.drone {
+                s.drone = DroneSide::Elevation { beta_d_rad: beta_d_rad + dbeta };
+            }
+            if let (Ok(e), Ok(plain)) = (est.estimate(&s), est.pipe.estimate(&s)) {
+                let added = e.covariance_m2 - plain.covariance_m2;
+                let eig = added.symmetric_eigen().eigenvalues;
+                prop_assert!(eig.min() >= -1e-12 * (1.0 + added.norm()), "{eig:?}");
+            }
+        }
+    }
+}

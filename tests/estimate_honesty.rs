@@ -1,0 +1,229 @@
+//! Does the estimate know when it is wrong (issue 16)? The simulator's normal test flights
+//! (`tetherloc sim --campaign`'s `test/` flights, seed 3) and fault flights the estimator
+//! was not tuned on, each replayed through `estimate_rows` (the pipeline and the
+//! consistency monitor, as the daemon sends them) with the monitor off (`[estimator]
+//! monitor = false`, the old behaviour) and on. Per flight: estimates sent, RMSE, share
+//! inside the 95 % ellipsoid, share beyond 3σ (NEES > 14.16), held back, grown.
+//!
+//! The table of `docs/results/estimate-honesty.md`:
+//!
+//! ```text
+//! cargo test --release --test estimate_honesty -- --ignored --nocapture
+//! ```
+//!
+//! The fault flights:
+//!
+//! * `outrun_sitl`: the SITL coupling (`FlightSim::step_to`, as `tetherloc sitl` drives
+//!   it) with a vehicle that does not feel the tether: climb to 2 m, then 3 m outwards at
+//!   1.5 m/s (the winch pays out at most 0.5 m/s), hover, back at 0.2 m/s;
+//! * `slow_winch`: the default circle with the winch's speed limit at a fifth (5 rad/s,
+//!   0.1 m/s of line): the drone (which feels the tether) outruns it while climbing and on
+//!   the outward legs;
+//! * `stuck_gimbal_a`, `stuck_gimbal_b`: the default circle with one drone gimbal axis
+//!   seized from t = 40 s;
+//! * `snag`: the default circle with the middle cable node caught at t = 40 s.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use tetherloc::cli::replay::estimate_rows;
+use tetherloc::cli::sim::campaign_flights;
+use tetherloc::config::Config;
+use tetherloc::estimator::checks::Check;
+use tetherloc::estimator::pipeline::Pipeline;
+use tetherloc::eval::metrics::ErrorAccumulator;
+use tetherloc::flightlog::LogRow;
+use tetherloc::sim::{simulate, Fault, FlightSim, FlightSpec, SimConfig};
+
+/// A flight the vehicle simulator outside tetherloc flies (PX4 SIH in `tetherloc sitl`),
+/// here a scripted path in the base frame: returns the rows and how many samples had the
+/// tether pulling harder than the vehicle could.
+fn outrun_sitl() -> (Vec<LogRow>, usize) {
+    let cfg = SimConfig::default();
+    let mut sim = FlightSim::new(&FlightSpec::default(), &cfg);
+    let pad = Vector3::from(cfg.pad_m);
+    let dt = 0.02;
+    let climb = (2.0 - pad.z) / 0.3;
+    let out_s = 3.0 / 1.5;
+    let legs = [climb, 3.0, out_s, 10.0, 3.0 / 0.2, 5.0];
+    let end: f64 = legs.iter().sum();
+    let path = |t: f64| -> Vector3<f64> {
+        let top = Vector3::new(pad.x, pad.y, 2.0);
+        let far = top + Vector3::new(3.0, 0.0, 0.0);
+        let mut t0 = 0.0;
+        let seg = |t: f64, t0: f64, len: f64| ((t - t0) / len).clamp(0.0, 1.0);
+        if t < t0 + legs[0] {
+            return pad + (top - pad) * seg(t, t0, legs[0]);
+        }
+        t0 += legs[0] + legs[1];
+        if t < t0 {
+            return top;
+        }
+        if t < t0 + legs[2] {
+            return top + (far - top) * seg(t, t0, legs[2]);
+        }
+        t0 += legs[2] + legs[3];
+        if t < t0 {
+            return far;
+        }
+        far + (top - far) * seg(t, t0, legs[4])
+    };
+    let (mut rows, mut over) = (Vec::new(), 0);
+    let t_start = sim.time_s();
+    let mut k = 0;
+    loop {
+        k += 1;
+        let t = k as f64 * dt;
+        if t > end {
+            break;
+        }
+        rows.push(sim.step_to(t_start + t, path(t), UnitQuaternion::identity()));
+        over += usize::from(sim.overpull().is_some());
+    }
+    (rows, over)
+}
+
+/// The default circle flight with `fault` injected (or the configuration changed).
+fn faulty(cfg: &SimConfig, fault: Option<Fault>) -> Vec<LogRow> {
+    let spec = FlightSpec {
+        seed: 7,
+        ..FlightSpec::default()
+    };
+    let mut sim = FlightSim::new(&spec, cfg);
+    if let Some(f) = fault {
+        sim.inject(f);
+    }
+    std::iter::from_fn(|| sim.next_sample()).collect()
+}
+
+/// One flight through one configuration: sent, RMSE, in95, beyond 3σ, held, grown.
+struct Row {
+    sent: usize,
+    rmse_m: f64,
+    in95: f64,
+    beyond3s: f64,
+    held: usize,
+    grown: usize,
+    /// Estimates each check grew (tension, over_tension, plane, motion).
+    by_check: [usize; 4],
+    /// Rows the pipeline itself rejected (no estimate either way).
+    rejected: usize,
+}
+
+fn run(pipe: &Pipeline, rows: &[LogRow]) -> Row {
+    let mut acc = ErrorAccumulator::default();
+    let (mut held, mut grown, mut by_check, mut rejected) = (0, 0, [0; 4], 0);
+    for (row, e) in rows.iter().zip(estimate_rows(pipe, rows)) {
+        let Some(gt) = row.gt_m else { continue };
+        match e {
+            Ok(e) => {
+                grown += usize::from(!e.checks.is_empty());
+                for (k, c) in Check::ALL.into_iter().enumerate() {
+                    by_check[k] += usize::from(e.checks.contains(c));
+                }
+                acc.push(&(e.position_m - Vector3::from(gt)), &e.covariance_m2);
+            }
+            Err(r) if r.starts_with("held_") => held += 1,
+            Err(_) => rejected += 1,
+        }
+    }
+    let s = acc.stats();
+    Row {
+        sent: s.n,
+        rmse_m: s.rmse_m,
+        in95: s.nees_in95,
+        beyond3s: s.nees_beyond3s,
+        held,
+        grown,
+        by_check,
+        rejected,
+    }
+}
+
+#[test]
+#[ignore = "simulates ~20 flights (about a minute); prints the table of docs/results/estimate-honesty.md"]
+fn estimate_honesty_table() {
+    let on = Pipeline::new(Config::default().pipeline);
+    let off = {
+        let mut p = Config::default().pipeline;
+        p.monitor.enabled = false;
+        Pipeline::new(p)
+    };
+    let cfg = SimConfig::default();
+    let mut flights: Vec<(String, Vec<LogRow>, String)> = Vec::new();
+    for f in campaign_flights(3)
+        .into_iter()
+        .filter(|f| f.name.starts_with("test/"))
+    {
+        let rows = simulate(&f.spec, &cfg, &mut |_| {});
+        flights.push((f.name.clone(), rows, "normal".into()));
+    }
+    let (rows, over) = outrun_sitl();
+    flights.push((
+        "outrun_sitl".into(),
+        rows,
+        format!("{over} samples overpulled"),
+    ));
+    let mut slow = cfg.clone();
+    slow.controller.max_speed_rad_s = 5.0;
+    flights.push(("slow_winch".into(), faulty(&slow, None), "fault".into()));
+    for (name, fault) in [
+        (
+            "stuck_gimbal_a",
+            Fault::StuckGimbal {
+                axis: 0,
+                from_s: 40.0,
+            },
+        ),
+        (
+            "stuck_gimbal_b",
+            Fault::StuckGimbal {
+                axis: 1,
+                from_s: 40.0,
+            },
+        ),
+        (
+            "snag",
+            Fault::Snag {
+                node: 12,
+                from_s: 40.0,
+            },
+        ),
+    ] {
+        flights.push((name.into(), faulty(&cfg, Some(fault)), "fault".into()));
+    }
+    println!(
+        "| flight | kind | sent before/after | RMSE m before/after | in 95 % before/after | beyond 3σ before/after | held | grown (tension, plane, motion) | rejected |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut worst_fault = 0.0f64;
+    let mut normal_in95 = Vec::new();
+    for (name, rows, kind) in &flights {
+        let (b, a) = (run(&off, rows), run(&on, rows));
+        println!(
+            "| {name} | {kind} | {} / {} | {:.3} / {:.3} | {:.1} % / {:.1} % | {:.2} % / {:.2} % | {} | {} ({}, {}, {}) | {} |",
+            b.sent,
+            a.sent,
+            b.rmse_m,
+            a.rmse_m,
+            100.0 * b.in95,
+            100.0 * a.in95,
+            100.0 * b.beyond3s,
+            100.0 * a.beyond3s,
+            a.held,
+            a.grown,
+            a.by_check[0],
+            a.by_check[2],
+            a.by_check[3],
+            a.rejected
+        );
+        if kind == "normal" {
+            normal_in95.push(a.in95);
+        } else {
+            worst_fault = worst_fault.max(a.beyond3s);
+        }
+    }
+    println!(
+        "worst fault flight beyond 3σ: {:.2} %; normal flights inside 95 %: {:?}",
+        100.0 * worst_fault,
+        normal_in95
+    );
+}
