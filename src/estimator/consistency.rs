@@ -20,8 +20,9 @@
 //! * **plane**: a drone-side tangent `o` (sine) out of the base's vertical plane, beyond
 //!   `plane_gate`, means a tether bent sideways; a bend growing along the tether puts the
 //!   drone about `o·L/2` off the plane, added as a variance across the plane.
-//! * **motion**: a jump from the previous estimate faster than `max_speed_mps` (after 3σ
-//!   of both estimates' sensor noise): the covariance gains the jump's outer product.
+//! * **motion**: a jump from the previous estimate (5 ms to 1 s before) faster than
+//!   `max_speed_mps` (after 3σ of both estimates' sensor noise): the covariance gains the
+//!   jump's outer product.
 //!
 //! A check that fired keeps its inflation (or hold) for `latch_s`, so an estimate that is
 //! wrong for more than a moment stays covered between firings. The inflation is added
@@ -34,6 +35,9 @@ use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use nalgebra::{Matrix3, Vector3};
+
+/// Shortest interval between estimates the motion check compares (s).
+const MIN_MOTION_DT_S: f64 = 0.005;
 
 /// What the monitor decided for one estimate.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -156,7 +160,9 @@ impl Monitor {
     fn motion(&self, e: &Estimate) -> Option<Vector3<f64>> {
         let (t0, p0, c0) = self.prev?;
         let dt = e.t_s - t0;
-        if !(dt > 0.0 && dt <= 1.0) {
+        // Samples closer than 5 ms (faster than any tether sensor; a replay at `--pace 0`
+        // stamps rows microseconds apart) or a second apart say nothing about speed.
+        if !(MIN_MOTION_DT_S..=1.0).contains(&dt) {
             return None;
         }
         let jump = e.position_m - p0;
