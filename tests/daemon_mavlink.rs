@@ -11,6 +11,7 @@ use nalgebra::Vector3;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tetherloc::cli::replay::estimate_rows;
 use tetherloc::cli::run::RunArgs;
 use tetherloc::config::Config;
 use tetherloc::daemon::sources::Outage;
@@ -226,15 +227,17 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     );
     assert_eq!(vpe[0].1.reset_counter, 1);
 
-    // Position and covariance: the pipeline's NED output for the same row, rotated into
-    // NED with bearing 30°, and close to the simulator's truth.
+    // Position and covariance: the NED output of the pipeline and consistency monitor
+    // (`estimate_rows`, what `evaluate` measures) for the same row, rotated into NED with
+    // bearing 30°, and close to the simulator's truth.
     let pipe = Pipeline::new(cfg.pipeline);
+    let offline = estimate_rows(&pipe, &rows);
     let r = bearing30_to_ned();
     let mut errs = vec![];
     for (_, v) in &vpe {
         let k = (v.usec as f64 / 1e6 * 50.0).round() as usize;
         let row = &rows[k];
-        let e = pipe.estimate(&row.sample().unwrap()).unwrap();
+        let e = offline[k].unwrap();
         let p = Vector3::new(v.x as f64, v.y as f64, v.z as f64);
         assert!(
             (p - e.position_ned_m).norm() < 1e-4,
@@ -438,4 +441,98 @@ async fn frames_are_signed_when_a_key_is_configured() {
     running.join().await;
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(signed, 20);
+}
+
+/// The daemon in `--sim` mode for `duration_s` against the mock autopilot: the
+/// VISION_POSITION_ESTIMATEs it received, the simulator's rows and the counters.
+async fn fly_against_mock(
+    cfg: &Config,
+    duration_s: f64,
+) -> (
+    Vec<VISION_POSITION_ESTIMATE_DATA>,
+    Vec<LogRow>,
+    tetherloc::estimator::assembly::Counters,
+) {
+    let t0 = Instant::now();
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+    let args = sim_args(duration_s, vec![], format!("udpout:{addr}"));
+    let rows = sim_rows(cfg, &args);
+    let summary = daemon::run(
+        cfg.clone(),
+        args.plan(cfg).unwrap(),
+        Box::new(std::io::sink()),
+        std::future::pending(),
+    )
+    .await
+    .unwrap();
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let vpe = log
+        .lock()
+        .unwrap()
+        .rx
+        .iter()
+        .filter_map(|r| match &r.msg {
+            MavMessage::VISION_POSITION_ESTIMATE(v) => Some(v.clone()),
+            _ => None,
+        })
+        .collect();
+    (vpe, rows, summary.counters)
+}
+
+/// Share of the received positions whose error against the simulator's truth is beyond
+/// 3σ of the covariance they were sent with (NEES > 14.16, χ²(3) at 99.73 %).
+fn share_beyond_3sigma(vpe: &[VISION_POSITION_ESTIMATE_DATA], rows: &[LogRow]) -> f64 {
+    let r = bearing30_to_ned();
+    let beyond = vpe
+        .iter()
+        .filter(|v| {
+            let k = (v.usec as f64 / 1e6 * 50.0).round() as usize;
+            let truth = r * Vector3::from(rows[k].gt_m.unwrap()) + Vector3::new(1.0, -2.0, 0.5);
+            let e = Vector3::new(v.x as f64, v.y as f64, v.z as f64) - truth;
+            let c = |i: usize| v.covariance[i] as f64;
+            let cov = nalgebra::Matrix3::new(c(0), c(1), c(2), c(1), c(6), c(7), c(2), c(7), c(11));
+            tetherloc::eval::metrics::nees(&e, &cov) > tetherloc::eval::metrics::CHI2_3_3SIGMA
+        })
+        .count();
+    beyond as f64 / vpe.len().max(1) as f64
+}
+
+/// Issue 16: a drone that outruns the winch (its speed limit at a fifth, 0.1 m/s of line,
+/// while the drone climbs at 0.3 m/s: the tether holds it back and its length and shape
+/// are not what the catenary assumes). Without the consistency monitor (the old
+/// behaviour, `[estimator] monitor = false`) 4.4 % of what PX4 receives in the first 25 s is
+/// confidently wrong (error beyond 3σ of the sent covariance); with it, at most 1 %, the
+/// over-tension estimates are held back and counted.
+#[tokio::test(start_paused = true)]
+async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
+    let mut cfg = bearing30_config();
+    cfg.sim.controller.max_speed_rad_s = 5.0;
+    let mut old = cfg.clone();
+    old.pipeline.monitor.enabled = false;
+
+    let (vpe, rows, c) = fly_against_mock(&old, 25.0).await;
+    let before = share_beyond_3sigma(&vpe, &rows);
+    eprintln!("monitor off: {} sent, {before:.4} beyond 3σ", vpe.len());
+    assert!(vpe.len() > 300, "{} VPE", vpe.len());
+    assert!(
+        before > 0.03,
+        "the fault must show without the monitor: {before}"
+    );
+    assert_eq!(c.get(Counter::HeldOverTension), 0);
+
+    let (vpe, rows, c) = fly_against_mock(&cfg, 25.0).await;
+    let after = share_beyond_3sigma(&vpe, &rows);
+    eprintln!(
+        "monitor on: {} sent, {after:.4} beyond 3σ; {}",
+        vpe.len(),
+        c.summary()
+    );
+    assert!(!vpe.is_empty());
+    assert!(after <= 0.01, "{after} of the sent estimates beyond 3σ");
+    assert!(c.get(Counter::HeldOverTension) > 100, "{}", c.summary());
 }
