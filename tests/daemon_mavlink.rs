@@ -99,6 +99,24 @@ async fn mock_autopilot(
     }
 }
 
+/// The mock autopilot on an OS-chosen loopback port: the test's start, its address, what
+/// it records, its stop switch and its task.
+async fn start_mock() -> (
+    Instant,
+    SocketAddr,
+    Arc<Mutex<MockLog>>,
+    tokio::sync::watch::Sender<bool>,
+    tokio::task::JoinHandle<()>,
+) {
+    let t0 = Instant::now();
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+    (t0, addr, log, stop_tx, mock)
+}
+
 /// The plan of `run --sim` with these options, for `cfg`.
 fn sim_plan(cfg: &Config, duration_s: f64, address: String) -> Plan {
     sim_args(duration_s, vec![], address).plan(cfg).unwrap()
@@ -123,32 +141,13 @@ fn sim_rows(cfg: &Config, args: &RunArgs) -> Vec<LogRow> {
 
 #[tokio::test(start_paused = true)]
 async fn sim_daemon_feeds_a_mock_autopilot() {
-    let t0 = Instant::now();
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
-
     let cfg = bearing30_config();
     let outage = Outage {
         start_s: 15.0,
         len_s: 1.0,
     };
-    let args = sim_args(25.0, vec![outage], format!("udpout:{addr}"));
-    let rows = sim_rows(&cfg, &args);
-    let summary = daemon::run(
-        cfg.clone(),
-        args.plan(&cfg).unwrap(),
-        Box::new(std::io::sink()),
-        std::future::pending(),
-    )
-    .await
-    .unwrap();
-    let _ = stop_tx.send(true);
-    mock.await.unwrap();
-    let log = log.lock().unwrap();
-    let c = &summary.counters;
+    let (log, rows, counters) = fly_against_mock(&cfg, 25.0, vec![outage]).await;
+    let c = &counters;
     eprintln!("counters: {}", c.summary());
 
     // Heartbeat: 1 Hz, our ids, an onboard controller.
@@ -278,12 +277,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
 
 #[tokio::test(start_paused = true)]
 async fn survives_the_autopilot_going_away_and_coming_back() {
-    let t0 = Instant::now();
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
+    let (t0, addr, log, stop_tx, mock) = start_mock().await;
     let cfg = bearing30_config();
     let plan = sim_plan(&cfg, 14.0, format!("udpout:{addr}"));
     let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
@@ -443,23 +437,19 @@ async fn frames_are_signed_when_a_key_is_configured() {
     assert_eq!(signed, 20);
 }
 
-/// The daemon in `--sim` mode for `duration_s` against the mock autopilot: the
-/// VISION_POSITION_ESTIMATEs it received, the simulator's rows and the counters.
+/// The daemon in `--sim` mode for `duration_s` (with sensor `outages`) against the mock
+/// autopilot: what the mock received, the simulator's rows and the daemon's counters.
 async fn fly_against_mock(
     cfg: &Config,
     duration_s: f64,
+    outages: Vec<Outage>,
 ) -> (
-    Vec<VISION_POSITION_ESTIMATE_DATA>,
+    MockLog,
     Vec<LogRow>,
     tetherloc::estimator::assembly::Counters,
 ) {
-    let t0 = Instant::now();
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mock = tokio::spawn(mock_autopilot(sock, t0, log.clone(), stop_rx));
-    let args = sim_args(duration_s, vec![], format!("udpout:{addr}"));
+    let (_, addr, log, stop_tx, mock) = start_mock().await;
+    let args = sim_args(duration_s, outages, format!("udpout:{addr}"));
     let rows = sim_rows(cfg, &args);
     let summary = daemon::run(
         cfg.clone(),
@@ -471,17 +461,19 @@ async fn fly_against_mock(
     .unwrap();
     let _ = stop_tx.send(true);
     mock.await.unwrap();
-    let vpe = log
-        .lock()
-        .unwrap()
-        .rx
+    let log = std::mem::take(&mut *log.lock().unwrap());
+    (log, rows, summary.counters)
+}
+
+/// The VISION_POSITION_ESTIMATEs the mock received.
+fn received_vpe(log: &MockLog) -> Vec<VISION_POSITION_ESTIMATE_DATA> {
+    log.rx
         .iter()
         .filter_map(|r| match &r.msg {
             MavMessage::VISION_POSITION_ESTIMATE(v) => Some(v.clone()),
             _ => None,
         })
-        .collect();
-    (vpe, rows, summary.counters)
+        .collect()
 }
 
 /// Share of the received positions whose error against the simulator's truth is beyond
@@ -515,7 +507,8 @@ async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
     let mut old = cfg.clone();
     old.pipeline.monitor.enabled = false;
 
-    let (vpe, rows, c) = fly_against_mock(&old, 25.0).await;
+    let (log, rows, c) = fly_against_mock(&old, 25.0, vec![]).await;
+    let vpe = received_vpe(&log);
     let before = share_beyond_3sigma(&vpe, &rows);
     eprintln!("monitor off: {} sent, {before:.4} beyond 3σ", vpe.len());
     assert!(vpe.len() > 300, "{} VPE", vpe.len());
@@ -525,7 +518,8 @@ async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
     );
     assert_eq!(c.get(Counter::HeldOverTension), 0);
 
-    let (vpe, rows, c) = fly_against_mock(&cfg, 25.0).await;
+    let (log, rows, c) = fly_against_mock(&cfg, 25.0, vec![]).await;
+    let vpe = received_vpe(&log);
     let after = share_beyond_3sigma(&vpe, &rows);
     eprintln!(
         "monitor on: {} sent, {after:.4} beyond 3σ; {}",
