@@ -36,13 +36,13 @@ use tetherloc::sim::{simulate, Fault, FlightSim, FlightSpec, SimConfig};
 /// A flight the vehicle simulator outside tetherloc flies (PX4 SIH in `tetherloc sitl`),
 /// here a scripted path in the base frame: returns the rows and how many samples had the
 /// tether pulling harder than the vehicle could.
-fn outrun_sitl() -> (Vec<LogRow>, usize) {
+fn outrun_sitl(out_speed_mps: f64) -> (Vec<LogRow>, usize) {
     let cfg = SimConfig::default();
     let mut sim = FlightSim::new(&FlightSpec::default(), &cfg);
     let pad = Vector3::from(cfg.pad_m);
     let dt = 0.02;
     let climb = (2.0 - pad.z) / 0.3;
-    let out_s = 3.0 / 1.5;
+    let out_s = 3.0 / out_speed_mps;
     let legs = [climb, 3.0, out_s, 10.0, 3.0 / 0.2, 5.0];
     let end: f64 = legs.iter().sum();
     let path = |t: f64| -> Vector3<f64> {
@@ -92,6 +92,18 @@ fn faulty(cfg: &SimConfig, fault: Option<Fault>) -> Vec<LogRow> {
         sim.inject(f);
     }
     std::iter::from_fn(|| sim.next_sample()).collect()
+}
+
+/// The SITL coupling says when the world it simulates is one a real flight cannot reach:
+/// a vehicle flying outwards at 1.5 m/s (three times the winch's line speed) overpulls
+/// the tether for seconds, one at 0.2 m/s at most for a sample or two (the scripted path
+/// changes its velocity in a step, which no real vehicle does).
+#[test]
+fn an_external_vehicle_outrunning_the_winch_is_flagged() {
+    let (_, fast) = outrun_sitl(1.5);
+    let (_, slow) = outrun_sitl(0.2);
+    assert!(fast > 50, "{fast} samples overpulled");
+    assert!(slow <= 2, "{slow} samples overpulled at 0.2 m/s");
 }
 
 /// One flight through one configuration: sent, RMSE, in95, beyond 3σ, held, grown.
@@ -156,7 +168,7 @@ fn estimate_honesty_table() {
         let rows = simulate(&f.spec, &cfg, &mut |_| {});
         flights.push((f.name.clone(), rows, "normal".into()));
     }
-    let (rows, over) = outrun_sitl();
+    let (rows, over) = outrun_sitl(1.5);
     flights.push((
         "outrun_sitl".into(),
         rows,

@@ -298,6 +298,21 @@ mod tests {
     }
 
     #[test]
+    fn monitor_keys_are_validated_by_name() {
+        let e = parse("[estimator]\nmax_tension_n = 0.2\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.max_tension_n"), "{e}");
+        let e = parse("[estimator]\ntether_linear_density_kg_m = -1.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.tether_linear_density_kg_m"), "{e}");
+        let c = parse("[estimator]\nmonitor = false\n[gp]\ngravity_mps2 = 3.71\n").unwrap();
+        assert!(!c.pipeline.monitor.enabled);
+        assert_eq!(c.pipeline.monitor.gravity_mps2, 3.71);
+    }
+
+    #[test]
     fn typo_names_the_key_and_file() {
         let e = parse("[sensors]\nsigma_beta_0_rad = 0.01\n")
             .unwrap_err()
