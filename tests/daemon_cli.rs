@@ -356,3 +356,30 @@ fn systemd_notifications_ready_status_watchdog_stopping() {
     }
     assert_eq!(got[0], "READY=1", "{got:?}");
 }
+
+#[test]
+fn pace_zero_delivers_every_estimate_of_a_recorded_source() {
+    // As fast as possible, the simulator outruns any printer; a recorded or simulated
+    // source must then wait, not drop: every estimate made is printed.
+    let out = bin()
+        .args(["run", "--sim", "--dry-run", "--pace", "0", "--laps", "1"])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let printed = String::from_utf8_lossy(&out.stdout).lines().count();
+    let log = String::from_utf8_lossy(&out.stderr);
+    let summary = log
+        .lines()
+        .find(|l| l.contains("stopped:"))
+        .unwrap_or_else(|| panic!("no summary line in {log}"));
+    let count = |name: &str| -> usize {
+        summary
+            .split_whitespace()
+            .find_map(|kv| kv.strip_prefix(&format!("{name}=")))
+            .map_or(0, |v| v.parse().unwrap())
+    };
+    assert!(printed > 2000, "{printed} lines");
+    assert_eq!(count("estimates"), printed, "{summary}");
+    assert_eq!(count("output_queue_full"), 0, "{summary}");
+}

@@ -5,7 +5,7 @@
 //! [`Liveness`] and the periodic status line, and ends when the last input sender is gone.
 
 use crate::daemon::notify::Notifier;
-use crate::daemon::runtime::{Clock, Input, Liveness, Output};
+use crate::daemon::runtime::{Clock, Delivery, Input, Liveness, Output};
 use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
 use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::Pipeline;
@@ -32,6 +32,8 @@ pub struct EstimatorParams {
     pub notifier: Option<Arc<Notifier>>,
     /// Ticks of the loop, read by the watchdog task.
     pub live: Arc<Liveness>,
+    /// Whether a full sink queue makes the task wait or drop (chosen by the source).
+    pub delivery: Delivery,
 }
 
 /// Runs until every input sender is gone; returns the counters.
@@ -49,6 +51,7 @@ pub async fn estimator(
         status_interval_s,
         notifier,
         live,
+        delivery,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -120,14 +123,12 @@ pub async fn estimator(
                     );
                 }
                 let truth_ned_m = truth.map(|g| pipe.params.frame.point_to_ned(&Vector3::from(g)));
-                if out
-                    .try_send(Output {
-                        estimate,
-                        truth_ned_m,
-                        gp,
-                    })
-                    .is_err()
-                {
+                let o = Output {
+                    estimate,
+                    truth_ned_m,
+                    gp,
+                };
+                if !delivery.deliver(&out, o).await {
                     counters.bump(Counter::OutputQueueFull);
                 }
             }

@@ -210,6 +210,7 @@ pub async fn start(
         plan.source.name(),
         plan.sink.name()
     );
+    let delivery = plan.source.delivery();
     let opened = open(plan.source, &cfg).await?;
     let tms_addr = match &opened {
         Opened::Hardware { udp: Some(s), .. } => sources::local_addr(s),
@@ -239,6 +240,7 @@ pub async fn start(
             status_interval_s: d.status_interval_s,
             notifier: notifier.enabled().then(|| notifier.clone()),
             live: live.clone(),
+            delivery,
         },
         in_rx,
         out_tx,

@@ -6,7 +6,7 @@
 
 use crate::config::daemon::{AdcConfig, DaemonConfig, TmsConfig};
 use crate::daemon::mavlink::LinkParams;
-use crate::daemon::runtime::DaemonError;
+use crate::daemon::runtime::{DaemonError, Delivery};
 use crate::daemon::sinks::Format;
 use crate::daemon::sources::RowPacing;
 use crate::sim::sitl::SitlOptions;
@@ -75,6 +75,16 @@ pub enum Sink {
 }
 
 impl Source {
+    /// How estimates reach the sink: recorded and simulated data wait for a slow sink
+    /// (with `--pace 0` the source outruns any printer, and every estimate of a log
+    /// counts); live sources never wait, a stale estimate is worth nothing.
+    pub fn delivery(&self) -> Delivery {
+        match self {
+            Source::Sim { .. } | Source::Replay { .. } => Delivery::Wait,
+            Source::Sitl { .. } | Source::Hardware { .. } => Delivery::DropWhenFull,
+        }
+    }
+
     /// The real sensors, when `[sources]` enables both.
     pub fn hardware(d: &DaemonConfig) -> Result<Source, DaemonError> {
         if !(d.tms_enabled && d.adc_enabled) {

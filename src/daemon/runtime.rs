@@ -76,6 +76,27 @@ impl ShutdownRx {
     }
 }
 
+/// How the estimator hands estimates to the sink when the sink's queue is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// Wait for room: recorded or simulated data, where every estimate counts and the
+    /// source can wait.
+    Wait,
+    /// Drop the estimate and count `output_queue_full`: live data, where a late
+    /// estimate is worth nothing and the estimator must never stall.
+    DropWhenFull,
+}
+
+impl Delivery {
+    /// Hands `o` to `tx`; `false` when it was dropped (queue full, or the sink gone).
+    pub async fn deliver<T>(self, tx: &tokio::sync::mpsc::Sender<T>, o: T) -> bool {
+        match self {
+            Delivery::Wait => tx.send(o).await.is_ok(),
+            Delivery::DropWhenFull => tx.try_send(o).is_ok(),
+        }
+    }
+}
+
 /// What a source sends to the estimator.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Input {
