@@ -356,3 +356,63 @@ fn systemd_notifications_ready_status_watchdog_stopping() {
     }
     assert_eq!(got[0], "READY=1", "{got:?}");
 }
+
+/// Sends `signal` to a running `run --sim --dry-run` once it prints, and returns its exit
+/// status and standard error.
+fn stop_with(signal: i32) -> (std::process::ExitStatus, String) {
+    let mut child = bin()
+        .args(["run", "--sim", "--dry-run"])
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    assert!(lines.next().unwrap().is_ok());
+    let mut stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut s);
+        s
+    });
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, signal) };
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(5) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no exit 5 s after signal {signal}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    // Drain stdout so the child never blocks on a full pipe (it has exited already).
+    for _ in lines {}
+    (status, reader.join().unwrap())
+}
+
+#[test]
+fn sighup_and_sigquit_stop_cleanly_like_sigterm() {
+    use std::os::unix::process::ExitStatusExt;
+    for (signal, name) in [
+        (libc::SIGTERM, "SIGTERM"),
+        (libc::SIGHUP, "SIGHUP"),
+        (libc::SIGQUIT, "SIGQUIT"),
+    ] {
+        let (status, err) = stop_with(signal);
+        assert_eq!(status.signal(), None, "{name}: died by signal: {err}");
+        assert_eq!(status.code(), Some(0), "{name}: {err}");
+        assert!(
+            err.contains(&format!("{name}: shutting down")),
+            "{name}: {err}"
+        );
+        let last = err.lines().last().unwrap_or_default();
+        assert!(
+            last.contains("stopped: ") && last.contains("printed="),
+            "{name}: {last}"
+        );
+    }
+}

@@ -5,7 +5,7 @@
 //! start-up: the MAVLink link to PX4 ([`mavlink`]) or the dry-run printer ([`sinks`]).
 //! What runs is decided once, in the [`Plan`]; [`start`] only wires it.
 //!
-//! Shutdown: one signal (SIGTERM, SIGINT, or the end of a finite source such as a
+//! Shutdown: one signal (SIGTERM, SIGINT, SIGHUP, SIGQUIT, or the end of a finite source such as a
 //! simulated flight) stops the sources; the estimator drains its queue and ends when the
 //! last input sender is gone; the sink then drains and ends. Everything is joined, so the
 //! last estimate is printed/sent.
@@ -400,8 +400,45 @@ pub async fn run(
     Ok(joined.await)
 }
 
+/// The signals that stop the daemon cleanly, by name: SIGTERM (systemd), SIGINT (Ctrl-C),
+/// SIGHUP (the terminal or session went away) and SIGQUIT. Left to their default action,
+/// SIGHUP and SIGQUIT would kill the process without `STOPPING=1` or the last message, and
+/// systemd counts a death by SIGHUP as a clean exit, so `Restart=on-failure` would not
+/// bring it back.
+const STOP_SIGNALS: [(tokio::signal::unix::SignalKind, &str); 4] = [
+    (tokio::signal::unix::SignalKind::terminate(), "SIGTERM"),
+    (tokio::signal::unix::SignalKind::interrupt(), "SIGINT"),
+    (tokio::signal::unix::SignalKind::hangup(), "SIGHUP"),
+    (tokio::signal::unix::SignalKind::quit(), "SIGQUIT"),
+];
+
+/// Installs the handlers of [`STOP_SIGNALS`] now (so none of them can kill the process
+/// from here on) and returns the future that resolves, logging its name, at the first one.
+fn stop_signals() -> Result<impl std::future::Future<Output = ()>, DaemonError> {
+    let mut streams = Vec::with_capacity(STOP_SIGNALS.len());
+    for (kind, name) in STOP_SIGNALS {
+        let s = tokio::signal::unix::signal(kind).map_err(|source| DaemonError::Io {
+            context: format!("{name} handler"),
+            source,
+        })?;
+        streams.push((s, name));
+    }
+    Ok(async move {
+        let name = std::future::poll_fn(|cx| {
+            for (s, name) in streams.iter_mut() {
+                if s.poll_recv(cx).is_ready() {
+                    return std::task::Poll::Ready(*name);
+                }
+            }
+            std::task::Poll::Pending
+        })
+        .await;
+        tracing::info!("{name}: shutting down");
+    })
+}
+
 /// The binary's entry for `tetherloc run` and `tetherloc sitl`: a current-thread runtime,
-/// SIGTERM/SIGINT as the shutdown signal, estimates on standard output in dry-run.
+/// [`STOP_SIGNALS`] as the shutdown signal, estimates on standard output in dry-run.
 pub fn main_run(cfg: Config, plan: Plan) -> Result<RunSummary, DaemonError> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -411,17 +448,7 @@ pub fn main_run(cfg: Config, plan: Plan) -> Result<RunSummary, DaemonError> {
             source,
         })?;
     let summary = rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .map_err(|source| DaemonError::Io {
-                context: "SIGTERM handler".into(),
-                source,
-            })?;
-        let stop = async move {
-            tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-                _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
-            }
-        };
+        let stop = stop_signals()?;
         run(
             cfg,
             plan,
