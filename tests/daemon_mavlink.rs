@@ -4,7 +4,9 @@
 
 mod common;
 
-use common::{bearing30_config, bearing30_to_ned, encode, px4_heartbeat, timesync_request};
+use common::{
+    autopilot, bearing30_config, bearing30_to_ned, encode, px4_heartbeat, timesync_request,
+};
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, MavlinkReader};
 use nalgebra::Vector3;
@@ -405,9 +407,10 @@ async fn tcp_link_is_reopened_when_the_autopilot_comes_back() {
     assert!(s.counters.get(Counter::LinkLost) >= 1);
 }
 
-#[tokio::test(start_paused = true)]
-async fn frames_are_signed_when_a_key_is_configured() {
-    let dir = std::env::temp_dir().join(format!("tetherloc-sign-{}", std::process::id()));
+/// A configuration with the signing key `0x42…42` and link id 7 in a fresh directory
+/// (removed by the caller).
+fn signing_config(tag: &str) -> (Config, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("tetherloc-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let key = dir.join("key.hex");
     std::fs::write(&key, "42".repeat(32)).unwrap();
@@ -416,6 +419,12 @@ async fn frames_are_signed_when_a_key_is_configured() {
         key.display().to_string()
     );
     let cfg = Config::parse(&text, std::path::Path::new("sign.toml")).unwrap();
+    (cfg, dir)
+}
+
+#[tokio::test(start_paused = true)]
+async fn frames_are_signed_when_a_key_is_configured() {
+    let (cfg, dir) = signing_config("sign");
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let addr = sock.local_addr().unwrap();
     let plan = sim_plan(&cfg, 3.0, format!("udpout:{addr}"));
@@ -438,4 +447,191 @@ async fn frames_are_signed_when_a_key_is_configured() {
     running.join().await;
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(signed, 20);
+}
+
+/// Decodes every datagram on `sock` until `stop`, keeping the messages.
+async fn record(sock: Arc<UdpSocket>, log: Arc<Mutex<Vec<MavMessage>>>) {
+    let mut buf = vec![0u8; 4096];
+    while let Ok((n, _)) = sock.recv_from(&mut buf).await {
+        let mut l = log.lock().unwrap();
+        l.extend(decode_all(&buf[..n]).into_iter().map(|(_, m)| m));
+    }
+}
+
+/// A TIMESYNC request whose `ts1` marks it as the spoofer's.
+const SPOOF_TS1: i64 = -777;
+
+#[tokio::test(start_paused = true)]
+async fn udpin_is_locked_to_the_autopilot_and_a_spoofer_changes_nothing() {
+    let cfg = bearing30_config();
+    let plan = sim_plan(&cfg, 10.0, "udpin:127.0.0.1:0".into());
+    let running = daemon::start(cfg, plan, Box::new(std::io::sink()))
+        .await
+        .unwrap();
+    let daemon_addr = running.mavlink_addr.unwrap();
+    // The autopilot speaks first (udpin: the daemon learns its peer from it); the spoofer
+    // is another socket on the same host.
+    let px4 = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let spoofer = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let px4_log = Arc::new(Mutex::new(Vec::new()));
+    let spoofer_log = Arc::new(Mutex::new(Vec::new()));
+    let px4_rx = tokio::spawn(record(px4.clone(), px4_log.clone()));
+    let spoofer_rx = tokio::spawn(record(spoofer.clone(), spoofer_log.clone()));
+    let px4_tx = {
+        let px4 = px4.clone();
+        tokio::spawn(async move {
+            let mut seq = 0u8;
+            for i in 0..500u32 {
+                let mut msgs = vec![timesync_request(i64::from(i) + 1)];
+                if i % 50 == 0 {
+                    msgs.push(px4_heartbeat(MavState::MAV_STATE_STANDBY));
+                }
+                msgs.push(MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                    q1: 1.0,
+                    ..Default::default()
+                }));
+                for m in msgs {
+                    seq = seq.wrapping_add(1);
+                    let _ = px4.send_to(&encode(&m, seq), daemon_addr).await;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+    };
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    // From 2 s on: junk, an autopilot heartbeat claiming system 1, one from system 2, a
+    // degenerate attitude (counted `bad_attitude_message` if it were ever looked at) and
+    // a TIMESYNC request (its answer would carry SPOOF_TS1).
+    let spoofed = [
+        px4_heartbeat(MavState::MAV_STATE_ACTIVE),
+        MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA::default()),
+        timesync_request(SPOOF_TS1),
+    ];
+    let mut sent_by_spoofer = 0;
+    for k in 0..30u8 {
+        let _ = spoofer.send_to(&[0x55], daemon_addr).await;
+        for m in &spoofed {
+            let _ = spoofer.send_to(&encode(m, k), daemon_addr).await;
+        }
+        let mut other = Vec::new();
+        let h = MavHeader {
+            system_id: 2,
+            component_id: 1,
+            sequence: k,
+        };
+        mavlink::write_v2_msg(&mut other, h, &px4_heartbeat(MavState::MAV_STATE_ACTIVE)).unwrap();
+        let _ = spoofer.send_to(&other, daemon_addr).await;
+        sent_by_spoofer += 5;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let summary = running.join().await;
+    px4_tx.abort();
+    px4_rx.abort();
+    spoofer_rx.abort();
+    let c = &summary.counters;
+    eprintln!("counters: {}", c.summary());
+    let px4_log = px4_log.lock().unwrap();
+    let spoofer_log = spoofer_log.lock().unwrap();
+    assert!(spoofer_log.is_empty(), "the spoofer got {spoofer_log:?}");
+    let vpe = px4_log
+        .iter()
+        .filter(|m| matches!(m, MavMessage::VISION_POSITION_ESTIMATE(_)))
+        .count();
+    // 10 s at 30 Hz, minus the start: every estimate went to the autopilot.
+    assert!(vpe > 250, "{vpe} VPE reached the autopilot");
+    assert_eq!(vpe as u64, c.get(Counter::Sent));
+    assert!(!px4_log
+        .iter()
+        .any(|m| matches!(m, MavMessage::TIMESYNC(t) if t.ts1 == SPOOF_TS1)));
+    assert_eq!(c.get(Counter::BadAttitudeMessage), 0);
+    // Every spoofed datagram was dropped undecoded, and counted.
+    assert_eq!(c.get(Counter::MavlinkOtherPeer), sent_by_spoofer);
+    assert_eq!(c.get(Counter::MavlinkNotAutopilot), 0);
+}
+
+/// A signed MAVLink 2 frame from the autopilot.
+fn encode_signed(msg: &MavMessage, seq: u8, signing: &mavlink::SigningData) -> Vec<u8> {
+    let mut raw = mavlink::MAVLinkV2MessageRaw::new();
+    raw.serialize_message_for_signing(autopilot(seq), msg);
+    signing.sign_message(&mut raw);
+    raw.raw_bytes().to_vec()
+}
+
+/// A MAVLink 1 frame from the autopilot.
+fn encode_v1(msg: &MavMessage, seq: u8) -> Vec<u8> {
+    let mut buf = Vec::new();
+    mavlink::write_v1_msg(&mut buf, autopilot(seq), msg).unwrap();
+    buf
+}
+
+#[tokio::test(start_paused = true)]
+async fn with_signing_on_only_signed_frames_are_heard() {
+    let (cfg, dir) = signing_config("trust");
+    let signing =
+        mavlink::SigningData::from_config(mavlink::SigningConfig::new([0x42; 32], 3, true, false));
+    // Three phases of 3 s each: unsigned MAVLink 2, MAVLink 1, then signed.
+    for phase in ["unsigned", "v1", "signed"] {
+        let sock = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
+        let addr = sock.local_addr().unwrap();
+        let plan = sim_plan(&cfg, 3.0, format!("udpout:{addr}"));
+        let running = daemon::start(cfg.clone(), plan, Box::new(std::io::sink()))
+            .await
+            .unwrap();
+        let log = Arc::new(Mutex::new(Vec::new()));
+        // The daemon sends first (udpout); answer to where its heartbeat came from.
+        let mut buf = vec![0u8; 4096];
+        let (_, daemon_addr) = sock.recv_from(&mut buf).await.unwrap();
+        let rx = tokio::spawn(record(sock.clone(), log.clone()));
+        let tx = {
+            let sock = sock.clone();
+            let signing = &signing;
+            let frames: Vec<Vec<u8>> = (0..100u8)
+                .flat_map(|i| {
+                    [
+                        px4_heartbeat(MavState::MAV_STATE_STANDBY),
+                        timesync_request(1 + i as i64),
+                    ]
+                    .into_iter()
+                    .map(move |m| (i, m))
+                })
+                .map(|(i, m)| match phase {
+                    "unsigned" => encode(&m, i),
+                    "v1" => encode_v1(&m, i),
+                    _ => encode_signed(&m, i, signing),
+                })
+                .collect();
+            tokio::spawn(async move {
+                for f in frames {
+                    let _ = sock.send_to(&f, daemon_addr).await;
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+            })
+        };
+        let summary = running.join().await;
+        tx.abort();
+        rx.abort();
+        let c = &summary.counters;
+        eprintln!("{phase}: counters: {}", c.summary());
+        let log = log.lock().unwrap();
+        let replies = log
+            .iter()
+            .filter(|m| matches!(m, MavMessage::TIMESYNC(_) | MavMessage::COMMAND_LONG(_)))
+            .count();
+        let refused = match phase {
+            "unsigned" => Counter::MavlinkUnsigned,
+            "v1" => Counter::MavlinkV1,
+            _ => Counter::MavlinkBadSignature,
+        };
+        if phase == "signed" {
+            assert!(replies > 50, "signed: {replies} replies");
+            assert!(c.get(Counter::TimesyncAnswered) > 50);
+            assert_eq!(c.get(refused), 0);
+        } else {
+            assert_eq!(replies, 0, "{phase}: the daemon answered {replies} frames");
+            assert_eq!(c.get(Counter::TimesyncAnswered), 0, "{phase}");
+            // Every frame the mock sent before the run ended was refused and counted.
+            assert!(c.get(refused) > 150, "{phase}: {} refused", c.get(refused));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

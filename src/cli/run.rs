@@ -79,9 +79,8 @@ impl RunArgs {
         let d = &cfg.daemon;
         let mut mav = d.mavlink.clone();
         if let Some(a) = &self.mavlink {
-            crate::config::daemon::check_address(a)
+            mav.set_address(a)
                 .map_err(|e| DaemonError::Usage(format!("--mavlink {a}: {e}")))?;
-            mav.address = a.clone();
         }
         if !(self.pace.is_finite() && self.pace >= 0.0) {
             return Err(DaemonError::Usage(format!(

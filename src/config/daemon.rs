@@ -6,6 +6,7 @@
 use crate::config::validate::{ConfigError, Validator};
 use crate::sensors::calib::{LinearCal, TetherCal};
 use serde::Deserialize;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 
 /// Highest VISION_POSITION_ESTIMATE rate we send (Hz); EKF2 gains nothing above it.
@@ -85,6 +86,12 @@ pub struct RawMavlink {
     pub signing_key_file: String,
     /// Signing link id.
     pub signing_link_id: u8,
+    /// The autopilot's system id (PX4's `MAV_SYS_ID`, default 1): only it is listened to.
+    pub target_system: u8,
+    /// The autopilot's component id; 0 = the component of its first heartbeat.
+    pub target_component: u8,
+    /// `udpin` only: the autopilot's `IP:PORT`; empty = the sender of its first heartbeat.
+    pub peer: String,
 }
 
 impl Default for RawMavlink {
@@ -97,6 +104,9 @@ impl Default for RawMavlink {
             attitude_rate_hz: 50.0,
             signing_key_file: String::new(),
             signing_link_id: 0,
+            target_system: 1,
+            target_component: 0,
+            peer: String::new(),
         }
     }
 }
@@ -243,11 +253,33 @@ pub enum TmsTransport {
     },
 }
 
+/// Where the MAVLink link goes: `[mavlink] address` (or `--mavlink`), parsed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkAddress {
+    /// `udpin:IP:PORT`: listen there (port 0: the OS chooses); one peer, see
+    /// [`MavlinkConfig::peer`].
+    UdpIn(SocketAddr),
+    /// `udpout:IP:PORT`: send there, and hear only datagrams from there.
+    UdpOut(SocketAddr),
+    /// `tcpout:`, `tcpin:`, `serial:`: opened by the mavlink crate from the address string.
+    Stream,
+}
+
 /// Validated `[mavlink]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MavlinkConfig {
-    /// Connection address (syntax checked).
+    /// Connection address as written (checked: it parses into [`MavlinkConfig::link`]).
     pub address: String,
+    /// The address, parsed.
+    pub link: LinkAddress,
+    /// The autopilot's system id: messages from any other system are ignored (counted).
+    pub target_system: u8,
+    /// The autopilot's component id, when configured; otherwise the component of its
+    /// first heartbeat.
+    pub target_component: Option<u8>,
+    /// `udpin`: the only address datagrams are taken from; `None` = the sender of the
+    /// autopilot's first heartbeat.
+    pub peer: Option<SocketAddr>,
     /// System id.
     pub system_id: u8,
     /// Component id.
@@ -357,11 +389,90 @@ fn axis(
     Ok(c)
 }
 
-/// Checks the syntax of a MAVLink address without opening anything.
-pub fn check_address(address: &str) -> Result<(), String> {
-    mavlink::ConnectionAddress::parse_address(address)
-        .map(|_| ())
-        .map_err(|e| format!("{e} (expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT or serial:DEV:BAUD)"))
+/// `IP:PORT` with the port in `lo..=65535`; `localhost` stands for 127.0.0.1. Pure: no
+/// name lookup.
+fn socket_addr(hostport: &str, lo: u16) -> Result<SocketAddr, String> {
+    let (host, port) = hostport
+        .rsplit_once(':')
+        .ok_or_else(|| format!("expected HOST:PORT, got {hostport:?}"))?;
+    let port: u16 = port
+        .parse()
+        .ok()
+        .filter(|p| *p >= lo)
+        .ok_or_else(|| format!("port must be {lo}..=65535, got {port:?}"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let ip: std::net::IpAddr = if host == "localhost" {
+        std::net::Ipv4Addr::LOCALHOST.into()
+    } else {
+        host.parse()
+            .map_err(|_| format!("HOST must be an IP address (or localhost), got {host:?}"))?
+    };
+    Ok(SocketAddr::new(ip, port))
+}
+
+/// Parses a MAVLink address without opening anything: the transport, `IP:PORT` with the
+/// port in range (`udpin`/`tcpin` may use port 0, the OS chooses), `serial:DEV:BAUD` with
+/// a baud rate in 50..=4000000.
+pub fn check_address(address: &str) -> Result<LinkAddress, String> {
+    const EXPECTED: &str =
+        "expected udpin:IP:PORT, udpout:IP:PORT, tcpout:HOST:PORT or serial:DEV:BAUD";
+    let (kind, rest) = address
+        .split_once(':')
+        .ok_or_else(|| format!("no transport ({EXPECTED})"))?;
+    let link = match kind {
+        "udpin" => LinkAddress::UdpIn(socket_addr(rest, 0)?),
+        "udpout" => LinkAddress::UdpOut(socket_addr(rest, 1)?),
+        "tcpout" | "tcpin" => {
+            let (_, port) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| format!("expected HOST:PORT, got {rest:?}"))?;
+            let lo = if kind == "tcpin" { 0 } else { 1 };
+            if !port.parse::<u16>().is_ok_and(|p| p >= lo) {
+                return Err(format!("port must be {lo}..=65535, got {port:?}"));
+            }
+            LinkAddress::Stream
+        }
+        "serial" => {
+            let (_, baud) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| format!("expected serial:DEV:BAUD, got {address:?}"))?;
+            if !baud
+                .parse::<u32>()
+                .is_ok_and(|b| (MIN_BAUD..=MAX_BAUD).contains(&b))
+            {
+                return Err(format!(
+                    "baud rate must be {MIN_BAUD}..={MAX_BAUD}, got {baud:?}"
+                ));
+            }
+            LinkAddress::Stream
+        }
+        other => return Err(format!("unknown transport {other:?} ({EXPECTED})")),
+    };
+    // What the crate itself will be asked to open must parse there too.
+    if link == LinkAddress::Stream {
+        mavlink::ConnectionAddress::parse_address(address)
+            .map_err(|e| format!("{e} ({EXPECTED})"))?;
+    }
+    Ok(link)
+}
+
+/// Lowest serial baud rate accepted (`serial:DEV:BAUD`, `[tms] serial_baud`).
+pub const MIN_BAUD: u32 = 50;
+/// Highest serial baud rate accepted: above every UART a companion computer has.
+pub const MAX_BAUD: u32 = 4_000_000;
+
+impl MavlinkConfig {
+    /// Sets the address (`--mavlink`, `--px4`), checked as in the file, and that a
+    /// configured `peer` goes with `udpin`.
+    pub fn set_address(&mut self, address: &str) -> Result<(), String> {
+        let link = check_address(address)?;
+        if self.peer.is_some() && !matches!(link, LinkAddress::UdpIn(_)) {
+            return Err("[mavlink] peer is set, which needs a udpin: address".into());
+        }
+        self.address = address.to_string();
+        self.link = link;
+        Ok(())
+    }
 }
 
 fn parse_key(text: &str) -> Option<[u8; 32]> {
@@ -382,7 +493,18 @@ impl DaemonConfig {
         let d = r.daemon;
         let s = r.sources;
         let m = r.mavlink;
-        check_address(&m.address).map_err(|e| v.invalid("mavlink.address", e))?;
+        let link = check_address(&m.address).map_err(|e| v.invalid("mavlink.address", e))?;
+        let peer = if m.peer.is_empty() {
+            None
+        } else {
+            if !matches!(link, LinkAddress::UdpIn(_)) {
+                return Err(v.invalid("mavlink.peer", "only goes with a udpin: address"));
+            }
+            Some(socket_addr(&m.peer, 1).map_err(|e| v.invalid("mavlink.peer", e))?)
+        };
+        if m.target_system == 0 {
+            return Err(v.invalid("mavlink.target_system", "must be 1..=255"));
+        }
         let message = match m.message.as_str() {
             "vision_position_estimate" => OutputMessage::VisionPositionEstimate,
             "odometry" => OutputMessage::Odometry,
@@ -534,6 +656,10 @@ impl DaemonConfig {
             )? / 1e3,
             mavlink: MavlinkConfig {
                 address: m.address.clone(),
+                link,
+                target_system: m.target_system,
+                target_component: (m.target_component != 0).then_some(m.target_component),
+                peer,
                 system_id: m.system_id,
                 component_id: m.component_id,
                 message,

@@ -22,7 +22,9 @@
 //! ([`crate::daemon::runtime::Clock`]).
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
+use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
+use crate::daemon::transport::{Incoming, Link, Received};
 use crate::estimator::assembly::{Counter, Counters, RateLimiter, Reading};
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
 use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
@@ -31,7 +33,7 @@ use mavlink::dialects::common::{
     ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA, TIMESYNC_DATA,
     VISION_POSITION_ESTIMATE_DATA,
 };
-use mavlink::{AsyncMavConnection, MavHeader, MavlinkVersion, Message};
+use mavlink::{MavHeader, MavlinkVersion, Message};
 use nalgebra::Matrix3;
 use std::sync::Arc;
 use std::time::Duration;
@@ -233,8 +235,6 @@ pub fn attitude_to_base(frame: &BaseFrame, a: &ATTITUDE_QUATERNION_DATA) -> Opti
     Some([b.w, b.i, b.j, b.k])
 }
 
-type Conn = mavlink::AsyncConnection<MavMessage>;
-
 /// What the link needs besides its channels.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinkParams {
@@ -287,19 +287,86 @@ pub enum Action {
     Truth(GroundTruth),
     /// Count a message that was refused.
     Count(Counter),
+    /// The autopilot's first heartbeat: a `udpin` link without a configured peer takes
+    /// datagrams from this message's sender only, from now on.
+    LockPeer,
 }
 
 /// What the receiver makes of each message: pure, one value per connection (a new
 /// connection starts from a clone of the initial state).
 pub trait OnMessage: Clone + Send + 'static {
-    /// The actions for `msg` from `hdr`, received at `now_s` (`now_ns`, for TIMESYNC).
+    /// The actions for `msg` as received (`rx`: sender, version, signature), at `now_s`
+    /// (`now_ns`, for TIMESYNC).
     fn on_message(
         &mut self,
-        hdr: &MavHeader,
+        rx: &Received,
         msg: &MavMessage,
         now_s: f64,
         now_ns: i64,
     ) -> Vec<Action>;
+}
+
+/// Who may steer the estimate: the one autopilot of the configuration, heard from first
+/// by its heartbeat, and with signing on only in signed MAVLink 2 frames. Every message
+/// passes [`Trust::admit`] before it means anything; a refused one is only counted.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trust {
+    /// `[mavlink] target_system`.
+    system: u8,
+    /// `[mavlink] target_component`, or the component of the autopilot's first heartbeat.
+    component: Option<u8>,
+    /// A signing key is configured: unsigned and MAVLink 1 frames are refused.
+    require_signed: bool,
+    /// The autopilot's heartbeat has been heard on this connection.
+    heard: bool,
+}
+
+impl Trust {
+    /// Trust for the validated `[mavlink]`.
+    pub fn new(p: &MavlinkConfig) -> Self {
+        Self {
+            system: p.target_system,
+            component: p.target_component,
+            require_signed: p.signing.is_some(),
+            heard: false,
+        }
+    }
+
+    /// The autopilot's `(system, component)` once it is known.
+    pub fn autopilot(&self) -> Option<(u8, u8)> {
+        self.heard.then_some((self.system, self.component?))
+    }
+
+    /// Whether `msg` as received may mean anything: `Ok(true)` for the autopilot's first
+    /// heartbeat (which names its component when none is configured), `Ok(false)` for a
+    /// later message of the autopilot, or the counter that refuses it.
+    pub fn admit(&mut self, rx: &Received, msg: &MavMessage) -> Result<bool, Counter> {
+        if self.require_signed {
+            if rx.version == MavlinkVersion::V1 {
+                return Err(Counter::MavlinkV1);
+            }
+            if !rx.signed {
+                return Err(Counter::MavlinkUnsigned);
+            }
+        }
+        let h = &rx.header;
+        if h.system_id != u32::from(self.system)
+            || self.component.is_some_and(|c| c != h.component_id)
+        {
+            return Err(Counter::MavlinkNotAutopilot);
+        }
+        if self.heard {
+            return Ok(false);
+        }
+        match msg {
+            MavMessage::HEARTBEAT(hb) if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
+                self.heard = true;
+                self.component = Some(h.component_id);
+                Ok(true)
+            }
+            _ => Err(Counter::MavlinkBeforeAutopilot),
+        }
+    }
 }
 
 /// An attitude message as a reading for the estimator, or the counter refusing it.
@@ -311,18 +378,27 @@ fn attitude_action(frame: &BaseFrame, a: &ATTITUDE_QUATERNION_DATA, now_s: f64) 
 }
 
 /// The receiver of a link that sends nothing (dry run with hardware sources): it only
-/// brings PX4's attitude in, from any sender, which PX4 must then stream on its own.
+/// brings the autopilot's attitude in, which PX4 must then stream on its own. The same
+/// [`Trust`] as the full link.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AttitudeListener {
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
+    /// Whom to listen to.
+    pub trust: Trust,
 }
 
 impl OnMessage for AttitudeListener {
-    fn on_message(&mut self, _: &MavHeader, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
-        match msg {
-            MavMessage::ATTITUDE_QUATERNION(a) => vec![attitude_action(&self.frame, a, now_s)],
-            _ => vec![],
+    fn on_message(&mut self, rx: &Received, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
+        match self.trust.admit(rx, msg) {
+            Err(c) => vec![Action::Count(c)],
+            Ok(first) => {
+                let mut a: Vec<Action> = first.then_some(Action::LockPeer).into_iter().collect();
+                if let MavMessage::ATTITUDE_QUATERNION(q) = msg {
+                    a.push(attitude_action(&self.frame, q, now_s));
+                }
+                a
+            }
         }
     }
 }
@@ -363,15 +439,15 @@ impl Wanted {
     }
 }
 
-/// The receiver of the full link: the first autopilot heartbeat names the autopilot,
-/// whose attitude (and, in SITL, true state) is forwarded; a sender with another system
-/// id is ignored once the autopilot is known.
+/// The receiver of the full link: only the configured autopilot is heard ([`Trust`]);
+/// its heartbeat requests the streams that do not flow, its TIMESYNC requests are
+/// answered, its attitudes (and, in SITL, true states) are forwarded.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AutopilotLink {
     /// Base frame, for converting PX4 attitudes.
     frame: BaseFrame,
-    /// `(system, component)` of the last autopilot heartbeat.
-    autopilot: Option<(u8, u8)>,
+    /// Whom to listen to.
+    trust: Trust,
     /// ATTITUDE_QUATERNION, unless the attitude comes from elsewhere (SITL).
     attitude: Option<Wanted>,
     /// HIL_STATE_QUATERNION, only when there is a SITL source to forward it to.
@@ -379,12 +455,13 @@ pub struct AutopilotLink {
 }
 
 impl AutopilotLink {
-    /// The state of a new connection: attitude requested at `attitude_rate_hz` (none when
-    /// 0), true states requested and forwarded only when `forward_truth`.
-    pub fn new(frame: BaseFrame, attitude_rate_hz: f64, forward_truth: bool) -> Self {
+    /// The state of a new connection: only `trust`'s autopilot heard, attitude requested
+    /// at `attitude_rate_hz` (none when 0), true states requested and forwarded only when
+    /// `forward_truth`.
+    pub fn new(frame: BaseFrame, trust: Trust, attitude_rate_hz: f64, forward_truth: bool) -> Self {
         Self {
             frame,
-            autopilot: None,
+            trust,
             attitude: (attitude_rate_hz > 0.0).then(|| {
                 Wanted::new(
                     ATTITUDE_QUATERNION_ID,
@@ -401,76 +478,62 @@ impl AutopilotLink {
             }),
         }
     }
-
-    /// Whether `hdr` comes from another system than the known autopilot.
-    fn is_from_another_system(&self, hdr: &MavHeader) -> bool {
-        self.autopilot.is_some_and(|ap| ap.0 != hdr.system_id as u8)
-    }
 }
 
 impl OnMessage for AutopilotLink {
     fn on_message(
         &mut self,
-        hdr: &MavHeader,
+        rx: &Received,
         msg: &MavMessage,
         now_s: f64,
         now_ns: i64,
     ) -> Vec<Action> {
+        let first = match self.trust.admit(rx, msg) {
+            Ok(first) => first,
+            Err(c) => return vec![Action::Count(c)],
+        };
+        let mut actions: Vec<Action> = first.then_some(Action::LockPeer).into_iter().collect();
         match msg {
-            MavMessage::TIMESYNC(t) => timesync_reply(t, hdr, now_ns)
-                .map(Action::Reply)
-                .into_iter()
-                .collect(),
+            MavMessage::TIMESYNC(t) => {
+                actions.extend(timesync_reply(t, &rx.header, now_ns).map(Action::Reply));
+            }
             MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
-                let target = (hdr.system_id as u8, hdr.component_id);
-                self.autopilot = Some(target);
-                [&mut self.attitude, &mut self.truth]
-                    .into_iter()
-                    .flatten()
-                    .filter_map(|w| {
-                        w.due(now_s).then(|| Action::Request {
-                            msg: set_message_interval(target, w.id, w.rate_hz),
-                            counter: w.counter,
-                        })
-                    })
-                    .collect()
+                let Some(target) = self.trust.autopilot() else {
+                    return actions;
+                };
+                actions.extend(
+                    [&mut self.attitude, &mut self.truth]
+                        .into_iter()
+                        .flatten()
+                        .filter_map(|w| {
+                            w.due(now_s).then(|| Action::Request {
+                                msg: set_message_interval(target, w.id, w.rate_hz),
+                                counter: w.counter,
+                            })
+                        }),
+                );
             }
             MavMessage::HIL_STATE_QUATERNION(h) => {
-                if self.truth.is_none() || self.is_from_another_system(hdr) {
-                    return vec![];
-                }
-                match GroundTruth::from_mavlink(h, now_s) {
-                    Some(g) => {
-                        if let Some(w) = &mut self.truth {
+                if let Some(w) = &mut self.truth {
+                    actions.push(match GroundTruth::from_mavlink(h, now_s) {
+                        Some(g) => {
                             w.last_seen_s = now_s;
+                            Action::Truth(g)
                         }
-                        vec![Action::Truth(g)]
-                    }
-                    None => vec![Action::Count(Counter::BadTruthMessage)],
+                        None => Action::Count(Counter::BadTruthMessage),
+                    });
                 }
             }
             MavMessage::ATTITUDE_QUATERNION(a) => {
-                if self.is_from_another_system(hdr) {
-                    return vec![];
-                }
                 if let Some(w) = &mut self.attitude {
                     w.last_seen_s = now_s;
                 }
-                vec![attitude_action(&self.frame, a, now_s)]
+                actions.push(attitude_action(&self.frame, a, now_s));
             }
-            _ => vec![],
+            _ => {}
         }
+        actions
     }
-}
-
-async fn connect(p: &MavlinkConfig) -> std::io::Result<Conn> {
-    let mut c: Conn = mavlink::connect_async(&p.address).await?;
-    c.set_protocol_version(MavlinkVersion::V2);
-    c.set_allow_recv_any_version(true);
-    if let Some((key, link_id)) = p.signing {
-        c.setup_signing(Some(mavlink::SigningConfig::new(key, link_id, true, true)));
-    }
-    Ok(c)
 }
 
 /// Our header: `[mavlink] system_id`, `component_id`.
@@ -483,17 +546,24 @@ fn our_header(p: &MavlinkConfig) -> MavHeader {
 }
 
 /// Runs the full link until shutdown: returns its counters (`sent`, `send_error`, …).
-/// True states from PX4 go to `truth` when given (SITL), and are requested only then.
+/// `udp` is the socket bound at start-up for a UDP address. True states from PX4 go to
+/// `truth` when given (SITL), and are requested only then.
 pub async fn run_link(
     p: LinkParams,
+    udp: Option<tokio::net::UdpSocket>,
     truth: Option<mpsc::Sender<GroundTruth>>,
     clock: Clock,
     inputs: mpsc::Sender<Input>,
     mut estimates: mpsc::Receiver<Output>,
     shutdown: ShutdownRx,
 ) -> Counters {
-    let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Conn>>>(None);
-    let state = AutopilotLink::new(p.frame, p.mavlink.attitude_rate_hz, truth.is_some());
+    let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Link>>>(None);
+    let state = AutopilotLink::new(
+        p.frame,
+        Trust::new(&p.mavlink),
+        p.mavlink.attitude_rate_hz,
+        truth.is_some(),
+    );
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
@@ -501,6 +571,7 @@ pub async fn run_link(
     };
     let rx_task = tokio::spawn(receive_loop(
         p.clone(),
+        udp,
         state,
         exec,
         clock,
@@ -538,7 +609,7 @@ pub async fn run_link(
         };
         match conn.send(&header, &msg).await {
             Ok(0) => {
-                // udpin before any peer has spoken: nowhere to send yet.
+                // udpin before the autopilot has been heard: nowhere to send yet.
                 counters.bump(Counter::NoPeer);
             }
             Ok(_) => {
@@ -562,21 +633,25 @@ pub async fn run_link(
 }
 
 /// Runs a link that sends nothing until shutdown (dry run on the real sensors): only
-/// PX4's attitude comes in.
+/// the autopilot's attitude comes in.
 pub async fn run_listener(
     p: LinkParams,
+    udp: Option<tokio::net::UdpSocket>,
     clock: Clock,
     inputs: mpsc::Sender<Input>,
     shutdown: ShutdownRx,
 ) -> Counters {
-    let (conn_tx, _) = watch::channel::<Option<Arc<Conn>>>(None);
-    let state = AttitudeListener { frame: p.frame };
+    let (conn_tx, _) = watch::channel::<Option<Arc<Link>>>(None);
+    let state = AttitudeListener {
+        frame: p.frame,
+        trust: Trust::new(&p.mavlink),
+    };
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
         truth: None,
     };
-    receive_loop(p, state, exec, clock, conn_tx, shutdown).await
+    receive_loop(p, udp, state, exec, clock, conn_tx, shutdown).await
 }
 
 /// Carries out the receiver's [`Action`]s.
@@ -591,15 +666,22 @@ struct Executor {
 }
 
 impl Executor {
-    async fn execute(&self, conn: &Conn, action: Action, counters: &mut Counters) {
+    /// Carries out `action` for a message that came from `from` (UDP) on `conn`.
+    async fn execute(
+        &self,
+        conn: &Link,
+        from: Option<std::net::SocketAddr>,
+        action: Action,
+        counters: &mut Counters,
+    ) {
         match action {
             Action::Reply(msg) => {
-                if conn.send(&self.header, &msg).await.is_ok() {
+                if conn.send(&self.header, &msg).await.is_ok_and(|n| n > 0) {
                     counters.bump(Counter::TimesyncAnswered);
                 }
             }
             Action::Request { msg, counter } => {
-                if conn.send(&self.header, &msg).await.is_ok() {
+                if conn.send(&self.header, &msg).await.is_ok_and(|n| n > 0) {
                     counters.bump(counter);
                 }
             }
@@ -618,75 +700,157 @@ impl Executor {
             Action::Count(c) => {
                 counters.bump(c);
             }
+            Action::LockPeer => {
+                if conn.lock_peer(from) {
+                    if let Some(peer) = conn.peer() {
+                        tracing::info!(
+                            "mavlink: the autopilot is at {peer}; only it is heard from now on"
+                        );
+                    }
+                }
+            }
         }
     }
 }
 
-/// Connects (and reconnects), publishes the connection to the sender through `conn_tx`
-/// and hands every message to a fresh clone of `initial`, executing its actions.
+/// The trust counters, logged (rate-limited) when they refuse a message.
+const REFUSALS: [Counter; 6] = [
+    Counter::MavlinkUnsigned,
+    Counter::MavlinkV1,
+    Counter::MavlinkBadSignature,
+    Counter::MavlinkNotAutopilot,
+    Counter::MavlinkOtherPeer,
+    Counter::MavlinkBadFrame,
+];
+
+/// Opens the link (the UDP socket bound at start-up, or a stream transport, reconnected
+/// when it drops), publishes it to the sender through `conn_tx` and hands every message
+/// to a fresh clone of `initial`, executing its actions.
 async fn receive_loop<H: OnMessage>(
     p: LinkParams,
+    mut udp: Option<tokio::net::UdpSocket>,
     initial: H,
     exec: Executor,
     clock: Clock,
-    conn_tx: watch::Sender<Option<Arc<Conn>>>,
+    conn_tx: watch::Sender<Option<Arc<Link>>>,
     mut shutdown: ShutdownRx,
 ) -> Counters {
     let mut counters = Counters::default();
     let mut limiter = RateLimiter::new(p.log_interval_s);
-    let mut backoff = Duration::from_millis(200);
+    let mut refusal_log = RateLimiter::new(p.log_interval_s);
+    let mut backoff = Backoff::new(Duration::from_millis(200), Duration::from_secs(2));
+    let mut refused = |c: Counter, counters: &mut Counters, what: &dyn std::fmt::Display| {
+        counters.bump(c);
+        if REFUSALS.contains(&c) {
+            if let Some(n) = refusal_log.check(c, clock.now_s()) {
+                tracing::warn!("mavlink: {what}: {c}, dropped ({n} more suppressed)");
+            }
+        }
+    };
     'connect: loop {
-        let conn = tokio::select! {
-            _ = shutdown.wait() => break 'connect,
-            c = connect(&p.mavlink) => c,
-        };
-        let conn = match conn {
-            Ok(c) => Arc::new(c),
-            Err(e) => {
-                counters.bump(Counter::ConnectError);
-                if let Some(n) = limiter.check(Counter::ConnectError, clock.now_s()) {
-                    tracing::warn!(
-                        "mavlink {}: {e}; retrying ({n} more suppressed)",
-                        p.mavlink.address
-                    );
-                }
-                tokio::select! {
+        let link = match udp.take() {
+            Some(socket) => Link::udp(&p.mavlink, socket),
+            None => {
+                let c = tokio::select! {
                     _ = shutdown.wait() => break 'connect,
-                    _ = tokio::time::sleep(backoff) => {}
+                    c = Link::connect(&p.mavlink) => c,
+                };
+                match c {
+                    Ok(c) => c,
+                    Err(e) => {
+                        counters.bump(Counter::ConnectError);
+                        if let Some(n) = limiter.check(Counter::ConnectError, clock.now_s()) {
+                            tracing::warn!(
+                                "mavlink {}: {e}; retrying ({n} more suppressed)",
+                                p.mavlink.address
+                            );
+                        }
+                        tokio::select! {
+                            _ = shutdown.wait() => break 'connect,
+                            _ = tokio::time::sleep(backoff.next_delay()) => {}
+                        }
+                        continue;
+                    }
                 }
-                backoff = (backoff * 2).min(Duration::from_secs(2));
-                continue;
             }
         };
         tracing::info!("mavlink link open: {}", p.mavlink.address);
-        backoff = Duration::from_millis(200);
-        conn_tx.send_replace(Some(conn.clone()));
+        backoff.reset();
+        let link = Arc::new(link);
+        conn_tx.send_replace(Some(link.clone()));
         let mut state = initial.clone();
         loop {
             let r = tokio::select! {
                 _ = shutdown.wait() => break 'connect,
-                r = conn.recv() => r,
+                r = link.recv() => r,
             };
-            let (hdr, msg) = match r {
-                Ok(x) => x,
-                Err(mavlink::error::MessageReadError::Io(e)) => {
+            let (from, frames) = match r {
+                Ok(Incoming::Frames { from, frames }) => (from, frames),
+                Ok(Incoming::OtherPeer(from)) => {
+                    refused(
+                        Counter::MavlinkOtherPeer,
+                        &mut counters,
+                        &format!("datagram from {from}"),
+                    );
+                    continue;
+                }
+                Ok(Incoming::Junk) => {
+                    refused(
+                        Counter::MavlinkBadFrame,
+                        &mut counters,
+                        &"datagram without a frame",
+                    );
+                    continue;
+                }
+                Err(mavlink::error::MessageReadError::Io(e)) if link.reconnects() => {
                     counters.bump(Counter::LinkLost);
                     tracing::warn!("mavlink {}: {e}; reconnecting", p.mavlink.address);
                     conn_tx.send_replace(None);
                     tokio::select! {
                         _ = shutdown.wait() => break 'connect,
-                        _ = tokio::time::sleep(backoff) => {}
+                        _ = tokio::time::sleep(backoff.next_delay()) => {}
                     }
                     continue 'connect;
+                }
+                Err(mavlink::error::MessageReadError::Io(e)) => {
+                    // A UDP socket error: keep the socket (and its peer), back off.
+                    counters.bump(Counter::MavlinkRecvError);
+                    if let Some(n) = limiter.check(Counter::MavlinkRecvError, clock.now_s()) {
+                        tracing::warn!("mavlink {}: {e} ({n} more suppressed)", p.mavlink.address);
+                    }
+                    tokio::select! {
+                        _ = shutdown.wait() => break 'connect,
+                        _ = tokio::time::sleep(backoff.next_delay()) => {}
+                    }
+                    continue;
                 }
                 Err(_) => {
                     counters.bump(Counter::MavlinkBadFrame);
                     continue;
                 }
             };
-            let now_s = clock.now_s();
-            for action in state.on_message(&hdr, &msg, now_s, clock.now_ns()) {
-                exec.execute(&conn, action, &mut counters).await;
+            for raw in &frames {
+                let (rx, msg) = match link.open(raw) {
+                    Ok(x) => x,
+                    Err(c) => {
+                        refused(c, &mut counters, &"frame");
+                        continue;
+                    }
+                };
+                let now_s = clock.now_s();
+                for action in state.on_message(&rx, &msg, now_s, clock.now_ns()) {
+                    if let Action::Count(c) = action {
+                        let what = format!(
+                            "{} from {}/{}",
+                            msg.message_name(),
+                            rx.header.system_id,
+                            rx.header.component_id
+                        );
+                        refused(c, &mut counters, &what);
+                        continue;
+                    }
+                    exec.execute(&link, from, action, &mut counters).await;
+                }
             }
         }
     }
@@ -827,12 +991,54 @@ mod tests {
         })
     }
 
-    fn from(system_id: u8, component_id: u8) -> MavHeader {
-        MavHeader {
-            system_id: system_id.into(),
-            component_id,
-            sequence: 0,
+    /// An unsigned MAVLink 2 message from `(system_id, component_id)`.
+    fn from(system_id: u8, component_id: u8) -> Received {
+        Received {
+            header: MavHeader {
+                system_id: system_id.into(),
+                component_id,
+                sequence: 0,
+            },
+            version: MavlinkVersion::V2,
+            signed: false,
         }
+    }
+
+    /// The same, signed (the signature was checked by the transport).
+    fn signed(system_id: u8, component_id: u8) -> Received {
+        Received {
+            signed: true,
+            ..from(system_id, component_id)
+        }
+    }
+
+    /// The same, MAVLink 1.
+    fn v1(system_id: u8, component_id: u8) -> Received {
+        Received {
+            version: MavlinkVersion::V1,
+            ..from(system_id, component_id)
+        }
+    }
+
+    /// `[mavlink]` as shipped (autopilot: system 1, any component; no signing) with `f`.
+    fn mavlink_config(f: impl FnOnce(&mut MavlinkConfig)) -> MavlinkConfig {
+        let mut m = crate::config::Config::default().daemon.mavlink;
+        f(&mut m);
+        m
+    }
+
+    fn trust() -> Trust {
+        Trust::new(&mavlink_config(|_| {}))
+    }
+
+    /// The full link for the shipped `[mavlink]`.
+    fn link(attitude_rate_hz: f64, forward_truth: bool) -> AutopilotLink {
+        AutopilotLink::new(
+            BaseFrame::default(),
+            trust(),
+            attitude_rate_hz,
+            forward_truth,
+        )
     }
 
     fn px4_heartbeat() -> MavMessage {
@@ -882,8 +1088,14 @@ mod tests {
 
     #[test]
     fn timesync_requests_are_answered_on_our_clock() {
-        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        let mut s = link(50.0, false);
         let req = timesync(0, 77);
+        // Not before the autopilot is known.
+        assert_eq!(
+            s.on_message(&from(1, 1), &req, 1.0, 1),
+            vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
+        );
+        s.on_message(&from(1, 1), &px4_heartbeat(), 1.5, 1);
         let a = s.on_message(&from(1, 1), &req, 2.0, 2_000_000_123);
         let [Action::Reply(MavMessage::TIMESYNC(r))] = a.as_slice() else {
             panic!("{a:?}")
@@ -896,16 +1108,20 @@ mod tests {
 
     #[test]
     fn autopilot_heartbeat_requests_the_attitude_at_most_every_5_s() {
-        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
-        // Our own kind of heartbeat (no autopilot) names nobody and requests nothing.
+        let mut s = link(50.0, false);
+        // A GCS heartbeat names nobody and requests nothing.
         let gcs = MavMessage::HEARTBEAT(heartbeat_data());
-        assert!(s.on_message(&from(255, 190), &gcs, 0.0, 1).is_empty());
+        assert_eq!(
+            s.on_message(&from(255, 190), &gcs, 0.0, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
         let a = s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(a[0], Action::LockPeer);
         assert_eq!(requests(&a), vec![(31.0, 1, 1, Counter::AttitudeRequested)]);
         let Action::Request {
             msg: MavMessage::COMMAND_LONG(c),
             ..
-        } = &a[0]
+        } = &a[1]
         else {
             unreachable!()
         };
@@ -926,21 +1142,27 @@ mod tests {
             .on_message(&from(1, 1), &px4_heartbeat(), 13.0, 1)
             .is_empty());
         // No attitude wanted (SITL): nothing requested.
-        let mut quiet = AutopilotLink::new(BaseFrame::default(), 0.0, false);
-        assert!(quiet
-            .on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1)
-            .is_empty());
+        let mut quiet = link(0.0, false);
+        assert_eq!(
+            quiet.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1),
+            vec![Action::LockPeer]
+        );
     }
 
     #[test]
     fn attitude_is_forwarded_from_the_autopilot_only() {
-        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, false);
-        // Before any autopilot heartbeat, from anyone.
-        let a = s.on_message(&from(9, 1), &level(), 0.5, 1);
+        let mut s = link(50.0, false);
+        // Before the autopilot's heartbeat: from nobody, not even system 1.
+        assert_eq!(
+            s.on_message(&from(1, 1), &level(), 0.5, 1),
+            vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
+        );
+        s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        let a = s.on_message(&from(1, 1), &level(), 1.05, 1);
         let [Action::Attitude(Reading::Attitude { t_s, q_wxyz })] = a.as_slice() else {
             panic!("{a:?}")
         };
-        assert_eq!(*t_s, 0.5);
+        assert_eq!(*t_s, 1.05);
         let want = attitude_to_base(
             &BaseFrame::default(),
             &ATTITUDE_QUATERNION_DATA {
@@ -949,9 +1171,14 @@ mod tests {
             },
         );
         assert_eq!(Some(*q_wxyz), want);
-        s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
-        assert!(s.on_message(&from(9, 1), &level(), 1.1, 1).is_empty());
-        assert_eq!(s.on_message(&from(1, 7), &level(), 1.2, 1).len(), 1);
+        // Another system, or another component of the autopilot's system (the first
+        // heartbeat named component 1): ignored, counted.
+        for (sys, comp) in [(9, 1), (1, 7)] {
+            assert_eq!(
+                s.on_message(&from(sys, comp), &level(), 1.1, 1),
+                vec![Action::Count(Counter::MavlinkNotAutopilot)]
+            );
+        }
         let degenerate = MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA::default());
         assert_eq!(
             s.on_message(&from(1, 1), &degenerate, 1.3, 1),
@@ -960,11 +1187,107 @@ mod tests {
     }
 
     #[test]
+    fn a_heartbeat_from_another_system_changes_nothing() {
+        let mut s = link(50.0, false);
+        s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+        // Another "autopilot" (system 2): counted, and it does not become the autopilot.
+        assert_eq!(
+            s.on_message(&from(2, 1), &px4_heartbeat(), 1.5, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
+        for m in [level(), timesync(0, 5), hil_state()] {
+            assert_eq!(
+                s.on_message(&from(2, 1), &m, 1.6, 1),
+                vec![Action::Count(Counter::MavlinkNotAutopilot)],
+                "{m:?}"
+            );
+        }
+        assert!(matches!(
+            s.on_message(&from(1, 1), &level(), 1.7, 1).as_slice(),
+            [Action::Attitude(_)]
+        ));
+        // Requests still go to system 1 (attitude stopped at 1.7 s: due again at 6.5 s).
+        let a = s.on_message(&from(1, 1), &px4_heartbeat(), 6.5, 1);
+        assert_eq!(requests(&a), vec![(31.0, 1, 1, Counter::AttitudeRequested)]);
+    }
+
+    #[test]
+    fn the_autopilot_is_the_configured_system_and_component() {
+        let t = Trust::new(&mavlink_config(|m| {
+            m.target_system = 7;
+            m.target_component = Some(1);
+        }));
+        let mut s = AutopilotLink::new(BaseFrame::default(), t, 50.0, false);
+        for (sys, comp) in [(1, 1), (7, 2)] {
+            assert_eq!(
+                s.on_message(&from(sys, comp), &px4_heartbeat(), 1.0, 1),
+                vec![Action::Count(Counter::MavlinkNotAutopilot)]
+            );
+        }
+        let a = s.on_message(&from(7, 1), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(a[0], Action::LockPeer);
+        assert_eq!(requests(&a), vec![(31.0, 7, 1, Counter::AttitudeRequested)]);
+        // A heartbeat of system 7 without an autopilot (a companion component) does not
+        // name the autopilot.
+        let mut t = Trust::new(&mavlink_config(|m| m.target_system = 7));
+        let gcs = MavMessage::HEARTBEAT(heartbeat_data());
+        assert_eq!(
+            t.admit(&from(7, 197), &gcs),
+            Err(Counter::MavlinkBeforeAutopilot)
+        );
+        assert_eq!(t.autopilot(), None);
+        assert_eq!(t.admit(&from(7, 1), &px4_heartbeat()), Ok(true));
+        assert_eq!(t.autopilot(), Some((7, 1)));
+        assert_eq!(t.admit(&from(7, 1), &px4_heartbeat()), Ok(false));
+    }
+
+    #[test]
+    fn with_signing_on_unsigned_and_mavlink_1_frames_are_refused() {
+        let key = mavlink_config(|m| m.signing = Some(([0x42; 32], 1)));
+        let mut s = AutopilotLink::new(BaseFrame::default(), Trust::new(&key), 50.0, false);
+        assert_eq!(
+            s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1),
+            vec![Action::Count(Counter::MavlinkUnsigned)]
+        );
+        assert_eq!(
+            s.on_message(&v1(1, 1), &px4_heartbeat(), 1.0, 1),
+            vec![Action::Count(Counter::MavlinkV1)]
+        );
+        let a = s.on_message(&signed(1, 1), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(a[0], Action::LockPeer);
+        // The autopilot known, an unsigned or MAVLink 1 attitude still means nothing…
+        assert_eq!(
+            s.on_message(&from(1, 1), &level(), 1.1, 1),
+            vec![Action::Count(Counter::MavlinkUnsigned)]
+        );
+        assert_eq!(
+            s.on_message(&v1(1, 1), &timesync(0, 3), 1.1, 1),
+            vec![Action::Count(Counter::MavlinkV1)]
+        );
+        // …and a signed one is used.
+        assert!(matches!(
+            s.on_message(&signed(1, 1), &level(), 1.2, 1).as_slice(),
+            [Action::Attitude(_)]
+        ));
+        // Without a key, unsigned MAVLink 2 and MAVLink 1 are both heard.
+        let mut open = link(50.0, false);
+        assert_eq!(
+            open.on_message(&v1(1, 1), &px4_heartbeat(), 1.0, 1)[0],
+            Action::LockPeer
+        );
+        assert!(matches!(
+            open.on_message(&from(1, 1), &level(), 1.2, 1).as_slice(),
+            [Action::Attitude(_)]
+        ));
+    }
+
+    #[test]
     fn true_states_are_requested_and_forwarded_only_in_sitl() {
-        let mut run = AutopilotLink::new(BaseFrame::default(), 50.0, false);
+        let mut run = link(50.0, false);
+        run.on_message(&from(1, 1), &px4_heartbeat(), 0.5, 1);
         assert!(run.on_message(&from(1, 1), &hil_state(), 1.0, 1).is_empty());
 
-        let mut sitl = AutopilotLink::new(BaseFrame::default(), 0.0, true);
+        let mut sitl = link(0.0, true);
         let a = sitl.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
         assert_eq!(requests(&a), vec![(115.0, 1, 1, Counter::TruthRequested)]);
         let a = sitl.on_message(&from(1, 1), &hil_state(), 1.5, 1);
@@ -973,9 +1296,10 @@ mod tests {
         };
         assert_eq!(g.arrival_s, 1.5);
         // From another system than the autopilot: ignored; a bad one: counted.
-        assert!(sitl
-            .on_message(&from(2, 1), &hil_state(), 1.6, 1)
-            .is_empty());
+        assert_eq!(
+            sitl.on_message(&from(2, 1), &hil_state(), 1.6, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
         let bad = MavMessage::HIL_STATE_QUATERNION(Default::default());
         assert_eq!(
             sitl.on_message(&from(1, 1), &bad, 1.7, 1),
@@ -993,25 +1317,34 @@ mod tests {
     }
 
     #[test]
-    fn a_listener_only_forwards_attitudes_from_anyone_and_answers_nothing() {
+    fn a_listener_only_forwards_the_autopilots_attitude_and_answers_nothing() {
         let mut l = AttitudeListener {
             frame: BaseFrame::default(),
+            trust: trust(),
         };
-        assert!(l
-            .on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1)
-            .is_empty());
+        assert_eq!(
+            l.on_message(&from(1, 1), &level(), 0.1, 1),
+            vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
+        );
+        assert_eq!(
+            l.on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1),
+            vec![Action::LockPeer]
+        );
         let req = timesync(0, 1);
         assert!(l.on_message(&from(1, 1), &req, 0.0, 1).is_empty());
         assert!(l.on_message(&from(1, 1), &hil_state(), 0.0, 1).is_empty());
-        for sys in [1, 9] {
-            let a = l.on_message(&from(sys, 1), &level(), 0.2, 1);
-            assert!(matches!(a.as_slice(), [Action::Attitude(_)]), "{a:?}");
-        }
+        let a = l.on_message(&from(1, 1), &level(), 0.2, 1);
+        assert!(matches!(a.as_slice(), [Action::Attitude(_)]), "{a:?}");
+        assert_eq!(
+            l.on_message(&from(9, 1), &level(), 0.2, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
     }
 
     #[test]
     fn other_messages_are_ignored() {
-        let mut s = AutopilotLink::new(BaseFrame::default(), 50.0, true);
+        let mut s = link(50.0, true);
+        s.on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1);
         let other = vision_position_estimate(&output(), 1);
         assert!(s.on_message(&from(1, 1), &other, 0.0, 1).is_empty());
     }

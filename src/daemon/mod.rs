@@ -25,6 +25,7 @@ pub mod plan;
 pub mod runtime;
 pub mod sinks;
 pub mod sources;
+pub mod transport;
 
 pub use plan::{Plan, Sink, Source};
 pub use runtime::{
@@ -56,6 +57,8 @@ pub struct Running {
     pub shutdown: Shutdown,
     /// The TMS UDP socket's address, when that source runs (tests send to it).
     pub tms_addr: Option<SocketAddr>,
+    /// The MAVLink link's UDP socket's address, when it is UDP (tests send to a `udpin`).
+    pub mavlink_addr: Option<SocketAddr>,
     /// The daemon's clock (the benchmark measures latency on it).
     pub clock: Clock,
     /// Resolves when the pipeline has stopped.
@@ -211,6 +214,22 @@ pub async fn start(
         plan.sink.name()
     );
     let opened = open(plan.source, &cfg).await?;
+    // The link's UDP socket is bound now, so an address that cannot be bound stops the
+    // start instead of being retried for ever.
+    let link_params = match &plan.sink {
+        Sink::Mavlink(p) => Some(p),
+        Sink::DryRun { attitude_link, .. } => attitude_link.as_ref(),
+    };
+    let udp = match link_params {
+        Some(p) => transport::bind_udp(&p.mavlink)
+            .await
+            .map_err(|source| DaemonError::Io {
+                context: format!("mavlink {}", p.mavlink.address),
+                source,
+            })?,
+        None => None,
+    };
+    let mavlink_addr = udp.as_ref().and_then(|s| s.local_addr().ok());
     let tms_addr = match &opened {
         Opened::Hardware { udp: Some(s), .. } => sources::local_addr(s),
         _ => None,
@@ -253,6 +272,7 @@ pub async fn start(
             listener = attitude_link.map(|p| {
                 tokio::spawn(mavlink::run_listener(
                     p,
+                    udp,
                     clock,
                     in_tx.clone(),
                     sd_rx.clone(),
@@ -262,6 +282,7 @@ pub async fn start(
         }
         Sink::Mavlink(p) => tokio::spawn(mavlink::run_link(
             p,
+            udp,
             source.truth,
             clock,
             in_tx.clone(),
@@ -288,6 +309,7 @@ pub async fn start(
     Ok(Running {
         shutdown,
         tms_addr,
+        mavlink_addr,
         clock,
         handle,
     })

@@ -45,6 +45,40 @@ impl Clock {
     }
 }
 
+/// Exponential back-off for retrying a failing device, socket or connection: each delay
+/// doubles from `first` up to `max`; [`Backoff::reset`] after a success. Pure: the caller
+/// sleeps.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    /// The first delay, and the one after a reset.
+    first: Duration,
+    /// The longest delay.
+    max: Duration,
+    /// The next delay.
+    next: Duration,
+}
+
+impl Backoff {
+    /// Delays `first`, `2 first`, … up to `max`.
+    pub fn new(first: Duration, max: Duration) -> Self {
+        Self {
+            first,
+            max,
+            next: first,
+        }
+    }
+    /// The delay before the next attempt (and doubles the one after).
+    pub fn next_delay(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (self.next * 2).min(self.max);
+        d
+    }
+    /// Back to the first delay (after a success).
+    pub fn reset(&mut self) {
+        self.next = self.first;
+    }
+}
+
 /// The sending half of the shutdown signal.
 #[derive(Debug, Clone)]
 pub struct Shutdown(Arc<watch::Sender<bool>>);

@@ -295,6 +295,25 @@ counters! {
     TruthQueueFull = "truth_queue_full",
     /// A daemon task panicked or was cancelled (logged with its name).
     TaskFailed = "task_failed",
+    // Trust and bounded resources (issue 14).
+    /// MAVLink, signing on: an unsigned MAVLink 2 frame, refused.
+    MavlinkUnsigned = "mavlink_unsigned",
+    /// MAVLink, signing on: a MAVLink 1 frame (it cannot be signed), refused.
+    MavlinkV1 = "mavlink_version_one",
+    /// MAVLink: a signed frame whose signature, link or timestamp the check refused.
+    MavlinkBadSignature = "mavlink_bad_signature",
+    /// MAVLink: a message from another system (or component) than the autopilot, ignored.
+    MavlinkNotAutopilot = "mavlink_not_autopilot",
+    /// MAVLink: a message of the autopilot's system before its first heartbeat, ignored.
+    MavlinkBeforeAutopilot = "mavlink_before_autopilot",
+    /// MAVLink, UDP: a datagram from another address than the link's peer, dropped.
+    MavlinkOtherPeer = "mavlink_other_peer",
+    /// MAVLink, UDP: the socket failed on receive (retried with back-off).
+    MavlinkRecvError = "mavlink_recv_error",
+    /// TMS: a UDP datagram longer than the receive buffer, dropped whole.
+    TmsOversized = "tms_oversized",
+    /// TMS: the serial port failed to open or read (retried with back-off).
+    TmsIoError = "tms_io_error",
 }
 
 /// Counters sort by name, so summaries list them alphabetically.

@@ -5,15 +5,19 @@ use mavlink::MavHeader;
 use nalgebra::Matrix3;
 use tetherloc::config::Config;
 
-/// One MAVLink 2 frame from system 1, component 1 (the autopilot).
-pub fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
-    let mut buf = Vec::new();
-    let h = MavHeader {
+/// The autopilot's header: system 1, component 1, sequence `seq`.
+pub fn autopilot(seq: u8) -> MavHeader {
+    MavHeader {
         system_id: 1,
         component_id: 1,
         sequence: seq,
-    };
-    mavlink::write_v2_msg(&mut buf, h, msg).unwrap();
+    }
+}
+
+/// One MAVLink 2 frame from the autopilot.
+pub fn encode(msg: &MavMessage, seq: u8) -> Vec<u8> {
+    let mut buf = Vec::new();
+    mavlink::write_v2_msg(&mut buf, autopilot(seq), msg).unwrap();
     buf
 }
 
