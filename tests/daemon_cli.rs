@@ -416,3 +416,30 @@ fn sighup_and_sigquit_stop_cleanly_like_sigterm() {
         );
     }
 }
+
+#[test]
+fn an_impossible_mavlink_port_exits_78_instead_of_retrying() {
+    // Not a dry run: the link is used. Before, this ran the whole flight with the link
+    // retrying a bind that cannot succeed, and exited 0.
+    let cfg = temp_file(
+        "port.toml",
+        "[mavlink]\naddress = \"udpin:0.0.0.0:99999\"\n",
+    );
+    let flight = ["run", "--sim", "--pace", "0", "--laps", "0.05"];
+    let from_file = bin()
+        .args(["--config", cfg.to_str().unwrap()])
+        .args(flight)
+        .output()
+        .unwrap();
+    let from_flag = bin()
+        .args(flight)
+        .args(["--mavlink", "udpin:0.0.0.0:99999"])
+        .output()
+        .unwrap();
+    for (out, names) in [(from_file, "mavlink.address"), (from_flag, "--mavlink")] {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(78), "{err}");
+        assert!(err.contains(names) && err.contains("99999"), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    }
+}

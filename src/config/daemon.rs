@@ -12,6 +12,17 @@ use std::path::PathBuf;
 /// Highest VISION_POSITION_ESTIMATE rate we send (Hz); EKF2 gains nothing above it.
 pub const MAX_OUTPUT_RATE_HZ: f64 = 50.0;
 
+/// Largest raw count magnitude of any encoder or ADC (a 32-bit counter).
+pub const MAX_COUNTS: f64 = 4_294_967_296.0;
+/// Largest calibrated angle span of one axis (rad): two turns.
+pub const MAX_ANGLE_SPAN_RAD: f64 = 4.0 * std::f64::consts::PI;
+/// Longest tether the length calibration may cover (m).
+pub const MAX_TETHER_M: f64 = 1000.0;
+/// Largest magnitude of a tension fit coefficient (N per raw unit to the power i).
+pub const MAX_TENSION_COEFF: f64 = 1e6;
+/// Valid 7-bit I²C addresses of a slave device (0x00–0x02 and 0x78–0x7F are reserved).
+pub const I2C_ADDRESSES: std::ops::RangeInclusive<u8> = 0x03..=0x77;
+
 /// `[daemon]`: output timing and health.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -366,25 +377,39 @@ pub struct DaemonConfig {
     pub adc: AdcConfig,
 }
 
-/// One calibrated axis of `[tms]` / `[adc]`.
+/// One calibrated axis of `[tms]` / `[adc]`: offset within ±2π·2 rad, a non-zero slope
+/// of at most 1 rad per count, counts within ±2³², and a calibrated span of at most two
+/// turns.
 fn axis(
     v: &Validator,
     key: &str,
     axis: &'static str,
     a: &RawAxis,
 ) -> Result<LinearCal, ConfigError> {
+    let k = |name: &str| format!("{key}.{name}");
     let c = LinearCal {
         axis,
-        offset_rad: v.finite(&format!("{key}.offset_rad"), a.offset_rad)?,
-        rad_per_count: v.finite(&format!("{key}.rad_per_count"), a.rad_per_count)?,
-        min_counts: v.finite(&format!("{key}.min_counts"), a.min_counts)?,
-        max_counts: v.finite(&format!("{key}.max_counts"), a.max_counts)?,
+        offset_rad: v.range(
+            &k("offset_rad"),
+            a.offset_rad,
+            -MAX_ANGLE_SPAN_RAD,
+            MAX_ANGLE_SPAN_RAD,
+        )?,
+        rad_per_count: v.magnitude(&k("rad_per_count"), a.rad_per_count, 1e-12, 1.0)?,
+        min_counts: v.range(&k("min_counts"), a.min_counts, -MAX_COUNTS, MAX_COUNTS)?,
+        max_counts: v.range(&k("max_counts"), a.max_counts, -MAX_COUNTS, MAX_COUNTS)?,
     };
-    if c.rad_per_count == 0.0 {
-        return Err(v.invalid(&format!("{key}.rad_per_count"), "must not be 0"));
-    }
     if c.min_counts > c.max_counts {
-        return Err(v.invalid(&format!("{key}.max_counts"), "must be ≥ min_counts"));
+        return Err(v.invalid(&k("max_counts"), "must be ≥ min_counts"));
+    }
+    let span_rad = (c.max_counts - c.min_counts) * c.rad_per_count.abs();
+    if span_rad > MAX_ANGLE_SPAN_RAD {
+        return Err(v.invalid(
+            &k("rad_per_count"),
+            format!(
+                "the calibrated span (max_counts − min_counts) × |rad_per_count| is {span_rad:.3} rad, more than two turns ({MAX_ANGLE_SPAN_RAD:.3} rad)"
+            ),
+        ));
     }
     Ok(c)
 }
@@ -552,32 +577,46 @@ impl DaemonConfig {
                 ))
             }
         };
-        if t.udp_listen.parse::<std::net::SocketAddr>().is_err() {
-            return Err(v.invalid(
-                "tms.udp_listen",
-                format!("not HOST:PORT: {:?}", t.udp_listen),
-            ));
-        }
-        let cpm = v.finite("tms.counts_per_m", t.counts_per_m)?;
-        if cpm == 0.0 {
-            return Err(v.invalid("tms.counts_per_m", "must not be 0"));
-        }
-        let lr = [
-            v.finite("tms.length_range_m[0]", t.length_range_m[0])?,
-            v.finite("tms.length_range_m[1]", t.length_range_m[1])?,
-        ];
-        if !(lr[0] > 0.0 && lr[1] > lr[0]) {
+        socket_addr(&t.udp_listen, 0).map_err(|e| v.invalid("tms.udp_listen", e))?;
+        v.range(
+            "tms.serial_baud",
+            f64::from(t.serial_baud),
+            f64::from(MIN_BAUD),
+            f64::from(MAX_BAUD),
+        )?;
+        let cpm = v.magnitude("tms.counts_per_m", t.counts_per_m, 1.0, 1e7)?;
+        let lr = t.length_range_m;
+        if !(lr.iter().all(|x| x.is_finite())
+            && lr[0] > 0.0
+            && lr[1] > lr[0]
+            && lr[1] <= MAX_TETHER_M)
+        {
             return Err(v.invalid(
                 "tms.length_range_m",
-                "must be [min, max] with 0 < min < max",
+                format!("must be [min, max] with 0 < min < max ≤ {MAX_TETHER_M} m, got {lr:?}"),
             ));
         }
         for (i, c) in t.tension_coeffs.iter().enumerate() {
-            v.finite(&format!("tms.tension_coeffs[{i}]"), *c)?;
+            v.range(
+                &format!("tms.tension_coeffs[{i}]"),
+                *c,
+                -MAX_TENSION_COEFF,
+                MAX_TENSION_COEFF,
+            )?;
         }
         let tr = [
-            v.finite("tms.tension_raw_range[0]", t.tension_raw_range[0])?,
-            v.finite("tms.tension_raw_range[1]", t.tension_raw_range[1])?,
+            v.range(
+                "tms.tension_raw_range[0]",
+                t.tension_raw_range[0],
+                -MAX_COUNTS,
+                MAX_COUNTS,
+            )?,
+            v.range(
+                "tms.tension_raw_range[1]",
+                t.tension_raw_range[1],
+                -MAX_COUNTS,
+                MAX_COUNTS,
+            )?,
         ];
         if tr[1] < tr[0] {
             return Err(v.invalid("tms.tension_raw_range", "must be [min, max] with min ≤ max"));
@@ -585,7 +624,12 @@ impl DaemonConfig {
         let tms = TmsConfig {
             transport,
             tether: TetherCal {
-                length_zero_counts: v.finite("tms.length_zero_counts", t.length_zero_counts)?,
+                length_zero_counts: v.range(
+                    "tms.length_zero_counts",
+                    t.length_zero_counts,
+                    -MAX_COUNTS,
+                    MAX_COUNTS,
+                )?,
                 counts_per_m: cpm,
                 length_range_m: (lr[0], lr[1]),
                 tension_coeffs: t.tension_coeffs,
@@ -595,6 +639,15 @@ impl DaemonConfig {
             beta_o: axis(v, "tms.beta_o", "beta_o", &t.beta_o)?,
         };
         let a = r.adc;
+        if !I2C_ADDRESSES.contains(&a.address) {
+            return Err(v.invalid(
+                "adc.address",
+                format!(
+                    "must be a 7-bit I²C address 0x03..=0x77 (3..=119), got {} (0x{:02x})",
+                    a.address, a.address
+                ),
+            ));
+        }
         crate::sensors::adc::config_word(0, a.full_scale_v, 860)
             .map_err(|e| v.invalid("adc.full_scale_v", e.to_string()))?;
         crate::sensors::adc::config_word(0, 4.096, a.rate_sps)
@@ -716,6 +769,120 @@ mod tests {
         assert!(err("[sources]\nmax_age_gimbal_ms = 500.0\n")
             .contains("key `sources.max_age_gimbal_ms`"));
         assert!(err("[daemon]\nrate = 3\n").contains("rate"));
+    }
+
+    /// Every number of `[daemon]`, `[sources]`, `[mavlink]`, `[tms]`, `[adc]` has bounds:
+    /// each value here is out of them, and the error is one line naming its key.
+    #[test]
+    fn every_number_out_of_bounds_is_refused_naming_its_key() {
+        let axis = |k: &str, v: &str| {
+            let mut a = [
+                ("offset_rad", "0.0"),
+                ("rad_per_count", "0.0001"),
+                ("min_counts", "-100.0"),
+                ("max_counts", "100.0"),
+            ]
+            .map(|(a, b)| (a.to_string(), b.to_string()));
+            for e in a.iter_mut() {
+                if e.0 == k {
+                    e.1 = v.to_string();
+                }
+            }
+            a.iter()
+                .map(|(k, v)| format!("{k} = {v}\n"))
+                .collect::<String>()
+        };
+        // One case per line: `[section] key = value`, then `→ key` when the error names
+        // another key than `section.key`; `\n` separates two lines of one case.
+        const CASES: &str = r#"
+[daemon] output_rate_hz = 0.5
+[daemon] max_latency_ms = 1e9
+[daemon] gap_reset_ms = 1.0
+[daemon] status_interval_s = 0.0
+[daemon] log_interval_s = -1.0
+[sources] max_age_base_ms = 0.0
+[sources] max_age_attitude_ms = inf
+[mavlink] address = "udpin:0.0.0.0:99999"
+[mavlink] address = "udpout:127.0.0.1:0"
+[mavlink] address = "tcpout:127.0.0.1:70000"
+[mavlink] address = "serial:/dev/ttyS1:0"
+[mavlink] address = "udpin:nohost:14540"
+[mavlink] system_id = 0
+[mavlink] component_id = 0
+[mavlink] target_system = 0
+[mavlink] attitude_rate_hz = 1e6
+[mavlink] peer = "127.0.0.1:0"
+[mavlink] address = "udpout:127.0.0.1:9"\npeer = "127.0.0.1:9" → mavlink.peer
+[tms] udp_listen = "0.0.0.0:99999"
+[tms] serial_baud = 0
+[tms] serial_baud = 100000000
+[tms] length_range_m = [0.2, 1e9]
+[tms] length_range_m = [0.0, 10.0]
+[tms] counts_per_m = 1e-9
+[tms] counts_per_m = 1e12
+[tms] length_zero_counts = 1e15
+[tms] tension_coeffs = [0.0, 1e300, 0.0] → tms.tension_coeffs[1]
+[tms] tension_raw_range = [0.0, 1e300] → tms.tension_raw_range[1]
+[adc] address = 200
+[adc] address = 2
+[adc] full_scale_v = 5.0
+[adc] rate_sps = 0
+"#;
+        let axes: &[(&str, &str, &str)] = &[
+            ("tms.alpha_o", "offset_rad", "1e9"),
+            ("tms.beta_o", "rad_per_count", "5.0"),
+            ("tms.beta_o", "max_counts", "1e15"),
+            // 200 counts × 0.1 rad: a 20 rad calibrated span is no angle sensor.
+            ("tms.alpha_o", "rad_per_count", "0.1"),
+            ("adc.gimbal_a", "min_counts", "-1e15"),
+        ];
+        let cases = CASES
+            .lines()
+            .filter(|l| !l.is_empty())
+            .map(|l| {
+                let (section, rest) = l[1..].split_once("] ").unwrap();
+                let (line, key) = match rest.split_once(" → ") {
+                    Some((line, key)) => (line, key.to_string()),
+                    None => (
+                        rest,
+                        format!("{section}.{}", rest.split(" =").next().unwrap()),
+                    ),
+                };
+                (format!("[{section}]\n{}\n", line.replace("\\n", "\n")), key)
+            })
+            .chain(axes.iter().map(|(section, k, x)| {
+                let channel = if section.starts_with("adc") {
+                    "channel = 0\n"
+                } else {
+                    ""
+                };
+                (
+                    format!("[{section}]\n{channel}{}", axis(k, x)),
+                    format!("{section}.{k}"),
+                )
+            }));
+        let mut checked = 0;
+        for (text, key) in cases {
+            checked += 1;
+            let e = err(&text);
+            assert!(
+                e.starts_with("d.toml: key `") && e.contains(&format!("`{key}`")),
+                "{text}→ {e}"
+            );
+            assert_eq!(e.lines().count(), 1, "{e}");
+        }
+        assert_eq!(checked, 37);
+        // The bounds keep the shipped values and the test addresses.
+        for ok in [
+            "[mavlink]\naddress = \"udpin:127.0.0.1:0\"\npeer = \"127.0.0.1:14580\"\n",
+            "[mavlink]\naddress = \"udpout:localhost:14540\"\n",
+            "[mavlink]\naddress = \"serial:/dev/ttyS1:921600\"\n",
+            "[mavlink]\naddress = \"tcpout:127.0.0.1:5760\"\n",
+            "[adc]\naddress = 0x77\n",
+            "[tms]\nserial_baud = 921600\nlength_range_m = [0.05, 1000.0]\n",
+        ] {
+            assert!(Config::parse(ok, Path::new("d.toml")).is_ok(), "{ok}");
+        }
     }
 
     #[test]

@@ -18,6 +18,14 @@ use nalgebra::Vector3;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
+/// Largest angle std-dev in `[sensors]` (rad, about 29°): beyond it the linearised
+/// covariance means nothing (Table II's are 0.0005–0.026 rad).
+pub const MAX_SIGMA_RAD: f64 = 0.5;
+/// Largest tether length std-dev in `[sensors]` (m; Table II's is 0.003 m).
+pub const MAX_SIGMA_LENGTH_M: f64 = 1.0;
+/// Largest component of `[frame] base_offset_ned_m` (m): PX4's local frame is local.
+pub const MAX_BASE_OFFSET_M: f64 = 10_000.0;
+
 /// `[sensors]`: measurement noise (std-devs), defaults from the paper's Table II.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -169,10 +177,26 @@ impl Config {
         let sim = raw.sim.validate(&v)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
-            alpha_o_rad: v.positive("sensors.sigma_alpha_o_rad", s.sigma_alpha_o_rad)?,
-            beta_o_rad: v.positive("sensors.sigma_beta_o_rad", s.sigma_beta_o_rad)?,
-            beta_d_rad: v.positive("sensors.sigma_beta_d_rad", s.sigma_beta_d_rad)?,
-            length_m: v.positive("sensors.sigma_length_m", s.sigma_length_m)?,
+            alpha_o_rad: v.positive_max(
+                "sensors.sigma_alpha_o_rad",
+                s.sigma_alpha_o_rad,
+                MAX_SIGMA_RAD,
+            )?,
+            beta_o_rad: v.positive_max(
+                "sensors.sigma_beta_o_rad",
+                s.sigma_beta_o_rad,
+                MAX_SIGMA_RAD,
+            )?,
+            beta_d_rad: v.positive_max(
+                "sensors.sigma_beta_d_rad",
+                s.sigma_beta_d_rad,
+                MAX_SIGMA_RAD,
+            )?,
+            length_m: v.positive_max(
+                "sensors.sigma_length_m",
+                s.sigma_length_m,
+                MAX_SIGMA_LENGTH_M,
+            )?,
         };
         let e = &raw.estimator;
         let solve = SolveOptions {
@@ -194,7 +218,12 @@ impl Config {
         let f = &raw.frame;
         let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
         for (i, c) in f.base_offset_ned_m.iter().enumerate() {
-            v.finite(&format!("frame.base_offset_ned_m[{i}]"), *c)?;
+            v.range(
+                &format!("frame.base_offset_ned_m[{i}]"),
+                *c,
+                -MAX_BASE_OFFSET_M,
+                MAX_BASE_OFFSET_M,
+            )?;
         }
         let frame = BaseFrame {
             psi_rad: psi.to_radians(),
@@ -258,19 +287,57 @@ mod tests {
             .to_string();
         assert_eq!(
             e,
-            "cfg.toml: key `sensors.sigma_length_m`: must be > 0, got -0.1"
+            "cfg.toml: key `sensors.sigma_length_m`: must be > 0 and <= 1, got -0.1"
         );
         let e = parse("[sensors]\nsigma_length_m = nan\n")
             .unwrap_err()
             .to_string();
         assert_eq!(
             e,
-            "cfg.toml: key `sensors.sigma_length_m`: must be a finite number, got NaN"
+            "cfg.toml: key `sensors.sigma_length_m`: must be > 0 and <= 1, got NaN"
         );
         let e = parse("[estimator]\nmax_out_of_plane = 2.0\n")
             .unwrap_err()
             .to_string();
         assert!(e.contains("estimator.max_out_of_plane"), "{e}");
+    }
+
+    /// `[sensors]` and `[frame]` numbers have bounds: a σ of 1e155 rad made every
+    /// covariance NaN; an offset of 1e12 m is no base.
+    #[test]
+    fn sensor_sigmas_and_frame_numbers_out_of_bounds_name_their_key() {
+        for (text, key) in [
+            (
+                "[sensors]\nsigma_beta_d_rad = 1e155\n",
+                "sensors.sigma_beta_d_rad",
+            ),
+            (
+                "[sensors]\nsigma_alpha_o_rad = 2.0\n",
+                "sensors.sigma_alpha_o_rad",
+            ),
+            (
+                "[sensors]\nsigma_beta_o_rad = 0.0\n",
+                "sensors.sigma_beta_o_rad",
+            ),
+            (
+                "[sensors]\nsigma_length_m = 5.0\n",
+                "sensors.sigma_length_m",
+            ),
+            (
+                "[frame]\nbase_bearing_deg = 1e9\n",
+                "frame.base_bearing_deg",
+            ),
+            (
+                "[frame]\nbase_offset_ned_m = [0.0, 1e12, 0.0]\n",
+                "frame.base_offset_ned_m[1]",
+            ),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(
+                e.starts_with(&format!("cfg.toml: key `{key}`: ")),
+                "{text} → {e}"
+            );
+        }
     }
 
     #[test]

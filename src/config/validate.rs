@@ -97,6 +97,18 @@ impl<'a> Validator<'a> {
             Err(self.invalid(key, format!("must be > 0 and <= {hi}, got {x}")))
         }
     }
+    /// `x` if it is finite and its magnitude within `[lo, hi]` (a non-zero scale of
+    /// either sign, e.g. counts per metre).
+    pub fn magnitude(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if x.is_finite() && (lo..=hi).contains(&x.abs()) {
+            Ok(x)
+        } else {
+            Err(self.invalid(
+                key,
+                format!("its magnitude must be within [{lo}, {hi}], got {x}"),
+            ))
+        }
+    }
     /// `x` if it is finite and within `[lo, hi]`.
     pub fn range(&self, key: &str, x: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
         if x.is_finite() && (lo..=hi).contains(&x) {
@@ -128,5 +140,8 @@ mod tests {
         assert!(s.finite("x", f64::NAN).is_err());
         assert!(v.positive("x", -0.0).is_err());
         assert_eq!(v.range("x", 1.0, 0.0, 1.0).unwrap(), 1.0);
+        assert_eq!(v.magnitude("x", -2.0, 1.0, 3.0).unwrap(), -2.0);
+        assert!(v.magnitude("x", 0.5, 1.0, 3.0).is_err());
+        assert!(v.magnitude("x", f64::INFINITY, 1.0, f64::MAX).is_err());
     }
 }
