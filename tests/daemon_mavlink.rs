@@ -348,6 +348,11 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     );
     datagrams.push(format!("{}{short}", good(6))); // good + malformed in one datagram
     datagrams.push("x".repeat(300));
+    // Over 2048 bytes of good lines in one datagram: dropped whole, counted (it used to
+    // be cut at 2048 bytes silently, its first lines decoded and the rest lost).
+    let oversized: String = (100..170).map(good).collect();
+    assert!(oversized.len() > 2048);
+    datagrams.push(oversized);
     datagrams.extend((8..13).map(good));
     for d in &datagrams {
         tx.send_to(d.as_bytes(), to).await.unwrap();
@@ -361,6 +366,7 @@ async fn malformed_tms_lines_are_counted_and_survived() {
     assert_eq!(c.get(Counter::TmsBadChecksum), 1);
     assert_eq!(c.get(Counter::TmsMalformed), 2);
     assert_eq!(c.get(Counter::TmsOverlong), 1);
+    assert_eq!(c.get(Counter::TmsOversized), 1);
     // Every good line after the bad ones was decoded and reached assembly (no gimbal
     // reading exists here, so each is refused as stale_gimbal).
     assert_eq!(c.get(Counter::StaleGimbal), 11);

@@ -111,7 +111,7 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
     v["version"] = 7.into();
     let path = tmp("v7.json");
     std::fs::write(&path, v.to_string()).unwrap();
-    let e = gp::load_model(&path).unwrap_err().to_string();
+    let e = gp::load_model(&path, 1 << 20).unwrap_err().to_string();
     assert!(e.contains("version 7 is not supported"), "{e}");
     let e = pipeline_error(&Config::default(), Some(&path), None);
     assert!(e.contains("version 7"), "{e}");
@@ -170,4 +170,38 @@ fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
     assert!(e.contains("--gravity must be within"), "{e}");
     let e = config_error("[gp]\ngravity_mps2 = -3\n");
     assert!(e.contains("gp.gravity_mps2"), "{e}");
+}
+
+#[test]
+fn a_model_file_over_the_size_cap_is_refused_before_it_is_parsed() {
+    // A valid model, larger than a small cap: refused by size, naming the file and the cap.
+    let f = gp::synthetic_model(20, 3, KernelKind::Matern52);
+    let text = serde_json::to_string(&f).unwrap();
+    assert!(text.len() > 4096);
+    let path = tmp("big-model.json");
+    std::fs::write(&path, &text).unwrap();
+    let cfg = |max: usize, fallback: &str| {
+        let text = format!(
+            "[gp]\nmodel = {:?}\nmax_model_bytes = {max}\nfallback = \"{fallback}\"\n",
+            path.display().to_string()
+        );
+        Config::parse(&text, Path::new("cfg.toml")).unwrap()
+    };
+    let e = pipeline_error(&cfg(4096, "fail"), None, None);
+    assert!(
+        e.contains("big-model.json") && e.contains("max_model_bytes = 4096"),
+        "{e}"
+    );
+    // Not parsed: garbage of the same size says the same, not "not a tetherloc GP model".
+    let junk = tmp("big-junk.json");
+    std::fs::write(&junk, "x".repeat(5000)).unwrap();
+    let e = gp::load_model(&junk, 4096).unwrap_err().to_string();
+    assert!(
+        e.contains("max_model_bytes = 4096") && !e.contains("not a tetherloc"),
+        "{e}"
+    );
+    // Under the cap it loads; the cap has bounds.
+    assert!(pipeline_with_model(&cfg(text.len(), "fail"), None, None).is_ok());
+    let e = config_error("[gp]\nmax_model_bytes = 10\n");
+    assert!(e.contains("gp.max_model_bytes"), "{e}");
 }

@@ -36,7 +36,14 @@ pub struct RawGp {
     pub fallback: Fallback,
     /// Gravity where the drone flies (m/s²); a model trained at another gravity is refused.
     pub gravity_mps2: f64,
+    /// Largest model file read (bytes); a larger one is refused before it is parsed.
+    pub max_model_bytes: u64,
 }
+
+/// Default `[gp] max_model_bytes`: 8 MiB, about ten times a model of 500 inducing points.
+pub const DEFAULT_MAX_MODEL_BYTES: u64 = 8 << 20;
+/// Bounds of `[gp] max_model_bytes`: 1 KiB to 64 MiB (the service's `MemoryMax`).
+pub const MAX_MODEL_BYTES_RANGE: (u64, u64) = (1 << 10, 64 << 20);
 
 impl Default for RawGp {
     fn default() -> Self {
@@ -48,6 +55,7 @@ impl Default for RawGp {
             coverage_margin: g.coverage_margin,
             fallback: Fallback::CatenaryOnly,
             gravity_mps2: EARTH_GRAVITY_MPS2,
+            max_model_bytes: DEFAULT_MAX_MODEL_BYTES,
         }
     }
 }
@@ -63,6 +71,8 @@ pub struct GpConfig {
     pub fallback: Fallback,
     /// Gravity of the run (m/s²).
     pub gravity_mps2: f64,
+    /// Largest model file read (bytes).
+    pub max_model_bytes: u64,
 }
 
 impl Default for GpConfig {
@@ -88,6 +98,13 @@ impl GpConfig {
                 format!("must be within (0, 100] m/s², got {}", raw.gravity_mps2),
             ));
         }
+        let (lo, hi) = MAX_MODEL_BYTES_RANGE;
+        v.range(
+            "max_model_bytes",
+            raw.max_model_bytes as f64,
+            lo as f64,
+            hi as f64,
+        )?;
         if raw.s_max_m <= raw.s_min_m {
             return Err(invalid(
                 "s_max_m",
@@ -111,6 +128,7 @@ impl GpConfig {
             },
             fallback: raw.fallback,
             gravity_mps2: raw.gravity_mps2,
+            max_model_bytes: raw.max_model_bytes,
         })
     }
 }

@@ -88,6 +88,8 @@ enum Opened {
         tms: crate::config::daemon::TmsConfig,
         udp: Option<tokio::net::UdpSocket>,
         adc: crate::config::daemon::AdcConfig,
+        /// `[daemon] log_interval_s`, for the sources' rate-limited warnings.
+        log_interval_s: f64,
     },
 }
 
@@ -128,7 +130,12 @@ async fn open(source: Source, cfg: &Config) -> Result<Opened, DaemonError> {
                 ),
                 crate::config::daemon::TmsTransport::Serial { .. } => None,
             };
-            Opened::Hardware { tms, udp, adc }
+            Opened::Hardware {
+                tms,
+                udp,
+                adc,
+                log_interval_s: cfg.daemon.log_interval_s,
+            }
         }
     })
 }
@@ -168,12 +175,17 @@ fn spawn_source(
                 ..SourceTasks::default()
             }
         }
-        Opened::Hardware { tms, udp, adc } => {
+        Opened::Hardware {
+            tms,
+            udp,
+            adc,
+            log_interval_s,
+        } => {
             let (tx2, sd2) = (tx.clone(), sd.clone());
             SourceTasks {
                 hardware: vec![
-                    tokio::spawn(sources::run_tms(tms, udp, clock, tx, sd)),
-                    tokio::spawn(sources::run_adc(adc, clock, tx2, sd2)),
+                    tokio::spawn(sources::run_tms(tms, udp, log_interval_s, clock, tx, sd)),
+                    tokio::spawn(sources::run_adc(adc, log_interval_s, clock, tx2, sd2)),
                 ],
                 ..SourceTasks::default()
             }

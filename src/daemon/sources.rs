@@ -11,11 +11,11 @@
 
 use crate::config::daemon::{AdcConfig, TmsConfig, TmsTransport};
 use crate::daemon::i2c::I2cDev;
-use crate::daemon::runtime::{Clock, Input, ShutdownRx};
-use crate::estimator::assembly::{Counter, Reading};
+use crate::daemon::runtime::{Backoff, Clock, Input, ShutdownRx};
+use crate::estimator::assembly::{Counter, RateLimiter, Reading};
 use crate::estimator::frames::Gimbal;
 use crate::flightlog::LogRow;
-use crate::sensors::adc::read_channel;
+use crate::sensors::adc::{read_channel, I2cBus};
 use crate::sensors::tms::{self, TmsErrorKind, TmsFrame};
 use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
 use std::net::SocketAddr;
@@ -227,25 +227,78 @@ pub async fn bind_tms_udp(addr: &str) -> std::io::Result<tokio::net::UdpSocket> 
     tokio::net::UdpSocket::bind(addr).await
 }
 
+/// Largest TMS datagram (bytes): a datagram carries whole lines of at most
+/// [`tms::MAX_LINE`] bytes; a longer one is dropped whole and counted `tms_oversized`.
+pub const MAX_TMS_DATAGRAM: usize = 2048;
+
+/// Counts a failing TMS device or socket, logs it at most once per interval, and waits
+/// out the back-off (returns `false` on shutdown).
+async fn tms_trouble(
+    what: &str,
+    e: &std::io::Error,
+    backoff: &mut Backoff,
+    log: &mut RateLimiter,
+    clock: Clock,
+    tx: &mpsc::Sender<Input>,
+    shutdown: &mut ShutdownRx,
+) -> bool {
+    let wait = backoff.next_delay();
+    if let Some(n) = log.check(Counter::TmsIoError, clock.now_s()) {
+        tracing::warn!("tms {what}: {e}; retrying in {wait:?} ({n} more suppressed)");
+    }
+    if tx.send(Input::Bad(Counter::TmsIoError)).await.is_err() {
+        return false;
+    }
+    tokio::select! {
+        _ = shutdown.wait() => false,
+        _ = tokio::time::sleep(wait) => true,
+    }
+}
+
 /// Runs the TMS source until shutdown. `udp` is the bound socket for the UDP transport.
+/// A datagram over [`MAX_TMS_DATAGRAM`] is dropped (`tms_oversized`); socket and serial
+/// errors are counted (`tms_io_error`), retried with [`device_backoff`] and logged at
+/// most once per `log_interval_s`.
 pub async fn run_tms(
     cal: TmsConfig,
     udp: Option<tokio::net::UdpSocket>,
+    log_interval_s: f64,
     clock: Clock,
     tx: mpsc::Sender<Input>,
     mut shutdown: ShutdownRx,
 ) {
     let mut buf = Vec::with_capacity(2 * tms::MAX_LINE);
     let mut out = Vec::new();
-    let mut chunk = vec![0u8; 2048];
+    // One byte more than the largest datagram, so a longer one shows as too long.
+    let mut chunk = vec![0u8; MAX_TMS_DATAGRAM + 1];
+    let mut backoff = device_backoff();
+    let mut log = RateLimiter::new(log_interval_s);
     match (&cal.transport, udp) {
-        (TmsTransport::Udp(_), Some(sock)) => loop {
-            let n = tokio::select! {
+        (TmsTransport::Udp(addr), Some(sock)) => loop {
+            let r = tokio::select! {
                 _ = shutdown.wait() => return,
-                r = sock.recv_from(&mut chunk) => match r {
-                    Ok((n, _from)) => n,
-                    Err(e) => { tracing::warn!("tms udp: {e}"); continue }
-                },
+                r = sock.recv_from(&mut chunk) => r,
+            };
+            let n = match r {
+                Ok((n, _)) if n > MAX_TMS_DATAGRAM => {
+                    if tx.send(Input::Bad(Counter::TmsOversized)).await.is_err() {
+                        return;
+                    }
+                    continue;
+                }
+                Ok((n, _from)) => {
+                    backoff.reset();
+                    n
+                }
+                Err(e) => {
+                    let what = format!("udp {addr}");
+                    if !tms_trouble(&what, &e, &mut backoff, &mut log, clock, &tx, &mut shutdown)
+                        .await
+                    {
+                        return;
+                    }
+                    continue;
+                }
             };
             let t = clock.now_s();
             buf.extend_from_slice(&chunk[..n]);
@@ -261,27 +314,29 @@ pub async fn run_tms(
             }
         },
         (TmsTransport::Serial { device, baud }, _) => loop {
-            let port = tokio_serial_open(device, *baud);
-            let mut port = match port {
+            let what = format!("serial {}", device.display());
+            let mut port = match tokio_serial_open(device, *baud) {
                 Ok(p) => p,
                 Err(e) => {
-                    tracing::warn!("tms serial {}: {e}; retrying in 1 s", device.display());
-                    tokio::select! {
-                        _ = shutdown.wait() => return,
-                        _ = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                    if !tms_trouble(&what, &e, &mut backoff, &mut log, clock, &tx, &mut shutdown)
+                        .await
+                    {
+                        return;
                     }
+                    continue;
                 }
             };
             buf.clear();
-            loop {
+            let e = loop {
                 let n = tokio::select! {
                     _ = shutdown.wait() => return,
                     r = port.read(&mut chunk) => match r {
-                        Ok(0) => break,
+                        Ok(0) => break std::io::Error::from(std::io::ErrorKind::UnexpectedEof),
                         Ok(n) => n,
-                        Err(e) => { tracing::warn!("tms serial {}: {e}", device.display()); break }
+                        Err(e) => break e,
                     },
                 };
+                backoff.reset();
                 let t = clock.now_s();
                 buf.extend_from_slice(&chunk[..n]);
                 drain_lines(&mut buf, &cal, t, &mut out);
@@ -290,6 +345,9 @@ pub async fn run_tms(
                         return;
                     }
                 }
+            };
+            if !tms_trouble(&what, &e, &mut backoff, &mut log, clock, &tx, &mut shutdown).await {
+                return;
             }
         },
         (TmsTransport::Udp(a), None) => tracing::error!("tms udp {a}: socket not bound"),
@@ -330,75 +388,161 @@ fn tokio_serial_open(
     Ok(r)
 }
 
-/// Runs the ADC scan loop on a blocking thread until shutdown; each scan of the mapped
-/// channels becomes a gimbal reading stamped at the scan's midpoint.
-pub async fn run_adc(cfg: AdcConfig, clock: Clock, tx: mpsc::Sender<Input>, shutdown: ShutdownRx) {
+/// What the ADC scan loop needs around it: the daemon's is the i2c-dev device, the
+/// thread's sleep, the daemon clock and the estimator's channel ([`run_adc`]); a test's
+/// is a fake bus and a fake clock.
+pub trait AdcWorld {
+    /// The opened device.
+    type Bus: I2cBus;
+    /// Opens the device.
+    fn open(&mut self) -> std::io::Result<Self::Bus>;
+    /// Sleeps (blocking).
+    fn sleep(&mut self, d: Duration);
+    /// The daemon clock (s).
+    fn now_s(&self) -> f64;
+    /// Whether shutdown was triggered.
+    fn stopped(&self) -> bool;
+    /// Hands an input to the estimator; `false` once it is gone.
+    fn send(&mut self, input: Input) -> bool;
+}
+
+/// Back-off of a failing device: 10 ms after the first error, doubling to 1 s.
+pub fn device_backoff() -> Backoff {
+    Backoff::new(Duration::from_millis(10), Duration::from_secs(1))
+}
+
+/// Sleeps `d` in slices of at most 50 ms, returning early on shutdown.
+fn pause<W: AdcWorld>(w: &mut W, d: Duration) {
+    let mut left = d;
+    while !left.is_zero() && !w.stopped() {
+        let s = left.min(Duration::from_millis(50));
+        w.sleep(s);
+        left -= s;
+    }
+}
+
+/// The ADC scan loop until shutdown: each scan of the mapped channels becomes a gimbal
+/// reading stamped at the scan's midpoint. A device that fails to open or to convert is
+/// counted (`adc_io_error`), reopened after an exponential back-off ([`device_backoff`])
+/// and logged at most once per `log_interval_s`.
+pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
+    let mut dev: Option<W::Bus> = None;
+    let mut counts = vec![0i16; cfg.scan.axes.len()];
+    let mut backoff = device_backoff();
+    let mut log = RateLimiter::new(log_interval_s);
+    while !w.stopped() {
+        let t0 = match scan_once(cfg, &mut dev, &mut counts, w) {
+            Ok(t0) => t0,
+            Err(e) => {
+                dev = None;
+                let wait = backoff.next_delay();
+                if let Some(n) = log.check(Counter::AdcIoError, w.now_s()) {
+                    tracing::warn!(
+                        "adc {}: {e}; reopening in {wait:?} ({n} more suppressed)",
+                        cfg.device.display()
+                    );
+                }
+                if !w.send(Input::Bad(Counter::AdcIoError)) {
+                    return;
+                }
+                pause(w, wait);
+                continue;
+            }
+        };
+        backoff.reset();
+        let t_s = 0.5 * (t0 + w.now_s());
+        let input = match cfg.scan.calibrate(&counts) {
+            Ok(a) => match (a.gimbal_a_rad, a.gimbal_b_rad) {
+                (Some(a_rad), Some(b_rad)) => Input::Reading(Reading::Gimbal {
+                    t_s,
+                    gimbal: Gimbal { a_rad, b_rad },
+                }),
+                _ => Input::Bad(Counter::AdcUnmapped),
+            },
+            Err(_) => Input::Bad(Counter::AdcOutOfRange),
+        };
+        if !w.send(input) {
+            return;
+        }
+    }
+}
+
+/// One scan of the mapped channels into `counts`, opening the device first when `dev` is
+/// `None`: its start time (s), or the error of the open or of any conversion.
+fn scan_once<W: AdcWorld>(
+    cfg: &AdcConfig,
+    dev: &mut Option<W::Bus>,
+    counts: &mut [i16],
+    w: &mut W,
+) -> std::io::Result<f64> {
+    let d = match dev {
+        Some(d) => d,
+        None => dev.insert(w.open()?),
+    };
+    let t0 = w.now_s();
+    let mut failed = None;
+    for (i, (ch, _)) in cfg.scan.axes.iter().enumerate() {
+        let mut sleep = |t| w.sleep(t);
+        match read_channel(d, *ch, cfg.full_scale_v, cfg.rate_sps, &mut sleep) {
+            Ok(c) => counts[i] = c,
+            Err(e) => failed = Some(e),
+        }
+    }
+    failed.map_or(Ok(t0), Err)
+}
+
+/// The daemon's ADC world: the i2c-dev device, the thread's sleep, the daemon clock.
+struct DeviceAdc {
+    /// `[adc] device`, `address`.
+    cfg: AdcConfig,
+    /// The daemon clock.
+    clock: Clock,
+    /// The estimator's channel.
+    tx: mpsc::Sender<Input>,
+    /// Shutdown.
+    shutdown: ShutdownRx,
+}
+
+impl AdcWorld for DeviceAdc {
+    type Bus = I2cDev;
+    fn open(&mut self) -> std::io::Result<I2cDev> {
+        I2cDev::open(&self.cfg.device, self.cfg.address)
+    }
+    fn sleep(&mut self, d: Duration) {
+        std::thread::sleep(d);
+    }
+    fn now_s(&self) -> f64 {
+        self.clock.now_s()
+    }
+    fn stopped(&self) -> bool {
+        self.shutdown.is_set()
+    }
+    fn send(&mut self, input: Input) -> bool {
+        self.tx.blocking_send(input).is_ok()
+    }
+}
+
+/// Runs the ADC scan loop ([`scan_adc`]) on a blocking thread until shutdown.
+pub async fn run_adc(
+    cfg: AdcConfig,
+    log_interval_s: f64,
+    clock: Clock,
+    tx: mpsc::Sender<Input>,
+    shutdown: ShutdownRx,
+) {
     // A plain thread rather than spawn_blocking: it lives as long as the daemon (and a
     // blocking task would stop tokio's paused test clock from auto-advancing).
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
-    let body = move || {
-        let mut dev: Option<I2cDev> = None;
-        let mut counts = vec![0i16; cfg.scan.axes.len()];
-        while !shutdown.is_set() {
-            let d = match &mut dev {
-                Some(d) => d,
-                None => match I2cDev::open(&cfg.device, cfg.address) {
-                    Ok(d) => dev.insert(d),
-                    Err(e) => {
-                        tracing::warn!("adc {}: {e}; retrying in 1 s", cfg.device.display());
-                        let _ = tx.blocking_send(Input::Bad(Counter::AdcIoError));
-                        // Retry after 1 s, checking for shutdown every 50 ms.
-                        for _ in 0..20 {
-                            if shutdown.is_set() {
-                                return;
-                            }
-                            std::thread::sleep(Duration::from_millis(50));
-                        }
-                        continue;
-                    }
-                },
-            };
-            let t0 = clock.now_s();
-            let mut failed = false;
-            for (i, (ch, _)) in cfg.scan.axes.iter().enumerate() {
-                match read_channel(
-                    d,
-                    *ch,
-                    cfg.full_scale_v,
-                    cfg.rate_sps,
-                    &mut std::thread::sleep,
-                ) {
-                    Ok(c) => counts[i] = c,
-                    Err(_) => failed = true,
-                }
-            }
-            if failed {
-                dev = None;
-                if tx.blocking_send(Input::Bad(Counter::AdcIoError)).is_err() {
-                    return;
-                }
-                continue;
-            }
-            let t_s = 0.5 * (t0 + clock.now_s());
-            let input = match cfg.scan.calibrate(&counts) {
-                Ok(a) => match (a.gimbal_a_rad, a.gimbal_b_rad) {
-                    (Some(a_rad), Some(b_rad)) => Input::Reading(Reading::Gimbal {
-                        t_s,
-                        gimbal: Gimbal { a_rad, b_rad },
-                    }),
-                    _ => Input::Bad(Counter::AdcUnmapped),
-                },
-                Err(_) => Input::Bad(Counter::AdcOutOfRange),
-            };
-            if tx.blocking_send(input).is_err() {
-                return;
-            }
-        }
+    let mut world = DeviceAdc {
+        cfg: cfg.clone(),
+        clock,
+        tx,
+        shutdown,
     };
     let spawned = std::thread::Builder::new()
         .name("adc".into())
         .spawn(move || {
-            body();
+            scan_adc(&cfg, log_interval_s, &mut world);
             let _ = done_tx.send(());
         });
     match spawned {
@@ -488,6 +632,78 @@ mod tests {
             }
         );
         assert!("1.5".parse::<Outage>().is_err());
+    }
+
+    /// A bus that opens but whose conversions always fail (a device unplugged after
+    /// open, or a wrong address), on a fake clock: no real time passes.
+    struct FailingBus {
+        /// Fake time (s), advanced by every sleep.
+        t_s: f64,
+        /// Devices opened.
+        opens: usize,
+        /// Fake time of every `adc_io_error` sent (s).
+        errors_s: Vec<f64>,
+    }
+
+    struct Broken;
+
+    impl I2cBus for Broken {
+        fn write(&mut self, _: &[u8]) -> std::io::Result<()> {
+            Ok(())
+        }
+        fn read(&mut self, _: &mut [u8]) -> std::io::Result<()> {
+            Err(std::io::Error::from_raw_os_error(libc::EREMOTEIO))
+        }
+    }
+
+    impl AdcWorld for FailingBus {
+        type Bus = Broken;
+        fn open(&mut self) -> std::io::Result<Broken> {
+            self.opens += 1;
+            Ok(Broken)
+        }
+        fn sleep(&mut self, d: Duration) {
+            self.t_s += d.as_secs_f64();
+        }
+        fn now_s(&self) -> f64 {
+            self.t_s
+        }
+        fn stopped(&self) -> bool {
+            self.t_s >= 10.0
+        }
+        fn send(&mut self, input: Input) -> bool {
+            if input == Input::Bad(Counter::AdcIoError) {
+                self.errors_s.push(self.t_s);
+            }
+            true
+        }
+    }
+
+    #[test]
+    fn a_failing_adc_is_reopened_with_exponential_back_off() {
+        let cfg = crate::config::Config::default().daemon.adc;
+        let mut w = FailingBus {
+            t_s: 0.0,
+            opens: 0,
+            errors_s: vec![],
+        };
+        scan_adc(&cfg, 5.0, &mut w);
+        // 10 s of a failing device: reopened after 10 ms, 20 ms, … 640 ms, then once a
+        // second. Without the back-off it was reopened after every failed conversion
+        // (about 4000 times here, 80 000 a second on the real bus).
+        assert!((14..=18).contains(&w.opens), "{} opens in 10 s", w.opens);
+        assert_eq!(w.errors_s.len(), w.opens);
+        // The gaps between failures: the back-off plus one conversion (~2.4 ms).
+        let gaps_ms: Vec<u64> = w
+            .errors_s
+            .windows(2)
+            .map(|p| ((p[1] - p[0]) * 100.0).floor() as u64 * 10)
+            .collect();
+        assert_eq!(
+            gaps_ms[..9],
+            [10, 20, 40, 80, 160, 320, 640, 1000, 1000],
+            "{gaps_ms:?}"
+        );
     }
 
     #[test]

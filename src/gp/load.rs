@@ -13,20 +13,45 @@ use crate::gp::model::{is_valid_gravity, GpError};
 use crate::gp::predict::{Gate, GpModel};
 use std::path::Path;
 
-/// Reads, validates and factorises a model file.
-pub fn load_model(path: &Path) -> Result<GpModel, GpError> {
-    let text = std::fs::read_to_string(path).map_err(|source| GpError::Io {
+/// Reads, validates and factorises a model file of at most `max_bytes` (`[gp]
+/// max_model_bytes`): a larger one is refused before anything is parsed, by its size and
+/// by reading no more than the cap (a file that grows, or a device, is no way around it).
+pub fn load_model(path: &Path, max_bytes: u64) -> Result<GpModel, GpError> {
+    use std::io::Read;
+    let io = |source| GpError::Io {
         path: path.to_path_buf(),
         source,
+    };
+    let too_large = |bytes| GpError::TooLarge {
+        path: path.to_path_buf(),
+        bytes,
+        max_bytes,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    if len > max_bytes {
+        return Err(too_large(len));
+    }
+    let mut bytes = Vec::new();
+    file.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(too_large(bytes.len() as u64));
+    }
+    let text = String::from_utf8(bytes).map_err(|e| GpError::Parse {
+        name: path.display().to_string(),
+        message: format!("not UTF-8: {e}"),
     })?;
     GpModel::from_json(&text, &path.display().to_string())
 }
 
 impl GpCorrector {
-    /// Loads `path`, refuses it when it was trained at another gravity than
-    /// `gravity_mps2`, and wraps it as [`GpCorrector::new`] does.
+    /// Loads `path` (at most the default `[gp] max_model_bytes`), refuses it when it was
+    /// trained at another gravity than `gravity_mps2`, and wraps it as
+    /// [`GpCorrector::new`] does.
     pub fn load(path: &Path, gate: Gate, gravity_mps2: f64) -> Result<GpCorrector, GpError> {
-        let model = load_model(path)?;
+        let model = load_model(path, crate::config::gp::DEFAULT_MAX_MODEL_BYTES)?;
         model.check_gravity(gravity_mps2, &path.display().to_string())?;
         Ok(GpCorrector::new(model, gate))
     }
@@ -111,7 +136,7 @@ pub fn pipeline_and_use(
         (None, Some(p)) => (p.as_path(), false),
         (None, None) => return Ok((pipe, GpUse::Off)),
     };
-    let loaded = match load_model(path) {
+    let loaded = match load_model(path, cfg.gp.max_model_bytes) {
         Ok(m) => m,
         Err(e) if !explicit && cfg.gp.fallback == Fallback::CatenaryOnly => {
             tracing::warn!("GP model refused, running catenary-only: {e}");

@@ -56,6 +56,16 @@ pub enum GpError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// The file is larger than `[gp] max_model_bytes`: not read, not parsed.
+    #[error("{path}: {bytes} bytes or more, larger than [gp] max_model_bytes = {max_bytes}")]
+    TooLarge {
+        /// The model file.
+        path: PathBuf,
+        /// Its size as far as it was looked at (bytes).
+        bytes: u64,
+        /// The cap (bytes).
+        max_bytes: u64,
+    },
     /// The file is not valid JSON or does not match the documented layout.
     #[error("{name}: not a tetherloc GP model: {message}")]
     Parse {
