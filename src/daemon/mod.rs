@@ -5,10 +5,10 @@
 //! start-up: the MAVLink link to PX4 ([`mavlink`]) or the dry-run printer ([`sinks`]).
 //! What runs is decided once, in the [`Plan`]; [`start`] only wires it.
 //!
-//! Shutdown: one signal (SIGTERM, SIGINT, SIGHUP, SIGQUIT, or the end of a finite source such as a
-//! simulated flight) stops the sources; the estimator drains its queue and ends when the
-//! last input sender is gone; the sink then drains and ends. Everything is joined, so the
-//! last estimate is printed/sent.
+//! Shutdown: one signal (SIGTERM, SIGINT, SIGHUP, SIGQUIT, or the end of a finite source
+//! such as a simulated flight) stops the sources; the estimator drains its queue and ends
+//! when the last input sender is gone; the sink then drains and ends. Everything is
+//! joined, so the last estimate is printed/sent.
 //!
 //! Time: every reading is stamped on the daemon [`Clock`] when it arrives (a monotonic
 //! clock starting at process start); MAVLink `usec` and our TIMESYNC answers use the same
@@ -436,9 +436,8 @@ pub async fn run(
 
 /// The signals that stop the daemon cleanly, by name: SIGTERM (systemd), SIGINT (Ctrl-C),
 /// SIGHUP (the terminal or session went away) and SIGQUIT. Left to their default action,
-/// SIGHUP and SIGQUIT would kill the process without `STOPPING=1` or the last message, and
-/// systemd counts a death by SIGHUP as a clean exit, so `Restart=on-failure` would not
-/// bring it back.
+/// SIGHUP and SIGQUIT would kill the process without `STOPPING=1` or the last message
+/// (and systemd counts a death by SIGHUP as a clean exit anyway).
 const STOP_SIGNALS: [(tokio::signal::unix::SignalKind, &str); 4] = [
     (tokio::signal::unix::SignalKind::terminate(), "SIGTERM"),
     (tokio::signal::unix::SignalKind::interrupt(), "SIGINT"),
