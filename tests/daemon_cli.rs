@@ -59,15 +59,21 @@ fn config_errors_exit_78_and_name_the_key() {
     assert_eq!(out.status.code(), Some(78));
 }
 
+/// `tetherloc run --sim --dry-run ARGS` running, its estimates on a pipe, `RUST_LOG=log`.
+fn spawn_sim_dry_run(args: &[&str], log: &str, stderr: Stdio) -> std::process::Child {
+    bin()
+        .args(["run", "--sim", "--dry-run"])
+        .args(args)
+        .env("RUST_LOG", log)
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
 #[test]
 fn dry_run_prints_estimates_and_sigterm_stops_it() {
-    let mut child = bin()
-        .args(["run", "--sim", "--dry-run", "--format", "json"])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_sim_dry_run(&["--format", "json"], "warn", Stdio::null());
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let first = lines.next().unwrap().unwrap();
     let v: serde_json::Value = serde_json::from_str(&first).unwrap();
@@ -83,21 +89,7 @@ fn dry_run_prints_estimates_and_sigterm_stops_it() {
         assert!(v.get(k).is_some(), "{k} missing in {first}");
     }
     let t = Instant::now();
-    // SAFETY: sending a signal to our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let mut status = None;
-    while t.elapsed() < Duration::from_secs(5) {
-        if let Some(s) = child.try_wait().unwrap() {
-            status = Some(s);
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let Some(status) = status else {
-        let _ = child.kill();
-        let _ = child.wait();
-        panic!("no exit 5 s after SIGTERM");
-    };
+    let status = signal_and_wait(&mut child, libc::SIGTERM);
     eprintln!("exited {:?} after SIGTERM", t.elapsed());
     assert!(status.success(), "{status}");
 }
@@ -357,16 +349,28 @@ fn systemd_notifications_ready_status_watchdog_stopping() {
     assert_eq!(got[0], "READY=1", "{got:?}");
 }
 
+/// Sends `signal` to `child` and waits for its exit, at most 5 s (then kills it and fails).
+fn signal_and_wait(child: &mut std::process::Child, signal: i32) -> std::process::ExitStatus {
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, signal) };
+    let t = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t.elapsed() > Duration::from_secs(5) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no exit 5 s after signal {signal}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 /// Sends `signal` to a running `run --sim --dry-run` once it prints, and returns its exit
 /// status and standard error.
 fn stop_with(signal: i32) -> (std::process::ExitStatus, String) {
-    let mut child = bin()
-        .args(["run", "--sim", "--dry-run"])
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_sim_dry_run(&[], "info", Stdio::piped());
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     assert!(lines.next().unwrap().is_ok());
     let mut stderr = child.stderr.take().unwrap();
@@ -375,20 +379,7 @@ fn stop_with(signal: i32) -> (std::process::ExitStatus, String) {
         let _ = std::io::Read::read_to_string(&mut stderr, &mut s);
         s
     });
-    // SAFETY: sending a signal to our own child.
-    unsafe { libc::kill(child.id() as i32, signal) };
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t.elapsed() > Duration::from_secs(5) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("no exit 5 s after signal {signal}");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let status = signal_and_wait(&mut child, signal);
     // Drain stdout so the child never blocks on a full pipe (it has exited already).
     for _ in lines {}
     (status, reader.join().unwrap())
