@@ -59,15 +59,21 @@ fn config_errors_exit_78_and_name_the_key() {
     assert_eq!(out.status.code(), Some(78));
 }
 
+/// `tetherloc run --sim --dry-run ARGS` running, its estimates on a pipe, `RUST_LOG=log`.
+fn spawn_sim_dry_run(args: &[&str], log: &str, stderr: Stdio) -> std::process::Child {
+    bin()
+        .args(["run", "--sim", "--dry-run"])
+        .args(args)
+        .env("RUST_LOG", log)
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
 #[test]
 fn dry_run_prints_estimates_and_sigterm_stops_it() {
-    let mut child = bin()
-        .args(["run", "--sim", "--dry-run", "--format", "json"])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_sim_dry_run(&["--format", "json"], "warn", Stdio::null());
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let first = lines.next().unwrap().unwrap();
     let v: serde_json::Value = serde_json::from_str(&first).unwrap();
@@ -83,21 +89,7 @@ fn dry_run_prints_estimates_and_sigterm_stops_it() {
         assert!(v.get(k).is_some(), "{k} missing in {first}");
     }
     let t = Instant::now();
-    // SAFETY: sending a signal to our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let mut status = None;
-    while t.elapsed() < Duration::from_secs(5) {
-        if let Some(s) = child.try_wait().unwrap() {
-            status = Some(s);
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let Some(status) = status else {
-        let _ = child.kill();
-        let _ = child.wait();
-        panic!("no exit 5 s after SIGTERM");
-    };
+    let status = signal_and_wait(&mut child, libc::SIGTERM);
     eprintln!("exited {:?} after SIGTERM", t.elapsed());
     assert!(status.success(), "{status}");
 }
@@ -382,4 +374,90 @@ fn pace_zero_delivers_every_estimate_of_a_recorded_source() {
     assert!(printed > 2000, "{printed} lines");
     assert_eq!(count("estimates"), printed, "{summary}");
     assert_eq!(count("output_queue_full"), 0, "{summary}");
+}
+
+/// Sends `signal` to `child` and waits for its exit, at most 5 s (then kills it and fails).
+fn signal_and_wait(child: &mut std::process::Child, signal: i32) -> std::process::ExitStatus {
+    // SAFETY: sending a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, signal) };
+    let t = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t.elapsed() > Duration::from_secs(5) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no exit 5 s after signal {signal}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Sends `signal` to a running `run --sim --dry-run` once it prints, and returns its exit
+/// status and standard error.
+fn stop_with(signal: i32) -> (std::process::ExitStatus, String) {
+    let mut child = spawn_sim_dry_run(&[], "info", Stdio::piped());
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    assert!(lines.next().unwrap().is_ok());
+    let mut stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut s);
+        s
+    });
+    let status = signal_and_wait(&mut child, signal);
+    // Drain stdout so the child never blocks on a full pipe (it has exited already).
+    for _ in lines {}
+    (status, reader.join().unwrap())
+}
+
+#[test]
+fn sighup_and_sigquit_stop_cleanly_like_sigterm() {
+    use std::os::unix::process::ExitStatusExt;
+    for (signal, name) in [
+        (libc::SIGTERM, "SIGTERM"),
+        (libc::SIGHUP, "SIGHUP"),
+        (libc::SIGQUIT, "SIGQUIT"),
+    ] {
+        let (status, err) = stop_with(signal);
+        assert_eq!(status.signal(), None, "{name}: died by signal: {err}");
+        assert_eq!(status.code(), Some(0), "{name}: {err}");
+        assert!(
+            err.contains(&format!("{name}: shutting down")),
+            "{name}: {err}"
+        );
+        let last = err.lines().last().unwrap_or_default();
+        assert!(
+            last.contains("stopped: ") && last.contains("printed="),
+            "{name}: {last}"
+        );
+    }
+}
+
+#[test]
+fn an_impossible_mavlink_port_exits_78_instead_of_retrying() {
+    // Not a dry run: the link is used. Before, this ran the whole flight with the link
+    // retrying a bind that cannot succeed, and exited 0.
+    let cfg = temp_file(
+        "port.toml",
+        "[mavlink]\naddress = \"udpin:0.0.0.0:99999\"\n",
+    );
+    let flight = ["run", "--sim", "--pace", "0", "--laps", "0.05"];
+    let from_file = bin()
+        .args(["--config", cfg.to_str().unwrap()])
+        .args(flight)
+        .output()
+        .unwrap();
+    let from_flag = bin()
+        .args(flight)
+        .args(["--mavlink", "udpin:0.0.0.0:99999"])
+        .output()
+        .unwrap();
+    for (out, names) in [(from_file, "mavlink.address"), (from_flag, "--mavlink")] {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(78), "{err}");
+        assert!(err.contains(names) && err.contains("99999"), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    }
 }

@@ -5,10 +5,10 @@
 //! start-up: the MAVLink link to PX4 ([`mavlink`]) or the dry-run printer ([`sinks`]).
 //! What runs is decided once, in the [`Plan`]; [`start`] only wires it.
 //!
-//! Shutdown: one signal (SIGTERM, SIGINT, or the end of a finite source such as a
-//! simulated flight) stops the sources; the estimator drains its queue and ends when the
-//! last input sender is gone; the sink then drains and ends. Everything is joined, so the
-//! last estimate is printed/sent.
+//! Shutdown: one signal (SIGTERM, SIGINT, SIGHUP, SIGQUIT, or the end of a finite source
+//! such as a simulated flight) stops the sources; the estimator drains its queue and ends
+//! when the last input sender is gone; the sink then drains and ends. Everything is
+//! joined, so the last estimate is printed/sent.
 //!
 //! Time: every reading is stamped on the daemon [`Clock`] when it arrives (a monotonic
 //! clock starting at process start); MAVLink `usec` and our TIMESYNC answers use the same
@@ -25,6 +25,7 @@ pub mod plan;
 pub mod runtime;
 pub mod sinks;
 pub mod sources;
+pub mod transport;
 
 pub use plan::{Plan, Sink, Source};
 pub use runtime::{
@@ -56,6 +57,8 @@ pub struct Running {
     pub shutdown: Shutdown,
     /// The TMS UDP socket's address, when that source runs (tests send to it).
     pub tms_addr: Option<SocketAddr>,
+    /// The MAVLink link's UDP socket's address, when it is UDP (tests send to a `udpin`).
+    pub mavlink_addr: Option<SocketAddr>,
     /// The daemon's clock (the benchmark measures latency on it).
     pub clock: Clock,
     /// Resolves when the pipeline has stopped.
@@ -85,6 +88,8 @@ enum Opened {
         tms: crate::config::daemon::TmsConfig,
         udp: Option<tokio::net::UdpSocket>,
         adc: crate::config::daemon::AdcConfig,
+        /// `[daemon] log_interval_s`, for the sources' rate-limited warnings.
+        log_interval_s: f64,
     },
 }
 
@@ -125,7 +130,12 @@ async fn open(source: Source, cfg: &Config) -> Result<Opened, DaemonError> {
                 ),
                 crate::config::daemon::TmsTransport::Serial { .. } => None,
             };
-            Opened::Hardware { tms, udp, adc }
+            Opened::Hardware {
+                tms,
+                udp,
+                adc,
+                log_interval_s: cfg.daemon.log_interval_s,
+            }
         }
     })
 }
@@ -165,12 +175,17 @@ fn spawn_source(
                 ..SourceTasks::default()
             }
         }
-        Opened::Hardware { tms, udp, adc } => {
+        Opened::Hardware {
+            tms,
+            udp,
+            adc,
+            log_interval_s,
+        } => {
             let (tx2, sd2) = (tx.clone(), sd.clone());
             SourceTasks {
                 hardware: vec![
-                    tokio::spawn(sources::run_tms(tms, udp, clock, tx, sd)),
-                    tokio::spawn(sources::run_adc(adc, clock, tx2, sd2)),
+                    tokio::spawn(sources::run_tms(tms, udp, log_interval_s, clock, tx, sd)),
+                    tokio::spawn(sources::run_adc(adc, log_interval_s, clock, tx2, sd2)),
                 ],
                 ..SourceTasks::default()
             }
@@ -212,6 +227,22 @@ pub async fn start(
     );
     let delivery = plan.source.delivery();
     let opened = open(plan.source, &cfg).await?;
+    // The link's UDP socket is bound now, so an address that cannot be bound stops the
+    // start instead of being retried for ever.
+    let link_params = match &plan.sink {
+        Sink::Mavlink(p) => Some(p),
+        Sink::DryRun { attitude_link, .. } => attitude_link.as_ref(),
+    };
+    let udp = match link_params {
+        Some(p) => transport::bind_udp(&p.mavlink)
+            .await
+            .map_err(|source| DaemonError::Io {
+                context: format!("mavlink {}", p.mavlink.address),
+                source,
+            })?,
+        None => None,
+    };
+    let mavlink_addr = udp.as_ref().and_then(|s| s.local_addr().ok());
     let tms_addr = match &opened {
         Opened::Hardware { udp: Some(s), .. } => sources::local_addr(s),
         _ => None,
@@ -255,6 +286,7 @@ pub async fn start(
             listener = attitude_link.map(|p| {
                 tokio::spawn(mavlink::run_listener(
                     p,
+                    udp,
                     clock,
                     in_tx.clone(),
                     sd_rx.clone(),
@@ -264,6 +296,7 @@ pub async fn start(
         }
         Sink::Mavlink(p) => tokio::spawn(mavlink::run_link(
             p,
+            udp,
             source.truth,
             clock,
             in_tx.clone(),
@@ -290,6 +323,7 @@ pub async fn start(
     Ok(Running {
         shutdown,
         tms_addr,
+        mavlink_addr,
         clock,
         handle,
     })
@@ -402,8 +436,44 @@ pub async fn run(
     Ok(joined.await)
 }
 
+/// The signals that stop the daemon cleanly, by name: SIGTERM (systemd), SIGINT (Ctrl-C),
+/// SIGHUP (the terminal or session went away) and SIGQUIT. Left to their default action,
+/// SIGHUP and SIGQUIT would kill the process without `STOPPING=1` or the last message
+/// (and systemd counts a death by SIGHUP as a clean exit anyway).
+const STOP_SIGNALS: [(tokio::signal::unix::SignalKind, &str); 4] = [
+    (tokio::signal::unix::SignalKind::terminate(), "SIGTERM"),
+    (tokio::signal::unix::SignalKind::interrupt(), "SIGINT"),
+    (tokio::signal::unix::SignalKind::hangup(), "SIGHUP"),
+    (tokio::signal::unix::SignalKind::quit(), "SIGQUIT"),
+];
+
+/// Installs the handlers of [`STOP_SIGNALS`] now (so none of them can kill the process
+/// from here on) and returns the future that resolves, logging its name, at the first one.
+fn stop_signals() -> Result<impl std::future::Future<Output = ()>, DaemonError> {
+    let mut streams = Vec::with_capacity(STOP_SIGNALS.len());
+    for (kind, name) in STOP_SIGNALS {
+        let s = tokio::signal::unix::signal(kind).map_err(|source| DaemonError::Io {
+            context: format!("{name} handler"),
+            source,
+        })?;
+        streams.push((s, name));
+    }
+    Ok(async move {
+        let name = std::future::poll_fn(|cx| {
+            for (s, name) in streams.iter_mut() {
+                if s.poll_recv(cx).is_ready() {
+                    return std::task::Poll::Ready(*name);
+                }
+            }
+            std::task::Poll::Pending
+        })
+        .await;
+        tracing::info!("{name}: shutting down");
+    })
+}
+
 /// The binary's entry for `tetherloc run` and `tetherloc sitl`: a current-thread runtime,
-/// SIGTERM/SIGINT as the shutdown signal, estimates on standard output in dry-run.
+/// [`STOP_SIGNALS`] as the shutdown signal, estimates on standard output in dry-run.
 pub fn main_run(cfg: Config, plan: Plan) -> Result<RunSummary, DaemonError> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -413,17 +483,7 @@ pub fn main_run(cfg: Config, plan: Plan) -> Result<RunSummary, DaemonError> {
             source,
         })?;
     let summary = rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .map_err(|source| DaemonError::Io {
-                context: "SIGTERM handler".into(),
-                source,
-            })?;
-        let stop = async move {
-            tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-                _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
-            }
-        };
+        let stop = stop_signals()?;
         run(
             cfg,
             plan,
