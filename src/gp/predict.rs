@@ -247,12 +247,22 @@ impl GpModel {
 
     /// Predictive mean and latent variance (m, m²) with the precomputed factors.
     pub fn predict(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        self.predict_on(x, OutputModel::predict)
+    }
+
+    /// The prediction with `output` computing one output's normalised mean and latent
+    /// variance (`k` is scratch space), de-normalised per axis.
+    fn predict_on(
+        &self,
+        x: &[f64; INPUT_DIM],
+        output: impl Fn(&OutputModel, &[f64; INPUT_DIM], &mut AlignedF64) -> (f64, f64),
+    ) -> Prediction {
         let xn = self.normalise(x);
         let mut mean_m = Vector3::zeros();
         let mut var_m2 = Vector3::zeros();
         let mut k = AlignedF64::default();
         for (j, o) in self.outputs.iter().enumerate() {
-            let (mu, var) = o.predict(&xn, &mut k);
+            let (mu, var) = output(o, &xn, &mut k);
             mean_m[j] = o.output_mean + o.output_scale * mu;
             var_m2[j] = o.output_scale * o.output_scale * var;
         }
@@ -266,20 +276,7 @@ impl GpModel {
     /// [`GpModel::predict`] on the portable path (no SIMD): the code a CPU without
     /// AVX2/FMA runs, such as an ARM companion computer (`tetherloc bench gp` times it).
     pub fn predict_portable(&self, x: &[f64; INPUT_DIM]) -> Prediction {
-        let xn = self.normalise(x);
-        let mut mean_m = Vector3::zeros();
-        let mut var_m2 = Vector3::zeros();
-        let mut k = AlignedF64::default();
-        for (j, o) in self.outputs.iter().enumerate() {
-            let (mu, var) = o.predict_generic(&xn, &mut k);
-            mean_m[j] = o.output_mean + o.output_scale * mu;
-            var_m2[j] = o.output_scale * o.output_scale * var;
-        }
-        Prediction {
-            mean_m,
-            var_m2,
-            coverage: self.coverage_of(&xn),
-        }
+        self.predict_on(x, OutputModel::predict_generic)
     }
 
     /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
