@@ -372,3 +372,53 @@ fn logs_are_plain_text_when_stderr_is_not_a_terminal() {
         "ANSI escape codes in a non-terminal log: {e:?}"
     );
 }
+
+/// A recorded PX4 truth for `sitl --truth`: on the pad, then a climb of 1.5 m at 0.3 m/s
+/// and a hover, level, 50 Hz.
+fn write_truth_csv(path: &Path) {
+    let mut s = String::from("t_s,n_m,e_m,d_m,vn_mps,ve_mps,vd_mps,qw,qx,qy,qz\n");
+    for k in 0..1500 {
+        let t = 0.2 + k as f64 * 0.02;
+        let climb = ((t - 5.0) * 0.3).clamp(0.0, 1.5);
+        let vd = if (5.0..10.0).contains(&t) { -0.3 } else { 0.0 };
+        s.push_str(&format!("{t},0,0,{},0,0,{vd},1,0,0,0\n", -climb));
+    }
+    std::fs::write(path, s).unwrap();
+}
+
+#[test]
+fn sitl_offline_turns_a_recorded_truth_into_a_flight_log() {
+    let dir = scratch("sitl-truth");
+    let (truth, log) = (dir.join("truth.csv"), dir.join("tether.csv"));
+    write_truth_csv(&truth);
+    let o = run(&[
+        "sitl",
+        "--truth",
+        truth.to_str().unwrap(),
+        "-o",
+        log.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = run(&["evaluate", "--json", log.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let all = &v["overall"];
+    assert!(all["evaluated"].as_u64().unwrap() > 1400, "{all}");
+    // The coupling places the truth on the pad and moves the tether's end with it: the
+    // estimate follows within the catenary's usual few centimetres.
+    assert!(all["rmse_m"].as_f64().unwrap() < 0.10, "{all}");
+
+    // A malformed line names the file and the line.
+    let mut text = std::fs::read_to_string(&truth).unwrap();
+    text.push_str("31.2,0,0,x,0,0,0,1,0,0,0\n");
+    std::fs::write(&truth, text).unwrap();
+    let o = run(&[
+        "sitl",
+        "--truth",
+        truth.to_str().unwrap(),
+        "-o",
+        log.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("truth.csv:1502"), "{}", stderr(&o));
+}

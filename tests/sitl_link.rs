@@ -152,7 +152,9 @@ async fn mock_px4(
 
 fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
     SitlArgs {
-        px4: address,
+        px4: Some(address),
+        truth: None,
+        output: None,
         seed: 7,
         gravity: 9.81,
         attach: vec![0.0, 0.0, ATTACH_Z_M],

@@ -1,21 +1,36 @@
 //! `tetherloc sitl`: the command line of the PX4 SITL link. [`SitlArgs`] are checked into
 //! the pure [`SitlOptions`] of the tether simulator (`crate::sim::sitl`) and become the
 //! daemon's [`RunArgs`] with a SITL source, so the link, timesync, rates and stale-data
-//! rules are those of `tetherloc run`.
+//! rules are those of `tetherloc run`. With `--truth FILE -o LOG` the same coupling runs
+//! offline on a recorded PX4 truth (from a SITL flight's ULog) and writes the tether's
+//! readings as a flight log, for `replay` and `evaluate`.
 
 use crate::cli::run::RunArgs;
 use crate::cli::sim::FlightArgs;
 use crate::config::Config;
-use crate::daemon::runtime::{DaemonError, RunSummary};
-use crate::sim::sitl::SitlOptions;
+use crate::daemon::runtime::DaemonError;
+use crate::estimator::frames::quaternion_wxyz;
+use crate::flightlog::LogWriter;
+use crate::sim::sitl::{GroundTruth, SitlOptions, SitlTether, Skip};
+use anyhow::Context;
 use nalgebra::Vector3;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
 
 /// `tetherloc sitl` options.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SitlArgs {
     /// MAVLink address of PX4 SITL's onboard link (SIH: udpin:0.0.0.0:14540).
-    #[arg(long, value_name = "ADDR")]
-    pub px4: String,
+    #[arg(long, value_name = "ADDR", required_unless_present = "truth")]
+    pub px4: Option<String>,
+    /// Offline instead: PX4's recorded true states, a CSV of `t_s,n_m,e_m,d_m,vn_mps,
+    /// ve_mps,vd_mps,qw,qx,qy,qz` (local NED, attitude body FRD → NED; `sitl/ulog_truth.py`
+    /// writes it from a ULog), through the same coupling into a flight log (`-o`).
+    #[arg(long, value_name = "CSV", conflicts_with_all = ["px4", "trace"], requires = "output")]
+    pub truth: Option<std::path::PathBuf>,
+    /// The flight log written from `--truth` (format v1, with the truth in `gt_*`).
+    #[arg(short = 'o', long, value_name = "LOG")]
+    pub output: Option<std::path::PathBuf>,
     /// Seed of the tether simulator (sensor noise, friction, yaw).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -41,8 +56,9 @@ pub struct SitlArgs {
 impl SitlArgs {
     /// The checked options.
     pub fn options(&self) -> Result<SitlOptions, String> {
-        crate::config::daemon::check_address(&self.px4)
-            .map_err(|e| format!("--px4 {}: {e}", self.px4))?;
+        if let Some(px4) = &self.px4 {
+            crate::config::daemon::check_address(px4).map_err(|e| format!("--px4 {px4}: {e}"))?;
+        }
         let a = &self.attach;
         if a.len() != 3 || !a.iter().all(|v| v.is_finite() && v.abs() <= 2.0) {
             return Err(format!(
@@ -75,8 +91,9 @@ impl SitlArgs {
 
     /// The daemon arguments that run this link.
     pub fn run_args(&self) -> Result<RunArgs, String> {
+        let px4 = self.px4.clone().ok_or("--px4 ADDR is required")?;
         Ok(RunArgs {
-            mavlink: Some(self.px4.clone()),
+            mavlink: Some(px4),
             duration: self.duration,
             trace: self.trace.clone(),
             sitl: Some(self.options()?),
@@ -85,10 +102,74 @@ impl SitlArgs {
     }
 }
 
-/// `tetherloc sitl`: the options checked, then the daemon with the SITL source.
-pub fn run(args: &SitlArgs, cfg: Config) -> Result<RunSummary, DaemonError> {
+/// `tetherloc sitl`: the options checked, then the daemon with the SITL source (or, with
+/// `--truth`, the coupling offline).
+pub fn run(args: &SitlArgs, cfg: Config) -> anyhow::Result<()> {
+    if let (Some(truth), Some(out)) = (&args.truth, &args.output) {
+        let opts = args.options().map_err(DaemonError::Usage)?;
+        return offline(&opts, &cfg, truth, out, args.duration);
+    }
     let run_args = args.run_args().map_err(DaemonError::Usage)?;
-    crate::cli::run::run(&run_args, cfg)
+    crate::cli::run::run(&run_args, cfg)?;
+    Ok(())
+}
+
+/// Parses one line of a `--truth` CSV.
+fn truth_row(line: &str) -> Option<GroundTruth> {
+    let v: Vec<f64> = line
+        .split(',')
+        .map(|c| c.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .ok()?;
+    let [t, n, e, d, vn, ve, vd, qw, qx, qy, qz] = v.as_slice().try_into().ok()?;
+    let q = quaternion_wxyz(qw, qx, qy, qz)?;
+    GroundTruth::from_local_ned(t, Vector3::new(n, e, d), Vector3::new(vn, ve, vd), q)
+}
+
+/// Drives the SITL coupling with a recorded truth and writes the tether's readings.
+fn offline(
+    opts: &SitlOptions,
+    cfg: &Config,
+    truth: &Path,
+    out: &Path,
+    duration_s: Option<f64>,
+) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::open(truth).with_context(|| format!("cannot read {}", truth.display()))?;
+    let mut tether = SitlTether::new(opts, &cfg.sim, cfg.pipeline.frame, duration_s);
+    let f =
+        std::fs::File::create(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut w = LogWriter::new(std::io::BufWriter::new(f))?;
+    let (mut rows, mut skipped, mut overpull) = (0usize, 0usize, 0usize);
+    for (k, line) in BufReader::new(file).lines().enumerate() {
+        let line = line.with_context(|| format!("cannot read {}", truth.display()))?;
+        let Some(g) = truth_row(&line) else {
+            if k == 0 || line.trim().is_empty() {
+                continue; // a header, or a blank line
+            }
+            anyhow::bail!(
+                "{}:{}: expected 11 numbers t_s,n,e,d,vn,ve,vd,qw,qx,qy,qz with a unit quaternion",
+                truth.display(),
+                k + 1
+            );
+        };
+        match tether.step(&g) {
+            Ok(row) => {
+                w.write(&row)?;
+                rows += 1;
+                overpull += usize::from(tether.overpull().is_some());
+            }
+            Err(Skip::Done) => break,
+            Err(Skip::NotNewer) => skipped += 1,
+        }
+    }
+    w.finish()?;
+    tracing::info!(
+        "{}: {rows} rows from {} ({skipped} states not newer than the last skipped; {overpull} steps with the tether pulling harder than a vehicle could resist)",
+        out.display(),
+        truth.display()
+    );
+    Ok(())
 }
 
 #[cfg(test)]
@@ -98,7 +179,9 @@ mod tests {
     #[test]
     fn options_are_checked() {
         let mut a = SitlArgs {
-            px4: "udpin:0.0.0.0:14540".into(),
+            px4: Some("udpin:0.0.0.0:14540".into()),
+            truth: None,
+            output: None,
             seed: 0,
             gravity: 9.81,
             attach: vec![0.0, 0.0],
@@ -107,9 +190,9 @@ mod tests {
             trace: None,
         };
         assert!(a.options().unwrap_err().contains("--attach"));
-        a.px4 = "bogus:1".into();
+        a.px4 = Some("bogus:1".into());
         assert!(a.options().unwrap_err().contains("--px4 bogus:1"));
-        a.px4 = "udpin:0.0.0.0:14540".into();
+        a.px4 = Some("udpin:0.0.0.0:14540".into());
         a.attach = vec![0.0, 0.0, 0.1];
         a.gravity = -1.0;
         assert!(a.options().is_err());

@@ -76,6 +76,43 @@ impl GroundTruth {
     }
 }
 
+impl GroundTruth {
+    /// A recorded true state in PX4's local NED frame (`vehicle_local_position_groundtruth`
+    /// and `vehicle_attitude_groundtruth` of a ULog) at PX4 time `t_s`, placed on the globe
+    /// around an arbitrary origin so that [`SitlTether::step`] treats it as it treats
+    /// HIL_STATE_QUATERNION (the inverse of [`geo_to_ned`]). `None` for a non-finite state.
+    pub fn from_local_ned(
+        t_s: f64,
+        pos_ned_m: Vector3<f64>,
+        vel_ned_mps: Vector3<f64>,
+        q_frd_to_ned: UnitQuaternion<f64>,
+    ) -> Option<Self> {
+        let finite = pos_ned_m
+            .iter()
+            .chain(vel_ned_mps.iter())
+            .all(|v| v.is_finite());
+        if !(finite && t_s.is_finite() && t_s >= 0.0) {
+            return None;
+        }
+        let (lat0, lon0, alt0) = RECORDED_ORIGIN;
+        Some(Self {
+            time_usec: (t_s * 1e6).round() as u64,
+            arrival_s: t_s,
+            geo: (
+                lat0 + pos_ned_m.x / EARTH_RADIUS_M,
+                lon0 + pos_ned_m.y / (EARTH_RADIUS_M * lat0.cos()),
+                alt0 - pos_ned_m.z,
+            ),
+            vel_ned_mps,
+            q_frd_to_ned,
+        })
+    }
+}
+
+/// Where [`GroundTruth::from_local_ned`] puts a recorded flight (rad, rad, m): SIH's
+/// default home; any origin gives the same local displacements.
+const RECORDED_ORIGIN: (f64, f64, f64) = (0.827_250_437, 0.149_148_945, 488.0);
+
 /// NED displacement (m) of `p` from `origin`, both `(lat rad, lon rad, alt m)`: the
 /// equirectangular approximation, exact to well below a millimetre over the tether's
 /// few metres.
