@@ -12,6 +12,7 @@ pub use validate::ConfigError;
 use validate::Validator;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
+use crate::estimator::azimuth::AzimuthParams;
 use crate::estimator::checks::MonitorParams;
 use crate::estimator::frames::BaseFrame;
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
@@ -83,6 +84,10 @@ pub struct RawEstimator {
     pub max_speed_mps: f64,
     /// How long a fired check keeps its effect (s).
     pub monitor_latch_s: f64,
+    /// Weight of the drone-side azimuth's fast offset in the chord azimuth (0..1).
+    pub azimuth_blend: f64,
+    /// High-pass time constant of that offset (s).
+    pub azimuth_blend_tau_s: f64,
 }
 
 impl Default for RawEstimator {
@@ -103,6 +108,8 @@ impl Default for RawEstimator {
             plane_gate: m.plane_gate,
             max_speed_mps: m.max_speed_mps,
             monitor_latch_s: m.latch_s,
+            azimuth_blend: AzimuthParams::default().weight,
+            azimuth_blend_tau_s: AzimuthParams::default().tau_s,
         }
     }
 }
@@ -266,6 +273,10 @@ impl Config {
             max_speed_mps: v.positive_max("estimator.max_speed_mps", e.max_speed_mps, 100.0)?,
             latch_s: v.range("estimator.monitor_latch_s", e.monitor_latch_s, 0.0, 60.0)?,
         };
+        let azimuth = AzimuthParams {
+            weight: v.range("estimator.azimuth_blend", e.azimuth_blend, 0.0, 1.0)?,
+            tau_s: v.positive_max("estimator.azimuth_blend_tau_s", e.azimuth_blend_tau_s, 60.0)?,
+        };
         if monitor.max_tension_n <= health.min_tension_n {
             return Err(v.invalid(
                 "estimator.max_tension_n",
@@ -299,6 +310,7 @@ impl Config {
                 model_error,
                 frame,
                 monitor,
+                azimuth,
             },
             daemon,
             sim,

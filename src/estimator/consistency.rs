@@ -31,6 +31,7 @@
 //! [`Monitor::estimate`] is the pipeline followed by the monitor, in sample order: the one
 //! function the daemon's estimator task and `replay`/`evaluate` both run.
 
+use crate::estimator::azimuth::{wrap_pi, AzimuthBlend};
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
@@ -68,23 +69,14 @@ pub struct Monitor {
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
     latched: [Option<Latched>; 4],
+    /// The chord azimuth's filter (`azimuth.rs`), run before the pipeline.
+    blend: AzimuthBlend,
 }
 
 /// Wraps an angle to `[−π/2, 3π/2)`, the catenary's elevation range.
 fn wrap_elevation(b: f64) -> f64 {
     use std::f64::consts::{FRAC_PI_2, TAU};
     (b + FRAC_PI_2).rem_euclid(TAU) - FRAC_PI_2
-}
-
-/// Wraps an angle difference to `(−π, π]`.
-fn wrap_pi(d: f64) -> f64 {
-    use std::f64::consts::{PI, TAU};
-    let w = (d + PI).rem_euclid(TAU) - PI;
-    if w == -PI {
-        PI
-    } else {
-        w
-    }
 }
 
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
@@ -108,6 +100,7 @@ impl Monitor {
             params,
             prev: None,
             latched: [None; 4],
+            blend: AzimuthBlend::default(),
         }
     }
 
@@ -219,7 +212,20 @@ impl Monitor {
     /// gives none. The one function every estimate that leaves tetherloc goes through:
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
+        let pp = &pipe.params;
+        let (alpha_o_rad, var_alpha) = self.blend.blend(&pp.azimuth, s, pp.sigmas.beta_d_rad);
+        let s = &Sample { alpha_o_rad, ..*s };
         let mut e = pipe.estimate(s)?;
+        if var_alpha > 0.0 {
+            // The blended azimuth's noise, across the vertical plane at the drone's range.
+            let r = e.position_m.xy().norm();
+            let n = Vector3::new(-alpha_o_rad.sin(), alpha_o_rad.cos(), 0.0);
+            let add = n * n.transpose() * (var_alpha * r * r);
+            e.catenary_cov_m2 += add;
+            e.covariance_m2 += add;
+            e.sensor_cov_m2 += add;
+            e.covariance_ned_m2 = pp.frame.covariance_to_ned(&e.covariance_m2);
+        }
         let v = self.check(s, &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });

@@ -4,9 +4,11 @@
 //! ([`assembly`]), the [`pipeline::Pipeline`] that ties them together, and the stateful
 //! [`consistency::Monitor`] that follows the pipeline in sample order and
 //! grows the covariance or holds an estimate back when the measurements say the model
-//! is failing ([`checks`] names its checks).
+//! is failing ([`checks`] names its checks); before the pipeline it takes the chord's
+//! azimuth from both tether ends ([`azimuth`]).
 
 pub mod assembly;
+pub mod azimuth;
 pub mod catenary;
 pub mod checks;
 pub mod consistency;

@@ -4,6 +4,7 @@
 //! an optional residual corrector (the sparse GP of `gp.rs`) and the base → NED frame
 //! change. Pure: no I/O, no clock.
 
+use crate::estimator::azimuth::AzimuthParams;
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
@@ -201,6 +202,8 @@ pub struct PipelineParams {
     pub frame: BaseFrame,
     /// The consistency monitor's thresholds (run by `consistency::Estimator`, not here).
     pub monitor: MonitorParams,
+    /// The chord azimuth's blend of both tether ends (run with the monitor, not here).
+    pub azimuth: AzimuthParams,
 }
 
 /// One estimate.
