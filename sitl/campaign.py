@@ -53,6 +53,9 @@ FLIGHTS = [
     ("sine-1.5-h2.5", "sine", 1.5, 2.5),
     ("sine-2-h3", "sine", 2.0, 3.0),
     ("waypoints-2-h2.5", "waypoints", 2.0, 2.5),
+    # a pilot with a joystick in Position mode (fly.py --shape pilot): hover SIZE m out
+    ("pilot-1.5-h2", "pilot", 1.5, 2.0),
+    ("pilot-2-h3", "pilot", 2.0, 3.0),
 ]
 # the short baseline (--only baseline)
 BASELINE = ["circle-1.5-h2", "triangle-2-h2", "eight-1.5-h2", "circle-2.5-h3.5"]
@@ -303,8 +306,11 @@ def fly_one(args, k, flight, out_dir, log):
         return rec
     # a path estimate for the hard timeout: circumference-ish length / 0.2 m/s
     length = {"circle": 2 * math.pi * size, "sine": 2 * math.pi * size * 1.1,
-              "triangle": 3 * size, "eight": 6.1 * size, "waypoints": 4 * 1.2 * size}[shape]
+              "triangle": 3 * size, "eight": 6.1 * size, "waypoints": 4 * 1.2 * size,
+              "pilot": 0.0}[shape]
     est = args.laps * length / 0.2 + 2 * height / 0.3 + 2 * size / 0.2
+    if shape == "pilot":  # fly.py's hover, stick programme and final hover
+        est += 60 + 100 + 10 + size / 0.2
     hard = args.flight_timeout or 2 * est + 240
     rec["hard_timeout_s"] = hard
     build = os.path.abspath(args.px4_build)

@@ -14,6 +14,13 @@ circle with the height h + A sin(k t)) and waypoints (4 per lap, seeded random p
 the disc of radius SIZE and a height band around h: the same ChaCha8 sequence as
 `tetherloc sim --shape waypoints --seed SEED`).
 
+--shape pilot flies as a pilot with a joystick would, in Position mode with
+MANUAL_CONTROL at 20 Hz instead of OFFBOARD: arm, climb with the throttle stick to
+--height, pitch stick forward until --size m from the base (0: stay above the take-off
+point), hover --hover s with centred sticks, move every stick in turn (STICKS below),
+hover 10 s, Land mode. Its "setpoint" is where Position mode holds the vehicle: EKF2's
+position when the sticks were centred, in the hover phases only.
+
 A flight ends early, with Land mode and a non-zero exit status, when the truth is more
 than --abort-distance from the setpoint for --abort-time ("diverged", 2), when the path
 clock was held for the vehicle's lag longer than --max-hold ("stuck", 3), when the flight
@@ -53,9 +60,17 @@ TYPE_MASK_POS_VEL_YAW = (
     | m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
 EARTH_RADIUS_M = 6371000.0
-SHAPES = ["circle", "triangle", "eight", "sine", "waypoints"]
+SHAPES = ["circle", "triangle", "eight", "sine", "waypoints", "pilot"]
+PX4_MAIN_POSCTL = 3
+# --shape pilot: a pilot with a joystick in Position mode (MANUAL_CONTROL at 20 Hz; x
+# pitch, y roll, r yaw in [-1000, 1000], z throttle in [0, 1000], 500 = hold height).
+# After the climb and --hover s of hover with centred sticks: (seconds, x, y, z, r) each
+# followed by 3 s centred, then 10 s of hover and Land mode.
+STICKS = [(3, 400, 0, 500, 0), (3, -400, 0, 500, 0), (3, 0, 400, 500, 0),
+          (3, 0, -400, 500, 0), (2, 0, 0, 500, 300), (2, 0, 0, 500, -300),
+          (2, 0, 0, 700, 0), (2, 0, 0, 300, 0), (3, 300, 300, 500, 0)]
 EXIT = {"completed": 0, "setup": 1, "diverged": 2, "stuck": 3, "timeout": 3,
-        "not-landed": 4, "left-offboard": 5, "interrupted": 6}
+        "not-landed": 4, "left-offboard": 5, "left-position": 5, "interrupted": 6}
 
 
 def parse_args():
@@ -108,6 +123,9 @@ def parse_args():
     p.add_argument("--wait", type=float, default=60.0,
                    help="seconds to wait for EV fusion before giving up (default 60)")
     p.add_argument("--log", help="write every sample to this CSV file")
+    p.add_argument("--hover", type=float, default=60.0,
+                   help="pilot: seconds of hover with centred sticks before the stick "
+                        "moves (default 60)")
     return p.parse_args()
 
 
@@ -234,6 +252,17 @@ class Path:
         pos = tuple(a[k] + f * (b[k] - a[k]) for k in range(3))
         vel = tuple((b[k] - a[k]) / (t1 - t0) for k in range(3))
         return pos, vel, self.phases[i]
+
+
+class Pilot:
+    """--shape pilot's stick programme; .at(t) -> (hold point or None, vel, phase) as Path."""
+
+    def __init__(self, args):
+        self.phase, self.hold = "takeoff", None
+        self.duration = args.hover + sum(d + 3 for d, *_ in STICKS) + 10.0
+
+    def at(self, t):
+        return self.hold, (0.0, 0.0, 0.0), self.phase
 
 
 # ---------------------------------------------------------------- PX4 link
@@ -455,7 +484,7 @@ def main():
 
     start = (px4.lpos.x, px4.lpos.y, px4.lpos.z)
     yaw = px4.yaw
-    path = Path(args, start)
+    path = Pilot(args) if args.shape == "pilot" else Path(args, start)
     timeout = args.timeout if args.timeout > 0 else 2 * path.duration + 60.0
     print(f"start (EKF) {fmt3(start)}, {args.shape} size {args.size} m at {args.height} m, "
           f"{args.laps:g} laps, {path.duration:.0f} s of setpoints (timeout {timeout:.0f} s)")
@@ -503,7 +532,7 @@ def main():
         samples.append((phase, sp, ekf, truth))
         if log:
             ev_pos, ev_hgt = px4.ev_fused()
-            log.writerow([f"{t:.3f}", phase, *(f"{x:.4f}" for x in sp),
+            log.writerow([f"{t:.3f}", phase, *(f"{x:.4f}" for x in (sp or (math.nan,) * 3)),
                           *(f"{x:.4f}" for x in (ekf or (math.nan,) * 3)),
                           *(f"{x:.4f}" for x in truth), ev_pos, ev_hgt, px4.est_flags])
 
@@ -514,95 +543,195 @@ def main():
             0, px4.mav.target_system, px4.mav.target_component, m.MAV_FRAME_LOCAL_NED,
             TYPE_MASK_POS_VEL_YAW, *pos, *vel, 0, 0, 0, yaw, 0)
 
-    # ---- offboard needs a setpoint stream before the switch; then arm
-    t_arm = time.time()
-    while True:
-        px4.poll()
-        send_setpoint(start, (0, 0, 0))
-        (main_mode, _), armed = px4.mode()
-        if main_mode != PX4_MAIN_OFFBOARD and time.time() - t_arm > 1.0:
-            px4.set_mode(PX4_MAIN_OFFBOARD)
-        elif main_mode == PX4_MAIN_OFFBOARD and not armed:
-            px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if main_mode == PX4_MAIN_OFFBOARD and armed:
-            break
-        if time.time() - t_arm > 20:
-            print("could not switch to OFFBOARD and arm (see the PX4 messages above)")
-            res.finish("setup", "could not arm in OFFBOARD")
-        time.sleep(0.25)
-    print("armed in OFFBOARD")
-
-    # ---- fly the path
-    t0 = time.time()
-    last_print = t_last = 0.0
-    held = 0.0           # total time the path clock was held
-    held_run = 0.0       # ... in a row, now
-    off_since = None     # wall time since which the truth is beyond --abort-distance
-    max_off = 0.0        # largest truth-setpoint distance in flight
-    outcome, reason = "completed", ""
-    try:
+    def fly_offboard():
+        nonlocal t0, t_path
+        # ---- offboard needs a setpoint stream before the switch; then arm
+        t_arm = time.time()
         while True:
-            t = time.time() - t0
             px4.poll()
-            # The path's clock runs only while EKF2's position is within --max-lag of the
-            # setpoint: a setpoint far ahead would have PX4 fly at its speed limits in all
-            # axes at once, faster than the winch pays out (see tether.params). It is held
-            # at most --max-hold s in a row, and the whole flight at most --timeout s.
-            lag = (math.dist((px4.lpos.x, px4.lpos.y, px4.lpos.z), path.at(t_path)[0])
-                   if px4.lpos else 0.0)
-            if lag <= args.max_lag:
-                t_path += t - t_last
-                held_run = 0.0
-            else:
-                held += t - t_last
-                held_run += t - t_last
-            t_last = t
-            sp, vel, phase = path.at(t_path)
-            cur["phase"] = phase
-            send_setpoint(sp, vel if lag <= args.max_lag else (0.0, 0.0, 0.0))
-            truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
-                     if px4.truth and truth_off else None)
-            off = math.dist(truth, sp) if truth else 0.0
-            max_off = max(max_off, off)
-            if args.abort_distance > 0 and off > args.abort_distance:
-                off_since = off_since or time.time()
-                if time.time() - off_since >= args.abort_time:
-                    outcome = "diverged"
-                    reason = (f"truth {off:.2f} m from the setpoint (more than "
-                              f"{args.abort_distance:g} m for {args.abort_time:g} s) at "
-                              f"t = {t:.1f} s in phase {phase}")
-                    break
-            else:
-                off_since = None
+            send_setpoint(start, (0, 0, 0))
             (main_mode, _), armed = px4.mode()
-            if not armed or main_mode != PX4_MAIN_OFFBOARD:
-                outcome = "left-offboard"
-                reason = f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s"
+            if main_mode != PX4_MAIN_OFFBOARD and time.time() - t_arm > 1.0:
+                px4.set_mode(PX4_MAIN_OFFBOARD)
+            elif main_mode == PX4_MAIN_OFFBOARD and not armed:
+                px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            if main_mode == PX4_MAIN_OFFBOARD and armed:
                 break
-            if held_run > args.max_hold:
-                outcome = "stuck"
-                reason = (f"path held {held_run:.0f} s in a row for a lag of {lag:.2f} m "
-                          f"at t = {t:.1f} s in phase {phase}")
+            if time.time() - t_arm > 20:
+                print("could not switch to OFFBOARD and arm (see the PX4 messages above)")
+                res.finish("setup", "could not arm in OFFBOARD")
+            time.sleep(0.25)
+        print("armed in OFFBOARD")
+
+        # ---- fly the path
+        t0 = time.time()
+        last_print = t_last = 0.0
+        held = 0.0           # total time the path clock was held
+        held_run = 0.0       # ... in a row, now
+        off_since = None     # wall time since which the truth is beyond --abort-distance
+        max_off = 0.0        # largest truth-setpoint distance in flight
+        outcome, reason = "completed", ""
+        try:
+            while True:
+                t = time.time() - t0
+                px4.poll()
+                # The path's clock runs only while EKF2's position is within --max-lag of the
+                # setpoint: a setpoint far ahead would have PX4 fly at its speed limits in all
+                # axes at once, faster than the winch pays out (see tether.params). It is held
+                # at most --max-hold s in a row, and the whole flight at most --timeout s.
+                lag = (math.dist((px4.lpos.x, px4.lpos.y, px4.lpos.z), path.at(t_path)[0])
+                       if px4.lpos else 0.0)
+                if lag <= args.max_lag:
+                    t_path += t - t_last
+                    held_run = 0.0
+                else:
+                    held += t - t_last
+                    held_run += t - t_last
+                t_last = t
+                sp, vel, phase = path.at(t_path)
+                cur["phase"] = phase
+                send_setpoint(sp, vel if lag <= args.max_lag else (0.0, 0.0, 0.0))
+                truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
+                         if px4.truth and truth_off else None)
+                off = math.dist(truth, sp) if truth else 0.0
+                max_off = max(max_off, off)
+                if args.abort_distance > 0 and off > args.abort_distance:
+                    off_since = off_since or time.time()
+                    if time.time() - off_since >= args.abort_time:
+                        outcome = "diverged"
+                        reason = (f"truth {off:.2f} m from the setpoint (more than "
+                                  f"{args.abort_distance:g} m for {args.abort_time:g} s) at "
+                                  f"t = {t:.1f} s in phase {phase}")
+                        break
+                else:
+                    off_since = None
+                (main_mode, _), armed = px4.mode()
+                if not armed or main_mode != PX4_MAIN_OFFBOARD:
+                    outcome = "left-offboard"
+                    reason = f"PX4 left OFFBOARD (mode {main_mode}, armed {armed}) at t = {t:.1f} s"
+                    break
+                if held_run > args.max_hold:
+                    outcome = "stuck"
+                    reason = (f"path held {held_run:.0f} s in a row for a lag of {lag:.2f} m "
+                              f"at t = {t:.1f} s in phase {phase}")
+                    break
+                if t > timeout:
+                    outcome = "timeout"
+                    reason = f"{t:.0f} s in OFFBOARD, path at {t_path:.0f} of {path.duration:.0f} s"
+                    break
+                if t - last_print >= 1.0:
+                    last_print = t
+                    px4.shell("listener estimator_status_flags")
+                    px4.shell("listener estimator_aid_src_ev_pos")
+                    ev_pos, ev_hgt = px4.ev_fused()
+                    ekf = (px4.lpos.x, px4.lpos.y, px4.lpos.z) if px4.lpos else None
+                    err = math.dist(ekf, truth) if ekf and truth else float("nan")
+                    print(f"t {t:6.1f} {phase:8s}{'*' if lag > args.max_lag else ' '}EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
+                          f"flags {px4.est_flags} | EKF NED {fmt3(ekf)} sp {fmt3(sp)} "
+                          f"truth {fmt3(truth)} |EKF-truth| {err:.3f} m")
+                if t_path > path.duration + 2.0:
+                    break
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            outcome, reason = "interrupted", "Ctrl-C"
+        return outcome, reason, held, max_off
+
+    def fly_pilot():
+        """Position mode with MANUAL_CONTROL: a pilot's take-off, hover, sticks, hover."""
+        nonlocal t0
+
+        def sticks(x, y, z, r):
+            px4.mav.mav.manual_control_send(px4.mav.target_system, x, y, z, r, 0)
+
+        t_arm = time.time()
+        while True:
+            px4.poll()
+            sticks(0, 0, 0, 0)   # throttle down to arm
+            (main_mode, _), armed = px4.mode()
+            if main_mode != PX4_MAIN_POSCTL and time.time() - t_arm > 1.0:
+                px4.set_mode(PX4_MAIN_POSCTL)
+            elif main_mode == PX4_MAIN_POSCTL and not armed:
+                px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            if main_mode == PX4_MAIN_POSCTL and armed:
                 break
-            if t > timeout:
-                outcome = "timeout"
-                reason = f"{t:.0f} s in OFFBOARD, path at {t_path:.0f} of {path.duration:.0f} s"
-                break
-            if t - last_print >= 1.0:
-                last_print = t
-                px4.shell("listener estimator_status_flags")
-                px4.shell("listener estimator_aid_src_ev_pos")
-                ev_pos, ev_hgt = px4.ev_fused()
-                ekf = (px4.lpos.x, px4.lpos.y, px4.lpos.z) if px4.lpos else None
-                err = math.dist(ekf, truth) if ekf and truth else float("nan")
-                print(f"t {t:6.1f} {phase:8s}{'*' if lag > args.max_lag else ' '}EV pos {yesno(ev_pos):3s} hgt {yesno(ev_hgt):3s} "
-                      f"flags {px4.est_flags} | EKF NED {fmt3(ekf)} sp {fmt3(sp)} "
-                      f"truth {fmt3(truth)} |EKF-truth| {err:.3f} m")
-            if t_path > path.duration + 2.0:
-                break
+            if time.time() - t_arm > 20:
+                print("could not switch to Position mode and arm (see the PX4 messages above)")
+                res.finish("setup", "could not arm in Position mode")
             time.sleep(0.05)
-    except KeyboardInterrupt:
-        outcome, reason = "interrupted", "Ctrl-C"
+        print("armed in Position mode")
+        # the programme: (phase, seconds, sticks); the hold point is set 2 s after the
+        # sticks are centred (Position mode brakes, then holds)
+        prog = [("climb", None, (0, 0, 750, 0))]
+        if args.size > 0:   # out to --size from the base, pitch stick forward
+            prog.append(("out", None, (400, 0, 500, 0)))
+        prog.append(("hover", args.hover, (0, 0, 500, 0)))
+        for d, x, y, z, r in STICKS:
+            prog += [("sticks", d, (x, y, z, r)), ("centred", 3.0, (0, 0, 500, 0))]
+        prog.append(("hover", 10.0, (0, 0, 500, 0)))
+        t0 = time.time()
+        off_since, max_off, last_print = None, 0.0, 0.0
+        outcome, reason = "completed", ""
+        try:
+            for step, dur, st in prog:
+                t_step = time.time()
+                path.hold = None
+                path.phase = "takeoff" if step == "climb" else "shape"
+                cur["phase"] = path.phase
+                while True:
+                    px4.poll()
+                    now = time.time()
+                    t = now - t0
+                    sticks(*st)
+                    if step == "climb":
+                        if px4.lpos and -px4.lpos.z >= args.height - 0.1:
+                            break
+                        if now - t_step > 60:
+                            outcome, reason = "stuck", f"no climb to {args.height:g} m in 60 s"
+                            return outcome, reason, 0.0, max_off
+                    elif step == "out":
+                        if px4.lpos and math.hypot(px4.lpos.x, px4.lpos.y) >= args.size:
+                            break
+                        if now - t_step > 60:
+                            return ("stuck", f"not {args.size:g} m out in 60 s", 0.0, max_off)
+                    elif now - t_step >= dur:
+                        break
+                    if (step in ("hover", "centred") and path.hold is None
+                            and now - t_step >= 2.0 and px4.lpos):
+                        path.hold = (px4.lpos.x, px4.lpos.y, px4.lpos.z)
+                    truth = (tuple(px4.truth[k] + truth_off[k] for k in range(3))
+                             if px4.truth and truth_off else None)
+                    ekf = (px4.lpos.x, px4.lpos.y, px4.lpos.z) if px4.lpos else None
+                    # diverged: the truth far from where EKF2 (and so Position mode)
+                    # thinks the vehicle is
+                    off = math.dist(truth, ekf) if truth and ekf else 0.0
+                    max_off = max(max_off, off)
+                    if args.abort_distance > 0 and off > args.abort_distance:
+                        off_since = off_since or now
+                        if now - off_since >= args.abort_time:
+                            return ("diverged", f"truth {off:.2f} m from EKF2's position "
+                                    f"(more than {args.abort_distance:g} m for "
+                                    f"{args.abort_time:g} s) at t = {t:.1f} s ({step})",
+                                    0.0, max_off)
+                    else:
+                        off_since = None
+                    (main_mode, _), armed = px4.mode()
+                    if not armed or main_mode != PX4_MAIN_POSCTL:
+                        return ("left-position", f"PX4 left Position mode (mode {main_mode}, "
+                                f"armed {armed}) at t = {t:.1f} s", 0.0, max_off)
+                    if t - last_print >= 1.0:
+                        last_print = t
+                        px4.shell("listener estimator_status_flags")
+                        px4.shell("listener estimator_aid_src_ev_pos")
+                        ev_pos, ev_hgt = px4.ev_fused()
+                        print(f"t {t:6.1f} {step:8s} sticks {st} EV pos {yesno(ev_pos):3s} "
+                              f"hgt {yesno(ev_hgt):3s} | EKF NED {fmt3(ekf)} hold "
+                              f"{fmt3(path.hold)} truth {fmt3(truth)} |EKF-truth| {off:.3f} m")
+                    time.sleep(0.05)
+        except KeyboardInterrupt:
+            outcome, reason = "interrupted", "Ctrl-C"
+        return outcome, reason, 0.0, max_off
+
+    outcome, reason, held, max_off = fly_pilot() if args.shape == "pilot" else fly_offboard()
     if outcome != "completed":
         print(f"ending the flight: {outcome}: {reason}; landing")
 
@@ -613,6 +742,8 @@ def main():
     t_land = time.time()
     while time.time() - t_land < 60:
         px4.poll()
+        if args.shape == "pilot":   # the pilot's sticks stay connected, centred
+            px4.mav.mav.manual_control_send(px4.mav.target_system, 0, 0, 500, 0, 0)
         if not px4.mode()[1]:
             print(f"landed and disarmed {time.time() - t_land:.1f} s after the Land command")
             res.data["landed"] = True
@@ -628,9 +759,9 @@ def main():
     def report(label, key, keep):
         rows = [s for s in samples if keep(s[0])]
         pairs = [s for s in rows if s[2] is not None]
-        e_sp = [math.dist(s[2], s[1]) for s in pairs]
+        e_sp = [math.dist(s[2], s[1]) for s in pairs if s[1] is not None]
         e_tr = [math.dist(s[2], s[3]) for s in pairs]
-        t_sp = [math.dist(s[3], s[1]) for s in rows]
+        t_sp = [math.dist(s[3], s[1]) for s in rows if s[1] is not None]
         e_tr_xy = [math.dist(s[2][:2], s[3][:2]) for s in pairs]
         e_tr_z = [s[2][2] - s[3][2] for s in pairs]
         mean_z = sum(e_tr_z) / len(e_tr_z) if e_tr_z else float("nan")

@@ -11,8 +11,8 @@ pub mod validate;
 pub use validate::ConfigError;
 use validate::Validator;
 
-use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::azimuth::AzimuthParams;
+use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::checks::MonitorParams;
 use crate::estimator::frames::BaseFrame;
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
