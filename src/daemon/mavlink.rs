@@ -266,8 +266,7 @@ impl LinkParams {
     }
 }
 
-/// Rate at which HIL_STATE_QUATERNION is requested from PX4 SITL (Hz).
-pub const TRUTH_RATE_HZ: f64 = 50.0;
+pub use crate::sim::sitl::TRUTH_RATE_HZ;
 
 /// What the receiver does about one message.
 #[derive(Debug, Clone, PartialEq)]

@@ -206,16 +206,57 @@ impl Placement {
     }
 }
 
+/// Rate at which HIL_STATE_QUATERNION is requested from PX4 SITL (Hz).
+pub const TRUTH_RATE_HZ: f64 = 50.0;
+
 /// Which clock times the simulated tether: PX4's `time_usec` when it carries one, else
 /// the arrival of the states. PX4 v1.16's HIL_STATE_QUATERNION stream fills every field
-/// but the time (always 0), and SIH runs in real time, so arrival is then the best clock
-/// (its jitter of a few ms only makes the cable's end move in unequal steps).
+/// but the time (always 0), and SIH runs in real time, so arrival is then the best clock.
+/// Its jitter of a few ms only makes the cable's end move in unequal steps, but a stall
+/// does more: on a loaded machine (issue 16, a campaign beside five cargo builds) the
+/// daemon was off the CPU for 0.64 s and then read 32 queued states within a millisecond,
+/// so the cable's end jumped 0.2 m in no time, the simulated tether whipped, and the
+/// estimates after the gap were decimetres off. So arrival times are de-bursted
+/// ([`ArrivalClock`]): a state is never timed more than [`MAX_STEP_PERIODS`] periods after
+/// the previous one, nor less than [`MIN_STEP_PERIODS`]; after a stall the tether's clock
+/// lags the arrivals and catches up at one period per state, its estimates are late (the
+/// daemon drops those older than `max_latency_ms` when due, and counts them) instead of
+/// wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TimeBase {
     /// PX4's `time_usec`.
     Px4,
     /// Arrival on the daemon clock.
     Arrival,
+}
+
+/// Longest step of the de-bursted arrival clock, in truth periods (1/[`TRUTH_RATE_HZ`]).
+pub const MAX_STEP_PERIODS: f64 = 2.0;
+/// Shortest step, in truth periods.
+pub const MIN_STEP_PERIODS: f64 = 0.5;
+
+/// Arrival times with bursts spread out (see [`TimeBase`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ArrivalClock {
+    /// The last time given (s).
+    last_s: Option<f64>,
+}
+
+impl ArrivalClock {
+    /// The time of a state that arrived at `arrival_s`: the arrival, bounded to between
+    /// [`MIN_STEP_PERIODS`] and [`MAX_STEP_PERIODS`] truth periods after the previous
+    /// state. A gap of more than a second restarts it at the arrival.
+    pub fn time(&mut self, arrival_s: f64) -> f64 {
+        let period = 1.0 / TRUTH_RATE_HZ;
+        let t = match self.last_s {
+            Some(l) if arrival_s - l <= 1.0 => arrival_s
+                .min(l + MAX_STEP_PERIODS * period)
+                .max(l + MIN_STEP_PERIODS * period),
+            _ => arrival_s,
+        };
+        self.last_s = Some(t);
+        t
+    }
 }
 
 /// Why a true state was not used.
@@ -242,6 +283,8 @@ pub struct SitlTether {
     start: Option<(f64, (f64, f64, f64), f64)>,
     /// Chosen at the first state.
     time_base: Option<TimeBase>,
+    /// De-bursts arrival times ([`TimeBase::Arrival`]).
+    arrival: ArrivalClock,
     /// Simulator time of the last row (s).
     last_t_s: Option<f64>,
     /// Stop after this much PX4 time (s).
@@ -273,6 +316,7 @@ impl SitlTether {
             placement: Placement::new(frame, opts.attach_frd_m, Vector3::from(sim_cfg.pad_m)),
             start: None,
             time_base: None,
+            arrival: ArrivalClock::default(),
             last_t_s: None,
             duration_s,
         }
@@ -291,7 +335,7 @@ impl SitlTether {
         });
         let t_g = match base {
             TimeBase::Px4 => g.time_usec as f64 * 1e-6,
-            TimeBase::Arrival => g.arrival_s,
+            TimeBase::Arrival => self.arrival.time(g.arrival_s),
         };
         let (u0, geo0, t0) = *self.start.get_or_insert((t_g, g.geo, self.sim.time_s()));
         if t_g < u0 {
@@ -325,6 +369,36 @@ impl SitlTether {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_burst_after_a_stall_is_spread_out_and_caught_up() {
+        let mut c = ArrivalClock::default();
+        let p = 1.0 / TRUTH_RATE_HZ;
+        let mut t = Vec::new();
+        for k in 0..10 {
+            t.push(c.time(k as f64 * p));
+        }
+        // A 0.64 s stall, then the 32 queued states within a millisecond, then normal.
+        for k in 0..32 {
+            t.push(c.time(9.0 * p + 0.64 + k as f64 * 3e-5));
+        }
+        for k in 1..=40 {
+            t.push(c.time(9.0 * p + 0.64 + k as f64 * p));
+        }
+        assert_eq!(
+            &t[..10],
+            &(0..10).map(|k| k as f64 * p).collect::<Vec<_>>()[..]
+        );
+        for w in t.windows(2) {
+            let d = w[1] - w[0];
+            assert!(d >= 0.5 * p - 1e-12 && d <= 2.0 * p + 1e-12, "step {d}");
+        }
+        // Caught up with the arrivals by the end.
+        let last_arrival = 9.0 * p + 0.64 + 40.0 * p;
+        assert!((t.last().unwrap() - last_arrival).abs() < 1e-9);
+        // A gap of more than a second restarts at the arrival.
+        assert_eq!(c.time(last_arrival + 5.0), last_arrival + 5.0);
+    }
 
     fn near(a: f64, b: f64, tol: f64) {
         assert!((a - b).abs() <= tol, "{a} vs {b}");
@@ -462,9 +536,15 @@ mod tests {
         let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), Some(1.0));
         let a =
             |arrival, alt| GroundTruth::from_mavlink(&truth(0, 473_000_000, alt), arrival).unwrap();
-        s.step(&a(3.0, 500_000)).unwrap();
-        assert_eq!(s.step(&a(3.0, 500_000)), Err(Skip::NotNewer));
-        let up = s.step(&a(3.5, 500_100)).unwrap();
+        let t0 = s.step(&a(3.0, 500_000)).unwrap().t_s;
+        // Two states arriving together are a burst: the second is timed half a truth
+        // period later (ArrivalClock).
+        let again = s.step(&a(3.0, 500_000)).unwrap();
+        assert!((again.t_s - t0 - 0.5 / TRUTH_RATE_HZ).abs() < 1e-9);
+        let mut up = again;
+        for k in 1..=25 {
+            up = s.step(&a(3.0 + k as f64 * 0.02, 500_100)).unwrap();
+        }
         assert!(
             (up.t_s - first.t_s - 0.5).abs() < 1e-6,
             "{} {}",
@@ -472,6 +552,6 @@ mod tests {
             first.t_s
         );
         assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2] + 0.09);
-        assert_eq!(s.step(&a(4.1, 500_100)), Err(Skip::Done));
+        assert_eq!(s.step(&a(5.0, 500_100)), Err(Skip::Done));
     }
 }
