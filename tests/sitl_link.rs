@@ -83,7 +83,10 @@ struct MockLog {
 
 /// Mock PX4 SIH: streams the truth at the requested rate once asked, with a gap of
 /// `gap` (start, length in s) in it; `stamped = false` leaves `time_usec` at 0 as PX4
-/// v1.16 does.
+/// v1.16 does. `queued = true` makes the gap a stall of the daemon instead: the vehicle
+/// flies on, and the states of the gap arrive all at once at its end (as a loaded machine
+/// delivered them in issue 16).
+#[allow(clippy::too_many_arguments)]
 async fn mock_px4(
     sock: UdpSocket,
     log: Arc<Mutex<MockLog>>,
@@ -91,8 +94,10 @@ async fn mock_px4(
     dir0: f64,
     gap: (f64, f64),
     stamped: bool,
+    queued: bool,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
+    let mut queue: Vec<MavMessage> = Vec::new();
     let t0 = Instant::now();
     let mut peer: Option<SocketAddr> = None;
     let mut buf = vec![0u8; 4096];
@@ -131,7 +136,8 @@ async fn mock_px4(
             _ = ts.tick() => Some(timesync_request(t0.elapsed().as_nanos() as i64)),
             _ = truth.tick(), if truth_on => {
                 let t = t0.elapsed().as_secs_f64();
-                if t >= gap.0 && t < gap.0 + gap.1 {
+                let in_gap = t >= gap.0 && t < gap.0 + gap.1;
+                if in_gap && !queued {
                     None
                 } else {
                     let tv = t - *truth_start.get_or_insert(t);
@@ -139,7 +145,19 @@ async fn mock_px4(
                     let attach = p + q * Vector3::new(0.0, 0.0, ATTACH_Z_M);
                     log.lock().unwrap().truth.push((t, attach - attach0));
                     let usec = if stamped { 10_000_000 + (t * 1e6) as u64 } else { 0 };
-                    Some(hil(usec, &p, &v, &q))
+                    let m = hil(usec, &p, &v, &q);
+                    if in_gap {
+                        queue.push(m);
+                        None
+                    } else {
+                        if let Some(p) = peer {
+                            for m in queue.drain(..) {
+                                seq = seq.wrapping_add(1);
+                                let _ = sock.send_to(&encode(&m, seq), p).await;
+                            }
+                        }
+                        Some(m)
+                    }
                 }
             }
         };
@@ -183,7 +201,16 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     let log = Arc::new(Mutex::new(MockLog::default()));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let gap = (30.0, 1.0);
-    let mock = tokio::spawn(mock_px4(sock, log.clone(), base, dir0, gap, true, stop_rx));
+    let mock = tokio::spawn(mock_px4(
+        sock,
+        log.clone(),
+        base,
+        dir0,
+        gap,
+        true,
+        false,
+        stop_rx,
+    ));
 
     let plan = sitl_args(format!("udpout:{addr}"), 60.0)
         .run_args()
@@ -265,6 +292,70 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     );
 }
 
+/// A stall of the daemon with the states queued meanwhile (unstamped, as PX4 v1.16 sends
+/// them): the burst at its end must not whip the simulated tether. Every estimate sent
+/// in the 3 s after the stall stays within a few centimetres of the truth and inside
+/// its own 3σ.
+#[tokio::test(start_paused = true)]
+async fn sitl_link_survives_a_stall_with_queued_states() {
+    let cfg = Config::default();
+    let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
+    let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let gap = (25.0, 0.64);
+    let mock = tokio::spawn(mock_px4(
+        sock,
+        log.clone(),
+        [base.x, base.y],
+        pad_ned.y.atan2(pad_ned.x),
+        gap,
+        false,
+        true,
+        stop_rx,
+    ));
+    let plan = sitl_args(format!("udpout:{addr}"), 30.0)
+        .run_args()
+        .unwrap()
+        .plan(&cfg)
+        .unwrap();
+    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
+        .await
+        .unwrap();
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let log = log.lock().unwrap();
+    eprintln!("counters: {}", summary.counters.summary());
+    let pad = Vector3::new(pad_ned.x, pad_ned.y, pad_ned.z);
+    // (estimates, worst error (m), beyond 3σ) of those that arrived in [a, b) s.
+    let window = |a: f64, b: f64| {
+        let (mut worst, mut beyond, mut n) = (0.0_f64, 0, 0);
+        for (t, v) in log.vpe.iter().filter(|(t, _)| *t >= a && *t < b) {
+            // The truth at the estimate's arrival (paused time: no latency).
+            let i = log.truth.partition_point(|(tt, _)| tt <= t);
+            let d = log.truth[i - 1].1;
+            let e = Vector3::new(v.x as f64, v.y as f64, v.z as f64) - (pad + d);
+            let c = v.covariance;
+            let m2 = e.x * e.x / c[0] as f64 + e.y * e.y / c[6] as f64 + e.z * e.z / c[11] as f64;
+            worst = worst.max(e.norm());
+            beyond += usize::from(m2 > 3.0 * 9.0);
+            n += 1;
+        }
+        (n, worst, beyond)
+    };
+    let before = window(gap.0 - 3.0, gap.0);
+    let after = window(gap.0, gap.0 + gap.1 + 3.0);
+    eprintln!(
+        "3 s before the stall / after: (estimates, worst m, beyond 3σ) {before:?} / {after:?}"
+    );
+    assert!(after.0 > 30, "{after:?}");
+    // Measured: 0.148 m after against 0.235 m when the burst was timed by arrival alone.
+    assert!(after.1 < before.1 + 0.05, "{before:?} / {after:?}");
+    assert_eq!(after.2, 0);
+}
+
 #[test]
 fn sitl_refuses_other_sources() {
     let cfg = Config::default();
@@ -294,6 +385,7 @@ async fn sitl_binary_runs_against_a_mock_px4() {
         [base.x, base.y],
         pad_ned.y.atan2(pad_ned.x),
         (1e9, 0.0),
+        false,
         false,
         stop_rx,
     ));
