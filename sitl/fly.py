@@ -543,24 +543,28 @@ def main():
             0, px4.mav.target_system, px4.mav.target_component, m.MAV_FRAME_LOCAL_NED,
             TYPE_MASK_POS_VEL_YAW, *pos, *vel, 0, 0, 0, yaw, 0)
 
-    def fly_offboard():
-        nonlocal t0, t_path
-        # ---- offboard needs a setpoint stream before the switch; then arm
+    def arm_in(main, name, keepalive):
+        """Switch to PX4 main mode `main` and arm, calling keepalive() every 50 ms."""
         t_arm = time.time()
         while True:
             px4.poll()
-            send_setpoint(start, (0, 0, 0))
+            keepalive()
             (main_mode, _), armed = px4.mode()
-            if main_mode != PX4_MAIN_OFFBOARD and time.time() - t_arm > 1.0:
-                px4.set_mode(PX4_MAIN_OFFBOARD)
-            elif main_mode == PX4_MAIN_OFFBOARD and not armed:
+            if main_mode != main and time.time() - t_arm > 1.0:
+                px4.set_mode(main)
+            elif main_mode == main and not armed:
                 px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            if main_mode == PX4_MAIN_OFFBOARD and armed:
-                break
+            if main_mode == main and armed:
+                return
             if time.time() - t_arm > 20:
-                print("could not switch to OFFBOARD and arm (see the PX4 messages above)")
-                res.finish("setup", "could not arm in OFFBOARD")
-            time.sleep(0.25)
+                print(f"could not switch to {name} and arm (see the PX4 messages above)")
+                res.finish("setup", f"could not arm in {name}")
+            time.sleep(0.05)
+
+    def fly_offboard():
+        nonlocal t0, t_path
+        # ---- offboard needs a setpoint stream before the switch; then arm
+        arm_in(PX4_MAIN_OFFBOARD, "OFFBOARD", lambda: send_setpoint(start, (0, 0, 0)))
         print("armed in OFFBOARD")
 
         # ---- fly the path
@@ -643,21 +647,7 @@ def main():
         def sticks(x, y, z, r):
             px4.mav.mav.manual_control_send(px4.mav.target_system, x, y, z, r, 0)
 
-        t_arm = time.time()
-        while True:
-            px4.poll()
-            sticks(0, 0, 0, 0)   # throttle down to arm
-            (main_mode, _), armed = px4.mode()
-            if main_mode != PX4_MAIN_POSCTL and time.time() - t_arm > 1.0:
-                px4.set_mode(PX4_MAIN_POSCTL)
-            elif main_mode == PX4_MAIN_POSCTL and not armed:
-                px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            if main_mode == PX4_MAIN_POSCTL and armed:
-                break
-            if time.time() - t_arm > 20:
-                print("could not switch to Position mode and arm (see the PX4 messages above)")
-                res.finish("setup", "could not arm in Position mode")
-            time.sleep(0.05)
+        arm_in(PX4_MAIN_POSCTL, "Position mode", lambda: sticks(0, 0, 0, 0))  # throttle down
         print("armed in Position mode")
         # the programme: (phase, seconds, sticks); the hold point is set 2 s after the
         # sticks are centred (Position mode brakes, then holds)

@@ -182,6 +182,51 @@ fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
     }
 }
 
+/// The real-time test below must not share the CPU with the simulated flights of the
+/// paused-time tests (a CI machine has 2 cores): they take turns.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// Flies `cfg`'s daemon in SITL against the mock for `duration_s` s (paused time); the
+/// mock's log and the daemon's summary.
+async fn fly_mock(
+    cfg: Config,
+    base: [f64; 2],
+    dir0: f64,
+    gap: (f64, f64),
+    stamped: bool,
+    queued: bool,
+    duration_s: f64,
+) -> (MockLog, daemon::RunSummary) {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_px4(
+        sock,
+        log.clone(),
+        base,
+        dir0,
+        gap,
+        stamped,
+        queued,
+        stop_rx,
+    ));
+    let plan = sitl_args(format!("udpout:{addr}"), duration_s)
+        .run_args()
+        .unwrap()
+        .plan(&cfg)
+        .unwrap();
+    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
+        .await
+        .unwrap();
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    eprintln!("counters: {}", summary.counters.summary());
+    let log = std::mem::take(&mut *log.lock().unwrap());
+    (log, summary)
+}
+
 #[tokio::test(start_paused = true)]
 async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     let cfg = bearing30_config();
@@ -196,34 +241,8 @@ async fn sitl_link_flies_a_mock_px4_on_the_tether_estimate() {
     let base_mock = attach0 - pad_ned;
     let base = [base_mock.x, base_mock.y];
 
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let gap = (30.0, 1.0);
-    let mock = tokio::spawn(mock_px4(
-        sock,
-        log.clone(),
-        base,
-        dir0,
-        gap,
-        true,
-        false,
-        stop_rx,
-    ));
-
-    let plan = sitl_args(format!("udpout:{addr}"), 60.0)
-        .run_args()
-        .unwrap()
-        .plan(&cfg)
-        .unwrap();
-    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
-        .await
-        .unwrap();
-    let _ = stop_tx.send(true);
-    mock.await.unwrap();
-    let log = log.lock().unwrap();
-    eprintln!("counters: {}", summary.counters.summary());
+    let (log, summary) = fly_mock(cfg, base, dir0, gap, true, false, 60.0).await;
 
     // The truth was requested at 50 Hz; the attitude was not (it comes with the readings).
     assert!(
@@ -301,33 +320,9 @@ async fn sitl_link_survives_a_stall_with_queued_states() {
     let cfg = Config::default();
     let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
     let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let gap = (25.0, 0.64);
-    let mock = tokio::spawn(mock_px4(
-        sock,
-        log.clone(),
-        [base.x, base.y],
-        pad_ned.y.atan2(pad_ned.x),
-        gap,
-        false,
-        true,
-        stop_rx,
-    ));
-    let plan = sitl_args(format!("udpout:{addr}"), 30.0)
-        .run_args()
-        .unwrap()
-        .plan(&cfg)
-        .unwrap();
-    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
-        .await
-        .unwrap();
-    let _ = stop_tx.send(true);
-    mock.await.unwrap();
-    let log = log.lock().unwrap();
-    eprintln!("counters: {}", summary.counters.summary());
+    let dir0 = pad_ned.y.atan2(pad_ned.x);
+    let (log, _) = fly_mock(cfg, [base.x, base.y], dir0, gap, false, true, 30.0).await;
     let pad = Vector3::new(pad_ned.x, pad_ned.y, pad_ned.z);
     // (estimates, worst error (m), beyond 3σ) of those that arrived in [a, b) s.
     let window = |a: f64, b: f64| {
@@ -372,6 +367,7 @@ fn sitl_refuses_other_sources() {
 /// its accuracy.
 #[tokio::test]
 async fn sitl_binary_runs_against_a_mock_px4() {
+    let _turn = ONE_AT_A_TIME.lock().await;
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let addr = sock.local_addr().unwrap();
     let log = Arc::new(Mutex::new(MockLog::default()));
