@@ -40,6 +40,9 @@ pub struct FlightArgs {
     /// Seed of the flight (or of the campaign).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Fly the shape clockwise (seen from above) instead of counter-clockwise.
+    #[arg(long)]
+    pub clockwise: bool,
 }
 
 impl Default for FlightArgs {
@@ -54,6 +57,7 @@ impl Default for FlightArgs {
             laps: f.laps,
             gravity: f.gravity_mps2,
             seed: f.seed,
+            clockwise: f.clockwise,
         }
     }
 }
@@ -75,6 +79,7 @@ impl FlightArgs {
             laps: self.laps,
             gravity_mps2: self.gravity,
             seed: self.seed,
+            clockwise: self.clockwise,
             ..FlightSpec::default()
         };
         check_spec(&spec)?;
@@ -101,6 +106,19 @@ pub struct SimArgs {
     /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
     #[arg(long, value_name = "DIR", conflicts_with = "output")]
     pub campaign: Option<PathBuf>,
+    /// Only these parts of the campaign: `train`, `test`, `oor` (out of regime), joined by
+    /// commas.
+    #[arg(
+        long,
+        value_name = "PARTS",
+        default_value = "train,test,oor",
+        requires = "campaign"
+    )]
+    pub parts: String,
+    /// Physics variant(s) of `src/sim/variants.rs` applied to the `[sim]` configuration,
+    /// joined by `+` (e.g. `soft-tether`, `shifted`, `heavy-tether+high-friction`).
+    #[arg(long, value_name = "NAME", default_value = "default")]
+    pub physics: String,
 }
 
 /// Rejects flights the simulator cannot fly sensibly.
@@ -132,8 +150,15 @@ fn check_spec(s: &FlightSpec) -> Result<()> {
 
 /// Runs `tetherloc sim`; messages go to `out`, progress bars to stderr.
 pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
+    let mut cfg = cfg.clone();
+    crate::sim::variants::apply(&args.physics, &mut cfg).context("--physics")?;
+    let cfg = &cfg;
     if let Some(dir) = &args.campaign {
-        return campaign(dir, args.flight.seed, cfg, out);
+        let parts: Vec<&str> = args.parts.split(',').map(str::trim).collect();
+        if let Some(p) = parts.iter().find(|p| !["train", "test", "oor"].contains(p)) {
+            bail!("--parts: unknown part \"{p}\" (train, test, oor)");
+        }
+        return campaign(dir, args.flight.seed, &parts, cfg, out);
     }
     let spec = args.flight.spec()?;
     let path = args.output.as_ref().context("-o FLIGHT.csv is required")?;
@@ -233,6 +258,7 @@ pub fn campaign_flights(seed: u64) -> Vec<CampaignFlight> {
             gravity_mps2: 9.81,
             sine_amplitude_m: 0.4,
             seed: seed.wrapping_mul(1000).wrapping_add(i as u64 + 1),
+            clockwise: false,
         };
         v.push(CampaignFlight {
             name: format!(
@@ -264,17 +290,89 @@ pub fn campaign_flights(seed: u64) -> Vec<CampaignFlight> {
             gravity_mps2: 9.81,
             sine_amplitude_m: 0.4,
             seed: seed.wrapping_mul(1000).wrapping_add(500 + k as u64),
+            clockwise: false,
         };
         v.push(CampaignFlight {
             name: format!("test/{}_{:.1}m_{:.1}h", shape.as_str(), size, height),
             spec,
         });
     }
+    // Training flights at the edges of the size / height range, flown clockwise (the
+    // random ones above are all counter-clockwise): the flights a leave-one-flight-out
+    // calibration sees as extrapolation.
+    let edges = [
+        (Shape::Circle, 2.8, 4.0, 1.5),
+        (Shape::Circle, 1.0, 1.3, 1.5),
+        (Shape::Triangle, 2.8, 3.6, 2.0),
+        (Shape::Eight, 1.0, 1.4, 1.5),
+        (Shape::Sine, 2.4, 3.2, 1.5),
+        (Shape::Circle, 1.8, 2.6, 1.5),
+        (Shape::Triangle, 1.6, 2.2, 2.0),
+    ];
+    for (k, (shape, size, height, laps)) in edges.into_iter().enumerate() {
+        let spec = FlightSpec {
+            shape,
+            size_m: size,
+            height_m: height,
+            laps,
+            seed: seed.wrapping_mul(1000).wrapping_add(600 + k as u64),
+            clockwise: true,
+            ..FlightSpec::default()
+        };
+        v.push(CampaignFlight {
+            name: format!(
+                "train/{:02}_{}_{:.1}m_{:.1}h_cw",
+                26 + k,
+                shape.as_str(),
+                size,
+                height
+            ),
+            spec,
+        });
+    }
+    // Out of regime: shapes, centres, sizes and heights the training never saw.
+    let oor = [
+        (Shape::Waypoints, 2.0, 2.5, [0.0, 0.0], 1.0),
+        (Shape::Waypoints, 3.5, 4.0, [0.0, 0.0], 1.0),
+        (Shape::Circle, 1.0, 2.0, [3.0, 2.0], 1.5),
+        (Shape::Triangle, 1.5, 3.0, [-2.0, -2.0], 2.0),
+        (Shape::Circle, 2.0, 5.0, [0.0, 0.0], 1.5),
+        (Shape::Eight, 3.5, 1.5, [0.0, 0.0], 1.0),
+    ];
+    for (k, (shape, size, height, center, laps)) in oor.into_iter().enumerate() {
+        let spec = FlightSpec {
+            shape,
+            size_m: size,
+            height_m: height,
+            center_m: center,
+            laps,
+            seed: seed.wrapping_mul(1000).wrapping_add(700 + k as u64),
+            ..FlightSpec::default()
+        };
+        let at = if center == [0.0, 0.0] {
+            String::new()
+        } else {
+            format!("_c{},{}", center[0], center[1])
+        };
+        v.push(CampaignFlight {
+            name: format!("oor/{}_{:.1}m_{:.1}h{at}", shape.as_str(), size, height),
+            spec,
+        });
+    }
     v
 }
 
-fn campaign(dir: &Path, seed: u64, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
-    let flights = campaign_flights(seed);
+fn campaign(
+    dir: &Path,
+    seed: u64,
+    parts: &[&str],
+    cfg: &SimConfig,
+    out: &mut dyn Write,
+) -> Result<()> {
+    let flights: Vec<CampaignFlight> = campaign_flights(seed)
+        .into_iter()
+        .filter(|f| parts.iter().any(|p| f.name.starts_with(&format!("{p}/"))))
+        .collect();
     let bar = bar(flights.len() as u64, "campaign");
     let start = Instant::now();
     let mut total = 0usize;
@@ -292,7 +390,7 @@ fn campaign(dir: &Path, seed: u64, cfg: &SimConfig, out: &mut dyn Write) -> Resu
     bar.finish_and_clear();
     writeln!(
         out,
-        "campaign: {} flights ({} train, {} test), {} samples, {:.1} s",
+        "campaign: {} flights ({} train, {} test, {} out of regime), {} samples, {:.1} s",
         flights.len(),
         flights
             .iter()
@@ -301,6 +399,10 @@ fn campaign(dir: &Path, seed: u64, cfg: &SimConfig, out: &mut dyn Write) -> Resu
         flights
             .iter()
             .filter(|f| f.name.starts_with("test/"))
+            .count(),
+        flights
+            .iter()
+            .filter(|f| f.name.starts_with("oor/"))
             .count(),
         total,
         start.elapsed().as_secs_f64()

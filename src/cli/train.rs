@@ -113,16 +113,27 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let now = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    let bar = indicatif::ProgressBar::new((3 * args.epochs) as u64);
+    // Adam steps of the three outputs (fitted on three threads), then one step per
+    // calibration fold, weighted as the epochs they cost about (measured).
+    let flights = data.flights().len() as u64;
+    let fold_weight = 4u64;
+    let bar = indicatif::ProgressBar::new(3 * args.epochs as u64 + fold_weight * flights);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}",
+            "{elapsed_precise} [{bar:30}] {percent:>3}% eta {eta}  {msg}",
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let elbos = std::sync::Mutex::new([f64::NAN; 3]);
+    let folds_done = std::sync::atomic::AtomicUsize::new(0);
     let t0 = Instant::now();
     let file = gp_train::train(&data, &opts, &iso8601_utc(now), sources, &|j, _step, f| {
+        if j >= 3 {
+            bar.inc(fold_weight);
+            let k = folds_done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            bar.set_message(format!("calibration: {k}/{flights} flights held out"));
+            return;
+        }
         bar.inc(1);
         if let Ok(mut e) = elbos.lock() {
             e[j] = f;
@@ -168,28 +179,69 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         )?;
     }
     if let Some(cal) = &file.calibration {
+        let regions = cal
+            .region_shrinkage
+            .iter()
+            .enumerate()
+            .map(|(r, k)| {
+                let lo = if r == 0 {
+                    0.0
+                } else {
+                    cal.coverage_edges[r - 1]
+                };
+                match cal.coverage_edges.get(r) {
+                    Some(hi) => format!("ρ {lo}–{hi}: {k:.2}"),
+                    None => format!("ρ > {lo}: {k:.2}"),
+                }
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
         writeln!(
             out,
-            "leave-one-flight-out calibration (gravity {} m/s²): shrinkage {:.3}",
-            gravity_mps2, cal.shrinkage
+            "leave-one-flight-out calibration (gravity {} m/s²): shrinkage per coverage region {}",
+            gravity_mps2, regions
         )?;
+        if let Some(g) = cal.covariance_scale {
+            writeln!(out, "  GP covariance scale (held-out mean NEES 3): {g:.3}")?;
+        }
+        if let Some(m) = cal.model_error {
+            writeln!(
+                out,
+                "  catenary model error (training residuals, mean NEES 3): {:.4} m + {:.4} m/m per axis",
+                m.floor_m, m.per_length
+            )?;
+        }
         writeln!(
             out,
-            "  {:<36} {:>7} {:>10} {:>10} {:>8} {:>7} {:>6}",
-            "held-out flight", "samples", "cat_rmse_m", "gp_rmse_m", "change", "best_k", "lambda"
+            "  {:<36} {:>7} {:>10} {:>10} {:>8} {:>7} {:>6} {:>7} {:>7} {:>7} {:>7}",
+            "held-out flight",
+            "samples",
+            "cat_rmse_m",
+            "gp_rmse_m",
+            "change",
+            "best_k",
+            "lambda",
+            "cat_in95",
+            "cat_nees",
+            "gp_in95",
+            "gp_nees"
         )?;
+        let opt = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |v| format!("{v:.d$}"));
         for f in &cal.flights {
             writeln!(
                 out,
-                "  {:<36} {:>7} {:>10.4} {:>10.4} {:>+7.1}% {:>7} {:>6.3}",
+                "  {:<36} {:>7} {:>10.4} {:>10.4} {:>+7.1}% {:>7} {:>6.3} {:>8} {:>8} {:>7} {:>7}",
                 f.source,
                 f.samples,
                 f.catenary_rmse_m,
                 f.gp_rmse_m,
                 100.0 * (f.gp_rmse_m / f.catenary_rmse_m - 1.0),
-                f.best_shrinkage
-                    .map_or("-".to_string(), |k| format!("{k:.3}")),
-                f.lambda_mean
+                opt(f.best_shrinkage, 3),
+                f.lambda_mean,
+                opt(f.catenary_in95, 3),
+                opt(f.catenary_nees, 2),
+                opt(f.gp_in95, 3),
+                opt(f.gp_nees, 2),
             )?;
         }
     }

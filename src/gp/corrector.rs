@@ -24,7 +24,9 @@ pub struct GpCorrector {
 }
 
 impl GpCorrector {
-    /// Wraps `model` with the thresholds of `gate` and the model's calibrated shrinkage.
+    /// Wraps `model` with the thresholds of `gate` and the model's calibrated shrinkage
+    /// (that of its best-covered region; [`ResidualCorrector::correct`] uses the region of
+    /// each input).
     pub fn new(model: GpModel, gate: Gate) -> GpCorrector {
         let gate = Gate {
             shrinkage: model.shrinkage(),
@@ -48,9 +50,17 @@ impl ResidualCorrector for GpCorrector {
         // explain, sensor noise included; the pipeline adds the sensor part itself.
         let noise = self.model.noise_var_m2();
         let excess = Vector3::from_fn(|j, _| (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0));
-        let c = self
-            .gate
-            .apply(&p, &self.model.max_abs_residual_m(), &excess);
+        // The shrinkage of the coverage region the input falls in (calibrated per region).
+        let gate = Gate {
+            shrinkage: self.model.shrinkage_at(p.coverage),
+            ..self.gate
+        };
+        let c = gate.apply_scaled(
+            &p,
+            &self.model.max_abs_residual_m(),
+            &excess,
+            self.model.covariance_scale(),
+        );
         // Fully withheld: the catenary-only estimate with its own covariance (sensor noise
         // plus the model-error term) is the honest answer.
         (c.lambda > 0.0).then_some(c)

@@ -121,7 +121,9 @@ pub fn pipeline_with_model(
 /// A model trained at another gravity than `gravity_mps2` (`--gravity`, else `[gp]
 /// gravity_mps2`) is not broken but does not apply: it follows `fallback` in both cases.
 /// A model without calibration (version 1), or calibrated with other gate thresholds
-/// than the configured ones, is used with a warning.
+/// than the configured ones, is used with a warning. A model with a learnt catenary
+/// model-error term replaces the configured one (`[estimator] model_error_m`,
+/// `model_error_per_m`) for the catenary-only covariance.
 pub fn pipeline_and_use(
     cfg: &Config,
     model: Option<&Path>,
@@ -152,6 +154,17 @@ pub fn pipeline_and_use(
         }
         tracing::warn!("GP model refused, running catenary-only: {e}");
         return Ok((pipe, GpUse::Refused));
+    }
+    // The catenary-only covariance uses the model-error term learnt with the model (the
+    // configured `[estimator]` values otherwise).
+    if let Some(me) = loaded.model_error() {
+        tracing::info!(
+            "{}: catenary model error learnt in training: {:.4} m + {:.4} m/m (replaces [estimator] model_error_m, model_error_per_m)",
+            path.display(),
+            me.floor_m,
+            me.per_length
+        );
+        pipe.params.model_error = me;
     }
     match loaded.calibrated_gate() {
         None => tracing::warn!(

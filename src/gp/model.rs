@@ -18,9 +18,11 @@ pub const OUTPUT_DIM: usize = 3;
 /// The `format` string of a model file.
 pub const FORMAT: &str = "tetherloc-gp";
 /// The model-file version this build writes. Version 2 added the training gravity and
-/// the leave-one-flight-out calibration ([`CalibrationFile`]); version 1 files still load
-/// (gravity taken as Earth's, no calibration: shrinkage 1).
-pub const VERSION: u32 = 2;
+/// the leave-one-flight-out calibration ([`CalibrationFile`]); version 3 the shrinkage per
+/// coverage region, the GP covariance scale and the learnt catenary model error (all
+/// optional, so version 2 files read as one region, scale 1, configured model error).
+/// Version 1 files still load (gravity taken as Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 3;
 /// The oldest model-file version this build reads.
 pub const MIN_VERSION: u32 = 1;
 /// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
@@ -240,6 +242,30 @@ pub struct CvFlight {
     pub best_shrinkage: Option<f64>,
     /// Mean gate `λ` with the calibrated shrinkage.
     pub lambda_mean: f64,
+    /// Fraction of the flight's samples inside the catenary-only 95 % ellipsoid (with the
+    /// learnt model error); absent before version 3.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub catenary_in95: Option<f64>,
+    /// Mean NEES of the catenary-only estimate (3 for a consistent 3-D estimate).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub catenary_nees: Option<f64>,
+    /// Fraction inside the corrected estimate's 95 % ellipsoid (calibrated covariance).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gp_in95: Option<f64>,
+    /// Mean NEES of the corrected estimate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gp_nees: Option<f64>,
+}
+
+/// The catenary's model-error term learnt from the training residuals: per-axis std
+/// `floor_m + per_length · L` (`[estimator] model_error_m`, `model_error_per_m`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelErrorFile {
+    /// Length-independent part (m, ≥ 0).
+    pub floor_m: f64,
+    /// Part per metre of tether (m/m, ≥ 0).
+    pub per_length: f64,
 }
 
 /// Leave-one-flight-out calibration of the correction (`gp` module docs, "Calibration").
@@ -250,9 +276,27 @@ pub struct CalibrationFile {
     pub method: String,
     /// The gate the calibration was computed with.
     pub gate: GateFile,
-    /// The shrinkage `κ ∈ [0, 1]` that multiplies the gate: the smallest of the flights'
-    /// best shrinkages, capped at 1.
+    /// The shrinkage `κ ∈ [0, 1]` that multiplies the gate: version 2, the smallest of the
+    /// flights' best shrinkages, capped at 1; version 3, the shrinkage of the best-covered
+    /// region (`region_shrinkage[0]`).
     pub shrinkage: f64,
+    /// Upper edges of the coverage-distance regions, ascending: region `r` holds
+    /// `coverage_edges[r − 1] < ρ ≤ coverage_edges[r]`, the last one is open. Empty: one
+    /// region.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub coverage_edges: Vec<f64>,
+    /// The shrinkage of each region (one more than `coverage_edges`, non-increasing, within
+    /// `[0, 1]`); empty: `shrinkage` everywhere.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub region_shrinkage: Vec<f64>,
+    /// Scale of the covariance the correction adds (`diag(v + n) + (1 − λ)² μ μᵀ`), fitted
+    /// so the held-out flights' mean NEES is 3; absent: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub covariance_scale: Option<f64>,
+    /// The catenary's model-error term learnt from the training residuals; absent: the
+    /// configured `[estimator]` values.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_error: Option<ModelErrorFile>,
     /// Every training flight, held out in turn.
     pub flights: Vec<CvFlight>,
 }
@@ -536,6 +580,10 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
                 coverage_margin: 0.5,
             },
             shrinkage: 1.0,
+            coverage_edges: Vec::new(),
+            region_shrinkage: Vec::new(),
+            covariance_scale: None,
+            model_error: None,
             flights: Vec::new(),
         }),
         training: TrainingMeta::default(),

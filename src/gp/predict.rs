@@ -6,7 +6,7 @@
 //! [`Prediction`] into the applied fraction `λ = κ·λ_σ·λ_cov` and the correction (`gp`
 //! module docs). Pure: no clock, no files.
 
-use crate::estimator::pipeline::Correction;
+use crate::estimator::pipeline::{Correction, ModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
     Check, GpError, ModelFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM, INPUT_NAMES,
@@ -24,8 +24,17 @@ pub struct GpModel {
     coverage: Option<(Vec<f64>, Vec<f64>)>,
     /// Gravity the model was trained at (m/s²).
     gravity_mps2: f64,
-    /// Calibrated shrinkage `κ` (1 for an uncalibrated version-1 model).
+    /// Calibrated shrinkage `κ` (1 for an uncalibrated version-1 model): that of the
+    /// best-covered region.
     shrinkage: f64,
+    /// Upper edges of the coverage regions (ascending; empty: one region).
+    region_edges: Vec<f64>,
+    /// Shrinkage per coverage region (`region_edges.len() + 1` entries).
+    region_kappa: Vec<f64>,
+    /// Scale of the correction's added covariance (1 when not calibrated).
+    cov_scale: f64,
+    /// The learnt catenary model-error term, if the model has one.
+    model_error: Option<ModelError>,
     /// The file it came from (metadata kept for status reports).
     pub file: ModelFile,
 }
@@ -143,21 +152,75 @@ impl GpModel {
                 return Err(c.invalid("gravity_mps2", "missing (required from version 2 on)"))
             }
         };
+        let unit = |field: String, k: f64| -> Result<f64, GpError> {
+            let k = c.finite(&field, k)?;
+            if !(0.0..=1.0).contains(&k) {
+                return Err(c.invalid(field, format!("must be within [0, 1], got {k}")));
+            }
+            Ok(k)
+        };
+        let mut region_edges = Vec::new();
+        let mut region_kappa = Vec::new();
+        let mut cov_scale = 1.0;
+        let mut model_error = None;
         let shrinkage = match (&file.calibration, file.version) {
             (Some(cal), _) => {
-                let k = c.finite("calibration.shrinkage", cal.shrinkage)?;
-                if !(0.0..=1.0).contains(&k) {
-                    return Err(c.invalid(
-                        "calibration.shrinkage",
-                        format!("must be within [0, 1], got {k}"),
-                    ));
-                }
+                let k = unit("calibration.shrinkage".into(), cal.shrinkage)?;
                 c.positive("calibration.gate.s_min_m", cal.gate.s_min_m)?;
                 c.positive("calibration.gate.s_max_m", cal.gate.s_max_m)?;
                 c.positive("calibration.gate.coverage_margin", cal.gate.coverage_margin)?;
+                for (i, e) in cal.coverage_edges.iter().enumerate() {
+                    let e = c.positive(&format!("calibration.coverage_edges[{i}]"), *e)?;
+                    if region_edges.last().is_some_and(|p| *p >= e) {
+                        return Err(c.invalid(
+                            format!("calibration.coverage_edges[{i}]"),
+                            "must be larger than the edge before it",
+                        ));
+                    }
+                    region_edges.push(e);
+                }
+                if cal.region_shrinkage.is_empty() {
+                    region_edges.clear();
+                    region_kappa.push(k);
+                } else {
+                    if cal.region_shrinkage.len() != region_edges.len() + 1 {
+                        return Err(c.invalid(
+                            "calibration.region_shrinkage",
+                            format!(
+                                "has {} entries for {} coverage edges (need one more)",
+                                cal.region_shrinkage.len(),
+                                region_edges.len()
+                            ),
+                        ));
+                    }
+                    for (i, k) in cal.region_shrinkage.iter().enumerate() {
+                        region_kappa.push(unit(format!("calibration.region_shrinkage[{i}]"), *k)?);
+                    }
+                }
+                if let Some(g) = cal.covariance_scale {
+                    cov_scale = c.positive("calibration.covariance_scale", g)?;
+                }
+                if let Some(m) = cal.model_error {
+                    let floor_m = c.finite("calibration.model_error.floor_m", m.floor_m)?;
+                    let per_length =
+                        c.finite("calibration.model_error.per_length", m.per_length)?;
+                    if floor_m < 0.0 || per_length < 0.0 || floor_m + per_length <= 0.0 {
+                        return Err(c.invalid(
+                            "calibration.model_error",
+                            "floor_m and per_length must be ≥ 0, not both 0",
+                        ));
+                    }
+                    model_error = Some(ModelError {
+                        floor_m,
+                        per_length,
+                    });
+                }
                 k
             }
-            (None, 1) => 1.0,
+            (None, 1) => {
+                region_kappa.push(1.0);
+                1.0
+            }
             (None, _) => {
                 return Err(c.invalid("calibration", "missing (required from version 2 on)"))
             }
@@ -169,8 +232,29 @@ impl GpModel {
             coverage,
             gravity_mps2,
             shrinkage,
+            region_edges,
+            region_kappa,
+            cov_scale,
+            model_error,
             file,
         })
+    }
+
+    /// The calibrated shrinkage at coverage distance `ρ`: that of the coverage region `ρ`
+    /// falls in (`gp` module docs, "Calibration").
+    pub fn shrinkage_at(&self, rho: f64) -> f64 {
+        let r = self.region_edges.iter().take_while(|e| rho > **e).count();
+        self.region_kappa.get(r).copied().unwrap_or(0.0)
+    }
+
+    /// Scale of the correction's added covariance (calibrated; 1 without calibration).
+    pub fn covariance_scale(&self) -> f64 {
+        self.cov_scale
+    }
+
+    /// The catenary model-error term learnt in training, if the model has one.
+    pub fn model_error(&self) -> Option<ModelError> {
+        self.model_error
     }
 
     /// Gravity the model was trained at (m/s²; Earth's for a version-1 file).
@@ -389,13 +473,26 @@ impl Gate {
         max_abs_m: &Vector3<f64>,
         noise_var_m2: &Vector3<f64>,
     ) -> Correction {
+        self.apply_scaled(p, max_abs_m, noise_var_m2, 1.0)
+    }
+
+    /// [`Gate::apply`] with the added covariance multiplied by `cov_scale` (the model's
+    /// calibrated [`GpModel::covariance_scale`]).
+    pub fn apply_scaled(
+        &self,
+        p: &Prediction,
+        max_abs_m: &Vector3<f64>,
+        noise_var_m2: &Vector3<f64>,
+        cov_scale: f64,
+    ) -> Correction {
         let lambda = self.lambda(p);
         let mu = Vector3::from_fn(|j, _| p.mean_m[j].clamp(-max_abs_m[j], max_abs_m[j]));
         let w = 1.0 - lambda;
         Correction {
             delta_m: mu * lambda,
-            added_cov_m2: Matrix3::from_diagonal(&(p.var_m2 + noise_var_m2))
-                + mu * mu.transpose() * (w * w),
+            added_cov_m2: (Matrix3::from_diagonal(&(p.var_m2 + noise_var_m2))
+                + mu * mu.transpose() * (w * w))
+                * cov_scale,
             lambda,
         }
     }
@@ -496,11 +593,56 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 3.into();
+        v["version"] = 4.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("version 3 is not supported"), "{e}");
+        assert!(
+            e.contains("version 4 is not supported") && e.contains("versions 1 to 3"),
+            "{e}"
+        );
+
+        // The per-region calibration: read, used by region, and checked.
+        let mut cal = good.clone();
+        let c = cal.calibration.as_mut().unwrap();
+        c.coverage_edges = vec![0.8, 1.2];
+        c.region_shrinkage = vec![0.9, 0.4, 0.0];
+        c.covariance_scale = Some(2.0);
+        let m = GpModel::from_file(cal.clone(), "m.json").unwrap();
+        assert_eq!(
+            [0.1, 0.8, 0.81, 1.2, 5.0, f64::INFINITY].map(|r| m.shrinkage_at(r)),
+            [0.9, 0.9, 0.4, 0.4, 0.0, 0.0]
+        );
+        assert_eq!(m.covariance_scale(), 2.0);
+        let mut bad = cal.clone();
+        bad.calibration.as_mut().unwrap().region_shrinkage.pop();
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("calibration.region_shrinkage") && e.contains("2 coverage edges"),
+            "{e}"
+        );
+        let mut bad = cal.clone();
+        bad.calibration.as_mut().unwrap().coverage_edges = vec![1.2, 0.8];
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("calibration.coverage_edges[1]"), "{e}");
+        let mut bad = cal.clone();
+        bad.calibration.as_mut().unwrap().region_shrinkage[1] = 1.5;
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("calibration.region_shrinkage[1]") && e.contains("[0, 1]"),
+            "{e}"
+        );
+        let mut bad = cal.clone();
+        bad.calibration.as_mut().unwrap().model_error = Some(crate::gp::model::ModelErrorFile {
+            floor_m: -0.01,
+            per_length: 0.01,
+        });
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("calibration.model_error"), "{e}");
+        // A version-2 file (no regions): the one shrinkage everywhere.
+        let m = GpModel::from_file(good.clone(), "m.json").unwrap();
+        assert_eq!(m.shrinkage_at(0.2), 1.0);
+        assert_eq!(m.shrinkage_at(3.0), 1.0);
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["input_names"].as_array_mut().unwrap().pop();

@@ -24,6 +24,7 @@ pub mod sensors;
 pub mod sitl;
 pub mod tether;
 pub mod trajectory;
+pub mod variants;
 pub mod winch;
 
 use crate::flightlog::LogRow;
@@ -59,6 +60,9 @@ pub struct FlightSpec {
     pub sine_amplitude_m: f64,
     /// Seed of every random draw of the flight (noise, yaw, waypoints).
     pub seed: u64,
+    /// Fly the shape the other way round (clockwise seen from above; the default is
+    /// counter-clockwise).
+    pub clockwise: bool,
 }
 
 impl Default for FlightSpec {
@@ -73,6 +77,7 @@ impl Default for FlightSpec {
             gravity_mps2: 9.81,
             sine_amplitude_m: 0.4,
             seed: 0,
+            clockwise: false,
         }
     }
 }
@@ -246,6 +251,7 @@ impl FlightSim {
             sine_amplitude_m: spec.sine_amplitude_m,
             sine_periods_per_lap: cfg.sine_periods_per_lap,
             seed: spec.seed,
+            clockwise: spec.clockwise,
         };
         let traj = Trajectory::new(&path);
         let pad = Vector3::from(cfg.pad_m);

@@ -86,6 +86,10 @@ pub struct PathSpec {
     pub sine_periods_per_lap: f64,
     /// Seed for the waypoint sequence.
     pub seed: u64,
+    /// Traverse the shape clockwise (seen from above): the shape mirrored across the
+    /// line through its centre along x, so a circle starts at the same point and turns the
+    /// other way.
+    pub clockwise: bool,
 }
 
 /// Reference state at one instant.
@@ -165,6 +169,14 @@ impl Trajectory {
                     })
                     .collect()
             }
+        };
+        let shape_pts: Vec<Vector3<f64>> = if spec.clockwise {
+            shape_pts
+                .into_iter()
+                .map(|p| Vector3::new(p.x, 2.0 * c.y - p.y, p.z))
+                .collect()
+        } else {
+            shape_pts
         };
         let pad = Vector3::from(spec.pad_m);
         let above_pad = Vector3::new(pad.x, pad.y, spec.height_m);
@@ -281,7 +293,24 @@ mod tests {
             sine_amplitude_m: 0.4,
             sine_periods_per_lap: 3.0,
             seed: 1,
+            clockwise: false,
         }
+    }
+
+    #[test]
+    fn clockwise_turns_the_other_way() {
+        // The sign of the vertical component of (r × v) on the shape is the direction.
+        let turn = |clockwise: bool| {
+            let t = Trajectory::new(&PathSpec {
+                clockwise,
+                ..spec(Shape::Circle)
+            });
+            let (a, b) = t.shape_window_s();
+            let r = t.at(0.5 * (a + b));
+            r.pos_m.x * r.vel_mps.y - r.pos_m.y * r.vel_mps.x
+        };
+        assert!(turn(false) > 0.1, "{}", turn(false));
+        assert!(turn(true) < -0.1, "{}", turn(true));
     }
 
     #[test]

@@ -1,16 +1,30 @@
-//! Leave-one-flight-out calibration of the correction's shrinkage `κ` (`gp` module docs,
-//! "Calibration"): every training flight is predicted by a model whose `q(u)`, coverage
-//! map and residual bound were built without it ([`calibrate`]); the per-flight sums
-//! ([`CvSums`]) give each flight's best shrinkage, and the model's is the smallest
-//! ([`shrinkage`]).
+//! Leave-one-flight-out calibration of the correction (`gp` module docs, "Calibration"):
+//! every training flight is predicted by a model whose `q(u)`, coverage map and residual
+//! bound were built without it ([`calibrate`]). From those held-out predictions:
+//!
+//! * the shrinkage per coverage region ([`regional_shrinkage`]): the correction's
+//!   fraction `κ_r` in each band of the coverage distance `ρ` ([`COVERAGE_EDGES`]),
+//!   non-increasing with `ρ`, chosen to minimise the pooled held-out squared error subject
+//!   to *every* held-out flight being no worse than the catenary. A flight at the edge of
+//!   the training set is extrapolation for the model without it: its samples fall in the
+//!   high-`ρ` regions, whose `κ` it pulls down, while the well-covered regions keep theirs
+//!   (before, one global `κ` = the smallest flight optimum switched the correction off
+//!   everywhere);
+//! * the scale of the correction's covariance ([`covariance_scale`]), fitted so the
+//!   held-out corrected samples' mean NEES is 3;
+//! * and, from all training residuals, the catenary's model-error term
+//!   ([`fit_model_error`]).
 
+use crate::estimator::pipeline::ModelError;
 use crate::gp::model::{
-    CalibrationFile, CoverageFile, CvFlight, GateFile, ModelFile, INPUT_DIM as D, OUTPUT_DIM,
+    CalibrationFile, CoverageFile, CvFlight, GateFile, ModelErrorFile, ModelFile, INPUT_DIM as D,
+    OUTPUT_DIM,
 };
 use crate::gp::predict::{Gate, GpModel};
 use crate::gp::train::data::{max_abs_residual, TrainData};
 use crate::gp::train::kmeans::coverage_map;
 use crate::gp::train::options::TrainError;
+use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -43,9 +57,26 @@ pub struct Folds<'a> {
     pub seed: u64,
 }
 
-/// Per-flight sums of the calibration, for a gate without shrinkage: `a = Σ λ eᵀμ`,
-/// `b = Σ λ²|μ|²`, `c = Σ |e|²` (e the residual, μ the clamped predicted residual, λ the
-/// gate), `lambda = Σ λ`, over `n` samples.
+/// Upper edges of the coverage-distance bands the shrinkage is calibrated per: `ρ ≤ 0.6`,
+/// `(0.6, 0.8]`, `(0.8, 1.0]`, `(1.0, 1.2]`, `> 1.2` (`ρ ≤ 1` is inside the training
+/// cloud; the coverage gate reaches 0 at `1 + coverage_margin`).
+pub const COVERAGE_EDGES: [f64; 4] = [0.6, 0.8, 1.0, 1.2];
+/// Number of coverage regions.
+pub const REGIONS: usize = COVERAGE_EDGES.len() + 1;
+/// Steps of the shrinkage grid per region (`κ ∈ {0, 0.05, …, 1}`).
+const LEVELS: usize = 20;
+/// The 95 % quantile of χ² with 3 degrees of freedom: the 95 % ellipsoid's NEES bound.
+pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
+
+/// The coverage region of a coverage distance `ρ` (the rule of
+/// [`GpModel::shrinkage_at`]).
+pub fn region_of(rho: f64) -> usize {
+    COVERAGE_EDGES.iter().take_while(|e| rho > **e).count()
+}
+
+/// Per-flight (or per-region) sums of the calibration, for a gate without shrinkage:
+/// `a = Σ λ eᵀμ`, `b = Σ λ²|μ|²`, `c = Σ |e|²` (e the residual, μ the clamped predicted
+/// residual, λ the gate), `lambda = Σ λ`, over `n` samples.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CvSums {
     /// `Σ λ eᵀμ` (m²).
@@ -66,37 +97,139 @@ impl CvSums {
         (self.c - 2.0 * kappa * self.a + kappa * kappa * self.b).max(0.0)
     }
 
+    /// The change of the squared-error sum under shrinkage `κ`: `κ²b − 2κa`.
+    pub fn gain(&self, kappa: f64) -> f64 {
+        kappa * kappa * self.b - 2.0 * kappa * self.a
+    }
+
     /// The flight's own best shrinkage `a/b` (`None` when nothing was applied).
     pub fn best_shrinkage(&self) -> Option<f64> {
         (self.b > 0.0).then(|| self.a / self.b)
     }
+
+    fn add(&mut self, o: &CvSums) {
+        self.a += o.a;
+        self.b += o.b;
+        self.c += o.c;
+        self.lambda += o.lambda;
+        self.n += o.n;
+    }
 }
 
-/// The calibration sums of one held-out flight under a model that never saw it.
-pub fn cv_sums(model: &GpModel, gate: &Gate, x: &[[f64; D]], y: &[[f64; OUTPUT_DIM]]) -> CvSums {
+/// One sample of a held-out flight, predicted by the model that never saw the flight.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeldOutSample {
+    /// True residual `gt − catenary` (m).
+    pub e: Vector3<f64>,
+    /// Predicted residual, clamped to the residual bound (m); 0 when not finite.
+    pub mu: Vector3<f64>,
+    /// Gate without shrinkage `λ_σ·λ_cov`.
+    pub lambda: f64,
+    /// Coverage region ([`region_of`]).
+    pub region: usize,
+    /// The correction's diagonal variance `v + n` (m²): latent variance plus the GP noise
+    /// beyond the sensor noise.
+    pub added_var_m2: Vector3<f64>,
+    /// Sensor-noise covariance `J Σ Jᵀ` (m²).
+    pub sensor_m2: Matrix3<f64>,
+    /// Tether length (m).
+    pub length_m: f64,
+}
+
+impl HeldOutSample {
+    /// The corrected error and covariance under shrinkage `kappa` and covariance scale
+    /// `scale`, or `None` when no correction is applied (`λ = 0`: catenary-only).
+    pub fn corrected(&self, kappa: f64, scale: f64) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        let l = kappa * self.lambda;
+        (l > 0.0).then(|| {
+            let w = 1.0 - l;
+            let added = Matrix3::from_diagonal(&self.added_var_m2)
+                + self.mu * self.mu.transpose() * (w * w);
+            (self.e - self.mu * l, self.sensor_m2 + added * scale)
+        })
+    }
+}
+
+/// Normalised estimation error squared `eᵀ P⁻¹ e` (`None` for a singular `P`).
+pub fn nees(e: &Vector3<f64>, p: &Matrix3<f64>) -> Option<f64> {
+    p.cholesky().map(|c| e.dot(&c.solve(e)))
+}
+
+/// The held-out samples of one flight under a model that never saw it, gated by `gate`
+/// (its shrinkage is ignored: the calibration finds it).
+pub fn held_out(
+    model: &GpModel,
+    gate: &Gate,
+    x: &[[f64; D]],
+    y: &[[f64; OUTPUT_DIM]],
+    sensor_m2: impl Fn(usize) -> Matrix3<f64>,
+) -> Vec<HeldOutSample> {
+    let gate = Gate {
+        shrinkage: 1.0,
+        ..*gate
+    };
     let bound = model.max_abs_residual_m();
-    let mut s = CvSums::default();
-    for (xi, yi) in x.iter().zip(y) {
-        let e = nalgebra::Vector3::from(*yi);
-        s.c += e.norm_squared();
-        s.n += 1;
-        let p = model.predict(xi);
-        if !(p.mean_m.iter().all(|v| v.is_finite()) && p.var_m2.iter().all(|v| v.is_finite())) {
-            continue;
-        }
-        let lambda = gate.lambda(&p);
-        let mu = p.mean_m.zip_map(&bound, |m, b| m.clamp(-b, b));
-        s.a += lambda * e.dot(&mu);
-        s.b += lambda * lambda * mu.norm_squared();
-        s.lambda += lambda;
+    let noise = model.noise_var_m2();
+    x.iter()
+        .zip(y)
+        .enumerate()
+        .map(|(i, (xi, yi))| {
+            let e = Vector3::from(*yi);
+            let sensor = sensor_m2(i);
+            let p = model.predict(xi);
+            let finite = p
+                .mean_m
+                .iter()
+                .chain(p.var_m2.iter())
+                .all(|v| v.is_finite());
+            let excess = Vector3::from_fn(|j, _| (noise[j] - sensor[(j, j)]).max(0.0));
+            HeldOutSample {
+                e,
+                mu: if finite {
+                    p.mean_m.zip_map(&bound, |m, b| m.clamp(-b, b))
+                } else {
+                    Vector3::zeros()
+                },
+                lambda: if finite { gate.lambda(&p) } else { 0.0 },
+                region: if finite {
+                    region_of(p.coverage)
+                } else {
+                    REGIONS - 1
+                },
+                added_var_m2: if finite { p.var_m2 + excess } else { excess },
+                sensor_m2: sensor,
+                length_m: xi[D - 1],
+            }
+        })
+        .collect()
+}
+
+/// The calibration sums of held-out samples, per coverage region.
+pub fn region_sums(samples: &[HeldOutSample]) -> [CvSums; REGIONS] {
+    let mut s = [CvSums::default(); REGIONS];
+    for h in samples {
+        let r = &mut s[h.region];
+        r.c += h.e.norm_squared();
+        r.n += 1;
+        r.a += h.lambda * h.e.dot(&h.mu);
+        r.b += h.lambda * h.lambda * h.mu.norm_squared();
+        r.lambda += h.lambda;
     }
     s
 }
 
-/// The calibrated shrinkage: the smallest of the flights' best shrinkages, within
-/// `[0, 1]`. With it, no held-out flight is past its own optimum, so each one's error is
-/// no larger than without the correction, with a factor-2 margin (a flight is harmed
-/// only when `κ > 2a/b`).
+/// The sums of a flight over all regions.
+pub fn total(s: &[CvSums; REGIONS]) -> CvSums {
+    let mut t = CvSums::default();
+    for r in s {
+        t.add(r);
+    }
+    t
+}
+
+/// The version-2 rule, kept for comparison: the smallest of the flights' best
+/// shrinkages, within `[0, 1]` (one flight anti-correlated anywhere switches the
+/// correction off everywhere).
 pub fn shrinkage(sums: &[CvSums]) -> f64 {
     sums.iter()
         .filter_map(CvSums::best_shrinkage)
@@ -104,15 +237,217 @@ pub fn shrinkage(sums: &[CvSums]) -> f64 {
         .clamp(0.0, 1.0)
 }
 
+/// The shrinkage per coverage region: `κ_r ∈ {0, 0.05, …, 1}`, non-increasing with the
+/// region (less trust further from the data), minimising the pooled squared error of the
+/// held-out flights `Σ_f Σ_r (c − 2κ_r a + κ_r² b)_{f,r}` subject to every flight being
+/// no worse than the catenary, `Σ_r (κ_r² b − 2κ_r a)_{f,r} ≤ 0` for each `f`. All zero
+/// is always feasible; every non-increasing grid vector is tried (53 130 for 5 regions).
+/// A region no held-out sample was corrected in gets the smallest value the others allow.
+pub fn regional_shrinkage(flights: &[[CvSums; REGIONS]]) -> [f64; REGIONS] {
+    let kappa = |l: usize| l as f64 / LEVELS as f64;
+    // gain[f][r][l]: the change of flight f's squared error from region r at level l.
+    let gain: Vec<[[f64; LEVELS + 1]; REGIONS]> = flights
+        .iter()
+        .map(|s| std::array::from_fn(|r| std::array::from_fn(|l| s[r].gain(kappa(l)))))
+        .collect();
+    let empty: [bool; REGIONS] = std::array::from_fn(|r| flights.iter().all(|s| s[r].b <= 0.0));
+    struct Search<'a> {
+        gain: &'a [[[f64; LEVELS + 1]; REGIONS]],
+        empty: [bool; REGIONS],
+        cur: [usize; REGIONS],
+        best: [usize; REGIONS],
+        best_obj: f64,
+    }
+    impl Search<'_> {
+        fn leaf(&mut self) {
+            let mut obj = 0.0;
+            for g in self.gain {
+                let d: f64 = (0..REGIONS).map(|r| g[r][self.cur[r]]).sum();
+                if d > 0.0 {
+                    return;
+                }
+                obj += d;
+            }
+            // Ties (regions without data) go to the smaller shrinkage.
+            obj += 1e-15
+                * (0..REGIONS)
+                    .filter(|r| self.empty[*r])
+                    .map(|r| self.cur[r] as f64)
+                    .sum::<f64>();
+            if obj < self.best_obj {
+                self.best_obj = obj;
+                self.best = self.cur;
+            }
+        }
+        fn go(&mut self, r: usize, max_level: usize) {
+            if r == REGIONS {
+                self.leaf();
+                return;
+            }
+            for l in 0..=max_level {
+                self.cur[r] = l;
+                self.go(r + 1, l);
+            }
+        }
+    }
+    let mut s = Search {
+        gain: &gain,
+        empty,
+        cur: [0; REGIONS],
+        best: [0; REGIONS],
+        best_obj: 0.0,
+    };
+    s.go(0, LEVELS);
+    s.best.map(kappa)
+}
+
+/// The covariance scale `γ` of the correction (`S + γ·(diag(v + n) + (1 − λ)² μ μᵀ)`) that
+/// makes the mean NEES of the corrected held-out samples 3 (bisection in `log γ` over
+/// `[10⁻³, 10³]`); `None` when no held-out sample was corrected.
+pub fn covariance_scale(samples: &[HeldOutSample], kappa: &[f64; REGIONS]) -> Option<f64> {
+    let corrected: Vec<(Vector3<f64>, Matrix3<f64>, Matrix3<f64>)> = samples
+        .iter()
+        .filter_map(|h| {
+            let (e, p1) = h.corrected(kappa[h.region], 1.0)?;
+            Some((e, h.sensor_m2, p1 - h.sensor_m2))
+        })
+        .collect();
+    if corrected.is_empty() {
+        return None;
+    }
+    let mean_nees = |g: f64| {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (e, s, a) in &corrected {
+            if let Some(v) = nees(e, &(s + a * g)) {
+                sum += v;
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    };
+    Some(bisect_log(mean_nees, 1e-3, 1e3))
+}
+
+/// The `x ∈ [lo, hi]` (log scale) where the decreasing function `f` crosses 3.
+fn bisect_log(f: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
+    let (mut a, mut b) = (lo.ln(), hi.ln());
+    if f(lo) <= 3.0 {
+        return lo;
+    }
+    if f(hi) >= 3.0 {
+        return hi;
+    }
+    for _ in 0..50 {
+        let m = 0.5 * (a + b);
+        if f(m.exp()) > 3.0 {
+            a = m;
+        } else {
+            b = m;
+        }
+    }
+    (0.5 * (a + b)).exp()
+}
+
+/// Fraction of NEES values inside the 95 % ellipsoid, and their mean.
+fn consistency(nees: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut inside, mut sum, mut n) = (0usize, 0.0, 0usize);
+    for v in nees {
+        inside += usize::from(v <= CHI2_3_95);
+        sum += v;
+        n += 1;
+    }
+    let n = n.max(1) as f64;
+    (inside as f64 / n, sum / n)
+}
+
+/// The catenary's model-error term learnt from training residuals: the samples are split
+/// into 8 bands of tether length (quantiles); in each the per-axis std `s` with mean NEES
+/// `eᵀ(JΣJᵀ + s²I)⁻¹e = 3` is found; `s = floor + per_length·L` is fitted to the bands
+/// (weighted least squares, both terms ≥ 0), then scaled so the pooled mean NEES is 3.
+/// `None` without samples.
+pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
+    let n = data.x.len();
+    if n == 0 {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|a, b| data.x[*a][D - 1].total_cmp(&data.x[*b][D - 1]));
+    let samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = order
+        .iter()
+        .map(|&i| {
+            (
+                Vector3::from(data.y[i]),
+                data.sensor_cov(i),
+                data.x[i][D - 1],
+            )
+        })
+        .collect();
+    let mean_nees = |set: &[(Vector3<f64>, Matrix3<f64>, f64)], s_of: &dyn Fn(f64) -> f64| {
+        let (mut sum, mut k) = (0.0, 0usize);
+        for (e, p, l) in set {
+            let s = s_of(*l);
+            if let Some(v) = nees(e, &(p + Matrix3::identity() * (s * s))) {
+                sum += v;
+                k += 1;
+            }
+        }
+        sum / k.max(1) as f64
+    };
+    let bands = 8.min(n);
+    let mut pts = Vec::with_capacity(bands);
+    for b in 0..bands {
+        let set = &samples[b * n / bands..(b + 1) * n / bands];
+        if set.is_empty() {
+            continue;
+        }
+        let l_mean = set.iter().map(|s| s.2).sum::<f64>() / set.len() as f64;
+        let s = bisect_log(|s| mean_nees(set, &|_| s), 1e-4, 1.0);
+        pts.push((l_mean, s, set.len() as f64));
+    }
+    let w: f64 = pts.iter().map(|p| p.2).sum();
+    let ml = pts.iter().map(|p| p.0 * p.2).sum::<f64>() / w;
+    let ms = pts.iter().map(|p| p.1 * p.2).sum::<f64>() / w;
+    let sll: f64 = pts.iter().map(|p| p.2 * (p.0 - ml).powi(2)).sum();
+    let sls: f64 = pts.iter().map(|p| p.2 * (p.0 - ml) * (p.1 - ms)).sum();
+    let (mut floor_m, mut per_length) = if sll > 0.0 {
+        let p = sls / sll;
+        (ms - p * ml, p)
+    } else {
+        (ms, 0.0)
+    };
+    if per_length < 0.0 {
+        (floor_m, per_length) = (ms, 0.0);
+    } else if floor_m < 0.0 {
+        let slw: f64 = pts.iter().map(|p| p.2 * p.0 * p.1).sum();
+        let sl2: f64 = pts.iter().map(|p| p.2 * p.0 * p.0).sum();
+        (floor_m, per_length) = (0.0, slw / sl2.max(1e-12));
+    }
+    if floor_m + per_length <= 0.0 {
+        return None;
+    }
+    let scale = bisect_log(
+        |m| mean_nees(&samples, &|l| m * (floor_m + per_length * l)),
+        1e-2,
+        1e2,
+    );
+    Some(ModelError {
+        floor_m: scale * floor_m,
+        per_length: scale * per_length,
+    })
+}
+
 /// Leave-one-flight-out calibration: each training flight is predicted by a model with
 /// the final hyper-parameters and inducing inputs but `q(u)`, coverage map and residual
-/// bound built without it, gated by `gate` (shrinkage 1); [`shrinkage`] of the
-/// per-flight sums is the model's `κ`.
+/// bound built without it, gated by `gate` (shrinkage 1). From the held-out samples: the
+/// shrinkage per coverage region ([`regional_shrinkage`]) and the covariance scale
+/// ([`covariance_scale`]); from all training residuals the catenary model error
+/// ([`fit_model_error`]). `progress` is called once per finished flight.
 pub fn calibrate(
     file: &ModelFile,
     data: &TrainData,
     folds: &Folds,
     gate: &Gate,
+    progress: &(dyn Fn(usize) + Sync),
 ) -> Result<CalibrationFile, TrainError> {
     let gate = Gate {
         shrinkage: 1.0,
@@ -122,7 +457,7 @@ pub fn calibrate(
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .clamp(1, nf);
-    let fold = |f: usize| -> Result<CvSums, TrainError> {
+    let fold = |f: usize| -> Result<Vec<HeldOutSample>, TrainError> {
         let r = folds.flights[f].1.clone();
         let outside = |i: &usize| !r.contains(i);
         let xs: Vec<[f64; D]> = folds
@@ -139,11 +474,15 @@ pub fn calibrate(
         let mut rng = ChaCha8Rng::seed_from_u64(folds.seed.wrapping_add(1 + f as u64));
         let (centres, radii) = coverage_map(&xs, &x_rest, folds.coverage_k, &mut rng);
         let mut ff = file.clone();
-        // The fold's own gate is passed to `cv_sums`; this only satisfies the format.
+        // The fold's own gate is passed to `held_out`; this only satisfies the format.
         ff.calibration = Some(CalibrationFile {
             method: "calibration fold".into(),
             gate: gate_file(&gate),
             shrinkage: 1.0,
+            coverage_edges: Vec::new(),
+            region_shrinkage: Vec::new(),
+            covariance_scale: None,
+            model_error: None,
             flights: Vec::new(),
         });
         ff.coverage = Some(CoverageFile {
@@ -160,9 +499,14 @@ pub fn calibrate(
                 flight: folds.flights[f].0.clone(),
                 source,
             })?;
-        Ok(cv_sums(&model, &gate, &data.x[r.clone()], &data.y[r]))
+        let start = r.start;
+        let out = held_out(&model, &gate, &data.x[r.clone()], &data.y[r], |i| {
+            data.sensor_cov(start + i)
+        });
+        progress(f);
+        Ok(out)
     };
-    let sums: Vec<CvSums> = std::thread::scope(|scope| {
+    let held: Vec<Vec<HeldOutSample>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..workers)
             .map(|w| {
                 let fold = &fold;
@@ -174,7 +518,7 @@ pub fn calibrate(
                 })
             })
             .collect();
-        let mut all: Vec<(usize, Result<CvSums, TrainError>)> = handles
+        let mut all: Vec<(usize, Result<Vec<HeldOutSample>, TrainError>)> = handles
             .into_iter()
             .flat_map(|h| h.join().expect("calibration thread panicked"))
             .collect();
@@ -183,25 +527,59 @@ pub fn calibrate(
             .map(|(_, s)| s)
             .collect::<Result<Vec<_>, _>>()
     })?;
-    let kappa = shrinkage(&sums);
+    let sums: Vec<[CvSums; REGIONS]> = held.iter().map(|h| region_sums(h)).collect();
+    let kappa = regional_shrinkage(&sums);
+    let all: Vec<HeldOutSample> = held.iter().flatten().copied().collect();
+    let scale = covariance_scale(&all, &kappa);
+    let model_error = fit_model_error(data);
     let rmse = |sse: f64, n: usize| (sse / n.max(1) as f64).sqrt();
-    Ok(CalibrationFile {
-        method: "leave-one-flight-out: final hyper-parameters and inducing inputs; q(u), coverage map and residual bound without the flight; shrinkage = min over flights of their best shrinkage, capped at 1".into(),
-        gate: gate_file(&gate),
-        shrinkage: kappa,
-        flights: folds
-            .flights
-            .iter()
-            .zip(&sums)
-            .map(|((name, _), s)| CvFlight {
+    let flights = folds
+        .flights
+        .iter()
+        .zip(&sums)
+        .zip(&held)
+        .map(|(((name, _), s), h)| {
+            let t = total(s);
+            let sse = t.c + (0..REGIONS).map(|r| s[r].gain(kappa[r])).sum::<f64>();
+            let lambda: f64 = (0..REGIONS).map(|r| kappa[r] * s[r].lambda).sum();
+            let cat_cov = |x: &HeldOutSample| {
+                let me = model_error.unwrap_or_default();
+                x.sensor_m2 + Matrix3::identity() * me.variance_m2(x.length_m)
+            };
+            let (cat_in95, cat_nees) =
+                consistency(h.iter().filter_map(|x| nees(&x.e, &cat_cov(x))));
+            let (gp_in95, gp_nees) = consistency(h.iter().filter_map(|x| {
+                match x.corrected(kappa[x.region], scale.unwrap_or(1.0)) {
+                    Some((e, p)) => nees(&e, &p),
+                    None => nees(&x.e, &cat_cov(x)),
+                }
+            }));
+            CvFlight {
                 source: name.clone(),
-                samples: s.n,
-                catenary_rmse_m: rmse(s.c, s.n),
-                gp_rmse_m: rmse(s.sse(kappa), s.n),
-                best_shrinkage: s.best_shrinkage(),
-                lambda_mean: kappa * s.lambda / s.n.max(1) as f64,
-            })
-            .collect(),
+                samples: t.n,
+                catenary_rmse_m: rmse(t.c, t.n),
+                gp_rmse_m: rmse(sse.max(0.0), t.n),
+                best_shrinkage: t.best_shrinkage(),
+                lambda_mean: lambda / t.n.max(1) as f64,
+                catenary_in95: Some(cat_in95),
+                catenary_nees: Some(cat_nees),
+                gp_in95: Some(gp_in95),
+                gp_nees: Some(gp_nees),
+            }
+        })
+        .collect();
+    Ok(CalibrationFile {
+        method: "leave-one-flight-out: final hyper-parameters and inducing inputs; q(u), coverage map and residual bound without the flight; shrinkage per coverage region (non-increasing, pooled held-out error minimised with every held-out flight no worse); covariance scale for mean held-out NEES 3; catenary model error fitted to the training residuals (mean NEES 3)".into(),
+        gate: gate_file(&gate),
+        shrinkage: kappa[0],
+        coverage_edges: COVERAGE_EDGES.to_vec(),
+        region_shrinkage: kappa.to_vec(),
+        covariance_scale: scale,
+        model_error: model_error.map(|m| ModelErrorFile {
+            floor_m: m.floor_m,
+            per_length: m.per_length,
+        }),
+        flights,
     })
 }
 
@@ -209,15 +587,18 @@ pub fn calibrate(
 mod tests {
     use super::*;
 
-    #[test]
-    fn shrinkage_is_the_smallest_flight_optimum_within_0_1() {
-        let f = |a: f64, b: f64| CvSums {
+    fn f(a: f64, b: f64) -> CvSums {
+        CvSums {
             a,
             b,
             c: 1.0,
             lambda: 0.0,
             n: 10,
-        };
+        }
+    }
+
+    #[test]
+    fn global_shrinkage_is_the_smallest_flight_optimum_within_0_1() {
         assert_eq!(shrinkage(&[f(0.9, 1.0), f(0.6, 1.0)]), 0.6);
         assert_eq!(shrinkage(&[f(2.0, 1.0)]), 1.0);
         assert_eq!(shrinkage(&[f(-0.1, 1.0), f(0.5, 1.0)]), 0.0);
@@ -227,5 +608,95 @@ mod tests {
         let s = f(0.3, 0.5);
         assert!((s.sse(0.6) - (1.0 - 0.09 / 0.5)).abs() < 1e-12);
         assert!((s.sse(1.2) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_edge_flight_lowers_the_shrinkage_of_its_region_only() {
+        let z = CvSums::default();
+        // Three typical flights, helped everywhere they were corrected (regions 0 and 3).
+        let typical = [f(0.9, 1.0), z, z, f(0.2, 0.2), z];
+        // The edge flight: helped a little where covered, made worse far out (region 3).
+        let edge = [f(0.05, 0.1), z, z, f(-0.3, 0.6), z];
+        let k = regional_shrinkage(&[typical, typical, typical, edge]);
+        // The global rule switches everything off ...
+        let totals: Vec<CvSums> = [typical, typical, typical, edge]
+            .iter()
+            .map(total)
+            .collect();
+        assert_eq!(shrinkage(&totals), 0.0);
+        // ... the regional one keeps the covered region and cuts the far one.
+        assert!(k[0] >= 0.85, "{k:?}");
+        assert_eq!(k[3], 0.0, "{k:?}");
+        assert!(k.windows(2).all(|w| w[0] >= w[1]), "non-increasing {k:?}");
+        for s in [typical, edge] {
+            let d: f64 = (0..REGIONS).map(|r| s[r].gain(k[r])).sum();
+            assert!(d <= 0.0, "a flight got worse: {d}");
+        }
+        // A flight anti-correlated where it is covered forces the correction off there.
+        let bad = [f(-0.1, 1.0), z, z, z, z];
+        assert_eq!(regional_shrinkage(&[typical, bad]), [0.0; REGIONS]);
+        assert_eq!(region_of(0.5), 0);
+        assert_eq!(region_of(0.6), 0);
+        assert_eq!(region_of(0.9), 2);
+        assert_eq!(region_of(7.0), REGIONS - 1);
+    }
+
+    fn sample(e: [f64; 3], mu: [f64; 3], lambda: f64, var: f64) -> HeldOutSample {
+        HeldOutSample {
+            e: Vector3::from(e),
+            mu: Vector3::from(mu),
+            lambda,
+            region: 0,
+            added_var_m2: Vector3::repeat(var),
+            sensor_m2: Matrix3::identity() * 1e-6,
+            length_m: 3.0,
+        }
+    }
+
+    #[test]
+    fn covariance_scale_makes_the_mean_nees_3() {
+        use rand::Rng;
+        use rand_distr::StandardNormal;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        // True scatter 2 cm per axis around the prediction, the GP claims 1 cm: γ ≈ 4.
+        let samples: Vec<HeldOutSample> = (0..20_000)
+            .map(|_| {
+                let e: [f64; 3] =
+                    std::array::from_fn(|_| 0.02 * rng.sample::<f64, _>(StandardNormal));
+                sample(e, [0.0; 3], 1.0, 1e-4)
+            })
+            .collect();
+        let g = covariance_scale(&samples, &[1.0; REGIONS]).unwrap();
+        assert!((g - 3.99).abs() < 0.2, "{g}");
+        // Nothing corrected: no scale.
+        let none: Vec<HeldOutSample> = samples
+            .iter()
+            .map(|s| HeldOutSample { lambda: 0.0, ..*s })
+            .collect();
+        assert_eq!(covariance_scale(&none, &[1.0; REGIONS]), None);
+    }
+
+    #[test]
+    fn model_error_is_recovered_from_residuals() {
+        use rand::Rng;
+        use rand_distr::StandardNormal;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut d = TrainData::default();
+        d.start_flight("a");
+        for _ in 0..40_000 {
+            let l: f64 = rng.random_range(1.5..5.0);
+            let s = 0.004 + 0.008 * l;
+            let mut x = [0.0; D];
+            x[D - 1] = l;
+            d.x.push(x);
+            d.y.push(std::array::from_fn(|_| {
+                s * rng.sample::<f64, _>(StandardNormal)
+            }));
+            d.sensor_cov_m2.push([1e-8, 0.0, 0.0, 1e-8, 0.0, 1e-8]);
+        }
+        let m = fit_model_error(&d).unwrap();
+        assert!((m.floor_m - 0.004).abs() < 0.0025, "{m:?}");
+        assert!((m.per_length - 0.008).abs() < 0.001, "{m:?}");
+        assert_eq!(fit_model_error(&TrainData::default()), None);
     }
 }

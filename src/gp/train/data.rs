@@ -20,6 +20,10 @@ pub struct TrainData {
     pub flight_starts: Vec<usize>,
     /// Name of each flight (its log's file name), parallel to `flight_starts`.
     pub flight_names: Vec<String>,
+    /// Sensor-noise covariance `J Σ Jᵀ` of each sample's catenary position (m², base
+    /// frame; upper triangle `xx, xy, xz, yy, yz, zz`), for the covariance calibration.
+    /// May be empty (then taken as zero).
+    pub sensor_cov_m2: Vec<[f64; 6]>,
 }
 
 impl TrainData {
@@ -41,9 +45,19 @@ impl TrainData {
             let p = e.catenary_m;
             let x = input_vector(&p, &m);
             let y = [gt[0] - p.x, gt[1] - p.y, gt[2] - p.z];
-            if x.iter().chain(&y).all(|v| v.is_finite()) {
+            let c = &e.sensor_cov_m2;
+            let cov = [
+                c[(0, 0)],
+                c[(0, 1)],
+                c[(0, 2)],
+                c[(1, 1)],
+                c[(1, 2)],
+                c[(2, 2)],
+            ];
+            if x.iter().chain(&y).chain(&cov).all(|v| v.is_finite()) {
                 self.x.push(x);
                 self.y.push(y);
+                self.sensor_cov_m2.push(cov);
             }
         }
     }
@@ -78,6 +92,14 @@ impl TrainData {
             .filter(|((_, a), b)| b > a)
             .map(|((name, a), b)| (name, a..b))
             .collect()
+    }
+
+    /// The sensor-noise covariance of sample `i` (zero when not recorded).
+    pub fn sensor_cov(&self, i: usize) -> nalgebra::Matrix3<f64> {
+        match self.sensor_cov_m2.get(i) {
+            Some(c) => nalgebra::Matrix3::new(c[0], c[1], c[2], c[1], c[3], c[4], c[2], c[4], c[5]),
+            None => nalgebra::Matrix3::zeros(),
+        }
     }
 
     /// FNV-1a 64 hash of all inputs and targets (bit patterns), hex.

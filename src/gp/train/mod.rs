@@ -48,8 +48,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// Trains a model on `data`. `date` and `sources` go into the metadata; `progress` is
-/// called with `(output, step, bound per sample)` from worker threads. Ends with the
-/// leave-one-flight-out calibration of the gate's shrinkage ([`calibrate`]).
+/// called from worker threads with `(output, step, bound per sample)` for each Adam step
+/// and with `(OUTPUT_DIM, flight, NaN)` for each finished calibration fold. Ends with the
+/// leave-one-flight-out calibration ([`calibrate`]).
 pub fn train(
     data: &TrainData,
     opts: &TrainOptions,
@@ -206,7 +207,8 @@ pub fn train(
         coverage_k: 2 * opts.inducing,
         seed: opts.seed,
     };
-    file.calibration = Some(calibrate(&file, data, &folds, &opts.gate)?);
+    let fold_done = |f: usize| progress(OUTPUT_DIM, f, f64::NAN);
+    file.calibration = Some(calibrate(&file, data, &folds, &opts.gate, &fold_done)?);
     Ok(file)
 }
 
@@ -229,6 +231,7 @@ mod tests {
             y: vec![[0.0; 3]; 4],
             flight_starts: vec![0],
             flight_names: vec!["only".into()],
+            sensor_cov_m2: Vec::new(),
         };
         let opts = TrainOptions {
             inducing: 1,
