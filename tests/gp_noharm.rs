@@ -144,6 +144,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
             coverage_margin: 1e3,
             ..gate
         },
+        calibrated: false,
     }));
 
     // Only the shrinkage off (coverage gate as configured), to tell the two apart.
@@ -154,6 +155,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
             shrinkage: 1.0,
             ..gate
         },
+        calibrated: false,
     }));
 
     let mut worse = Vec::new();

@@ -58,6 +58,7 @@ fn corrector_moves_the_estimate_and_owns_the_covariance() {
     pipe.corrector = Some(Box::new(GpCorrector {
         model: model.clone(),
         gate,
+        calibrated: false,
     }));
     let e = pipe.estimate(&sample()).unwrap();
     assert_eq!(e.lambda, Some(1.0));

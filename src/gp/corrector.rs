@@ -21,6 +21,10 @@ pub struct GpCorrector {
     pub model: GpModel,
     /// The gate.
     pub gate: Gate,
+    /// Use the model's calibration: the shrinkage of each input's coverage region and
+    /// the covariance scale. `false`: `gate.shrinkage` everywhere and scale 1 (the
+    /// uncalibrated GP, for comparisons).
+    pub calibrated: bool,
 }
 
 impl GpCorrector {
@@ -32,7 +36,11 @@ impl GpCorrector {
             shrinkage: model.shrinkage(),
             ..gate
         };
-        GpCorrector { model, gate }
+        GpCorrector {
+            model,
+            gate,
+            calibrated: true,
+        }
     }
 }
 
@@ -49,18 +57,22 @@ impl ResidualCorrector for GpCorrector {
         // The GP's noise variance is all the scatter of the training residuals it does not
         // explain, sensor noise included; the pipeline adds the sensor part itself.
         let noise = self.model.noise_var_m2();
-        let excess = Vector3::from_fn(|j, _| (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0));
-        // The shrinkage of the coverage region the input falls in (calibrated per region).
-        let gate = Gate {
-            shrinkage: self.model.shrinkage_at(p.coverage),
-            ..self.gate
+        let excess = match self.model.gp_error().filter(|_| self.calibrated) {
+            // Calibrated: what the correction leaves, learnt by tether length.
+            Some(me) => Vector3::repeat(me.variance_m2(input.measurement.length_m)),
+            None => Vector3::from_fn(|j, _| (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0)),
         };
-        let c = gate.apply_scaled(
-            &p,
-            &self.model.max_abs_residual_m(),
-            &excess,
-            self.model.covariance_scale(),
-        );
+        // The shrinkage of the coverage region the input falls in (calibrated per region).
+        let (gate, scale) = if self.calibrated {
+            let gate = Gate {
+                shrinkage: self.model.shrinkage_at(p.coverage),
+                ..self.gate
+            };
+            (gate, self.model.covariance_scale())
+        } else {
+            (self.gate, 1.0)
+        };
+        let c = gate.apply_scaled(&p, &self.model.max_abs_residual_m(), &excess, scale);
         // Fully withheld: the catenary-only estimate with its own covariance (sensor noise
         // plus the model-error term) is the honest answer.
         (c.lambda > 0.0).then_some(c)

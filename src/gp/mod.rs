@@ -66,12 +66,15 @@
 //! with the final hyper-parameters and inducing inputs, the optimal `q(u)`, the coverage
 //! map and the residual bound are rebuilt from the other flights (the statistics are
 //! additive over flights, so this costs one pass over the data), and the held-out
-//! flight is predicted and gated. Per flight, with `a = Σ λ eᵀμ` and `b = Σ λ²|μ|²` (e the
-//! true residual), the squared error under a shrinkage `κ` is `Σ|e|² − 2κa + κ²b`: the
-//! flight's best `κ` is `a/b` and it is harmed only beyond `2a/b`. The model's shrinkage
-//! is the smallest best `κ` over the flights, capped at 1 (0 if any flight is
-//! anti-correlated), stored in the file with the per-flight table, and multiplies the
-//! gate: `λ = κ·λ_σ·λ_cov`. A model also records the gravity it was trained at; a run
+//! flight is predicted and gated. Per flight and coverage region (bands of `ρ`), with
+//! `a = Σ λ eᵀμ` and `b = Σ λ²|μ|²` (e the true residual), the squared error under a
+//! shrinkage `κ_r` per region is `Σ|e|² + Σ_r (κ_r² b − 2κ_r a)`. The model's shrinkage
+//! per region is non-increasing in `ρ` and minimises the pooled held-out error subject to
+//! every held-out flight being no worse ([`train::calibration::regional_shrinkage`]): an
+//! atypical flight at the edge of the training set lowers the shrinkage where it is
+//! extrapolation, not everywhere. It is stored in the file with the per-flight table, the
+//! covariance scale of the correction and the catenary's learnt model-error term, and
+//! multiplies the gate: `λ = κ(ρ)·λ_σ·λ_cov`. A model also records the gravity it was trained at; a run
 //! at another gravity refuses it ([`predict::GpModel::check_gravity`]).
 
 pub mod corrector;

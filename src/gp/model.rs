@@ -297,6 +297,10 @@ pub struct CalibrationFile {
     /// configured `[estimator]` values.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_error: Option<ModelErrorFile>,
+    /// What the correction leaves unexplained, per axis by tether length, learnt on the
+    /// held-out flights; it replaces the GP noise `n` in the added covariance. Absent: `n`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gp_error: Option<ModelErrorFile>,
     /// Every training flight, held out in turn.
     pub flights: Vec<CvFlight>,
 }
@@ -584,6 +588,7 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
             region_shrinkage: Vec::new(),
             covariance_scale: None,
             model_error: None,
+            gp_error: None,
             flights: Vec::new(),
         }),
         training: TrainingMeta::default(),

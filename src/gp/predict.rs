@@ -35,6 +35,8 @@ pub struct GpModel {
     cov_scale: f64,
     /// The learnt catenary model-error term, if the model has one.
     model_error: Option<ModelError>,
+    /// The correction's learnt residual error by tether length, if the model has one.
+    gp_error: Option<ModelError>,
     /// The file it came from (metadata kept for status reports).
     pub file: ModelFile,
 }
@@ -163,6 +165,7 @@ impl GpModel {
         let mut region_kappa = Vec::new();
         let mut cov_scale = 1.0;
         let mut model_error = None;
+        let mut gp_error = None;
         let shrinkage = match (&file.calibration, file.version) {
             (Some(cal), _) => {
                 let k = unit("calibration.shrinkage".into(), cal.shrinkage)?;
@@ -200,20 +203,25 @@ impl GpModel {
                 if let Some(g) = cal.covariance_scale {
                     cov_scale = c.positive("calibration.covariance_scale", g)?;
                 }
-                if let Some(m) = cal.model_error {
-                    let floor_m = c.finite("calibration.model_error.floor_m", m.floor_m)?;
-                    let per_length =
-                        c.finite("calibration.model_error.per_length", m.per_length)?;
+                let length_error = |field: &str, m: &crate::gp::model::ModelErrorFile| {
+                    let floor_m = c.finite(&format!("{field}.floor_m"), m.floor_m)?;
+                    let per_length = c.finite(&format!("{field}.per_length"), m.per_length)?;
                     if floor_m < 0.0 || per_length < 0.0 || floor_m + per_length <= 0.0 {
                         return Err(c.invalid(
-                            "calibration.model_error",
+                            field.to_string(),
                             "floor_m and per_length must be ≥ 0, not both 0",
                         ));
                     }
-                    model_error = Some(ModelError {
+                    Ok(ModelError {
                         floor_m,
                         per_length,
-                    });
+                    })
+                };
+                if let Some(m) = &cal.model_error {
+                    model_error = Some(length_error("calibration.model_error", m)?);
+                }
+                if let Some(m) = &cal.gp_error {
+                    gp_error = Some(length_error("calibration.gp_error", m)?);
                 }
                 k
             }
@@ -236,6 +244,7 @@ impl GpModel {
             region_kappa,
             cov_scale,
             model_error,
+            gp_error,
             file,
         })
     }
@@ -255,6 +264,12 @@ impl GpModel {
     /// The catenary model-error term learnt in training, if the model has one.
     pub fn model_error(&self) -> Option<ModelError> {
         self.model_error
+    }
+
+    /// The correction's residual error by tether length learnt on the held-out flights,
+    /// if the model has one (it replaces the GP noise in the added covariance).
+    pub fn gp_error(&self) -> Option<ModelError> {
+        self.gp_error
     }
 
     /// Gravity the model was trained at (m/s²; Earth's for a version-1 file).

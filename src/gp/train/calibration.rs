@@ -10,8 +10,10 @@
 //!   high-`ρ` regions, whose `κ` it pulls down, while the well-covered regions keep theirs
 //!   (before, one global `κ` = the smallest flight optimum switched the correction off
 //!   everywhere);
-//! * the scale of the correction's covariance ([`covariance_scale`]), fitted so the
-//!   held-out corrected samples' mean NEES is 3;
+//! * the correction's residual error by tether length ([`fit_length_error`] of the
+//!   corrected held-out samples: what the GP leaves beyond its latent variance and the
+//!   withheld part) and a scale of the correction's covariance ([`covariance_scale`]),
+//!   so the held-out corrected samples' mean NEES is 3;
 //! * and, from all training residuals, the catenary's model-error term
 //!   ([`fit_model_error`]).
 
@@ -127,9 +129,10 @@ pub struct HeldOutSample {
     pub lambda: f64,
     /// Coverage region ([`region_of`]).
     pub region: usize,
-    /// The correction's diagonal variance `v + n` (m²): latent variance plus the GP noise
-    /// beyond the sensor noise.
-    pub added_var_m2: Vector3<f64>,
+    /// The GP's latent variance `v` (m²).
+    pub latent_var_m2: Vector3<f64>,
+    /// The GP noise beyond the sensor noise, `n = max(σ_n² − (JΣJᵀ)_jj, 0)` (m²).
+    pub excess_var_m2: Vector3<f64>,
     /// Sensor-noise covariance `J Σ Jᵀ` (m²).
     pub sensor_m2: Matrix3<f64>,
     /// Tether length (m).
@@ -137,13 +140,24 @@ pub struct HeldOutSample {
 }
 
 impl HeldOutSample {
-    /// The corrected error and covariance under shrinkage `kappa` and covariance scale
-    /// `scale`, or `None` when no correction is applied (`λ = 0`: catenary-only).
-    pub fn corrected(&self, kappa: f64, scale: f64) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    /// The corrected error and covariance under shrinkage `kappa`, covariance scale
+    /// `scale` and, if given, the learnt residual error of the correction `gp_error` (in
+    /// place of the GP noise), or `None` when no correction is applied (`λ = 0`:
+    /// catenary-only).
+    pub fn corrected(
+        &self,
+        kappa: f64,
+        scale: f64,
+        gp_error: Option<&ModelError>,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
         let l = kappa * self.lambda;
         (l > 0.0).then(|| {
             let w = 1.0 - l;
-            let added = Matrix3::from_diagonal(&self.added_var_m2)
+            let n = match gp_error {
+                Some(me) => Vector3::repeat(me.variance_m2(self.length_m)),
+                None => self.excess_var_m2,
+            };
+            let added = Matrix3::from_diagonal(&(self.latent_var_m2 + n))
                 + self.mu * self.mu.transpose() * (w * w);
             (self.e - self.mu * l, self.sensor_m2 + added * scale)
         })
@@ -196,7 +210,8 @@ pub fn held_out(
                 } else {
                     REGIONS - 1
                 },
-                added_var_m2: if finite { p.var_m2 + excess } else { excess },
+                latent_var_m2: if finite { p.var_m2 } else { Vector3::zeros() },
+                excess_var_m2: excess,
                 sensor_m2: sensor,
                 length_m: xi[D - 1],
             }
@@ -304,11 +319,15 @@ pub fn regional_shrinkage(flights: &[[CvSums; REGIONS]]) -> [f64; REGIONS] {
 /// The covariance scale `γ` of the correction (`S + γ·(diag(v + n) + (1 − λ)² μ μᵀ)`) that
 /// makes the mean NEES of the corrected held-out samples 3 (bisection in `log γ` over
 /// `[10⁻³, 10³]`); `None` when no held-out sample was corrected.
-pub fn covariance_scale(samples: &[HeldOutSample], kappa: &[f64; REGIONS]) -> Option<f64> {
+pub fn covariance_scale(
+    samples: &[HeldOutSample],
+    kappa: &[f64; REGIONS],
+    gp_error: Option<&ModelError>,
+) -> Option<f64> {
     let corrected: Vec<(Vector3<f64>, Matrix3<f64>, Matrix3<f64>)> = samples
         .iter()
         .filter_map(|h| {
-            let (e, p1) = h.corrected(kappa[h.region], 1.0)?;
+            let (e, p1) = h.corrected(kappa[h.region], 1.0, gp_error)?;
             Some((e, h.sensor_m2, p1 - h.sensor_m2))
         })
         .collect();
@@ -360,28 +379,29 @@ fn consistency(nees: impl Iterator<Item = f64>) -> (f64, f64) {
     (inside as f64 / n, sum / n)
 }
 
-/// The catenary's model-error term learnt from training residuals: the samples are split
-/// into 8 bands of tether length (quantiles); in each the per-axis std `s` with mean NEES
-/// `eᵀ(JΣJᵀ + s²I)⁻¹e = 3` is found; `s = floor + per_length·L` is fitted to the bands
-/// (weighted least squares, both terms ≥ 0), then scaled so the pooled mean NEES is 3.
-/// `None` without samples.
+/// The catenary's model-error term learnt from training residuals: [`fit_length_error`]
+/// of the residuals with their sensor-noise covariance `JΣJᵀ` (mean NEES
+/// `eᵀ(JΣJᵀ + s²I)⁻¹e = 3`). `None` without samples.
 pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
-    let n = data.x.len();
+    let samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = (0..data.x.len())
+        .map(|i| (Vector3::from(data.y[i]), data.sensor_cov(i), data.x[i][D - 1]))
+        .collect();
+    fit_length_error(samples)
+}
+
+/// The per-axis std `s(L) = floor + per_length·L` that, added as `s²I` to each sample's
+/// known covariance, makes the mean NEES 3: per band of tether length (8 quantile bands)
+/// the `s` with mean NEES 3, a weighted least-squares line through the bands (both terms
+/// ≥ 0), scaled so the pooled mean NEES is 3. Samples are `(error, known covariance,
+/// tether length)`; `None` without samples.
+pub fn fit_length_error(
+    mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>,
+) -> Option<ModelError> {
+    let n = samples.len();
     if n == 0 {
         return None;
     }
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|a, b| data.x[*a][D - 1].total_cmp(&data.x[*b][D - 1]));
-    let samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = order
-        .iter()
-        .map(|&i| {
-            (
-                Vector3::from(data.y[i]),
-                data.sensor_cov(i),
-                data.x[i][D - 1],
-            )
-        })
-        .collect();
+    samples.sort_by(|a, b| a.2.total_cmp(&b.2));
     let mean_nees = |set: &[(Vector3<f64>, Matrix3<f64>, f64)], s_of: &dyn Fn(f64) -> f64| {
         let (mut sum, mut k) = (0.0, 0usize);
         for (e, p, l) in set {
@@ -483,6 +503,7 @@ pub fn calibrate(
             region_shrinkage: Vec::new(),
             covariance_scale: None,
             model_error: None,
+            gp_error: None,
             flights: Vec::new(),
         });
         ff.coverage = Some(CoverageFile {
@@ -530,8 +551,21 @@ pub fn calibrate(
     let sums: Vec<[CvSums; REGIONS]> = held.iter().map(|h| region_sums(h)).collect();
     let kappa = regional_shrinkage(&sums);
     let all: Vec<HeldOutSample> = held.iter().flatten().copied().collect();
-    let scale = covariance_scale(&all, &kappa);
     let model_error = fit_model_error(data);
+    // What the correction leaves, beyond the sensor noise, the GP's latent variance and
+    // the withheld part, by tether length: fitted on the corrected held-out samples.
+    let gp_error = fit_length_error(
+        all.iter()
+            .filter_map(|h| {
+                let (e, p) = h.corrected(kappa[h.region], 1.0, Some(&ModelError {
+                    floor_m: 0.0,
+                    per_length: 0.0,
+                }))?;
+                Some((e, p, h.length_m))
+            })
+            .collect(),
+    );
+    let scale = covariance_scale(&all, &kappa, gp_error.as_ref());
     let rmse = |sse: f64, n: usize| (sse / n.max(1) as f64).sqrt();
     let flights = folds
         .flights
@@ -549,7 +583,7 @@ pub fn calibrate(
             let (cat_in95, cat_nees) =
                 consistency(h.iter().filter_map(|x| nees(&x.e, &cat_cov(x))));
             let (gp_in95, gp_nees) = consistency(h.iter().filter_map(|x| {
-                match x.corrected(kappa[x.region], scale.unwrap_or(1.0)) {
+                match x.corrected(kappa[x.region], scale.unwrap_or(1.0), gp_error.as_ref()) {
                     Some((e, p)) => nees(&e, &p),
                     None => nees(&x.e, &cat_cov(x)),
                 }
@@ -576,6 +610,10 @@ pub fn calibrate(
         region_shrinkage: kappa.to_vec(),
         covariance_scale: scale,
         model_error: model_error.map(|m| ModelErrorFile {
+            floor_m: m.floor_m,
+            per_length: m.per_length,
+        }),
+        gp_error: gp_error.map(|m| ModelErrorFile {
             floor_m: m.floor_m,
             per_length: m.per_length,
         }),
@@ -647,7 +685,8 @@ mod tests {
             mu: Vector3::from(mu),
             lambda,
             region: 0,
-            added_var_m2: Vector3::repeat(var),
+            latent_var_m2: Vector3::repeat(var),
+            excess_var_m2: Vector3::zeros(),
             sensor_m2: Matrix3::identity() * 1e-6,
             length_m: 3.0,
         }
@@ -666,14 +705,14 @@ mod tests {
                 sample(e, [0.0; 3], 1.0, 1e-4)
             })
             .collect();
-        let g = covariance_scale(&samples, &[1.0; REGIONS]).unwrap();
+        let g = covariance_scale(&samples, &[1.0; REGIONS], None).unwrap();
         assert!((g - 3.99).abs() < 0.2, "{g}");
         // Nothing corrected: no scale.
         let none: Vec<HeldOutSample> = samples
             .iter()
             .map(|s| HeldOutSample { lambda: 0.0, ..*s })
             .collect();
-        assert_eq!(covariance_scale(&none, &[1.0; REGIONS]), None);
+        assert_eq!(covariance_scale(&none, &[1.0; REGIONS], None), None);
     }
 
     #[test]
