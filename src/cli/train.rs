@@ -126,6 +126,9 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     );
     let elbos = std::sync::Mutex::new([f64::NAN; 3]);
     let folds_done = std::sync::atomic::AtomicUsize::new(0);
+    // When the last Adam step ended (ms since start): splits the time into the
+    // hyper-parameter fit and the rest (q(u), held-out flights, covariances).
+    let adam_ms = std::sync::atomic::AtomicU64::new(0);
     let t0 = Instant::now();
     let file = gp_train::train(&data, &opts, &iso8601_utc(now), sources, &|j, _step, f| {
         if j >= 3 {
@@ -135,6 +138,10 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
             return;
         }
         bar.inc(1);
+        adam_ms.fetch_max(
+            t0.elapsed().as_millis() as u64,
+            std::sync::atomic::Ordering::Relaxed,
+        );
         if let Ok(mut e) = elbos.lock() {
             e[j] = f;
             bar.set_message(format!(
@@ -157,6 +164,12 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         file.training.epochs,
         file.training.batch,
         secs
+    )?;
+    let adam_s = adam_ms.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e3;
+    writeln!(
+        out,
+        "  time: {adam_s:.1} s hyper-parameters (Adam), {:.1} s q(u), held-out flights and covariances",
+        secs - adam_s
     )?;
     writeln!(
         out,

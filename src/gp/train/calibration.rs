@@ -384,7 +384,13 @@ fn consistency(nees: impl Iterator<Item = f64>) -> (f64, f64) {
 /// `eᵀ(JΣJᵀ + s²I)⁻¹e = 3`). `None` without samples.
 pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
     let samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = (0..data.x.len())
-        .map(|i| (Vector3::from(data.y[i]), data.sensor_cov(i), data.x[i][D - 1]))
+        .map(|i| {
+            (
+                Vector3::from(data.y[i]),
+                data.sensor_cov(i),
+                data.x[i][D - 1],
+            )
+        })
         .collect();
     fit_length_error(samples)
 }
@@ -394,9 +400,7 @@ pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
 /// the `s` with mean NEES 3, a weighted least-squares line through the bands (both terms
 /// ≥ 0), scaled so the pooled mean NEES is 3. Samples are `(error, known covariance,
 /// tether length)`; `None` without samples.
-pub fn fit_length_error(
-    mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>,
-) -> Option<ModelError> {
+pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> Option<ModelError> {
     let n = samples.len();
     if n == 0 {
         return None;
@@ -557,10 +561,14 @@ pub fn calibrate(
     let gp_error = fit_length_error(
         all.iter()
             .filter_map(|h| {
-                let (e, p) = h.corrected(kappa[h.region], 1.0, Some(&ModelError {
-                    floor_m: 0.0,
-                    per_length: 0.0,
-                }))?;
+                let (e, p) = h.corrected(
+                    kappa[h.region],
+                    1.0,
+                    Some(&ModelError {
+                        floor_m: 0.0,
+                        per_length: 0.0,
+                    }),
+                )?;
                 Some((e, p, h.length_m))
             })
             .collect(),
