@@ -296,6 +296,41 @@ fn a_missing_config_file_is_one_error_naming_it_once() {
 }
 
 #[test]
+fn sim_refuses_an_unknown_physics_or_part_and_writes_nothing() {
+    let dir = scratch("sim-physics");
+    let out = dir.join("f.csv");
+    let o = run(&[
+        "sim",
+        "--physics",
+        "soft-tether+wobbly",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("--physics") && e.contains("unknown physics variant \"wobbly\""),
+        "{e}"
+    );
+    assert!(!out.exists(), "wrote a log for a refused variant");
+    let camp = dir.join("camp");
+    let o = run(&[
+        "sim",
+        "--campaign",
+        camp.to_str().unwrap(),
+        "--parts",
+        "test,tset",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("unknown part \"tset\""),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!camp.exists(), "wrote a campaign for a refused part");
+}
+
+#[test]
 fn sim_to_stdout_with_dash_and_no_negative_zero_time() {
     let dir = scratch("sim-dash");
     let o = bin()
