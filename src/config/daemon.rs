@@ -94,6 +94,7 @@ pub struct RawMavlink {
     /// ATTITUDE_QUATERNION rate requested from PX4 (Hz); 0 = do not request.
     pub attitude_rate_hz: f64,
     /// File holding the 32-byte MAVLink 2 signing key (64 hex digits); empty = no signing.
+    /// `${CREDENTIALS_DIRECTORY}` in it stands for systemd's credentials directory.
     pub signing_key_file: String,
     /// Signing link id.
     pub signing_link_id: u8,
@@ -500,6 +501,25 @@ impl MavlinkConfig {
     }
 }
 
+/// The placeholder in `[mavlink] signing_key_file` for the directory systemd passes its
+/// credentials in (`LoadCredential=`, docs/deploy.md).
+pub const CREDENTIALS_PLACEHOLDER: &str = "${CREDENTIALS_DIRECTORY}";
+
+/// `path` with [`CREDENTIALS_PLACEHOLDER`] replaced by `credentials_dir` (systemd's
+/// `$CREDENTIALS_DIRECTORY`); an error when the path needs it and it is not set.
+pub fn expand_credentials(path: &str, credentials_dir: Option<&str>) -> Result<String, String> {
+    if !path.contains(CREDENTIALS_PLACEHOLDER) {
+        return Ok(path.to_string());
+    }
+    match credentials_dir {
+        Some(dir) if !dir.is_empty() => Ok(path.replace(CREDENTIALS_PLACEHOLDER, dir)),
+        _ => Err(format!(
+            "{path}: $CREDENTIALS_DIRECTORY is not set (the unit needs \
+             LoadCredential=mavlink-signing-key:FILE, docs/deploy.md)"
+        )),
+    }
+}
+
 fn parse_key(text: &str) -> Option<[u8; 32]> {
     let hex: String = text.chars().filter(|c| !c.is_whitespace()).collect();
     if hex.len() != 64 {
@@ -543,12 +563,11 @@ impl DaemonConfig {
         let signing = if m.signing_key_file.is_empty() {
             None
         } else {
-            let text = std::fs::read_to_string(&m.signing_key_file).map_err(|e| {
-                v.invalid(
-                    "mavlink.signing_key_file",
-                    format!("{}: {e}", m.signing_key_file),
-                )
-            })?;
+            let creds = std::env::var("CREDENTIALS_DIRECTORY").ok();
+            let path = expand_credentials(&m.signing_key_file, creds.as_deref())
+                .map_err(|e| v.invalid("mavlink.signing_key_file", e))?;
+            let text = std::fs::read_to_string(&path)
+                .map_err(|e| v.invalid("mavlink.signing_key_file", format!("{path}: {e}")))?;
             let key = parse_key(&text).ok_or_else(|| {
                 v.invalid(
                     "mavlink.signing_key_file",
@@ -908,5 +927,19 @@ mod tests {
             .to_string()
             .contains("64 hexadecimal"));
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_credentials_directory_is_substituted_or_its_absence_named() {
+        let p = "${CREDENTIALS_DIRECTORY}/mavlink-signing-key";
+        assert_eq!(
+            expand_credentials(p, Some("/run/credentials/tetherloc.service")).unwrap(),
+            "/run/credentials/tetherloc.service/mavlink-signing-key"
+        );
+        assert_eq!(expand_credentials("/etc/k", None).unwrap(), "/etc/k");
+        for missing in [None, Some("")] {
+            let e = expand_credentials(p, missing).unwrap_err();
+            assert!(e.contains("$CREDENTIALS_DIRECTORY is not set") && e.contains("LoadCredential="), "{e}");
+        }
     }
 }
