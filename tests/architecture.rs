@@ -409,6 +409,7 @@ fn pure_modules_use_no_tokio_no_clock_no_files() {
             "src/gp/",
             "src/eval/",
             "src/config/",
+            "src/daemon/pilot.rs",
         ]
         .iter()
         .any(|p| rel.starts_with(p))

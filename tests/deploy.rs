@@ -142,9 +142,11 @@ fn the_package_holds_the_binary_unit_conffile_udev_rule_and_scripts() {
             "{inside}"
         );
     }
-    let unit = std::fs::read_to_string(root.join("usr/lib/systemd/system/tetherloc.service"))
-        .unwrap();
-    assert!(unit.contains("\nExecStart=/usr/bin/tetherloc --config /etc/tetherloc/config.toml run\n"));
+    let unit =
+        std::fs::read_to_string(root.join("usr/lib/systemd/system/tetherloc.service")).unwrap();
+    assert!(
+        unit.contains("\nExecStart=/usr/bin/tetherloc --config /etc/tetherloc/config.toml run\n")
+    );
     let v = run(Command::new(root.join("usr/bin/tetherloc")).arg("--version"));
     assert_eq!(v.trim(), format!("tetherloc {version}"));
     let rule =
@@ -166,7 +168,10 @@ fn build_script_refuses_a_missing_binary_naming_it() {
         .unwrap();
     assert!(!o.status.success());
     let e = text(&o);
-    assert!(e.contains("no executable at") && e.contains("no-such-tetherloc"), "{e}");
+    assert!(
+        e.contains("no executable at") && e.contains("no-such-tetherloc"),
+        "{e}"
+    );
     let o = Command::new("bash")
         .arg(repo().join("deploy/deb/build.sh"))
         .arg("--bogus")
@@ -200,9 +205,18 @@ fn stub_tools(dir: &Path, groups: &[&str]) -> PathBuf {
                 g = g.display()
             ),
         ),
-        ("adduser", format!("echo \"adduser $*\" >> '{}'", log.display())),
-        ("udevadm", format!("echo \"udevadm $*\" >> '{}'", log.display())),
-        ("systemctl", format!("echo \"systemctl $*\" >> '{}'", log.display())),
+        (
+            "adduser",
+            format!("echo \"adduser $*\" >> '{}'", log.display()),
+        ),
+        (
+            "udevadm",
+            format!("echo \"udevadm $*\" >> '{}'", log.display()),
+        ),
+        (
+            "systemctl",
+            format!("echo \"systemctl $*\" >> '{}'", log.display()),
+        ),
     ];
     for (name, body) in scripts {
         let p = bin.join(name);
@@ -245,7 +259,10 @@ fn postinst_creates_the_i2c_group_only_where_missing_and_adds_the_user_to_both()
     );
     // Raspberry Pi OS: both exist, nothing is created but the user.
     let calls = postinst_calls("postinst-rpi", &["dialout", "i2c"]);
-    assert!(!calls.iter().any(|c| c.starts_with("addgroup")), "{calls:#?}");
+    assert!(
+        !calls.iter().any(|c| c.starts_with("addgroup")),
+        "{calls:#?}"
+    );
     assert!(calls.contains(&"adduser --quiet tetherloc i2c".to_string()));
     // An image without dialout: the user is not added to a group that does not exist.
     let calls = postinst_calls("postinst-nodialout", &[]);
@@ -274,7 +291,11 @@ fn the_packaged_unit_verifies_and_is_no_more_exposed_than_1_6() {
         .arg(&path)
         .output()
         .unwrap();
-    assert!(o.status.success() && text(&o).trim().is_empty(), "verify: {}", text(&o));
+    assert!(
+        o.status.success() && text(&o).trim().is_empty(),
+        "verify: {}",
+        text(&o)
+    );
     let o = Command::new("systemd-analyze")
         .args(["security", "--offline=true"])
         .arg(&path)
@@ -283,7 +304,10 @@ fn the_packaged_unit_verifies_and_is_no_more_exposed_than_1_6() {
     let t = text(&o);
     let level: f64 = t
         .lines()
-        .find_map(|l| l.split("Overall exposure level for tetherloc.service: ").nth(1))
+        .find_map(|l| {
+            l.split("Overall exposure level for tetherloc.service: ")
+                .nth(1)
+        })
         .and_then(|r| r.split_whitespace().next())
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("no exposure level in: {t}"));
@@ -302,9 +326,15 @@ fn vehicle_params() -> BTreeMap<String, String> {
             let f: Vec<&str> = rest.split_whitespace().collect();
             assert_eq!(f.len(), 2, "{line}");
             assert!(prev.starts_with("# "), "no comment line before {line}");
-            assert!(out.insert(f[0].to_string(), f[1].to_string()).is_none(), "{line} twice");
+            assert!(
+                out.insert(f[0].to_string(), f[1].to_string()).is_none(),
+                "{line} twice"
+            );
         } else {
-            assert!(line.is_empty() || line.starts_with('#'), "not a parameter: {line}");
+            assert!(
+                line.is_empty() || line.starts_with('#'),
+                "not a parameter: {line}"
+            );
         }
         prev = line;
     }
@@ -347,7 +377,11 @@ fn the_vehicle_parameters_are_commented_and_agree_with_sitl_where_they_should() 
             panic!("{name} of sitl/tether.params missing from deploy/px4-tether.params")
         };
         let same = ours.parse::<f64>().unwrap() == value.parse::<f64>().unwrap();
-        assert_eq!(same, !differ.contains(&name.as_str()), "{name}: {ours} vs SITL {value}");
+        assert_eq!(
+            same,
+            !differ.contains(&name.as_str()),
+            "{name}: {ours} vs SITL {value}"
+        );
         compared += 1;
     }
     assert!(compared >= 14, "{compared} EKF2 parameters compared");

@@ -37,6 +37,9 @@ pub struct RawDaemon {
     pub status_interval_s: f64,
     /// Minimum interval between two log lines for the same rejection reason (s).
     pub log_interval_s: f64,
+    /// Minimum interval between two STATUSTEXT messages of the same kind to the ground
+    /// station (s); 0 = send none.
+    pub statustext_interval_s: f64,
 }
 
 impl Default for RawDaemon {
@@ -47,6 +50,7 @@ impl Default for RawDaemon {
             gap_reset_ms: 400.0,
             status_interval_s: 5.0,
             log_interval_s: 5.0,
+            statustext_interval_s: 5.0,
         }
     }
 }
@@ -360,6 +364,8 @@ pub struct DaemonConfig {
     pub status_interval_s: f64,
     /// Log rate limit per reason (s).
     pub log_interval_s: f64,
+    /// STATUSTEXT rate limit per kind (s); 0 = none sent.
+    pub statustext_interval_s: f64,
     /// TMS enabled.
     pub tms_enabled: bool,
     /// ADC enabled.
@@ -710,6 +716,12 @@ impl DaemonConfig {
                 3600.0,
             )?,
             log_interval_s: v.range("daemon.log_interval_s", d.log_interval_s, 0.0, 3600.0)?,
+            statustext_interval_s: v.range(
+                "daemon.statustext_interval_s",
+                d.statustext_interval_s,
+                0.0,
+                3600.0,
+            )?,
             tms_enabled: s.tms,
             adc_enabled: s.adc,
             max_age_base_s: v.range("sources.max_age_base_ms", s.max_age_base_ms, 1.0, 190.0)?
@@ -757,6 +769,7 @@ impl DaemonConfig {
 
 #[cfg(test)]
 mod tests {
+    use super::expand_credentials;
     use crate::config::Config;
     use std::path::Path;
 
@@ -819,6 +832,7 @@ mod tests {
 [daemon] gap_reset_ms = 1.0
 [daemon] status_interval_s = 0.0
 [daemon] log_interval_s = -1.0
+[daemon] statustext_interval_s = 3601.0
 [sources] max_age_base_ms = 0.0
 [sources] max_age_attitude_ms = inf
 [mavlink] address = "udpin:0.0.0.0:99999"
@@ -890,7 +904,7 @@ mod tests {
             );
             assert_eq!(e.lines().count(), 1, "{e}");
         }
-        assert_eq!(checked, 37);
+        assert_eq!(checked, 38);
         // The bounds keep the shipped values and the test addresses.
         for ok in [
             "[mavlink]\naddress = \"udpin:127.0.0.1:0\"\npeer = \"127.0.0.1:14580\"\n",
@@ -939,7 +953,10 @@ mod tests {
         assert_eq!(expand_credentials("/etc/k", None).unwrap(), "/etc/k");
         for missing in [None, Some("")] {
             let e = expand_credentials(p, missing).unwrap_err();
-            assert!(e.contains("$CREDENTIALS_DIRECTORY is not set") && e.contains("LoadCredential="), "{e}");
+            assert!(
+                e.contains("$CREDENTIALS_DIRECTORY is not set") && e.contains("LoadCredential="),
+                "{e}"
+            );
         }
     }
 }

@@ -14,7 +14,7 @@ use nalgebra::Vector3;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 
 /// What the estimator task owns.
 pub struct EstimatorParams {
@@ -34,7 +34,13 @@ pub struct EstimatorParams {
     pub live: Arc<Liveness>,
     /// Whether a full sink queue makes the task wait or drop (chosen by the source).
     pub delivery: Delivery,
+    /// The newest reason a reading made no estimate, and when (s): the MAVLink link tells
+    /// the pilot why estimates stopped.
+    pub rejections: watch::Sender<Option<(Counter, f64)>>,
 }
+
+/// What the log says when a reading made no estimate (and the reason is passed on).
+const NO_ESTIMATE: &str = "no estimate";
 
 /// Runs until every input sender is gone; returns the counters.
 pub async fn estimator(
@@ -52,6 +58,7 @@ pub async fn estimator(
         notifier,
         live,
         delivery,
+        rejections,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -63,6 +70,9 @@ pub async fn estimator(
     let mut note =
         |counters: &mut Counters, what: &str, reason: Counter, detail: &dyn std::fmt::Display| {
             let n = counters.bump(reason);
+            if what == NO_ESTIMATE {
+                rejections.send_replace(Some((reason, clock.now_s())));
+            }
             if let Some(suppressed) = limiter.check(reason, clock.now_s()) {
                 tracing::warn!("{what}: {reason}: {detail} (total {n}, {suppressed} not logged)");
             }
@@ -87,7 +97,7 @@ pub async fn estimator(
         };
         let (sample, truth) = match input {
             Input::Bad(reason) => {
-                note(&mut counters, "no estimate", reason, &"bad reading");
+                note(&mut counters, NO_ESTIMATE, reason, &"bad reading");
                 continue;
             }
             Input::Event { counter, detail } => {
@@ -99,7 +109,7 @@ pub async fn estimator(
                 Assembled::Refused(reason) => {
                     note(
                         &mut counters,
-                        "no estimate",
+                        NO_ESTIMATE,
                         reason,
                         &"part of the sample too old or missing",
                     );
@@ -132,7 +142,7 @@ pub async fn estimator(
                     counters.bump(Counter::OutputQueueFull);
                 }
             }
-            Err(rej) => note(&mut counters, "no estimate", Counter::from(&rej), &rej),
+            Err(rej) => note(&mut counters, NO_ESTIMATE, Counter::from(&rej), &rej),
         }
     }
     counters

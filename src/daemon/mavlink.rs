@@ -22,16 +22,18 @@
 //! ([`crate::daemon::runtime::Clock`]).
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
+use crate::daemon::pilot::{Notice, Pilot, Severity};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
 use crate::daemon::transport::{Incoming, Link, Received};
 use crate::estimator::assembly::{Counter, Counters, RateLimiter, Reading};
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
+use crate::gp::load::GpUse;
 use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavState, MavType,
-    ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA, TIMESYNC_DATA,
-    VISION_POSITION_ESTIMATE_DATA,
+    MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavSeverity,
+    MavState, MavType, ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA,
+    STATUSTEXT_DATA, TIMESYNC_DATA, VISION_POSITION_ESTIMATE_DATA,
 };
 use mavlink::{MavHeader, MavlinkVersion, Message};
 use nalgebra::Matrix3;
@@ -196,6 +198,21 @@ pub fn heartbeat() -> MavMessage {
     })
 }
 
+/// A notice for the ground station as one STATUSTEXT (the text fits one message).
+pub fn statustext(n: &Notice) -> MavMessage {
+    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        severity: match n.severity {
+            Severity::Critical => MavSeverity::MAV_SEVERITY_CRITICAL,
+            Severity::Warning => MavSeverity::MAV_SEVERITY_WARNING,
+            Severity::Notice => MavSeverity::MAV_SEVERITY_NOTICE,
+            Severity::Info => MavSeverity::MAV_SEVERITY_INFO,
+        },
+        text: n.text.as_str().into(),
+        id: 0,
+        chunk_seq: 0,
+    })
+}
+
 /// The answer to a TIMESYNC request (`tc1 == 0`): our clock in `tc1`, their `ts1` echoed.
 pub fn timesync_reply(req: &TIMESYNC_DATA, from: &MavHeader, now_ns: i64) -> Option<MavMessage> {
     (req.tc1 == 0).then_some(MavMessage::TIMESYNC(TIMESYNC_DATA {
@@ -248,8 +265,21 @@ pub struct LinkParams {
     pub gap_reset_s: f64,
     /// Log rate limit (s).
     pub log_interval_s: f64,
+    /// STATUSTEXT rate limit per kind (s); 0 = none sent.
+    pub statustext_interval_s: f64,
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
+}
+
+/// What the link receives from the estimator task.
+#[derive(Debug)]
+pub struct FromEstimator {
+    /// The estimates.
+    pub estimates: mpsc::Receiver<Output>,
+    /// The newest reason a sample made no estimate, and when (s), for the pilot's notices.
+    pub rejections: watch::Receiver<Option<(Counter, f64)>>,
+    /// Whether the GP is used (said in the start notice).
+    pub gp: GpUse,
 }
 
 impl LinkParams {
@@ -261,6 +291,7 @@ impl LinkParams {
             max_latency_s: d.max_latency_s,
             gap_reset_s: d.gap_reset_s,
             log_interval_s: d.log_interval_s,
+            statustext_interval_s: d.statustext_interval_s,
             frame,
         }
     }
@@ -547,16 +578,22 @@ fn our_header(p: &MavlinkConfig) -> MavHeader {
 
 /// Runs the full link until shutdown: returns its counters (`sent`, `send_error`, …).
 /// `udp` is the socket bound at start-up for a UDP address. True states from PX4 go to
-/// `truth` when given (SITL), and are requested only then.
+/// `truth` when given (SITL), and are requested only then. The pilot's notices
+/// ([`Pilot`]) go out as STATUSTEXT, checked every 200 ms.
 pub async fn run_link(
     p: LinkParams,
     udp: Option<tokio::net::UdpSocket>,
     truth: Option<mpsc::Sender<GroundTruth>>,
     clock: Clock,
     inputs: mpsc::Sender<Input>,
-    mut estimates: mpsc::Receiver<Output>,
+    from: FromEstimator,
     shutdown: ShutdownRx,
 ) -> Counters {
+    let FromEstimator {
+        mut estimates,
+        mut rejections,
+        gp,
+    } = from;
     let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Link>>>(None);
     let state = AutopilotLink::new(
         p.frame,
@@ -584,6 +621,15 @@ pub async fn run_link(
     let mut gate = OutputGate::new(p.output_rate_hz, p.max_latency_s, p.gap_reset_s);
     let mut hb = tokio::time::interval(Duration::from_secs(1));
     hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    // A stop is a gap that EKF2 also sees as one (reset_counter's threshold).
+    let mut pilot = Pilot::new(
+        clock.now_s(),
+        p.statustext_interval_s,
+        p.gap_reset_s,
+        &format!("GP {}", gp.as_str()),
+    );
+    let mut pilot_tick = tokio::time::interval(Duration::from_millis(200));
+    pilot_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut sd = shutdown.clone();
     loop {
         let msg = tokio::select! {
@@ -591,6 +637,8 @@ pub async fn run_link(
             _ = sd.wait() => break,
             o = estimates.recv() => {
                 let Some(o) = o else { break };
+                let grown: Vec<Counter> = o.estimate.checks.iter().map(Counter::inflated).collect();
+                pilot.estimate(clock.now_s(), &grown);
                 match gate.offer(o.estimate.t_s, clock.now_s()) {
                     Verdict::Send(rc) => match p.mavlink.message {
                         OutputMessage::VisionPositionEstimate => vision_position_estimate(&o, rc),
@@ -601,13 +649,35 @@ pub async fn run_link(
                 }
             }
             _ = hb.tick() => heartbeat(),
+            _ = pilot_tick.tick() => {
+                let now = clock.now_s();
+                if rejections.has_changed().unwrap_or(false) {
+                    if let Some((reason, t_s)) = *rejections.borrow_and_update() {
+                        pilot.rejected(reason, t_s);
+                    }
+                }
+                let conn = conn_rx.borrow().clone();
+                while let (Some(n), Some(conn)) = (pilot.poll(now), &conn) {
+                    // Unsent (no peer yet, or a send error): said again at the next tick.
+                    if !matches!(conn.send(&header, &statustext(&n)).await, Ok(k) if k > 0) {
+                        break;
+                    }
+                    tracing::info!("statustext: {}", n.text);
+                    counters.bump(Counter::StatustextSent);
+                    pilot.said(&n, now);
+                }
+                continue;
+            }
         };
         let conn = conn_rx.borrow().clone();
         let Some(conn) = conn else {
             counters.bump(Counter::NoLink);
+            pilot.sent(false, clock.now_s());
             continue;
         };
-        match conn.send(&header, &msg).await {
+        let result = conn.send(&header, &msg).await;
+        pilot.sent(matches!(result, Ok(k) if k > 0), clock.now_s());
+        match result {
             Ok(0) => {
                 // udpin before the autopilot has been heard: nowhere to send yet.
                 counters.bump(Counter::NoPeer);

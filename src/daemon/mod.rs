@@ -21,6 +21,7 @@ pub mod estimator;
 pub mod i2c;
 pub mod mavlink;
 pub mod notify;
+pub mod pilot;
 pub mod plan;
 pub mod runtime;
 pub mod sinks;
@@ -258,6 +259,7 @@ pub async fn start(
     let (tee_tx, out_rx) = mpsc::channel::<Output>(256);
     let tee_task = tokio::spawn(sinks::tee(tee_rx, tee_tx, trace));
     let source = spawn_source(opened, clock, &in_tx, &sd_rx);
+    let (rej_tx, rej_rx) = tokio::sync::watch::channel(None);
     let est = tokio::spawn(estimator::estimator(
         EstimatorParams {
             pipe,
@@ -272,6 +274,7 @@ pub async fn start(
             notifier: notifier.enabled().then(|| notifier.clone()),
             live: live.clone(),
             delivery,
+            rejections: rej_tx,
         },
         in_rx,
         out_tx,
@@ -300,7 +303,11 @@ pub async fn start(
             source.truth,
             clock,
             in_tx.clone(),
-            out_rx,
+            mavlink::FromEstimator {
+                estimates: out_rx,
+                rejections: rej_rx,
+                gp,
+            },
             sd_rx.clone(),
         )),
     };

@@ -286,6 +286,8 @@ counters! {
     Sent = "sent",
     /// MAVLink: heartbeats sent.
     SentHeartbeat = "sent_heartbeat",
+    /// MAVLink: STATUSTEXT notices to the ground station sent.
+    StatustextSent = "statustext_sent",
     /// MAVLink: an estimate too old when it was due.
     StaleAtSend = "stale_at_send",
     /// MAVLink: nothing to send on (the link is not open).
