@@ -158,14 +158,25 @@ impl OutputModel {
         simd::kernel_vector(&self.points, &xs, k);
     }
 
-    /// [`OutputModel::predict`] on the portable path (no SIMD): what a CPU without
+    /// [`OutputModel::predict`] on the portable path (no intrinsics): what a CPU without
     /// AVX2/FMA runs (an ARM companion computer); for the tests and the benchmark.
     pub(super) fn predict_generic(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
         k.reset(self.alpha.len());
+        simd::kernel_vector_portable(&self.points, &xs, k);
+        let mean = self.mean_constant + dot(k, &self.alpha);
+        let quad = simd::packed_quad_portable(&self.q_packed, k);
+        (mean, (self.prior_var - quad).max(0.0))
+    }
+
+    /// The portable path before it was vectorised (scalar `exp`, one add chain per row of
+    /// the quadratic form): `bench gp`'s baseline for [`OutputModel::predict_generic`].
+    pub(super) fn predict_scalar(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
+        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
+        k.reset(self.alpha.len());
         simd::kernel_vector_generic(&self.points, &xs, k);
         let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = simd::packed_quad_generic(&self.q_packed, k);
+        let quad = simd::packed_quad_scalar(&self.q_packed, k);
         (mean, (self.prior_var - quad).max(0.0))
     }
 

@@ -273,10 +273,17 @@ impl GpModel {
         }
     }
 
-    /// [`GpModel::predict`] on the portable path (no SIMD): the code a CPU without
-    /// AVX2/FMA runs, such as an ARM companion computer (`tetherloc bench gp` times it).
+    /// [`GpModel::predict`] on the portable path (no intrinsics; lane loops the compiler
+    /// vectorises for SSE2 or NEON): the code a CPU without AVX2/FMA runs, such as an ARM
+    /// companion computer (`tetherloc bench gp` times it).
     pub fn predict_portable(&self, x: &[f64; INPUT_DIM]) -> Prediction {
         self.predict_on(x, OutputModel::predict_generic)
+    }
+
+    /// The portable path as it was before it was vectorised (scalar `exp` and add
+    /// chains): `tetherloc bench gp`'s baseline for [`GpModel::predict_portable`].
+    pub fn predict_portable_scalar(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        self.predict_on(x, OutputModel::predict_scalar)
     }
 
     /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
@@ -440,12 +447,16 @@ mod tests {
                         );
                     }
                     assert_eq!(a.coverage, b.coverage);
-                    // The portable path (no SIMD) gives the same prediction.
-                    let p = model.predict_portable(&x);
-                    for j in 0..3 {
-                        let (mu, var) = (p.mean_m[j], p.var_m2[j]);
-                        assert!((mu - a.mean_m[j]).abs() <= 1e-12 * (1.0 + mu.abs()));
-                        assert!((var - a.var_m2[j]).abs() <= 1e-10 * var.max(1e-8));
+                    // The portable paths (no intrinsics) give the same prediction.
+                    for p in [
+                        model.predict_portable(&x),
+                        model.predict_portable_scalar(&x),
+                    ] {
+                        for j in 0..3 {
+                            let (mu, var) = (p.mean_m[j], p.var_m2[j]);
+                            assert!((mu - a.mean_m[j]).abs() <= 1e-12 * (1.0 + mu.abs()));
+                            assert!((var - a.var_m2[j]).abs() <= 1e-10 * var.max(1e-8));
+                        }
                     }
                 }
             }

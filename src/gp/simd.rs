@@ -75,7 +75,7 @@ pub(super) fn kernel_vector(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f6
         unsafe { kernel_vector_avx2(o, xs, k) };
         return;
     }
-    kernel_vector_generic(o, xs, k);
+    kernel_vector_portable(o, xs, k);
 }
 
 /// Packs the upper triangle of the symmetric `m × m` `q` for [`packed_quad`]: the
@@ -158,7 +158,94 @@ fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// The kernel vector with the scalar `exp` (and the row-major inducing points).
+/// `e^x` on four lanes in plain `f64` arithmetic (no intrinsics: the compiler turns the
+/// lane loops into SSE2 or NEON), for lanes with `|x| ≤ EXP_SIMD_MAX_ABS`: the algorithm
+/// of [`exp_avx2`] without fused multiply-adds, so the reduction `r = x − n ln2` takes
+/// fdlibm's split of `ln2` whose high part has 21 trailing zero bits (`n·LN2_HI` is exact
+/// for `|n| < 2^21`), and the same degree-13 Taylor polynomial evaluated in Estrin's
+/// form. The tests find it within 2 ulp of the scalar `exp`.
+#[inline(always)]
+fn exp4_portable(x: [f64; 4]) -> [f64; 4] {
+    // fdlibm's ln2_hi (0x3fe62e42_fee00000) and ln2_lo.
+    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const ROUND: f64 = 6755399441055744.0;
+    let mut y = [0.0; 4];
+    for l in 0..4 {
+        let shifted = x[l] * std::f64::consts::LOG2_E + ROUND;
+        let n = shifted - ROUND;
+        let r = (x[l] - n * LN2_HI) - n * LN2_LO;
+        // p(r) = Σ c[i+2] r^i, i = 0..11, in Estrin's form: four dependent levels instead
+        // of Horner's eleven, so the lanes' multiplies overlap (Horner is latency-bound).
+        let c = &INV_FACTORIAL;
+        let r2 = r * r;
+        let r4 = r2 * r2;
+        let q: [f64; 6] = std::array::from_fn(|j| c[2 + 2 * j] + c[3 + 2 * j] * r);
+        let s0 = q[0] + q[1] * r2;
+        let s1 = q[2] + q[3] * r2;
+        let s2 = q[4] + q[5] * r2;
+        let p = (s0 + s1 * r4) + s2 * (r4 * r4);
+        let e = (p * r2 + r) + 1.0;
+        // 2^n: (n + 1023) in the exponent field, from the integer in `shifted`'s low bits.
+        let two_n = f64::from_bits(shifted.to_bits().wrapping_add(1023) << 52);
+        y[l] = e * two_n;
+    }
+    y
+}
+
+/// The kernel vector without intrinsics, four inducing points at a time from the
+/// column-major `z_t` (the layout of [`kernel_vector_avx2`]), with [`exp4_portable`]: the
+/// portable path, what an aarch64 companion computer runs. Lane loops over fixed-size
+/// arrays, which the compiler vectorises for SSE2 and NEON alike. A group with an
+/// argument out of the vector `exp`'s range is done by the scalar code.
+pub(super) fn kernel_vector_portable(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    for (c, out) in (0..m_pad).step_by(4).zip(k.chunks_exact_mut(4)) {
+        let mut u = [0.0f64; 4];
+        for d in 0..INPUT_DIM {
+            let z = &o.z_t[d * m_pad + c..d * m_pad + c + 4];
+            for l in 0..4 {
+                let t = z[l] - xs[d];
+                u[l] += t * t;
+            }
+        }
+        let in_range = |x: &[f64; 4]| x.iter().all(|v| v.abs() <= EXP_SIMD_MAX_ABS);
+        let f = match o.kind {
+            KernelKind::Se => {
+                let x = u.map(|v| -0.5 * v);
+                in_range(&x).then(|| exp4_portable(x))
+            }
+            KernelKind::Matern52 => {
+                let r = u.map(|v| (5.0 * v).sqrt());
+                let x = r.map(|v| -v);
+                in_range(&x).then(|| {
+                    let e = exp4_portable(x);
+                    std::array::from_fn(|l| (1.0 + r[l] + r[l] * r[l] / 3.0) * e[l])
+                })
+            }
+        };
+        match f {
+            Some(f) => {
+                for l in 0..4 {
+                    out[l] = o.variance * f[l];
+                }
+            }
+            None => {
+                for l in 0..4 {
+                    out[l] = o.variance * o.kind.f(u[l]);
+                }
+            }
+        }
+    }
+    for kv in &mut k[o.m..] {
+        *kv = 0.0;
+    }
+}
+
+/// The kernel vector with the scalar `exp` (and the row-major inducing points): the
+/// reference the vector paths are tested against, and with [`packed_quad_scalar`] the
+/// portable path as it was before it was vectorised (`bench gp`'s baseline for it).
 pub(super) fn kernel_vector_generic(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
     for (kv, z) in k.iter_mut().zip(o.z_scaled.chunks_exact(INPUT_DIM)) {
         let mut u = 0.0;
@@ -418,8 +505,42 @@ fn packed_len(m_pad: usize) -> usize {
     8 * nb * (nb + 1)
 }
 
-/// `kᵀ Q k` block by block, portable (the same tiles as [`quad_block_avx2`]).
-pub(super) fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
+/// `kᵀ Q k` without intrinsics, lane-wise like [`quad_block_avx2`]: per block, four rows
+/// of four lane accumulators (each tile row times the same four entries of `k`), summed
+/// and weighted by the rows' own `k` at the block's end. Sixteen independent chains keep
+/// the adds in flight; fixed-size lane loops the compiler vectorises for SSE2 and NEON.
+pub(super) fn packed_quad_portable(q: &[f64], k: &[f64]) -> f64 {
+    let nb = k.len() / 4;
+    assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
+    let mut tiles = q.chunks_exact(16);
+    let mut tot = [[0.0f64; 4]; 4];
+    for b in 0..nb {
+        let mut a = [[0.0f64; 4]; 4];
+        for kt in k[4 * b..].chunks_exact(4) {
+            let tile = tiles.next().expect("length checked");
+            for r in 0..4 {
+                for l in 0..4 {
+                    a[r][l] += tile[4 * r + l] * kt[l];
+                }
+            }
+        }
+        for r in 0..4 {
+            let w = k[4 * b + r];
+            for l in 0..4 {
+                tot[r][l] += w * a[r][l];
+            }
+        }
+    }
+    let lanes: [f64; 4] =
+        std::array::from_fn(|l| (tot[0][l] + tot[1][l]) + (tot[2][l] + tot[3][l]));
+    2.0 * ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
+}
+
+/// `kᵀ Q k` one row's dot product at a time (the tiles of [`packed_quad_portable`], one
+/// add chain per row): the portable path's quadratic form before it was vectorised, kept
+/// as `bench gp`'s baseline.
+pub(super) fn packed_quad_scalar(q: &[f64], k: &[f64]) -> f64 {
+    let dot4 = |a: &[f64], b: &[f64]| (a[0] * b[0] + a[1] * b[1]) + (a[2] * b[2] + a[3] * b[3]);
     let nb = k.len() / 4;
     assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
     let mut tiles = q.chunks_exact(16);
@@ -437,11 +558,6 @@ pub(super) fn packed_quad_generic(q: &[f64], k: &[f64]) -> f64 {
     2.0 * acc
 }
 
-#[inline(always)]
-fn dot4(a: &[f64], b: &[f64]) -> f64 {
-    (a[0] * b[0] + a[1] * b[1]) + (a[2] * b[2] + a[3] * b[3])
-}
-
 /// `kᵀ Q k` for `Q` packed by [`pack_upper`] (`k` zero-padded to a multiple of 4);
 /// AVX2/FMA when the CPU has it.
 pub(super) fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
@@ -450,7 +566,7 @@ pub(super) fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
         // SAFETY: the CPU supports the features the function was compiled for.
         return unsafe { packed_quad_avx2(q, k) };
     }
-    packed_quad_generic(q, k)
+    packed_quad_portable(q, k)
 }
 
 /// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`), four partial sums.
@@ -599,6 +715,84 @@ mod tests {
     }
 
     #[test]
+    fn portable_exp_is_within_two_ulp_of_the_scalar_exp() {
+        let ln2 = std::f64::consts::LN_2;
+        let lim = EXP_SIMD_MAX_ABS;
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut xs = vec![0.0, -0.0, 1e-300, -1e-300, 1e-17, -1e-17, lim, -lim];
+        for n in -1010..=1010 {
+            for x in [(n as f64 + 0.5) * ln2, n as f64 * ln2] {
+                if x.abs() <= lim {
+                    xs.push(x);
+                }
+            }
+        }
+        xs.extend((0..20_000).map(|_| rng.random_range(-lim..lim)));
+        xs.extend((0..20_000).map(|_| rng.random_range(-30.0..0.0)));
+        let mut worst = 0;
+        for c in xs.chunks(4) {
+            let mut x = [0.0; 4];
+            x[..c.len()].copy_from_slice(c);
+            let y = exp4_portable(x);
+            for l in 0..4 {
+                worst = worst.max(ulps(y[l], x[l].exp()));
+            }
+        }
+        println!("portable exp: worst {worst} ulp from the scalar exp");
+        assert!(
+            worst <= 2,
+            "portable exp is {worst} ulp from the scalar exp"
+        );
+    }
+
+    #[test]
+    fn portable_kernel_vector_is_within_four_ulp_of_the_scalar_one() {
+        let mut worst = 0;
+        for kind in [KernelKind::Se, KernelKind::Matern52] {
+            for m in [1, 3, 4, 5, 17, 64] {
+                let points: Vec<KernelPoints> = synthetic_model(m, 21 + m as u64, kind)
+                    .outputs
+                    .iter()
+                    .map(|o| {
+                        let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
+                        KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
+                    })
+                    .collect();
+                let mut rng = ChaCha8Rng::seed_from_u64(m as u64 + 100);
+                for trial in 0..40 {
+                    // Far inputs take the scalar fallback for some or all groups.
+                    let xn: [f64; INPUT_DIM] = match trial {
+                        0 => [1e3; INPUT_DIM],
+                        1 => [40.0; INPUT_DIM],
+                        2 => [f64::NAN; INPUT_DIM],
+                        _ => std::array::from_fn(|_| rng.random_range(-3.0..3.0)),
+                    };
+                    for o in &points {
+                        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * o.inv_ls[d]);
+                        let mut a = vec![1.0; o.m_pad()];
+                        let mut b = vec![0.0; o.m_pad()];
+                        kernel_vector_portable(o, &xs, &mut a);
+                        kernel_vector_generic(o, &xs, &mut b);
+                        for i in 0..o.m {
+                            if b[i].is_nan() {
+                                assert!(a[i].is_nan());
+                            } else {
+                                worst = worst.max(ulps(a[i], b[i]));
+                            }
+                        }
+                        assert!(a[o.m..].iter().all(|v| *v == 0.0));
+                    }
+                }
+            }
+        }
+        println!("portable kernel vector: worst {worst} ulp from the scalar one");
+        assert!(
+            worst <= 4,
+            "portable kernel vector is {worst} ulp from the scalar one"
+        );
+    }
+
+    #[test]
     fn packed_quad_matches_the_dense_form() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for m in [1, 2, 3, 4, 5, 7, 8, 9, 16, 17, 31, 33, 64, 65, 100, 300] {
@@ -617,11 +811,15 @@ mod tests {
                     scale += t.abs();
                 }
             }
-            let generic = packed_quad_generic(&packed, &k);
-            assert!(
-                (generic - dense).abs() <= 1e-13 * scale,
-                "m = {m}: {generic} vs {dense}"
-            );
+            for (name, v) in [
+                ("portable", packed_quad_portable(&packed, &k)),
+                ("scalar", packed_quad_scalar(&packed, &k)),
+            ] {
+                assert!(
+                    (v - dense).abs() <= 1e-13 * scale,
+                    "m = {m}: {name} {v} vs {dense}"
+                );
+            }
             #[cfg(target_arch = "x86_64")]
             if has_avx2_fma() {
                 // SAFETY: the CPU has AVX2 and FMA.

@@ -55,19 +55,26 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
             })
         })
         .collect();
+    // Per prediction (µs): the best of five batches of the inputs. The machine may be
+    // shared, and the least disturbed batch is the code's own speed.
     let time = |fun: &dyn Fn(&[f64; INPUT_DIM]) -> gp::Prediction| -> (f64, f64) {
-        let t = Instant::now();
+        let mut best = f64::INFINITY;
         let mut acc = 0.0;
-        for x in &xs {
-            let p = fun(x);
-            acc += p.mean_m.sum() + p.var_m2.sum();
+        for batch in xs.chunks(xs.len().div_ceil(5)) {
+            let t = Instant::now();
+            for x in batch {
+                let p = fun(x);
+                acc += p.mean_m.sum() + p.var_m2.sum();
+            }
+            best = best.min(t.elapsed().as_secs_f64() * 1e6 / batch.len() as f64);
         }
-        (t.elapsed().as_secs_f64() * 1e6 / xs.len() as f64, acc)
+        (best, acc)
     };
     let _ = time(&|x| model.predict(x)); // warm-up
     let (fast_us, a) = time(&|x| model.predict(x));
     let (naive_us, b) = time(&|x| model.predict_naive(x));
     let (portable_us, _) = time(&|x| model.predict_portable(x));
+    let (scalar_us, _) = time(&|x| model.predict_portable_scalar(x));
     let (mean_us, _) = time(&|x| gp::Prediction {
         mean_m: model.predict_mean(x),
         var_m2: nalgebra::Vector3::zeros(),
@@ -104,9 +111,14 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     )?;
     writeln!(
         out,
-        "  portable path (no AVX2/FMA: what an ARM companion computer runs): {portable_us:.2} us/sample, x{:.2} the fast path, speed-up x{:.1} over naive",
+        "  portable path (no intrinsics: what an ARM companion computer runs): {portable_us:.2} us/sample, x{:.2} the fast path, speed-up x{:.1} over naive",
         portable_us / fast_us,
         naive_us / portable_us
+    )?;
+    writeln!(
+        out,
+        "  portable path before vectorising (scalar exp, one add chain per row): {scalar_us:.2} us/sample, the portable path is x{:.2} faster",
+        scalar_us / portable_us
     )?;
     writeln!(
         out,
