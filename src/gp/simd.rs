@@ -513,26 +513,29 @@ pub(super) fn packed_quad_portable(q: &[f64], k: &[f64]) -> f64 {
     let nb = k.len() / 4;
     assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
     let mut tiles = q.chunks_exact(16);
-    let mut tot = [[0.0f64; 4]; 4];
+    let mut tot = [0.0f64; 16];
     for b in 0..nb {
-        let mut a = [[0.0f64; 4]; 4];
+        // a[4r + l] accumulates tile row r's lane l: one element-wise loop over the tile,
+        // against k's four entries repeated per row (what vectorises without shuffles).
+        let mut a = [0.0f64; 16];
         for kt in k[4 * b..].chunks_exact(4) {
-            let tile = tiles.next().expect("length checked");
-            for r in 0..4 {
-                for l in 0..4 {
-                    a[r][l] += tile[4 * r + l] * kt[l];
-                }
+            let tile: &[f64; 16] = tiles
+                .next()
+                .expect("length checked")
+                .try_into()
+                .expect("16 entries");
+            let kk: [f64; 16] = std::array::from_fn(|i| kt[i % 4]);
+            for i in 0..16 {
+                a[i] += tile[i] * kk[i];
             }
         }
-        for r in 0..4 {
-            let w = k[4 * b + r];
-            for l in 0..4 {
-                tot[r][l] += w * a[r][l];
-            }
+        let w: [f64; 16] = std::array::from_fn(|i| k[4 * b + i / 4]);
+        for i in 0..16 {
+            tot[i] += w[i] * a[i];
         }
     }
     let lanes: [f64; 4] =
-        std::array::from_fn(|l| (tot[0][l] + tot[1][l]) + (tot[2][l] + tot[3][l]));
+        std::array::from_fn(|l| (tot[l] + tot[4 + l]) + (tot[8 + l] + tot[12 + l]));
     2.0 * ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
 }
 

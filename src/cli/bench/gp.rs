@@ -21,6 +21,18 @@ pub struct BenchGpArgs {
     pub samples: usize,
 }
 
+/// This thread's CPU time (s), `CLOCK_THREAD_CPUTIME_ID`.
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid timespec to write to; the clock id is a constant of Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 /// Runs the benchmark and prints the figures.
 pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let text = match &args.model {
@@ -55,18 +67,19 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
             })
         })
         .collect();
-    // Per prediction (µs): the best of five batches of the inputs. The machine may be
-    // shared, and the least disturbed batch is the code's own speed.
+    // Per prediction (µs of this thread's CPU time, so that time the scheduler gives to
+    // other processes on a shared machine is not counted): the best of five batches of the
+    // inputs, the least disturbed one (caches shared with other processes still are).
     let time = |fun: &dyn Fn(&[f64; INPUT_DIM]) -> gp::Prediction| -> (f64, f64) {
         let mut best = f64::INFINITY;
         let mut acc = 0.0;
         for batch in xs.chunks(xs.len().div_ceil(5)) {
-            let t = Instant::now();
+            let t = thread_cpu_s();
             for x in batch {
                 let p = fun(x);
                 acc += p.mean_m.sum() + p.var_m2.sum();
             }
-            best = best.min(t.elapsed().as_secs_f64() * 1e6 / batch.len() as f64);
+            best = best.min((thread_cpu_s() - t) * 1e6 / batch.len() as f64);
         }
         (best, acc)
     };
@@ -101,7 +114,7 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     )?;
     writeln!(
         out,
-        "predict mean+variance, 3 outputs: fast {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
+        "predict mean+variance, 3 outputs (thread CPU time, best of 5 batches): fast {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
         naive_us / fast_us
     )?;
     writeln!(
