@@ -78,7 +78,9 @@ async fn peer(
 /// each of the others to that endpoint's peer (the configured address for tetherloc,
 /// the last sender for PX4 and the ground station).
 async fn router(socks: Vec<(UdpSocket, Option<SocketAddr>)>) {
-    let socks: Vec<(Arc<UdpSocket>, Arc<Mutex<Option<SocketAddr>>>)> = socks
+    /// An endpoint's socket and where its peer is (once known).
+    type Endpoint = (Arc<UdpSocket>, Arc<Mutex<Option<SocketAddr>>>);
+    let socks: Vec<Endpoint> = socks
         .into_iter()
         .map(|(s, to)| (Arc::new(s), Arc::new(Mutex::new(to))))
         .collect();

@@ -15,6 +15,11 @@ use std::collections::BTreeMap;
 /// STATUSTEXT's text field: at most this many bytes in one message.
 pub const MAX_TEXT_BYTES: usize = 50;
 
+/// Consecutive estimates a check must grow before the pilot hears of it (a third of a
+/// second at 30 Hz): the checks fire on single samples in normal flight (about 10 % of
+/// the simulator's estimates), which is not worth a warning.
+pub const GROWN_RUN: u32 = 10;
+
 /// How urgent a notice is (MAVLink's MAV_SEVERITY of the same name).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Severity {
@@ -112,6 +117,8 @@ pub struct Pilot {
     link_down_since: Option<f64>,
     /// Grown checks not yet said, with the newest time each was seen.
     grown: BTreeMap<Counter, f64>,
+    /// How many consecutive estimates each check has grown.
+    runs: BTreeMap<Counter, u32>,
     /// The state said last.
     announced: State,
     /// When the stop said last began (for "resumed after").
@@ -135,17 +142,24 @@ impl Pilot {
             last_rejection: None,
             link_down_since: None,
             grown: BTreeMap::new(),
+            runs: BTreeMap::new(),
             announced: State::Unknown,
             stopped_since_s: start_s,
             said_at: BTreeMap::new(),
         }
     }
 
-    /// An estimate was made at `t_s`, with the checks that grew its covariance.
+    /// An estimate was made at `t_s`, with the checks that grew its covariance (a check
+    /// is worth a notice after [`GROWN_RUN`] estimates in a row).
     pub fn estimate(&mut self, t_s: f64, grown: &[Counter]) {
         self.last_estimate_s = Some(t_s);
+        self.runs.retain(|c, _| grown.contains(c));
         for c in grown {
-            self.grown.insert(*c, t_s);
+            let run = self.runs.entry(*c).or_insert(0);
+            *run += 1;
+            if *run >= GROWN_RUN {
+                self.grown.insert(*c, t_s);
+            }
         }
     }
 
@@ -445,7 +459,24 @@ mod tests {
                 *t
             })
             .collect();
-        assert_eq!(grown.len(), 3, "{:#?}", texts(&out));
+        assert_eq!(grown, [0.9, 5.9, 10.9], "{:#?}", texts(&out));
+        // A check that grows single estimates (nine in a row at most) is not said.
+        let mut p = Pilot::new(0.0, 5.0, 0.4, "GP off");
+        let out = run(&mut p, 0.0, 10.9, |p, t| {
+            let k = (t * 10.0).round() as u32;
+            let g: &[Counter] = if k % 10 == 9 {
+                &[]
+            } else {
+                &[Counter::InflatedPlane]
+            };
+            p.estimate(t, g);
+            p.sent(true, t);
+        });
+        assert!(
+            out.iter().all(|(_, n)| n.severity != Severity::Warning),
+            "{:#?}",
+            texts(&out)
+        );
         let mut off = Pilot::new(0.0, 0.0, 0.4, "GP off");
         assert!(run(&mut off, 0.0, 3.0, |p, t| p.rejected(Counter::Slack, t)).is_empty());
     }

@@ -166,9 +166,9 @@ fn has_avx2_fma() -> bool {
 /// form. The tests find it within 2 ulp of the scalar `exp`.
 #[inline(always)]
 fn exp4_portable(x: [f64; 4]) -> [f64; 4] {
-    // fdlibm's ln2_hi (0x3fe62e42_fee00000) and ln2_lo.
-    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // fdlibm's ln2_hi and ln2_lo, by their bits.
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const ROUND: f64 = 6755399441055744.0;
     let mut y = [0.0; 4];
     for l in 0..4 {
