@@ -103,6 +103,13 @@ fn the_package_holds_the_binary_unit_conffile_udev_rule_and_scripts() {
         assert_eq!(owner, "root/root", "{path}");
     }
     assert!(files.values().all(|(_, o)| o == "root/root"), "{listing}");
+    // Directories, the archive's root included, are ordinary 0755 ones.
+    assert!(
+        files
+            .values()
+            .all(|(m, _)| !m.starts_with('d') || m == "drwxr-xr-x"),
+        "{listing}"
+    );
 
     // Control archive: conffiles and the maintainer scripts, executable, valid sh.
     let ctrl = run(Command::new("sh").arg("-c").arg(format!(

@@ -44,6 +44,8 @@ fi
 mkdir -p "$out"
 root="$(mktemp -d "$out/pkgroot.XXXXXX")"
 trap 'rm -rf "$root"' EXIT
+# mktemp makes it 0700; the archive's ./ entry must be an ordinary 0755 directory.
+chmod 0755 "$root"
 
 install -D -m 0755 "$binary" "$root/usr/bin/tetherloc"
 install -D -m 0644 "$repo/deploy/tetherloc.service" "$root/usr/lib/systemd/system/tetherloc.service"
