@@ -93,6 +93,7 @@ enum Kind {
     Start,
     State(State),
     Resumed,
+    LinkBack,
     Grown(Counter),
 }
 
@@ -115,6 +116,9 @@ pub struct Pilot {
     last_rejection: Option<(Counter, f64)>,
     /// Since when sends fail (`None`: the last one went out).
     link_down_since: Option<f64>,
+    /// A link outage longer than a stop that ended before anything could be said about
+    /// it (nothing goes out while the link is down): its length (s), said once back.
+    link_gap_unsaid_s: Option<f64>,
     /// Grown checks not yet said, with the newest time each was seen.
     grown: BTreeMap<Counter, f64>,
     /// How many consecutive estimates each check has grown.
@@ -141,6 +145,7 @@ impl Pilot {
             last_estimate_s: None,
             last_rejection: None,
             link_down_since: None,
+            link_gap_unsaid_s: None,
             grown: BTreeMap::new(),
             runs: BTreeMap::new(),
             announced: State::Unknown,
@@ -171,7 +176,13 @@ impl Pilot {
     /// A message to the autopilot went out (`true`) or could not (`false`) at `t_s`.
     pub fn sent(&mut self, ok: bool, t_s: f64) {
         if ok {
-            self.link_down_since = None;
+            if let Some(since) = self.link_down_since.take() {
+                if t_s - since > self.stop_after_s
+                    && !matches!(self.announced, State::Stopped(Reason::Link))
+                {
+                    self.link_gap_unsaid_s = Some(t_s - since);
+                }
+            }
         } else if self.link_down_since.is_none() {
             self.link_down_since = Some(t_s);
         }
@@ -252,6 +263,15 @@ impl Pilot {
                 return Some(n);
             }
         }
+        if let (State::Flowing, Some(gap_s)) = (state, self.link_gap_unsaid_s) {
+            if self.allowed(Kind::LinkBack, now_s) {
+                return Some(notice(
+                    Severity::Notice,
+                    format!("tetherloc link to autopilot back after {gap_s:.1} s"),
+                    Kind::LinkBack,
+                ));
+            }
+        }
         // Grown covariance, only while the estimates flow (a stop says more).
         if state == State::Flowing {
             for (&c, &t) in &self.grown {
@@ -280,6 +300,7 @@ impl Pilot {
                 self.announced = s;
             }
             Kind::Resumed => self.announced = State::Flowing,
+            Kind::LinkBack => self.link_gap_unsaid_s = None,
             Kind::Grown(c) => {
                 self.grown.remove(&c);
             }
@@ -442,6 +463,34 @@ mod tests {
             p.sent(true, t);
         });
         assert_eq!(texts(&out), ["4.1 Notice tetherloc resumed after 2.1 s"]);
+    }
+
+    #[test]
+    fn a_link_outage_nobody_could_hear_of_is_said_when_the_link_is_back() {
+        let mut p = Pilot::new(0.0, 5.0, 0.4, "GP off");
+        // Estimates all along; sends fail from 2 s to 4 s, and so does every notice then.
+        let mut out = vec![];
+        for k in 0..=60 {
+            let t = k as f64 / 10.0;
+            let up = !(2.0..4.0).contains(&t);
+            p.estimate(t, &[]);
+            p.sent(up, t);
+            while let Some(n) = p.poll(t) {
+                if !up {
+                    break;
+                }
+                p.said(&n, t);
+                out.push((t, n));
+            }
+        }
+        assert_eq!(
+            texts(&out),
+            [
+                "0.0 Info tetherloc started, GP off",
+                "0.0 Info tetherloc: estimates flowing",
+                "4.0 Notice tetherloc link to autopilot back after 2.0 s",
+            ]
+        );
     }
 
     #[test]
