@@ -37,6 +37,9 @@ pub struct RawDaemon {
     pub status_interval_s: f64,
     /// Minimum interval between two log lines for the same rejection reason (s).
     pub log_interval_s: f64,
+    /// Minimum interval between two STATUSTEXT messages of the same kind to the ground
+    /// station (s); 0 = send none.
+    pub statustext_interval_s: f64,
 }
 
 impl Default for RawDaemon {
@@ -47,6 +50,7 @@ impl Default for RawDaemon {
             gap_reset_ms: 400.0,
             status_interval_s: 5.0,
             log_interval_s: 5.0,
+            statustext_interval_s: 5.0,
         }
     }
 }
@@ -94,6 +98,7 @@ pub struct RawMavlink {
     /// ATTITUDE_QUATERNION rate requested from PX4 (Hz); 0 = do not request.
     pub attitude_rate_hz: f64,
     /// File holding the 32-byte MAVLink 2 signing key (64 hex digits); empty = no signing.
+    /// `${CREDENTIALS_DIRECTORY}` in it stands for systemd's credentials directory.
     pub signing_key_file: String,
     /// Signing link id.
     pub signing_link_id: u8,
@@ -359,6 +364,8 @@ pub struct DaemonConfig {
     pub status_interval_s: f64,
     /// Log rate limit per reason (s).
     pub log_interval_s: f64,
+    /// STATUSTEXT rate limit per kind (s); 0 = none sent.
+    pub statustext_interval_s: f64,
     /// TMS enabled.
     pub tms_enabled: bool,
     /// ADC enabled.
@@ -500,6 +507,25 @@ impl MavlinkConfig {
     }
 }
 
+/// The placeholder in `[mavlink] signing_key_file` for the directory systemd passes its
+/// credentials in (`LoadCredential=`, docs/deploy.md).
+pub const CREDENTIALS_PLACEHOLDER: &str = "${CREDENTIALS_DIRECTORY}";
+
+/// `path` with [`CREDENTIALS_PLACEHOLDER`] replaced by `credentials_dir` (systemd's
+/// `$CREDENTIALS_DIRECTORY`); an error when the path needs it and it is not set.
+pub fn expand_credentials(path: &str, credentials_dir: Option<&str>) -> Result<String, String> {
+    if !path.contains(CREDENTIALS_PLACEHOLDER) {
+        return Ok(path.to_string());
+    }
+    match credentials_dir {
+        Some(dir) if !dir.is_empty() => Ok(path.replace(CREDENTIALS_PLACEHOLDER, dir)),
+        _ => Err(format!(
+            "{path}: $CREDENTIALS_DIRECTORY is not set (the unit needs \
+             LoadCredential=mavlink-signing-key:FILE, docs/deploy.md)"
+        )),
+    }
+}
+
 fn parse_key(text: &str) -> Option<[u8; 32]> {
     let hex: String = text.chars().filter(|c| !c.is_whitespace()).collect();
     if hex.len() != 64 {
@@ -543,12 +569,11 @@ impl DaemonConfig {
         let signing = if m.signing_key_file.is_empty() {
             None
         } else {
-            let text = std::fs::read_to_string(&m.signing_key_file).map_err(|e| {
-                v.invalid(
-                    "mavlink.signing_key_file",
-                    format!("{}: {e}", m.signing_key_file),
-                )
-            })?;
+            let creds = std::env::var("CREDENTIALS_DIRECTORY").ok();
+            let path = expand_credentials(&m.signing_key_file, creds.as_deref())
+                .map_err(|e| v.invalid("mavlink.signing_key_file", e))?;
+            let text = std::fs::read_to_string(&path)
+                .map_err(|e| v.invalid("mavlink.signing_key_file", format!("{path}: {e}")))?;
             let key = parse_key(&text).ok_or_else(|| {
                 v.invalid(
                     "mavlink.signing_key_file",
@@ -691,6 +716,12 @@ impl DaemonConfig {
                 3600.0,
             )?,
             log_interval_s: v.range("daemon.log_interval_s", d.log_interval_s, 0.0, 3600.0)?,
+            statustext_interval_s: v.range(
+                "daemon.statustext_interval_s",
+                d.statustext_interval_s,
+                0.0,
+                3600.0,
+            )?,
             tms_enabled: s.tms,
             adc_enabled: s.adc,
             max_age_base_s: v.range("sources.max_age_base_ms", s.max_age_base_ms, 1.0, 190.0)?
@@ -738,6 +769,7 @@ impl DaemonConfig {
 
 #[cfg(test)]
 mod tests {
+    use super::expand_credentials;
     use crate::config::Config;
     use std::path::Path;
 
@@ -800,6 +832,7 @@ mod tests {
 [daemon] gap_reset_ms = 1.0
 [daemon] status_interval_s = 0.0
 [daemon] log_interval_s = -1.0
+[daemon] statustext_interval_s = 3601.0
 [sources] max_age_base_ms = 0.0
 [sources] max_age_attitude_ms = inf
 [mavlink] address = "udpin:0.0.0.0:99999"
@@ -871,7 +904,7 @@ mod tests {
             );
             assert_eq!(e.lines().count(), 1, "{e}");
         }
-        assert_eq!(checked, 37);
+        assert_eq!(checked, 38);
         // The bounds keep the shipped values and the test addresses.
         for ok in [
             "[mavlink]\naddress = \"udpin:127.0.0.1:0\"\npeer = \"127.0.0.1:14580\"\n",
@@ -908,5 +941,22 @@ mod tests {
             .to_string()
             .contains("64 hexadecimal"));
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_credentials_directory_is_substituted_or_its_absence_named() {
+        let p = "${CREDENTIALS_DIRECTORY}/mavlink-signing-key";
+        assert_eq!(
+            expand_credentials(p, Some("/run/credentials/tetherloc.service")).unwrap(),
+            "/run/credentials/tetherloc.service/mavlink-signing-key"
+        );
+        assert_eq!(expand_credentials("/etc/k", None).unwrap(), "/etc/k");
+        for missing in [None, Some("")] {
+            let e = expand_credentials(p, missing).unwrap_err();
+            assert!(
+                e.contains("$CREDENTIALS_DIRECTORY is not set") && e.contains("LoadCredential="),
+                "{e}"
+            );
+        }
     }
 }
