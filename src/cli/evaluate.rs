@@ -4,6 +4,7 @@
 
 use crate::cli::replay::estimate_rows;
 use crate::config::Config;
+use crate::estimator::fused::{Outcome, Solver};
 use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
 use crate::flightlog::read_log;
@@ -38,17 +39,62 @@ pub struct EvaluateArgs {
     /// output instead of the text table (not with `--json`).
     #[arg(long, value_name = "FILE")]
     pub markdown: Option<PathBuf>,
+    /// Estimator (overrides `[estimator] solver`): `closed_form`, `fused`, or `both`
+    /// (each in turn over the same logs, then the pooled RMSE and coverage side by side).
+    #[arg(long, value_parser = ["closed_form", "fused", "both"])]
+    pub solver: Option<String>,
 }
 
-/// Evaluates one log.
-pub fn evaluate_log(pipe: &Pipeline, path: &Path) -> Result<FlightEval> {
+/// How many estimates the fused solve made, and why the others fell back.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FusionCounts {
+    /// Estimates from all four measurements.
+    pub fused: usize,
+    /// Closed form: no tension reading.
+    pub no_tension: usize,
+    /// Closed form: the measurements disagreed beyond the gate.
+    pub inconsistent: usize,
+    /// Closed form: steep end, no possible fused chain, or no convergence.
+    pub not_applicable: usize,
+}
+
+impl FusionCounts {
+    fn record(&mut self, o: Option<Outcome>) {
+        match o {
+            Some(Outcome::Fused { .. }) => self.fused += 1,
+            Some(Outcome::NoTension) => self.no_tension += 1,
+            Some(Outcome::Inconsistent { .. }) => self.inconsistent += 1,
+            Some(Outcome::NotApplicable) => self.not_applicable += 1,
+            None => {}
+        }
+    }
+
+    fn add(&mut self, o: &FusionCounts) {
+        self.fused += o.fused;
+        self.no_tension += o.no_tension;
+        self.inconsistent += o.inconsistent;
+        self.not_applicable += o.not_applicable;
+    }
+
+    fn json(&self) -> Value {
+        json!({"fused": self.fused, "no_tension": self.no_tension,
+               "inconsistent": self.inconsistent, "not_applicable": self.not_applicable})
+    }
+}
+
+/// Evaluates one log, and counts the fused solve's outcomes.
+pub fn evaluate_log(pipe: &Pipeline, path: &Path) -> Result<(FlightEval, FusionCounts)> {
     let rows = read_log(path)?;
     let est = estimate_rows(pipe, &rows);
     let mut fe = FlightEval::default();
+    let mut fc = FusionCounts::default();
     for (row, e) in rows.iter().zip(&est) {
         fe.record(row.t_s, row.gt_m, e.as_ref().map_err(|r| *r));
+        if let Ok(e) = e {
+            fc.record(e.fusion);
+        }
     }
-    Ok(fe)
+    Ok((fe, fc))
 }
 
 fn stats_json(s: &ErrorStats, suffix: &str) -> serde_json::Map<String, Value> {
@@ -90,15 +136,71 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
     if args.json && args.markdown.as_ref().is_some_and(|p| p.as_os_str() == "-") {
         anyhow::bail!("--json and --markdown - both want standard output: give --markdown a file");
     }
-    let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
-    evaluate(args, &pipe, out)
+    let mut pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    let solvers = match args.solver.as_deref() {
+        None => vec![pipe.params.fusion.solver],
+        Some("both") => vec![Solver::ClosedForm, Solver::Fused],
+        Some(name) => vec![Solver::parse(name).context("unknown --solver")?],
+    };
+    if solvers.len() == 1 {
+        pipe.params.fusion.solver = solvers[0];
+        return evaluate(args, &pipe, out).map(|_| ());
+    }
+    if args.markdown.is_some() || args.plot.is_some() {
+        anyhow::bail!("--solver both compares in text or JSON: run --markdown/--plot per solver");
+    }
+    let mut summary = Vec::new();
+    let mut objects = serde_json::Map::new();
+    for solver in solvers {
+        pipe.params.fusion.solver = solver;
+        if args.json {
+            let mut buf = Vec::new();
+            let o = evaluate(args, &pipe, &mut buf)?;
+            let v: Value = serde_json::from_slice(&buf).context("evaluate's own JSON")?;
+            objects.insert(solver.as_str().into(), v);
+            summary.push((solver, o));
+        } else {
+            writeln!(out, "== solver: {} ==", solver.as_str())?;
+            summary.push((solver, evaluate(args, &pipe, out)?));
+            writeln!(out)?;
+        }
+    }
+    if args.json {
+        writeln!(out, "{}", Value::Object(objects))?;
+        return Ok(());
+    }
+    writeln!(out, "== side by side (pooled) ==")?;
+    writeln!(
+        out,
+        "{:<12} {:>8} {:>8} {:>6} {:>6} {:>7} {:>8}",
+        "solver", "rmse_m", "p95_m", "nees", "in95", "gt3sig", "vs_first"
+    )?;
+    let base = summary[0].1.catenary.stats().rmse_m;
+    for (solver, o) in &summary {
+        let st = o.catenary.stats();
+        writeln!(
+            out,
+            "{:<12} {:>8.4} {:>8.4} {:>6.2} {:>6.3} {:>7.4} {:>+7.1}%",
+            solver.as_str(),
+            st.rmse_m,
+            st.p95_m,
+            st.nees_mean,
+            st.nees_in95,
+            st.nees_beyond3s,
+            100.0 * (st.rmse_m / base - 1.0)
+        )?;
+    }
+    Ok(())
 }
 
-/// Evaluates `args.logs` through `pipe`.
-pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Result<()> {
+/// Evaluates `args.logs` through `pipe`; returns the pooled evaluation.
+pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Result<FlightEval> {
     let mut flights = Vec::with_capacity(args.logs.len());
+    let mut fusion = FusionCounts::default();
     for path in &args.logs {
-        flights.push((path.display().to_string(), evaluate_log(pipe, path)?));
+        let (fe, fc) = evaluate_log(pipe, path)?;
+        fusion.add(&fc);
+        flights.push((path.display().to_string(), fe));
     }
     let mut overall = FlightEval::default();
     for (_, f) in &flights {
@@ -123,7 +225,7 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         let md = crate::eval::report::markdown(&flights, &overall, mean_flight_rmse);
         if path.as_os_str() == "-" {
             write!(out, "{md}")?;
-            return Ok(());
+            return Ok(overall);
         } else {
             std::fs::write(path, md).with_context(|| format!("cannot write {}", path.display()))?;
         }
@@ -145,8 +247,12 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         );
         ov.insert("flights".into(), json!(flights.len()));
         ov.insert("mean_flight_rmse_m".into(), json!(mean_flight_rmse));
+        ov.insert("solver".into(), json!(pipe.params.fusion.solver.as_str()));
+        if pipe.params.fusion.solver == Solver::Fused {
+            ov.insert("fusion".into(), fusion.json());
+        }
         writeln!(out, "{}", json!({"flights": fl, "overall": ov}))?;
-        return Ok(());
+        return Ok(overall);
     }
     let gp = overall.corrected.is_some();
     let mut header = format!(
@@ -216,5 +322,13 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         "skipped (no ground truth): {}; rejected: {} {:?}; clamped (near-taut/steep): {}",
         overall.skipped_no_gt, rejected, overall.rejected, overall.clamped
     )?;
-    Ok(())
+    if pipe.params.fusion.solver == Solver::Fused {
+        writeln!(
+            out,
+            "fused: {} estimates; closed form instead: {} without tension, {} inconsistent \
+             (|residual| > tension_gate_sigma), {} steep or not applicable",
+            fusion.fused, fusion.no_tension, fusion.inconsistent, fusion.not_applicable
+        )?;
+    }
+    Ok(overall)
 }

@@ -14,6 +14,7 @@ use validate::Validator;
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::checks::MonitorParams;
 use crate::estimator::frames::BaseFrame;
+use crate::estimator::fused::{Fusion, Solver};
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
 use serde::Deserialize;
@@ -83,6 +84,11 @@ pub struct RawEstimator {
     pub max_speed_mps: f64,
     /// How long a fired check keeps its effect (s).
     pub monitor_latch_s: f64,
+    /// Estimator: `closed_form` (the paper's, from the angles and length) or `fused`
+    /// (all four measurements, with the tension; `estimator::fused`).
+    pub solver: String,
+    /// Relative std-dev of the tension in the fused estimate.
+    pub fused_tension_sigma_rel: f64,
 }
 
 impl Default for RawEstimator {
@@ -103,6 +109,8 @@ impl Default for RawEstimator {
             plane_gate: m.plane_gate,
             max_speed_mps: m.max_speed_mps,
             monitor_latch_s: m.latch_s,
+            solver: Fusion::default().solver.as_str().to_string(),
+            fused_tension_sigma_rel: Fusion::default().tension_sigma_rel,
         }
     }
 }
@@ -275,6 +283,19 @@ impl Config {
                 ),
             ));
         }
+        let fusion = Fusion {
+            solver: Solver::parse(&e.solver).ok_or_else(|| {
+                v.invalid(
+                    "estimator.solver",
+                    format!("must be \"closed_form\" or \"fused\", got {:?}", e.solver),
+                )
+            })?,
+            tension_sigma_rel: v.positive_max(
+                "estimator.fused_tension_sigma_rel",
+                e.fused_tension_sigma_rel,
+                10.0,
+            )?,
+        };
         let f = &raw.frame;
         let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
         for (i, c) in f.base_offset_ned_m.iter().enumerate() {
@@ -299,6 +320,7 @@ impl Config {
                 model_error,
                 frame,
                 monitor,
+                fusion,
             },
             daemon,
             sim,
@@ -324,6 +346,24 @@ mod tests {
     #[test]
     fn empty_file_gives_defaults() {
         assert_eq!(parse("").unwrap().pipeline.sigmas, SensorSigmas::TABLE_II);
+    }
+
+    #[test]
+    fn solver_key_is_parsed_and_a_bad_one_named() {
+        let c = parse("[estimator]\nsolver = \"fused\"\nfused_tension_sigma_rel = 0.2\n").unwrap();
+        assert_eq!(c.pipeline.fusion.solver, Solver::Fused);
+        assert_eq!(c.pipeline.fusion.tension_sigma_rel, 0.2);
+        let e = parse("[estimator]\nsolver = \"kalman\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("estimator.solver") && e.contains("kalman"),
+            "{e}"
+        );
+        let e = parse("[estimator]\nfused_tension_sigma_rel = 0.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.fused_tension_sigma_rel"), "{e}");
     }
 
     #[test]

@@ -455,7 +455,7 @@ pub fn nearest_possible(
 }
 
 /// Caps every variance at `limit` (m²) by scaling rows and columns, keeping correlations.
-fn cap_variances(cov: &mut Matrix3<f64>, limit: f64) {
+pub fn cap_variances(cov: &mut Matrix3<f64>, limit: f64) {
     for i in 0..3 {
         let v = cov[(i, i)];
         if v > limit {

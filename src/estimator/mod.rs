@@ -1,6 +1,7 @@
 //! The pure estimation pipeline (no I/O, no clock: time is data): a [`pipeline::Sample`]
 //! from the sensors, the closed-form catenary and its covariance ([`catenary`]), the
-//! frames ([`frames`]), the daemon's assembly of asynchronous readings into samples
+//! frames ([`frames`]), the tension-redundant estimate over all four measurements
+//! ([`fused`]), the daemon's assembly of asynchronous readings into samples
 //! ([`assembly`]), the [`pipeline::Pipeline`] that ties them together, and the stateful
 //! [`consistency::Monitor`] that follows the pipeline in sample order and
 //! grows the covariance or holds an estimate back when the measurements say the model
@@ -11,4 +12,5 @@ pub mod catenary;
 pub mod checks;
 pub mod consistency;
 pub mod frames;
+pub mod fused;
 pub mod pipeline;

@@ -9,6 +9,7 @@ use crate::estimator::catenary::{
 };
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::frames::{self, BaseFrame, Gimbal};
+use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -201,6 +202,21 @@ pub struct PipelineParams {
     pub frame: BaseFrame,
     /// The consistency monitor's thresholds (run by `consistency::Estimator`, not here).
     pub monitor: MonitorParams,
+    /// Closed form or the tension-redundant fused estimate (`fused.rs`).
+    pub fusion: Fusion,
+}
+
+impl PipelineParams {
+    /// The fused solve's parameters: `μ`, `g` and the gate are the monitor's, so the
+    /// fusion and the tension check judge a sample alike.
+    pub fn fused_params(&self) -> FusedParams {
+        FusedParams {
+            linear_density_kg_m: self.monitor.linear_density_kg_m,
+            gravity_mps2: self.monitor.gravity_mps2,
+            tension_sigma_rel: self.fusion.tension_sigma_rel,
+            gate_sigma: self.monitor.tension_gate_sigma,
+        }
+    }
 }
 
 /// One estimate.
@@ -235,6 +251,9 @@ pub struct Estimate {
     /// The consistency monitor's checks that grew the covariance (none straight out of
     /// the pipeline).
     pub checks: Checks,
+    /// With `solver = "fused"`: how the fused solve went (fused with its normalised
+    /// residual, or why the closed form was used); `None` with the closed form.
+    pub fusion: Option<Outcome>,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
@@ -305,7 +324,13 @@ impl Pipeline {
             beta_d_rad,
             length_m: s.length_m,
         };
-        let sol = catenary::solve(&m, &p.sigmas, &p.solve)?;
+        let (sol, fusion) = match p.fusion.solver {
+            Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None),
+            Solver::Fused => {
+                let f = fused::solve(&m, s.tension_n, &p.sigmas, &p.solve, &p.fused_params())?;
+                (f.solution, Some(f.outcome))
+            }
+        };
         let catenary_cov_m2 =
             sol.covariance_m2 + Matrix3::identity() * p.model_error.variance_m2(m.length_m);
         let (mut position_m, mut covariance_m2, mut lambda) =
@@ -339,6 +364,7 @@ impl Pipeline {
             beta_d_rad,
             out_of_plane,
             checks: Checks::NONE,
+            fusion,
         })
     }
 }

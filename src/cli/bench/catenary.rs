@@ -1,9 +1,11 @@
 //! `tetherloc bench catenary`: solve + Jacobian + covariance per sample, against the
 //! paper's formula evaluated literally (`a, b, c`, cosh) with its printed partial
-//! derivatives and `J Σ Jᵀ`, measured in the same run (never asserted anywhere).
+//! derivatives and `J Σ Jᵀ`, and the fused estimate (`fused::solve`) against the closed
+//! form, measured in the same run (never asserted anywhere).
 
 use super::timing::time;
 use crate::estimator::catenary::{self, SensorSigmas, SolveOptions, TetherMeasurement};
+use crate::estimator::fused::{self, FusedParams, Outcome};
 use anyhow::Result;
 use nalgebra::{Matrix3, Matrix3x4};
 use std::hint::black_box;
@@ -91,13 +93,37 @@ pub fn measurements(n: usize, steep: bool) -> Vec<TetherMeasurement> {
         .collect()
 }
 
+/// The tension (N) a hanging chain with the measurement's angles and length has at the
+/// base: `T = μ g L cos βd / sin(βd − βo)` (paper III-A with `a = T cos βo/(μ g)`), with the
+/// paper's 22 g/m at Earth gravity; capped at 50 N for the nearly taut ones.
+fn consistent_tension(m: &TetherMeasurement) -> f64 {
+    let mu_g = FusedParams::default().linear_density_kg_m * FusedParams::default().gravity_mps2;
+    let t = mu_g * m.length_m * m.beta_d_rad.cos() / (m.beta_d_rad - m.beta_o_rad).sin();
+    if t.is_finite() && t > 0.0 {
+        t.min(50.0)
+    } else {
+        50.0
+    }
+}
+
+/// The synthetic measurements with their consistent tensions.
+fn with_tension(ms: Vec<TetherMeasurement>) -> Vec<(TetherMeasurement, Option<f64>)> {
+    ms.into_iter()
+        .map(|m| {
+            let t = consistent_tension(&m);
+            (m, Some(t))
+        })
+        .collect()
+}
+
 /// The measurements of the simulator's default flight (take-off, two laps of a 1.5 m
-/// circle at 2 m height, landing; drone-side elevation from the gimbal and attitude),
-/// repeated up to `n`: the mix of cruise and steep samples a real flight has.
-fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
+/// circle at 2 m height, landing; drone-side elevation from the gimbal and attitude) with
+/// the flight's tension readings, repeated up to `n`: the mix of cruise and steep samples
+/// a real flight has.
+fn flight_measurements(n: usize) -> Vec<(TetherMeasurement, Option<f64>)> {
     let spec = crate::sim::FlightSpec::default();
     let rows = crate::sim::simulate(&spec, &crate::sim::SimConfig::default(), &mut |_| {});
-    let one: Vec<TetherMeasurement> = rows
+    let one: Vec<(TetherMeasurement, Option<f64>)> = rows
         .iter()
         .filter_map(|r| {
             let beta_d_rad = match (r.beta_d_rad, r.gimbal, r.q_wxyz) {
@@ -114,12 +140,15 @@ fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
                 }
                 _ => return None,
             };
-            Some(TetherMeasurement {
-                alpha_o_rad: r.alpha_o_rad,
-                beta_o_rad: r.beta_o_rad,
-                beta_d_rad,
-                length_m: r.length_m,
-            })
+            Some((
+                TetherMeasurement {
+                    alpha_o_rad: r.alpha_o_rad,
+                    beta_o_rad: r.beta_o_rad,
+                    beta_d_rad,
+                    length_m: r.length_m,
+                },
+                r.tension_n,
+            ))
         })
         .collect();
     let take = if one.is_empty() { 0 } else { n };
@@ -130,6 +159,7 @@ fn flight_measurements(n: usize) -> Vec<TetherMeasurement> {
 pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     let sig = SensorSigmas::TABLE_II;
     let opts = SolveOptions::default();
+    let fp = FusedParams::default();
     writeln!(
         out,
         "solve + Jacobian + covariance, {} samples per case (median of {}):",
@@ -138,11 +168,11 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     let cases = [
         (
             "cruise (first-order path)",
-            measurements(args.samples, false),
+            with_tension(measurements(args.samples, false)),
         ),
         (
-            "steep (second-order path)",
-            measurements(args.samples, true),
+            "steep (second-order path; fused falls back to the closed form)",
+            with_tension(measurements(args.samples, true)),
         ),
         (
             "a simulated flight (take-off, 2 circles, landing), repeated",
@@ -152,13 +182,24 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     for (name, ms) in &cases {
         let n = ms.len() as f64;
         let ours = time(args.repeat, || {
-            for m in ms {
+            for (m, _) in ms {
                 black_box(catenary::solve(black_box(m), &sig, &opts).ok());
             }
         });
         let paper = time(args.repeat, || {
-            for m in ms {
+            for (m, _) in ms {
                 black_box(paper_solve(black_box(m), &sig));
+            }
+        });
+        let mut fused_n = 0usize;
+        for (m, t) in ms {
+            if let Ok(f) = fused::solve(m, *t, &sig, &opts, &fp) {
+                fused_n += usize::from(matches!(f.outcome, Outcome::Fused { .. }));
+            }
+        }
+        let fusedt = time(args.repeat, || {
+            for (m, t) in ms {
+                black_box(fused::solve(black_box(m), black_box(*t), &sig, &opts, &fp).ok());
             }
         });
         let ns = |d: Duration| d.as_secs_f64() * 1e9 / n;
@@ -177,6 +218,17 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
             out,
             "    ratio tetherloc / baseline     {:8.2}",
             ours.as_secs_f64() / paper.as_secs_f64()
+        )?;
+        writeln!(
+            out,
+            "    tetherloc fused::solve         {:8.1} ns/sample ({:.0} % fused, the rest closed form)",
+            ns(fusedt),
+            100.0 * fused_n as f64 / n
+        )?;
+        writeln!(
+            out,
+            "    ratio fused / closed form      {:8.2}",
+            fusedt.as_secs_f64() / ours.as_secs_f64()
         )?;
     }
     Ok(())

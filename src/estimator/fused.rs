@@ -1,0 +1,502 @@
+//! The tension-redundant catenary: a constrained weighted least-squares estimate over all
+//! four tether measurements `(βo, βd, L, T)` instead of the paper's three. Pure math: no
+//! I/O, no clock.
+//!
+//! # Why it is over-determined
+//!
+//! A hanging chain has a constant horizontal tension `H = T cos βo`, and its parameter is
+//! `a = H/(μ g)` (paper section III-A, `tan βd − tan βo = L/a`). Written without `tan`, the
+//! tension vector at the drone is the base's plus the free tether's weight `w = μ g L`, so
+//! the tension predicts the drone-side angle
+//!
+//! ```text
+//! βd_T(βo, T, L) = atan2(T sin βo + μ g L, T cos βo)
+//! ```
+//!
+//! and four measurements of three unknowns satisfy one constraint
+//! `c(βo, βd, L, T) = βd − βd_T(βo, T, L) = 0`.
+//!
+//! # The estimate
+//!
+//! The measured `y = (βo, βd, L, T)` with the diagonal covariance
+//! `Σ = diag(σβo², σβd², σL², (σT,rel·T)²)` is moved to the nearest point (in `Σ⁻¹`) on the
+//! constraint: Gauss–Newton on the constrained least-squares problem
+//! `min (y − x)ᵀ Σ⁻¹ (y − x)` s.t. `c(x) = 0`, iterated from `x₀ = y`:
+//!
+//! ```text
+//! G = ∂c/∂x (xₖ),  s = G Σ Gᵀ,  xₖ₊₁ = y − Σ Gᵀ (c(xₖ) + G (y − xₖ)) / s
+//! ```
+//!
+//! (the iterated Kalman update with a perfect measurement of `c`). Its covariance from the
+//! same linearisation is `P = Σ − Σ Gᵀ G Σ / s`, which is then propagated through the
+//! closed form's Jacobian at the fused angles, `J P Jᵀ`, with the closed form's across-track
+//! term and its cap at `L²`. The position itself is the closed form
+//! ([`catenary::position`]) at the fused `(βo, βd, L)`: one formula for both estimators.
+//!
+//! # The health signal
+//!
+//! `χ = c(y)/√s` is the normalised residual of the over-determined fit, distributed like a
+//! unit Gaussian when the measurements agree within their noise (the consistency monitor's
+//! tension check gates the same quantity). When `|χ|` exceeds the gate the measurements
+//! disagree beyond noise (stuck gimbal, snag, tension-sensor friction), the fusion would
+//! average a wrong reading into the estimate, and the closed form is used instead: the
+//! monitor's tension check then grows its covariance to cover the tension's estimate too.
+//!
+//! # When the closed form is used instead
+//!
+//! [`solve`] falls back to [`catenary::solve`] (and says why, [`Outcome`]) when there is no
+//! tension reading, the residual is beyond the gate, an end of the fused tether is within
+//! ~17° of vertical (there the closed form's second-order covariance is needed; the fused
+//! linearisation is first order), the fused angles are no possible chain, or the iteration
+//! does not settle. A slack tether never gets here: the pipeline rejects it first
+//! (`[estimator] min_tension_n`).
+
+use crate::estimator::catenary::{
+    self, cap_variances, nearest_possible, CatenaryError, SensorSigmas, Solution, SolveOptions,
+    SolveStatus, TetherMeasurement, STEEP_COS,
+};
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+
+/// Which estimator turns a measurement into a position (`[estimator] solver`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Solver {
+    /// The paper's closed form from `(βo, βd, L)` ([`catenary::solve`]).
+    #[default]
+    ClosedForm,
+    /// The tension-redundant estimate over `(βo, βd, L, T)` ([`solve`]), falling back to
+    /// the closed form where it does not apply.
+    Fused,
+}
+
+impl Solver {
+    /// Its configuration name (`closed_form`, `fused`).
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Solver::ClosedForm => "closed_form",
+            Solver::Fused => "fused",
+        }
+    }
+
+    /// Parses a configuration name.
+    pub fn parse(name: &str) -> Option<Solver> {
+        match name {
+            "closed_form" => Some(Solver::ClosedForm),
+            "fused" => Some(Solver::Fused),
+            _ => None,
+        }
+    }
+}
+
+/// The pipeline's choice of estimator (`[estimator] solver`, `fused_tension_sigma_rel`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fusion {
+    /// Which estimator the pipeline runs.
+    pub solver: Solver,
+    /// Relative std-dev of the tension in the fusion ([`FusedParams::tension_sigma_rel`]).
+    pub tension_sigma_rel: f64,
+}
+
+impl Default for Fusion {
+    fn default() -> Self {
+        Self {
+            solver: Solver::default(),
+            tension_sigma_rel: FusedParams::default().tension_sigma_rel,
+        }
+    }
+}
+
+/// Parameters of one fused solve (the pipeline builds them from [`Fusion`] and the
+/// monitor's `μ`, `g` and gate, so that both use the same values).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedParams {
+    /// Tether mass per length μ (kg/m), `[estimator] tether_linear_density_kg_m`.
+    pub linear_density_kg_m: f64,
+    /// Gravity where the drone flies (m/s²): `[gp] gravity_mps2` or `--gravity`.
+    pub gravity_mps2: f64,
+    /// Relative std-dev of the tension as the free span's tension at the base
+    /// (`[estimator] fused_tension_sigma_rel`).
+    pub tension_sigma_rel: f64,
+    /// Normalised residual `|χ|` beyond which the measurements disagree and the closed
+    /// form is used (`[estimator] tension_gate_sigma`).
+    pub gate_sigma: f64,
+}
+
+impl Default for FusedParams {
+    fn default() -> Self {
+        Self {
+            linear_density_kg_m: 0.022,
+            gravity_mps2: 9.81,
+            tension_sigma_rel: 0.1,
+            gate_sigma: 4.0,
+        }
+    }
+}
+
+/// How [`solve`] produced its solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outcome {
+    /// All four measurements were fused; `residual_sigma` is the normalised residual `χ`.
+    Fused {
+        /// `c(y)/√(G Σ Gᵀ)` at the measurement.
+        residual_sigma: f64,
+    },
+    /// No tension reading (or not a positive one): the closed form.
+    NoTension,
+    /// The measurements disagree by `|χ| > gate`: the closed form.
+    Inconsistent {
+        /// The normalised residual.
+        residual_sigma: f64,
+    },
+    /// An end of the tether is within ~17° of vertical, the fused angles are no possible
+    /// chain, or the iteration did not settle: the closed form.
+    NotApplicable,
+}
+
+/// Result of [`solve`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedSolution {
+    /// The estimate (fused, or the closed form's).
+    pub solution: Solution,
+    /// How it was made.
+    pub outcome: Outcome,
+}
+
+/// The drone-side elevation the tension predicts and its derivatives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TensionAngle {
+    /// `βd_T = atan2(T sin βo + w, T cos βo)` (rad), wrapped to `[−π/2, 3π/2)`.
+    pub beta_d_rad: f64,
+    /// `∂βd_T/∂βo`.
+    pub d_beta_o: f64,
+    /// `∂βd_T/∂T` (rad/N).
+    pub d_tension: f64,
+    /// `∂βd_T/∂w` (rad/N), `w` the free tether's weight.
+    pub d_weight: f64,
+}
+
+/// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
+/// predicts for a free tether of weight `weight_n` (module docs), with its derivatives.
+pub fn tension_angle(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> TensionAngle {
+    let (sb, cb) = beta_o_rad.sin_cos();
+    let (x, y) = (cb, sb + weight_n / tension_n);
+    let r2 = x * x + y * y;
+    let beta = y.atan2(x);
+    let beta = if beta < -std::f64::consts::FRAC_PI_2 {
+        beta + std::f64::consts::TAU
+    } else {
+        beta
+    };
+    let d_weight = x / r2 / tension_n;
+    TensionAngle {
+        beta_d_rad: beta,
+        d_beta_o: (cb * cb + y * sb) / r2,
+        d_tension: -d_weight * weight_n / tension_n,
+        d_weight,
+    }
+}
+
+/// Wraps an angle difference to `(−π, π]`.
+#[inline]
+fn wrap_pi(d: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    d - TAU * ((d + PI) / TAU).ceil() + TAU
+}
+
+/// Gauss–Newton iterations; two already settle to ~1e-12 rad on every cruise sample
+/// (the constraint is nearly linear over a few σ), the rest is margin.
+const ITERATIONS: usize = 4;
+
+/// The fused estimate of one measurement with its tension (module docs), or the closed
+/// form when the fusion does not apply. Errors are the closed form's (non-finite input,
+/// `L ≤ 0`, impossible angles): the fusion never rejects what the closed form accepts.
+pub fn solve(
+    m: &TetherMeasurement,
+    tension_n: Option<f64>,
+    sigmas: &SensorSigmas,
+    opts: &SolveOptions,
+    p: &FusedParams,
+) -> Result<FusedSolution, CatenaryError> {
+    let closed = |outcome| {
+        catenary::solve(m, sigmas, opts).map(|solution| FusedSolution { solution, outcome })
+    };
+    let Some(t) = tension_n.filter(|t| t.is_finite() && *t > 0.0) else {
+        return closed(Outcome::NoTension);
+    };
+    if !(m.length_m > 0.0 && m.beta_o_rad.is_finite() && m.beta_d_rad.is_finite()) {
+        // The closed form names the bad input.
+        return closed(Outcome::NotApplicable);
+    }
+    let mu_g = p.linear_density_kg_m * p.gravity_mps2;
+    let y = Vector4::new(m.beta_o_rad, m.beta_d_rad, m.length_m, t);
+    let sig = Vector4::new(
+        sigmas.beta_o_rad,
+        sigmas.beta_d_rad,
+        sigmas.length_m,
+        p.tension_sigma_rel * t,
+    );
+    let var = sig.component_mul(&sig);
+    // Constraint value and gradient at x.
+    let constraint = |x: &Vector4<f64>| {
+        let ta = tension_angle(x[0], x[3], mu_g * x[2]);
+        let c = wrap_pi(x[1] - ta.beta_d_rad);
+        let g = Vector4::new(-ta.d_beta_o, 1.0, -ta.d_weight * mu_g, -ta.d_tension);
+        (c, g)
+    };
+    let (c0, g0) = constraint(&y);
+    let s0 = g0.dot(&var.component_mul(&g0));
+    let residual_sigma = c0 / s0.sqrt();
+    if !residual_sigma.is_finite() {
+        return closed(Outcome::NotApplicable);
+    }
+    if residual_sigma.abs() > p.gate_sigma {
+        return closed(Outcome::Inconsistent { residual_sigma });
+    }
+    let (mut x, mut g, mut s) = (y, g0, s0);
+    let mut c = c0;
+    for _ in 0..ITERATIONS {
+        let r = c + g.dot(&(y - x));
+        let next = y - var.component_mul(&g) * (r / s);
+        let step = (next - x).amax();
+        x = next;
+        (c, g) = constraint(&x);
+        s = g.dot(&var.component_mul(&g));
+        if step < 1e-13 {
+            break;
+        }
+    }
+    if c.abs() > 1e-9 || x[2] <= 0.0 || x[3] <= 0.0 {
+        return closed(Outcome::NotApplicable);
+    }
+    let fused = TetherMeasurement {
+        alpha_o_rad: m.alpha_o_rad,
+        beta_o_rad: x[0],
+        beta_d_rad: x[1],
+        length_m: x[2],
+    };
+    let steep = fused.beta_o_rad.cos().abs() < STEEP_COS
+        || fused.beta_d_rad.cos().abs() < STEEP_COS
+        || m.beta_o_rad.cos().abs() < STEEP_COS
+        || m.beta_d_rad.cos().abs() < STEEP_COS;
+    if steep || nearest_possible(fused.beta_o_rad, fused.beta_d_rad, sigmas).1 > 0.0 {
+        return closed(Outcome::NotApplicable);
+    }
+    // P = Σ − Σ Gᵀ G Σ / s over (βo, βd, L, T); the position depends on the first three.
+    let sg = var.component_mul(&g);
+    let mut pin = Matrix4::zeros();
+    pin[(0, 0)] = sigmas.alpha_o_rad * sigmas.alpha_o_rad;
+    for i in 0..3 {
+        for j in 0..3 {
+            let d = if i == j { var[i] } else { 0.0 };
+            pin[(i + 1, j + 1)] = d - sg[i] * sg[j] / s;
+        }
+    }
+    let (position_m, jacobian) = catenary::position_and_jacobian(&fused);
+    let mut cov = jacobian * pin * jacobian.transpose();
+    // The closed form's across-track term (σα² σr²), see `catenary::solve`.
+    let (sa, ca) = m.alpha_o_rad.sin_cos();
+    let radial = Vector3::new(ca, sa, 0.0);
+    let across = Vector3::new(-sa, ca, 0.0);
+    let var_r = (radial.transpose() * cov * radial)[0];
+    cov += across * across.transpose() * (pin[(0, 0)] * var_r);
+    cap_variances(&mut cov, fused.length_m * fused.length_m);
+    Ok(FusedSolution {
+        solution: Solution {
+            position_m,
+            covariance_m2: symmetric(cov),
+            jacobian,
+            used: fused,
+            status: SolveStatus::Ok,
+        },
+        outcome: Outcome::Fused { residual_sigma },
+    })
+}
+
+/// `(A + Aᵀ)/2`: the covariance exactly symmetric after the rank-one update.
+fn symmetric(a: Matrix3<f64>) -> Matrix3<f64> {
+    (a + a.transpose()) * 0.5
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const MU_G: f64 = 0.022 * 9.81;
+
+    fn fused_params() -> FusedParams {
+        FusedParams::default()
+    }
+
+    /// A measurement whose drone-side angle is exactly the one its tension predicts.
+    fn consistent(beta_o: f64, length_m: f64, tension_n: f64) -> TetherMeasurement {
+        TetherMeasurement {
+            alpha_o_rad: 0.4,
+            beta_o_rad: beta_o,
+            beta_d_rad: tension_angle(beta_o, tension_n, MU_G * length_m).beta_d_rad,
+            length_m,
+        }
+    }
+
+    fn run(m: &TetherMeasurement, t: Option<f64>) -> FusedSolution {
+        solve(
+            m,
+            t,
+            &SensorSigmas::TABLE_II,
+            &SolveOptions::default(),
+            &fused_params(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn tension_angle_is_the_catenary_parameter_and_its_derivatives_are_right() {
+        let (bo, t, l) = (0.7, 3.5, 3.0);
+        let ta = tension_angle(bo, t, MU_G * l);
+        let a = t * bo.cos() / MU_G;
+        assert!((ta.beta_d_rad.tan() - bo.tan() - l / a).abs() < 1e-12);
+        let h = 1e-6;
+        let f = |bo: f64, t: f64, w: f64| tension_angle(bo, t, w).beta_d_rad;
+        let w = MU_G * l;
+        let fd = |a: f64, b: f64| (a - b) / (2.0 * h);
+        assert!((ta.d_beta_o - fd(f(bo + h, t, w), f(bo - h, t, w))).abs() < 1e-8);
+        assert!((ta.d_tension - fd(f(bo, t + h, w), f(bo, t - h, w))).abs() < 1e-8);
+        assert!((ta.d_weight - fd(f(bo, t, w + h), f(bo, t, w - h))).abs() < 1e-8);
+    }
+
+    #[test]
+    fn consistent_measurements_are_kept_and_the_covariance_shrinks() {
+        let m = consistent(0.7, 3.0, 3.5);
+        let f = run(&m, Some(3.5));
+        let Outcome::Fused { residual_sigma } = f.outcome else {
+            panic!("{:?}", f.outcome);
+        };
+        assert!(residual_sigma.abs() < 1e-9);
+        // On the constraint already: the estimate is the closed form's.
+        let c = catenary::solve(&m, &SensorSigmas::TABLE_II, &SolveOptions::default()).unwrap();
+        assert!((f.solution.position_m - c.position_m).norm() < 1e-9);
+        // One more measurement: the covariance is no larger in any direction.
+        let diff = c.covariance_m2 - f.solution.covariance_m2;
+        let eig = diff.symmetric_eigen().eigenvalues;
+        assert!(eig.min() > -1e-12, "{eig:?}");
+        assert!(f.solution.covariance_m2.trace() < 0.9 * c.covariance_m2.trace());
+    }
+
+    #[test]
+    fn an_off_drone_angle_is_pulled_toward_the_tension_within_its_weight() {
+        // βd 2σ high: the fused βd lies between the measured and the tension's angle,
+        // nearer the more precise one, and the fit's residual says 2σ-ish.
+        let good = consistent(0.6, 3.0, 3.5);
+        let mut m = good;
+        m.beta_d_rad += 0.05;
+        let f = run(&m, Some(3.5));
+        let Outcome::Fused { residual_sigma } = f.outcome else {
+            panic!("{:?}", f.outcome);
+        };
+        assert!(
+            residual_sigma > 1.0 && residual_sigma < 4.0,
+            "{residual_sigma}"
+        );
+        let bd = f.solution.used.beta_d_rad;
+        assert!(bd > good.beta_d_rad && bd < m.beta_d_rad, "{bd}");
+        // The fused point satisfies the constraint.
+        let u = f.solution.used;
+        let ta = tension_angle(u.beta_o_rad, 3.5, MU_G * u.length_m);
+        // (T moved too; the constraint holds with the fused T, so only approximately here.)
+        assert!((ta.beta_d_rad - u.beta_d_rad).abs() < 0.02);
+    }
+
+    #[test]
+    fn falls_back_to_the_closed_form_with_the_reason() {
+        let m = consistent(0.7, 3.0, 3.5);
+        let closed =
+            catenary::solve(&m, &SensorSigmas::TABLE_II, &SolveOptions::default()).unwrap();
+        let f = run(&m, None);
+        assert_eq!(f.outcome, Outcome::NoTension);
+        assert_eq!(f.solution, closed);
+        assert_eq!(run(&m, Some(f64::NAN)).outcome, Outcome::NoTension);
+        assert_eq!(run(&m, Some(-1.0)).outcome, Outcome::NoTension);
+        // A seized drone angle 0.3 rad off: beyond the gate, closed form.
+        let mut bad = m;
+        bad.beta_d_rad += 0.3;
+        let f = run(&bad, Some(3.5));
+        assert!(
+            matches!(f.outcome, Outcome::Inconsistent { residual_sigma } if residual_sigma > 4.0),
+            "{:?}",
+            f.outcome
+        );
+        let c = catenary::solve(&bad, &SensorSigmas::TABLE_II, &SolveOptions::default()).unwrap();
+        assert_eq!(f.solution, c);
+        // Steep drone end: closed form (its second-order covariance).
+        let steep = consistent(1.2, 1.0, 0.6);
+        assert!(steep.beta_d_rad.cos() < STEEP_COS, "{}", steep.beta_d_rad);
+        assert_eq!(run(&steep, Some(0.6)).outcome, Outcome::NotApplicable);
+        // Bad input: the closed form's typed error.
+        let mut nan = m;
+        nan.length_m = 0.0;
+        assert!(solve(
+            &nan,
+            Some(3.5),
+            &SensorSigmas::TABLE_II,
+            &SolveOptions::default(),
+            &fused_params()
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn solver_names_round_trip() {
+        for s in [Solver::ClosedForm, Solver::Fused] {
+            assert_eq!(Solver::parse(s.as_str()), Some(s));
+        }
+        assert_eq!(Solver::parse("Fused"), None);
+    }
+
+    proptest! {
+        /// Monte-Carlo check of the linearised covariance: over noisy draws of a cruise
+        /// measurement, the fused estimate's error is covered by its covariance (mean NEES
+        /// near 3) and it is smaller than the closed form's.
+        #[test]
+        fn covariance_matches_monte_carlo(
+            beta_o in 0.3f64..1.0,
+            length_m in 1.5f64..5.0,
+            tension_n in 2.5f64..4.5,
+            seed in 0u64..1000,
+        ) {
+            use rand::{Rng, SeedableRng};
+            use rand_distr::StandardNormal;
+            let truth = consistent(beta_o, length_m, tension_n);
+            prop_assume!(truth.beta_d_rad.cos() > STEEP_COS + 0.1);
+            let p_true = catenary::position(&truth);
+            let sig = SensorSigmas::TABLE_II;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let n = 400;
+            let (mut nees, mut se_f, mut se_c) = (0.0, 0.0, 0.0);
+            let mut used = 0;
+            for _ in 0..n {
+                let mut g = || rng.sample::<f64, _>(StandardNormal);
+                let m = TetherMeasurement {
+                    alpha_o_rad: truth.alpha_o_rad + sig.alpha_o_rad * g(),
+                    beta_o_rad: truth.beta_o_rad + sig.beta_o_rad * g(),
+                    beta_d_rad: truth.beta_d_rad + sig.beta_d_rad * g(),
+                    length_m: truth.length_m + sig.length_m * g(),
+                };
+                let t = tension_n * (1.0 + 0.1 * g());
+                let f = run(&m, Some(t));
+                if !matches!(f.outcome, Outcome::Fused { .. }) {
+                    continue;
+                }
+                used += 1;
+                let e = f.solution.position_m - p_true;
+                let Some(ch) = f.solution.covariance_m2.cholesky() else { continue };
+                nees += e.dot(&ch.solve(&e));
+                se_f += e.norm_squared();
+                let c = catenary::solve(&m, &sig, &SolveOptions::default()).unwrap();
+                se_c += (c.position_m - p_true).norm_squared();
+            }
+            prop_assume!(used > n / 2);
+            let nees = nees / used as f64;
+            prop_assert!(nees > 2.4 && nees < 3.8, "mean NEES {nees}");
+            prop_assert!(se_f < se_c, "fused {se_f} closed {se_c}");
+        }
+    }
+}
