@@ -2,9 +2,10 @@
 //! replays a short committed log, and its output is compared value by value with the
 //! committed output, so any change in behaviour shows as a list of differing cells.
 //!
-//! The files are in `tests/golden/` (its README says how they were made). Two cases: the
-//! catenary-only pipeline, and the same log with a small committed GP model (16 inducing
-//! points).
+//! The files are in `tests/golden/` (its README says how they were made). Three cases: the
+//! catenary-only pipeline with the closed form (`--solver closed_form`), with the default
+//! fused estimate (`estimator::fused`), and the same log with a small committed GP model
+//! (16 inducing points, which corrects the closed form).
 //!
 //! **Blessing.** When a behaviour change is intended, regenerate the golden outputs with
 //!
@@ -69,12 +70,16 @@ fn blessing() -> bool {
     std::env::var_os("TETHERLOC_BLESS").is_some_and(|v| v == "1")
 }
 
-/// Runs `tetherloc replay LOG [--model MODEL] -o OUT` with the built-in configuration and
-/// returns OUT's text.
+/// Runs `tetherloc replay LOG [--model MODEL] [--solver closed_form] -o OUT` with the
+/// built-in configuration and returns OUT's text.
 fn replay(case: &str, log: &Path, model: Option<&Path>) -> String {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("golden-{case}.csv"));
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_tetherloc"));
     cmd.arg("replay").arg(log).arg("-o").arg(&out);
+    // The closed-form cases name their solver; `fused` is the built-in default.
+    if case != "fused" && model.is_none() {
+        cmd.arg("--solver").arg("closed_form");
+    }
     if let Some(m) = model {
         cmd.arg("--model").arg(m);
     }
@@ -257,6 +262,35 @@ fn catenary_replay_matches_golden() {
     for s in EXPECTED_STATUSES {
         assert!(seen.contains(s), "no `{s}` row in the replay: {seen:?}");
     }
+}
+
+/// The default estimator (`[estimator] solver = "fused"`, `estimator::fused`): the same
+/// log, its own golden output; where the tension is there it must move the estimate off
+/// the closed form's, and the health checks must reject the same rows.
+#[test]
+fn fused_replay_matches_golden() {
+    let got = check_golden("fused", &log_path(), None, "short_flight.fused.replay.csv");
+    let cat = parse_csv(&replay("fused-reference", &log_path(), None));
+    let (x, st) = (col(&got, "x_m"), col(&got, "status"));
+    let mut moved = 0;
+    for (g, c) in got.rows.iter().zip(&cat.rows) {
+        assert_eq!(
+            g[st].starts_with("rejected"),
+            c[st].starts_with("rejected"),
+            "t_s {}: fused {}, closed form {}",
+            g[0],
+            g[st],
+            c[st]
+        );
+        if let (Ok(a), Ok(b)) = (g[x].parse::<f64>(), c[x].parse::<f64>()) {
+            moved += usize::from((a - b).abs() > 1e-4);
+        }
+    }
+    assert!(
+        moved * 2 > got.rows.len(),
+        "the fused estimate moved x by > 0.1 mm in only {moved} of {} rows",
+        got.rows.len()
+    );
 }
 
 #[test]

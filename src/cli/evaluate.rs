@@ -138,10 +138,18 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
     }
     let mut pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
     let solvers = match args.solver.as_deref() {
-        None => vec![pipe.params.fusion.solver],
+        None => vec![],
         Some("both") => vec![Solver::ClosedForm, Solver::Fused],
         Some(name) => vec![Solver::parse(name).context("unknown --solver")?],
     };
+    if pipe.corrector.is_some() && solvers.contains(&Solver::Fused) {
+        anyhow::bail!(
+            "a GP model corrects the closed form it was trained on: --solver fused needs no model"
+        );
+    }
+    if args.solver.is_none() {
+        return evaluate(args, &pipe, out).map(|_| ());
+    }
     if solvers.len() == 1 {
         pipe.params.fusion.solver = solvers[0];
         return evaluate(args, &pipe, out).map(|_| ());

@@ -5,6 +5,7 @@
 
 use crate::config::Config;
 use crate::estimator::consistency::Monitor;
+use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{read_log, LogRow};
 use crate::gp::load::pipeline_with_model;
@@ -28,6 +29,10 @@ pub struct ReplayArgs {
     /// trained at another gravity is refused (catenary-only).
     #[arg(long)]
     pub gravity: Option<f64>,
+    /// Estimator (overrides `[estimator] solver`); a GP model always corrects the closed
+    /// form.
+    #[arg(long, value_parser = ["closed_form", "fused"])]
+    pub solver: Option<String>,
 }
 
 /// Header of replay's output.
@@ -88,7 +93,16 @@ pub fn write_replay(
 
 /// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
 pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
-    let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    let mut pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    if let Some(name) = &args.solver {
+        let solver = Solver::parse(name).context("unknown --solver")?;
+        if pipe.corrector.is_some() && solver == Solver::Fused {
+            anyhow::bail!(
+                "a GP model corrects the closed form it was trained on: --solver fused needs no model"
+            );
+        }
+        pipe.params.fusion.solver = solver;
+    }
     replay(args, &pipe, stdout)
 }
 

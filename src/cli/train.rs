@@ -86,7 +86,11 @@ pub fn iso8601_utc(unix_s: u64) -> String {
 
 /// Runs `train`.
 pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
-    let pipe = Pipeline::new(cfg.pipeline);
+    // The residuals of the closed form: a model always corrects the closed form
+    // (`gp::load`), whatever `[estimator] solver` says.
+    let mut params = cfg.pipeline;
+    params.fusion.solver = crate::estimator::fused::Solver::ClosedForm;
+    let pipe = Pipeline::new(params);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);

@@ -45,15 +45,16 @@
 //! # When the closed form is used instead
 //!
 //! [`solve`] falls back to [`catenary::solve`] (and says why, [`Outcome`]) when there is no
-//! tension reading, the residual is beyond the gate, an end of the fused tether is within
-//! ~17° of vertical (there the closed form's second-order covariance is needed; the fused
-//! linearisation is first order), the fused angles are no possible chain, or the iteration
-//! does not settle. A slack tether never gets here: the pipeline rejects it first
+//! tension reading, the residual is beyond the gate, the fused angles are no possible
+//! chain, or the iteration does not settle. Near vertical, where the closed form needs a
+//! second-order covariance, the fused estimate stays first order: its drone-side angle is
+//! several times more precise than the measured one, and over that spread the position is
+//! nearly linear (checked by Monte-Carlo down to a few degrees from vertical). A slack tether never gets here: the pipeline rejects it first
 //! (`[estimator] min_tension_n`).
 
 use crate::estimator::catenary::{
     self, cap_variances, nearest_possible, CatenaryError, SensorSigmas, Solution, SolveOptions,
-    SolveStatus, TetherMeasurement, STEEP_COS,
+    SolveStatus, TetherMeasurement,
 };
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 
@@ -61,10 +62,12 @@ use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Solver {
     /// The paper's closed form from `(βo, βd, L)` ([`catenary::solve`]).
-    #[default]
     ClosedForm,
     /// The tension-redundant estimate over `(βo, βd, L, T)` ([`solve`]), falling back to
-    /// the closed form where it does not apply.
+    /// the closed form where it does not apply. The default: 28 % lower RMSE on the
+    /// simulated training flights, 15–20 % on held-out ones
+    /// (`docs/results/fused-estimator.md`).
+    #[default]
     Fused,
 }
 
@@ -126,7 +129,7 @@ impl Default for FusedParams {
         Self {
             linear_density_kg_m: 0.022,
             gravity_mps2: 9.81,
-            tension_sigma_rel: 0.1,
+            tension_sigma_rel: 0.05,
             gate_sigma: 4.0,
         }
     }
@@ -147,8 +150,8 @@ pub enum Outcome {
         /// The normalised residual.
         residual_sigma: f64,
     },
-    /// An end of the tether is within ~17° of vertical, the fused angles are no possible
-    /// chain, or the iteration did not settle: the closed form.
+    /// The fused angles are no possible chain, or the iteration did not settle: the
+    /// closed form.
     NotApplicable,
 }
 
@@ -273,11 +276,10 @@ pub fn solve(
         beta_d_rad: x[1],
         length_m: x[2],
     };
-    let steep = fused.beta_o_rad.cos().abs() < STEEP_COS
-        || fused.beta_d_rad.cos().abs() < STEEP_COS
-        || m.beta_o_rad.cos().abs() < STEEP_COS
-        || m.beta_d_rad.cos().abs() < STEEP_COS;
-    if steep || nearest_possible(fused.beta_o_rad, fused.beta_d_rad, sigmas).1 > 0.0 {
+    // No second-order path near vertical, unlike the closed form: with the tension the
+    // fused drone-side angle's std-dev is a fraction of σβd, and the position is close to
+    // linear over it (the Monte-Carlo test below covers steep tethers).
+    if nearest_possible(fused.beta_o_rad, fused.beta_d_rad, sigmas).1 > 0.0 {
         return closed(Outcome::NotApplicable);
     }
     // P = Σ − Σ Gᵀ G Σ / s over (βo, βd, L, T); the position depends on the first three.
@@ -319,6 +321,7 @@ fn symmetric(a: Matrix3<f64>) -> Matrix3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimator::catenary::STEEP_COS;
     use proptest::prelude::*;
 
     const MU_G: f64 = 0.022 * 9.81;
@@ -426,10 +429,13 @@ mod tests {
         );
         let c = catenary::solve(&bad, &SensorSigmas::TABLE_II, &SolveOptions::default()).unwrap();
         assert_eq!(f.solution, c);
-        // Steep drone end: closed form (its second-order covariance).
+        // A steep drone end is fused too (first order, see the Monte-Carlo test).
         let steep = consistent(1.2, 1.0, 0.6);
         assert!(steep.beta_d_rad.cos() < STEEP_COS, "{}", steep.beta_d_rad);
-        assert_eq!(run(&steep, Some(0.6)).outcome, Outcome::NotApplicable);
+        assert!(matches!(
+            run(&steep, Some(0.6)).outcome,
+            Outcome::Fused { .. }
+        ));
         // Bad input: the closed form's typed error.
         let mut nan = m;
         nan.length_m = 0.0;
@@ -457,15 +463,14 @@ mod tests {
         /// near 3) and it is smaller than the closed form's.
         #[test]
         fn covariance_matches_monte_carlo(
-            beta_o in 0.3f64..1.0,
-            length_m in 1.5f64..5.0,
+            beta_o in 0.3f64..1.4,
+            length_m in 1.0f64..5.0,
             tension_n in 2.5f64..4.5,
             seed in 0u64..1000,
         ) {
             use rand::{Rng, SeedableRng};
             use rand_distr::StandardNormal;
             let truth = consistent(beta_o, length_m, tension_n);
-            prop_assume!(truth.beta_d_rad.cos() > STEEP_COS + 0.1);
             let p_true = catenary::position(&truth);
             let sig = SensorSigmas::TABLE_II;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -480,7 +485,7 @@ mod tests {
                     beta_d_rad: truth.beta_d_rad + sig.beta_d_rad * g(),
                     length_m: truth.length_m + sig.length_m * g(),
                 };
-                let t = tension_n * (1.0 + 0.1 * g());
+                let t = tension_n * (1.0 + fused_params().tension_sigma_rel * g());
                 let f = run(&m, Some(t));
                 if !matches!(f.outcome, Outcome::Fused { .. }) {
                     continue;

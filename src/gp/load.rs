@@ -7,6 +7,7 @@
 
 use crate::config::gp::Fallback;
 use crate::config::Config;
+use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::Pipeline;
 use crate::gp::corrector::GpCorrector;
 use crate::gp::model::{is_valid_gravity, GpError};
@@ -168,6 +169,9 @@ pub fn pipeline_and_use(
         Some(_) => {}
     }
     pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
+    // Models are trained on the closed form's residuals (`tetherloc train`), so the GP
+    // corrects the closed form, whatever `[estimator] solver` says (docs/estimator.md).
+    pipe.params.fusion.solver = Solver::ClosedForm;
     Ok((pipe, GpUse::On))
 }
 
