@@ -28,6 +28,7 @@ use tetherloc::cli::replay::estimate_rows;
 use tetherloc::cli::sim::campaign_flights;
 use tetherloc::config::Config;
 use tetherloc::estimator::checks::Check;
+use tetherloc::estimator::fused::{Outcome, Solver};
 use tetherloc::estimator::pipeline::Pipeline;
 use tetherloc::eval::metrics::ErrorAccumulator;
 use tetherloc::flightlog::LogRow;
@@ -153,12 +154,25 @@ fn run(pipe: &Pipeline, rows: &[LogRow]) -> Row {
 #[test]
 #[ignore = "simulates ~20 flights (about a minute); prints the table of docs/results/estimate-honesty.md"]
 fn estimate_honesty_table() {
-    let on = Pipeline::new(Config::default().pipeline);
-    let off = {
+    // The closed form, as the table of issue 16 was measured; the fused estimate's table
+    // is `fused_estimate_honesty_table`.
+    let closed = {
         let mut p = Config::default().pipeline;
+        p.fusion.solver = Solver::ClosedForm;
+        p
+    };
+    let on = Pipeline::new(closed);
+    let off = {
+        let mut p = closed;
         p.monitor.enabled = false;
         Pipeline::new(p)
     };
+    let flights = flights();
+    table(&off, &on, &flights);
+}
+
+/// The normal test flights of campaign seed 3 and the fault flights.
+fn flights() -> Vec<(String, Vec<LogRow>, String)> {
     let cfg = SimConfig::default();
     let mut flights: Vec<(String, Vec<LogRow>, String)> = Vec::new();
     for f in campaign_flights(3)
@@ -202,14 +216,19 @@ fn estimate_honesty_table() {
     ] {
         flights.push((name.into(), faulty(&cfg, Some(fault)), "fault".into()));
     }
+    flights
+}
+
+/// Prints the table: each flight through `off` ("before") and `on` ("after").
+fn table(off: &Pipeline, on: &Pipeline, flights: &[(String, Vec<LogRow>, String)]) {
     println!(
         "| flight | kind | sent before/after | RMSE m before/after | in 95 % before/after | beyond 3σ before/after | held | grown (tension, plane, motion) | rejected |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
     let mut worst_fault = 0.0f64;
     let mut normal_in95 = Vec::new();
-    for (name, rows, kind) in &flights {
-        let (b, a) = (run(&off, rows), run(&on, rows));
+    for (name, rows, kind) in flights {
+        let (b, a) = (run(off, rows), run(on, rows));
         println!(
             "| {name} | {kind} | {} / {} | {:.3} / {:.3} | {:.1} % / {:.1} % | {:.2} % / {:.2} % | {} | {} ({}, {}, {}) | {} |",
             b.sent,
@@ -238,4 +257,27 @@ fn estimate_honesty_table() {
         100.0 * worst_fault,
         normal_in95
     );
+}
+
+#[test]
+#[ignore = "simulates ~20 flights (about a minute); prints the fault table of docs/results/fused-estimator.md"]
+fn fused_estimate_honesty_table() {
+    // "Before": the closed form, "after": the fused estimate; the monitor on in both.
+    let mut closed = Config::default().pipeline;
+    closed.fusion.solver = Solver::ClosedForm;
+    let mut fused = closed;
+    fused.fusion.solver = Solver::Fused;
+    let flights = flights();
+    table(&Pipeline::new(closed), &Pipeline::new(fused), &flights);
+    // How often the fused solve's residual said "inconsistent" (closed form used, the
+    // monitor's tension check grows the covariance), per flight.
+    let pipe = Pipeline::new(fused);
+    for (name, rows, _) in &flights {
+        let (mut n, mut inconsistent) = (0, 0);
+        for e in estimate_rows(&pipe, rows).into_iter().flatten() {
+            n += 1;
+            inconsistent += usize::from(matches!(e.fusion, Some(Outcome::Inconsistent { .. })));
+        }
+        println!("{name}: {inconsistent} of {n} estimates inconsistent (|residual| > gate)");
+    }
 }

@@ -7,7 +7,16 @@
 //! one of them worse, so the held-out set keeps exercising the mechanism.
 
 use tetherloc::cli::replay::estimate_rows;
+use tetherloc::estimator::fused::Solver;
 use tetherloc::estimator::pipeline::{Pipeline, PipelineParams};
+
+/// The pipeline's defaults with the closed form: the GP is trained on and corrects the
+/// closed form (`tetherloc train`, `gp::load`), whatever the default solver.
+fn closed_form() -> PipelineParams {
+    let mut p = PipelineParams::default();
+    p.fusion.solver = Solver::ClosedForm;
+    p
+}
 use tetherloc::eval::metrics::FlightEval;
 use tetherloc::flightlog::LogRow;
 use tetherloc::gp::train::{train, TrainData, TrainOptions};
@@ -108,7 +117,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
     let flown = fly(&all);
     let (train_rows, held_rows) = flown.split_at(training.len());
 
-    let plain = Pipeline::new(PipelineParams::default());
+    let plain = Pipeline::new(closed_form());
     let mut data = TrainData::default();
     for (name, rows) in train_rows {
         data.extend_from_log(name, rows, &plain);
@@ -133,10 +142,10 @@ fn gp_does_no_harm_out_of_the_training_regime() {
     }
     let model = GpModel::from_file(file, "test model").expect("loads");
     let gate = Gate::default();
-    let mut on = Pipeline::new(PipelineParams::default());
+    let mut on = Pipeline::new(closed_form());
     on.corrector = Some(Box::new(GpCorrector::new(model.clone(), gate)));
     // The mechanism switched off: no shrinkage, coverage gate open (ramp 1000 wide).
-    let mut off = Pipeline::new(PipelineParams::default());
+    let mut off = Pipeline::new(closed_form());
     off.corrector = Some(Box::new(GpCorrector {
         model: model.clone(),
         gate: Gate {
@@ -147,7 +156,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
     }));
 
     // Only the shrinkage off (coverage gate as configured), to tell the two apart.
-    let mut no_shrink = Pipeline::new(PipelineParams::default());
+    let mut no_shrink = Pipeline::new(closed_form());
     no_shrink.corrector = Some(Box::new(GpCorrector {
         model: model.clone(),
         gate: Gate {

@@ -54,7 +54,7 @@ pub struct FusionCounts {
     pub no_tension: usize,
     /// Closed form: the measurements disagreed beyond the gate.
     pub inconsistent: usize,
-    /// Closed form: steep end, no possible fused chain, or no convergence.
+    /// Closed form: no possible fused chain, or no convergence.
     pub not_applicable: usize,
 }
 
@@ -334,7 +334,7 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
         writeln!(
             out,
             "fused: {} estimates; closed form instead: {} without tension, {} inconsistent \
-             (|residual| > tension_gate_sigma), {} steep or not applicable",
+             (|residual| > tension_gate_sigma), {} not applicable (no possible fused chain)",
             fusion.fused, fusion.no_tension, fusion.inconsistent, fusion.not_applicable
         )?;
     }

@@ -13,7 +13,7 @@ use validate::Validator;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::checks::MonitorParams;
-use crate::estimator::frames::BaseFrame;
+use crate::estimator::frames::{BaseAttitude, BaseFrame};
 use crate::estimator::fused::{Fusion, Solver};
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
@@ -123,6 +123,10 @@ pub struct RawFrame {
     pub base_bearing_deg: f64,
     /// Base origin in local NED (m): `[north, east, down]`.
     pub base_offset_ned_m: [f64; 3],
+    /// Roll of the base sensor frame against gravity (deg), a base on a slope.
+    pub base_roll_deg: f64,
+    /// Pitch of the base sensor frame against gravity (deg).
+    pub base_pitch_deg: f64,
 }
 
 /// The whole file, as written.
@@ -306,6 +310,14 @@ impl Config {
                 MAX_BASE_OFFSET_M,
             )?;
         }
+        let base_attitude = BaseAttitude {
+            roll_rad: v
+                .range("frame.base_roll_deg", f.base_roll_deg, -45.0, 45.0)?
+                .to_radians(),
+            pitch_rad: v
+                .range("frame.base_pitch_deg", f.base_pitch_deg, -45.0, 45.0)?
+                .to_radians(),
+        };
         let frame = BaseFrame {
             psi_rad: psi.to_radians(),
             offset_ned_m: Vector3::from(f.base_offset_ned_m),
@@ -321,6 +333,7 @@ impl Config {
                 frame,
                 monitor,
                 fusion,
+                base_attitude,
             },
             daemon,
             sim,
@@ -346,6 +359,18 @@ mod tests {
     #[test]
     fn empty_file_gives_defaults() {
         assert_eq!(parse("").unwrap().pipeline.sigmas, SensorSigmas::TABLE_II);
+    }
+
+    #[test]
+    fn base_attitude_is_read_in_degrees_and_bounded() {
+        let c = parse("[frame]\nbase_roll_deg = 2.0\nbase_pitch_deg = -3.0\n").unwrap();
+        let a = c.pipeline.base_attitude;
+        assert!((a.roll_rad - 2f64.to_radians()).abs() < 1e-15);
+        assert!((a.pitch_rad + 3f64.to_radians()).abs() < 1e-15);
+        let e = parse("[frame]\nbase_pitch_deg = 60.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("frame.base_pitch_deg"), "{e}");
     }
 
     #[test]

@@ -220,7 +220,8 @@ impl Monitor {
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
         let mut e = pipe.estimate(s)?;
-        let v = self.check(s, &e, &pipe.params);
+        // The checks read the base angles as the pipeline used them (levelled).
+        let v = self.check(&pipe.level(s), &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });
         }

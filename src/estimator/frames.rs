@@ -20,6 +20,52 @@ pub struct Gimbal {
     pub b_rad: f64,
 }
 
+/// Attitude of the base sensor frame against gravity: a base on a slope, or on a rover
+/// (`[frame] base_roll_deg`, `base_pitch_deg`). The base angles are measured in the tilted
+/// sensor frame; the catenary hangs in the gravity frame, so they are rotated into it
+/// before solving ([`BaseAttitude::level_angles`]). The level frame keeps the sensor's
+/// heading: its x axis is the sensor's x axis projected on the horizontal.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BaseAttitude {
+    /// Roll of the sensor frame about its x axis (rad, right-handed).
+    pub roll_rad: f64,
+    /// Pitch of the sensor frame about its y axis (rad, right-handed: positive tilts the
+    /// sensor's z axis toward +x).
+    pub pitch_rad: f64,
+}
+
+impl BaseAttitude {
+    /// Whether the base is level (no rotation).
+    pub fn is_level(&self) -> bool {
+        self.roll_rad == 0.0 && self.pitch_rad == 0.0
+    }
+
+    /// Rotation taking sensor-frame vectors into the level frame, `Ry(pitch) Rx(roll)`.
+    pub fn rotation(&self) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_euler_angles(self.roll_rad, self.pitch_rad, 0.0)
+    }
+
+    /// The base azimuth and elevation measured in the tilted sensor frame, in the level
+    /// frame: the tangent `(cos β cos α, cos β sin α, sin β)` rotated, and its angles read
+    /// back in the same convention (an elevation beyond `π/2`, a tether leaning back over
+    /// the base, stays beyond it, with the plane's azimuth). Elevation in `[−π/2, 3π/2)`.
+    pub fn level_angles(&self, alpha_o_rad: f64, beta_o_rad: f64) -> (f64, f64) {
+        if self.is_level() {
+            return (alpha_o_rad, beta_o_rad);
+        }
+        let t = self.rotation() * tangent_from_angles(alpha_o_rad, beta_o_rad);
+        let lean = if beta_o_rad.cos() < 0.0 { -1.0 } else { 1.0 };
+        let alpha = (lean * t.y).atan2(lean * t.x);
+        let beta = t.z.atan2(lean * t.x.hypot(t.y));
+        let beta = if beta < -std::f64::consts::FRAC_PI_2 {
+            beta + std::f64::consts::TAU
+        } else {
+            beta
+        };
+        (alpha, beta)
+    }
+}
+
 /// Placement of the base frame in PX4's local NED frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaseFrame {
@@ -150,6 +196,40 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
     use std::f64::consts::{FRAC_PI_2, PI};
+
+    #[test]
+    fn a_tilted_base_is_levelled() {
+        // Level: unchanged.
+        assert_eq!(BaseAttitude::default().level_angles(0.3, 0.7), (0.3, 0.7));
+        // Pitched 5° (sensor z toward +x, so its x axis dips): a tether toward +x reads 5°
+        // too high, one toward −x 5° too low (the simulator's base tilt, `sim::sensors`).
+        let a = BaseAttitude {
+            roll_rad: 0.0,
+            pitch_rad: 5f64.to_radians(),
+        };
+        let e = 5f64.to_radians();
+        let (al, be) = a.level_angles(0.0, 0.7 + e);
+        assert!(al.abs() < 1e-12 && (be - 0.7).abs() < 1e-12, "{al} {be}");
+        let (al, be) = a.level_angles(std::f64::consts::PI, 0.7 - e);
+        assert!((al.abs() - std::f64::consts::PI).abs() < 1e-12 && (be - 0.7).abs() < 1e-12);
+        // Leaning back over the base stays leaning back, and the rotation round-trips.
+        let a = BaseAttitude {
+            roll_rad: 0.1,
+            pitch_rad: -0.05,
+        };
+        for (al, be) in [(0.4, 0.3), (2.0, 1.2), (-1.0, 1.8), (0.5, -0.2)] {
+            let (al2, be2) = a.level_angles(al, be);
+            let t = a.rotation() * tangent_from_angles(al, be);
+            assert!(
+                (tangent_from_angles(al2, be2) - t).norm() < 1e-12,
+                "{al} {be}"
+            );
+            assert_eq!(
+                be > std::f64::consts::FRAC_PI_2,
+                be2 > std::f64::consts::FRAC_PI_2
+            );
+        }
+    }
 
     fn frame(psi_deg: f64) -> BaseFrame {
         BaseFrame {

@@ -8,7 +8,7 @@ use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
 use crate::estimator::checks::{Check, Checks, MonitorParams};
-use crate::estimator::frames::{self, BaseFrame, Gimbal};
+use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
 use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -204,6 +204,9 @@ pub struct PipelineParams {
     pub monitor: MonitorParams,
     /// Closed form or the tension-redundant fused estimate (`fused.rs`).
     pub fusion: Fusion,
+    /// Attitude of the base sensor frame against gravity (`[frame] base_roll_deg`,
+    /// `base_pitch_deg`): the base angles are levelled before anything else.
+    pub base_attitude: BaseAttitude,
 }
 
 impl PipelineParams {
@@ -260,7 +263,9 @@ pub struct Estimate {
 pub struct Pipeline {
     /// Validated parameters.
     pub params: PipelineParams,
-    /// Residual corrector (GP), if configured.
+    /// Residual corrector (GP), if configured. It corrects whatever `params.fusion.solver`
+    /// gives, so it must have been trained on that solver's residuals: `tetherloc train`
+    /// and `gp::load` use the closed form.
     pub corrector: Option<Box<dyn ResidualCorrector>>,
 }
 
@@ -273,8 +278,23 @@ impl Pipeline {
         }
     }
 
+    /// The sample with its base angles rotated from the (tilted) sensor frame into the
+    /// level frame (`[frame] base_roll_deg`, `base_pitch_deg`); unchanged on a level base.
+    pub fn level(&self, s: &Sample) -> Sample {
+        let (alpha_o_rad, beta_o_rad) = self
+            .params
+            .base_attitude
+            .level_angles(s.alpha_o_rad, s.beta_o_rad);
+        Sample {
+            alpha_o_rad,
+            beta_o_rad,
+            ..*s
+        }
+    }
+
     /// Runs one sample through the pipeline.
     pub fn estimate(&self, s: &Sample) -> Result<Estimate, Rejection> {
+        let s = &self.level(s);
         let p = &self.params;
         if let Some(tension_n) = s.tension_n {
             if !tension_n.is_finite() {
@@ -438,6 +458,34 @@ mod tests {
             q_wxyz: [0.0; 4],
         });
         assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "bad_attitude");
+    }
+
+    #[test]
+    fn a_tilted_base_with_its_attitude_configured_gives_the_level_estimate() {
+        let level = Pipeline::new(PipelineParams::default());
+        let s = sample(DroneSide::Elevation { beta_d_rad: 1.117 });
+        let want = level.estimate(&s).unwrap();
+        // The same tether seen by a sensor pitched 4° and rolled −3°.
+        let att = BaseAttitude {
+            roll_rad: -3f64.to_radians(),
+            pitch_rad: 4f64.to_radians(),
+        };
+        let t = att.rotation().inverse() * frames::tangent_from_angles(s.alpha_o_rad, s.beta_o_rad);
+        let tilted = Sample {
+            alpha_o_rad: t.y.atan2(t.x),
+            beta_o_rad: t.z.asin(),
+            ..s
+        };
+        let got = Pipeline::new(PipelineParams {
+            base_attitude: att,
+            ..PipelineParams::default()
+        })
+        .estimate(&tilted)
+        .unwrap();
+        assert!((got.position_m - want.position_m).norm() < 1e-9);
+        // Without the attitude the same reading is centimetres off.
+        let off = level.estimate(&tilted).unwrap();
+        assert!((off.position_m - want.position_m).norm() > 0.05);
     }
 
     #[test]

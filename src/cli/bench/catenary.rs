@@ -171,7 +171,7 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
             with_tension(measurements(args.samples, false)),
         ),
         (
-            "steep (second-order path; fused falls back to the closed form)",
+            "steep (closed form: second-order path)",
             with_tension(measurements(args.samples, true)),
         ),
         (
