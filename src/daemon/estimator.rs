@@ -8,6 +8,7 @@ use crate::daemon::notify::Notifier;
 use crate::daemon::runtime::{Clock, Delivery, Input, Liveness, Output};
 use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
 use crate::estimator::consistency::Monitor;
+use crate::estimator::fused::Outcome;
 use crate::estimator::pipeline::Pipeline;
 use crate::gp::load::GpUse;
 use nalgebra::Vector3;
@@ -114,6 +115,15 @@ pub async fn estimator(
         match monitor.estimate(&pipe, &sample) {
             Ok(estimate) => {
                 counters.bump(Counter::Estimates);
+                if let Some(Outcome::Inconsistent { residual_sigma }) = estimate.fusion {
+                    let why = format!("tension and angles disagree by {residual_sigma:+.1} sigma");
+                    note(
+                        &mut counters,
+                        "closed form instead of the fused estimate",
+                        Counter::FusedInconsistent,
+                        &why,
+                    );
+                }
                 for check in estimate.checks.iter() {
                     note(
                         &mut counters,

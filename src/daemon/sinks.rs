@@ -20,7 +20,7 @@ pub enum Format {
 }
 
 /// Text line for one estimate; `chk=` names the consistency monitor's checks that grew
-/// its covariance (`-` for none).
+/// its covariance (`-` for none); with the fused solver `fit=` is its normalised residual.
 pub fn format_text(o: &Output) -> String {
     let e = &o.estimate;
     let p = e.position_ned_m;
@@ -42,6 +42,10 @@ pub fn format_text(o: &Output) -> String {
         e.status.as_str(),
         e.checks.names()
     );
+    if let Some(f) = e.fusion {
+        // The fused estimate's normalised residual (`!`: beyond the gate, closed form).
+        s.push_str(&format!("  fit={}", f.short()));
+    }
     if let Some(t) = o.truth_ned_m {
         s.push_str(&format!(
             "  truth=[{:+8.3} {:+8.3} {:+8.3}] m  err={:.3} m",
@@ -70,6 +74,9 @@ pub fn format_json(o: &Output) -> String {
         "status": e.status.as_str(),
         "checks": e.checks.iter().map(|c| c.as_str()).collect::<Vec<_>>(),
     });
+    if let Some(f) = e.fusion {
+        v["fit"] = serde_json::json!({"outcome": f.as_str(), "residual_sigma": f.residual_sigma()});
+    }
     if let Some(t) = o.truth_ned_m {
         v["truth_ned_m"] = serde_json::json!([t.x, t.y, t.z]);
         v["err_m"] = serde_json::json!((p - t).norm());
@@ -124,4 +131,48 @@ pub async fn tee(
         }
     }
     (c, stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimator::fused::Solver;
+    use crate::estimator::pipeline::{DroneSide, Pipeline, PipelineParams, Sample};
+
+    fn output(solver: Solver, beta_d_rad: f64) -> Output {
+        let mut params = PipelineParams::default();
+        params.fusion.solver = solver;
+        let s = Sample {
+            t_s: 1.0,
+            alpha_o_rad: 0.3,
+            beta_o_rad: 0.7,
+            drone: DroneSide::Elevation { beta_d_rad },
+            length_m: 3.0,
+            tension_n: Some(3.5),
+        };
+        Output {
+            estimate: Pipeline::new(params).estimate(&s).unwrap(),
+            truth_ned_m: None,
+            gp: GpUse::Off,
+        }
+    }
+
+    #[test]
+    fn the_fused_residual_is_in_the_line_and_the_json() {
+        // βd 0.7 rad above what 3.5 N predicts (≈ 0.82 rad): beyond the gate.
+        let o = output(Solver::Fused, 1.5);
+        let line = format_text(&o);
+        assert!(line.contains("  fit=+") && line.ends_with('!'), "{line}");
+        let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
+        assert_eq!(v["fit"]["outcome"], "inconsistent");
+        assert!(v["fit"]["residual_sigma"].as_f64().unwrap() > 4.0);
+        // Consistent: fused, no `!`.
+        let line = format_text(&output(Solver::Fused, 0.82));
+        assert!(line.contains("  fit=") && !line.ends_with('!'), "{line}");
+        // The closed form has no fit column.
+        let o = output(Solver::ClosedForm, 0.82);
+        assert!(!format_text(&o).contains("fit="));
+        let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
+        assert!(v.get("fit").is_none());
+    }
 }

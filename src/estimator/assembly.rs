@@ -255,6 +255,9 @@ counters! {
     InflatedPlane = "inflated_plane",
     /// Consistency monitor: covariance grown, a jump no drone can make.
     InflatedMotion = "inflated_motion",
+    /// Fused estimate: the tension and the angles disagreed beyond `tension_gate_sigma`,
+    /// the closed form was used instead (`estimator::fused`).
+    FusedInconsistent = "fused_inconsistent",
     /// SITL: the simulated tether pulls harder than the vehicle could (PX4's SIH vehicle
     /// does not feel the tether): a state a real flight cannot reach.
     SitlTetherOverpull = "sitl_tether_overpull",

@@ -155,6 +155,39 @@ pub enum Outcome {
     NotApplicable,
 }
 
+impl Outcome {
+    /// Short form for the dry-run line's `fit=` column: the normalised residual (`+1.3`),
+    /// with `!` when beyond the gate (closed form used), `-` without a tension, `n/a`.
+    pub fn short(&self) -> String {
+        match self {
+            Outcome::Fused { residual_sigma } => format!("{residual_sigma:+.1}"),
+            Outcome::Inconsistent { residual_sigma } => format!("{residual_sigma:+.1}!"),
+            Outcome::NoTension => "-".to_string(),
+            Outcome::NotApplicable => "n/a".to_string(),
+        }
+    }
+
+    /// Its snake_case name (`fused`, `inconsistent`, `no_tension`, `not_applicable`).
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Outcome::Fused { .. } => "fused",
+            Outcome::Inconsistent { .. } => "inconsistent",
+            Outcome::NoTension => "no_tension",
+            Outcome::NotApplicable => "not_applicable",
+        }
+    }
+
+    /// The normalised residual, when the tension was there to compute it.
+    pub fn residual_sigma(&self) -> Option<f64> {
+        match self {
+            Outcome::Fused { residual_sigma } | Outcome::Inconsistent { residual_sigma } => {
+                Some(*residual_sigma)
+            }
+            _ => None,
+        }
+    }
+}
+
 /// Result of [`solve`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FusedSolution {
