@@ -353,6 +353,62 @@ fn evaluate_markdown_to_stdout_is_the_only_output() {
     assert!(stderr(&o).contains("--markdown"), "{}", stderr(&o));
 }
 
+/// `--solver both`: each solver's table, then side by side. The offset log's drone-side
+/// angle (0.9 rad) is 9σ from what its 3.5 N predicts (0.65 rad), so every fused solve
+/// falls back to the closed form and both give the offset as RMSE.
+#[test]
+fn evaluate_compares_the_solvers_and_refuses_what_it_cannot_do() {
+    let dir = scratch("solver");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 200, [0.01, 0.0, 0.0]);
+    let l = log.to_str().unwrap();
+    let o = run(&["evaluate", l, "--solver", "both"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    for want in [
+        "== solver: closed_form ==",
+        "== solver: fused ==",
+        "== side by side (pooled) ==",
+        "fused: 0 estimates; closed form instead: 0 without tension, 200 inconsistent",
+    ] {
+        assert!(text.contains(want), "no `{want}` in:\n{text}");
+    }
+    let o = run(&["evaluate", l, "--solver", "both", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
+    let (c, f) = (&v["closed_form"]["overall"], &v["fused"]["overall"]);
+    assert_eq!(f["fusion"]["inconsistent"], 200);
+    assert_eq!(c["solver"], "closed_form");
+    let (rc, rf) = (c["rmse_m"].as_f64().unwrap(), f["rmse_m"].as_f64().unwrap());
+    assert!(
+        (rc - 0.01).abs() < 1e-9 && (rf - rc).abs() < 1e-12,
+        "{rc} {rf}"
+    );
+    // A GP model corrects the closed form: the fused solver with a model is refused.
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/gp16.model.json");
+    let o = run(&["evaluate", l, "--solver", "fused", "--model", model]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("corrects the closed form"),
+        "{}",
+        stderr(&o)
+    );
+    // Figures per solver only; nothing is written when refused.
+    let plots = dir.join("plots");
+    let o = run(&[
+        "evaluate",
+        l,
+        "--solver",
+        "both",
+        "--plot",
+        plots.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && !plots.exists(), "{}", stderr(&o));
+    let o = run(&["evaluate", l, "--solver", "kalman"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("kalman"), "{}", stderr(&o));
+}
+
 #[test]
 fn logs_are_plain_text_when_stderr_is_not_a_terminal() {
     let dir = scratch("ansi");

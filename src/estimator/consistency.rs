@@ -33,6 +33,7 @@
 
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
+use crate::estimator::fused::tension_angle;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use nalgebra::{Matrix3, Vector3};
 
@@ -70,12 +71,6 @@ pub struct Monitor {
     latched: [Option<Latched>; 4],
 }
 
-/// Wraps an angle to `[−π/2, 3π/2)`, the catenary's elevation range.
-fn wrap_elevation(b: f64) -> f64 {
-    use std::f64::consts::{FRAC_PI_2, TAU};
-    (b + FRAC_PI_2).rem_euclid(TAU) - FRAC_PI_2
-}
-
 /// Wraps an angle difference to `(−π, π]`.
 fn wrap_pi(d: f64) -> f64 {
     use std::f64::consts::{PI, TAU};
@@ -92,13 +87,8 @@ fn wrap_pi(d: f64) -> f64 {
 /// and by `beta_o`: the tension at the drone is the base's tension vector plus the
 /// tether's weight.
 pub fn predicted_beta_d(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> (f64, f64, f64) {
-    let (sb, cb) = beta_o_rad.sin_cos();
-    let (x, y) = (cb, sb + weight_n / tension_n);
-    let r2 = x * x + y * y;
-    let beta = wrap_elevation(y.atan2(x));
-    let d_tension = x / r2 * (-weight_n / (tension_n * tension_n));
-    let d_beta_o = (cb * cb + y * sb) / r2;
-    (beta, d_tension, d_beta_o)
+    let a = tension_angle(beta_o_rad, tension_n, weight_n);
+    (a.beta_d_rad, a.d_tension, a.d_beta_o)
 }
 
 impl Monitor {
