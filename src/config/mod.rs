@@ -14,7 +14,8 @@ use validate::Validator;
 use crate::estimator::azimuth::AzimuthParams;
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
 use crate::estimator::checks::MonitorParams;
-use crate::estimator::frames::BaseFrame;
+use crate::estimator::frames::{BaseAttitude, BaseFrame};
+use crate::estimator::fused::{Fusion, Solver};
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
 use serde::Deserialize;
@@ -88,6 +89,11 @@ pub struct RawEstimator {
     pub azimuth_blend: f64,
     /// High-pass time constant of that offset (s).
     pub azimuth_blend_tau_s: f64,
+    /// Estimator: `closed_form` (the paper's, from the angles and length) or `fused`
+    /// (all four measurements, with the tension; `estimator::fused`).
+    pub solver: String,
+    /// Relative std-dev of the tension in the fused estimate.
+    pub fused_tension_sigma_rel: f64,
 }
 
 impl Default for RawEstimator {
@@ -110,6 +116,8 @@ impl Default for RawEstimator {
             monitor_latch_s: m.latch_s,
             azimuth_blend: AzimuthParams::default().weight,
             azimuth_blend_tau_s: AzimuthParams::default().tau_s,
+            solver: Fusion::default().solver.as_str().to_string(),
+            fused_tension_sigma_rel: Fusion::default().tension_sigma_rel,
         }
     }
 }
@@ -122,6 +130,10 @@ pub struct RawFrame {
     pub base_bearing_deg: f64,
     /// Base origin in local NED (m): `[north, east, down]`.
     pub base_offset_ned_m: [f64; 3],
+    /// Roll of the base sensor frame against gravity (deg), a base on a slope.
+    pub base_roll_deg: f64,
+    /// Pitch of the base sensor frame against gravity (deg).
+    pub base_pitch_deg: f64,
 }
 
 /// The whole file, as written.
@@ -286,6 +298,19 @@ impl Config {
                 ),
             ));
         }
+        let fusion = Fusion {
+            solver: Solver::parse(&e.solver).ok_or_else(|| {
+                v.invalid(
+                    "estimator.solver",
+                    format!("must be \"closed_form\" or \"fused\", got {:?}", e.solver),
+                )
+            })?,
+            tension_sigma_rel: v.positive_max(
+                "estimator.fused_tension_sigma_rel",
+                e.fused_tension_sigma_rel,
+                10.0,
+            )?,
+        };
         let f = &raw.frame;
         let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
         for (i, c) in f.base_offset_ned_m.iter().enumerate() {
@@ -296,6 +321,14 @@ impl Config {
                 MAX_BASE_OFFSET_M,
             )?;
         }
+        let base_attitude = BaseAttitude {
+            roll_rad: v
+                .range("frame.base_roll_deg", f.base_roll_deg, -45.0, 45.0)?
+                .to_radians(),
+            pitch_rad: v
+                .range("frame.base_pitch_deg", f.base_pitch_deg, -45.0, 45.0)?
+                .to_radians(),
+        };
         let frame = BaseFrame {
             psi_rad: psi.to_radians(),
             offset_ned_m: Vector3::from(f.base_offset_ned_m),
@@ -311,6 +344,8 @@ impl Config {
                 frame,
                 monitor,
                 azimuth,
+                fusion,
+                base_attitude,
             },
             daemon,
             sim,
@@ -336,6 +371,36 @@ mod tests {
     #[test]
     fn empty_file_gives_defaults() {
         assert_eq!(parse("").unwrap().pipeline.sigmas, SensorSigmas::TABLE_II);
+    }
+
+    #[test]
+    fn base_attitude_is_read_in_degrees_and_bounded() {
+        let c = parse("[frame]\nbase_roll_deg = 2.0\nbase_pitch_deg = -3.0\n").unwrap();
+        let a = c.pipeline.base_attitude;
+        assert!((a.roll_rad - 2f64.to_radians()).abs() < 1e-15);
+        assert!((a.pitch_rad + 3f64.to_radians()).abs() < 1e-15);
+        let e = parse("[frame]\nbase_pitch_deg = 60.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("frame.base_pitch_deg"), "{e}");
+    }
+
+    #[test]
+    fn solver_key_is_parsed_and_a_bad_one_named() {
+        let c = parse("[estimator]\nsolver = \"fused\"\nfused_tension_sigma_rel = 0.2\n").unwrap();
+        assert_eq!(c.pipeline.fusion.solver, Solver::Fused);
+        assert_eq!(c.pipeline.fusion.tension_sigma_rel, 0.2);
+        let e = parse("[estimator]\nsolver = \"kalman\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("estimator.solver") && e.contains("kalman"),
+            "{e}"
+        );
+        let e = parse("[estimator]\nfused_tension_sigma_rel = 0.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.fused_tension_sigma_rel"), "{e}");
     }
 
     #[test]

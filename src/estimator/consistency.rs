@@ -34,6 +34,7 @@
 use crate::estimator::azimuth::{wrap_pi, AzimuthBlend};
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
+use crate::estimator::fused::tension_angle;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use nalgebra::{Matrix3, Vector3};
 
@@ -73,24 +74,13 @@ pub struct Monitor {
     blend: AzimuthBlend,
 }
 
-/// Wraps an angle to `[−π/2, 3π/2)`, the catenary's elevation range.
-fn wrap_elevation(b: f64) -> f64 {
-    use std::f64::consts::{FRAC_PI_2, TAU};
-    (b + FRAC_PI_2).rem_euclid(TAU) - FRAC_PI_2
-}
-
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
 /// predicts for a free tether of weight `weight_n`, with its derivatives by the tension
 /// and by `beta_o`: the tension at the drone is the base's tension vector plus the
 /// tether's weight.
 pub fn predicted_beta_d(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> (f64, f64, f64) {
-    let (sb, cb) = beta_o_rad.sin_cos();
-    let (x, y) = (cb, sb + weight_n / tension_n);
-    let r2 = x * x + y * y;
-    let beta = wrap_elevation(y.atan2(x));
-    let d_tension = x / r2 * (-weight_n / (tension_n * tension_n));
-    let d_beta_o = (cb * cb + y * sb) / r2;
-    (beta, d_tension, d_beta_o)
+    let a = tension_angle(beta_o_rad, tension_n, weight_n);
+    (a.beta_d_rad, a.d_tension, a.d_beta_o)
 }
 
 impl Monitor {
@@ -213,9 +203,15 @@ impl Monitor {
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
         let pp = &pipe.params;
-        let (alpha_o_rad, var_alpha) = self.blend.blend(&pp.azimuth, s, pp.sigmas.beta_d_rad);
-        let s = &Sample { alpha_o_rad, ..*s };
-        let mut e = pipe.estimate(s)?;
+        // The base angles levelled first (the drone side's tangent is against gravity),
+        // then the chord azimuth; the checks read the angles as the pipeline used them.
+        let level = pipe.level(s);
+        let (alpha_o_rad, var_alpha) = self.blend.blend(&pp.azimuth, &level, pp.sigmas.beta_d_rad);
+        let s = &Sample {
+            alpha_o_rad,
+            ..level
+        };
+        let mut e = pipe.estimate_levelled(s)?;
         if var_alpha > 0.0 {
             // The blended azimuth's noise, across the vertical plane at the drone's range.
             let r = e.position_m.xy().norm();

@@ -9,7 +9,8 @@ use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
 use crate::estimator::checks::{Check, Checks, MonitorParams};
-use crate::estimator::frames::{self, BaseFrame, Gimbal};
+use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
+use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -204,6 +205,24 @@ pub struct PipelineParams {
     pub monitor: MonitorParams,
     /// The chord azimuth's blend of both tether ends (run with the monitor, not here).
     pub azimuth: AzimuthParams,
+    /// Closed form or the tension-redundant fused estimate (`fused.rs`).
+    pub fusion: Fusion,
+    /// Attitude of the base sensor frame against gravity (`[frame] base_roll_deg`,
+    /// `base_pitch_deg`): the base angles are levelled before anything else.
+    pub base_attitude: BaseAttitude,
+}
+
+impl PipelineParams {
+    /// The fused solve's parameters: `μ`, `g` and the gate are the monitor's, so the
+    /// fusion and the tension check judge a sample alike.
+    pub fn fused_params(&self) -> FusedParams {
+        FusedParams {
+            linear_density_kg_m: self.monitor.linear_density_kg_m,
+            gravity_mps2: self.monitor.gravity_mps2,
+            tension_sigma_rel: self.fusion.tension_sigma_rel,
+            gate_sigma: self.monitor.tension_gate_sigma,
+        }
+    }
 }
 
 /// One estimate.
@@ -238,13 +257,18 @@ pub struct Estimate {
     /// The consistency monitor's checks that grew the covariance (none straight out of
     /// the pipeline).
     pub checks: Checks,
+    /// With `solver = "fused"`: how the fused solve went (fused with its normalised
+    /// residual, or why the closed form was used); `None` with the closed form.
+    pub fusion: Option<Outcome>,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
 pub struct Pipeline {
     /// Validated parameters.
     pub params: PipelineParams,
-    /// Residual corrector (GP), if configured.
+    /// Residual corrector (GP), if configured. It corrects whatever `params.fusion.solver`
+    /// gives, so it must have been trained on that solver's residuals: `tetherloc train`
+    /// and `gp::load` use the closed form.
     pub corrector: Option<Box<dyn ResidualCorrector>>,
 }
 
@@ -257,8 +281,28 @@ impl Pipeline {
         }
     }
 
+    /// The sample with its base angles rotated from the (tilted) sensor frame into the
+    /// level frame (`[frame] base_roll_deg`, `base_pitch_deg`); unchanged on a level base.
+    pub fn level(&self, s: &Sample) -> Sample {
+        let (alpha_o_rad, beta_o_rad) = self
+            .params
+            .base_attitude
+            .level_angles(s.alpha_o_rad, s.beta_o_rad);
+        Sample {
+            alpha_o_rad,
+            beta_o_rad,
+            ..*s
+        }
+    }
+
     /// Runs one sample through the pipeline.
     pub fn estimate(&self, s: &Sample) -> Result<Estimate, Rejection> {
+        self.estimate_levelled(&self.level(s))
+    }
+
+    /// [`Self::estimate`] for a sample whose base angles are already levelled
+    /// ([`Self::level`]).
+    pub fn estimate_levelled(&self, s: &Sample) -> Result<Estimate, Rejection> {
         let p = &self.params;
         if let Some(tension_n) = s.tension_n {
             if !tension_n.is_finite() {
@@ -308,7 +352,13 @@ impl Pipeline {
             beta_d_rad,
             length_m: s.length_m,
         };
-        let sol = catenary::solve(&m, &p.sigmas, &p.solve)?;
+        let (sol, fusion) = match p.fusion.solver {
+            Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None),
+            Solver::Fused => {
+                let f = fused::solve(&m, s.tension_n, &p.sigmas, &p.solve, &p.fused_params())?;
+                (f.solution, Some(f.outcome))
+            }
+        };
         let catenary_cov_m2 =
             sol.covariance_m2 + Matrix3::identity() * p.model_error.variance_m2(m.length_m);
         let (mut position_m, mut covariance_m2, mut lambda) =
@@ -342,6 +392,7 @@ impl Pipeline {
             beta_d_rad,
             out_of_plane,
             checks: Checks::NONE,
+            fusion,
         })
     }
 }
@@ -415,6 +466,34 @@ mod tests {
             q_wxyz: [0.0; 4],
         });
         assert_eq!(pipe.estimate(&s).unwrap_err().reason(), "bad_attitude");
+    }
+
+    #[test]
+    fn a_tilted_base_with_its_attitude_configured_gives_the_level_estimate() {
+        let level = Pipeline::new(PipelineParams::default());
+        let s = sample(DroneSide::Elevation { beta_d_rad: 1.117 });
+        let want = level.estimate(&s).unwrap();
+        // The same tether seen by a sensor pitched 4° and rolled −3°.
+        let att = BaseAttitude {
+            roll_rad: -3f64.to_radians(),
+            pitch_rad: 4f64.to_radians(),
+        };
+        let t = att.rotation().inverse() * frames::tangent_from_angles(s.alpha_o_rad, s.beta_o_rad);
+        let tilted = Sample {
+            alpha_o_rad: t.y.atan2(t.x),
+            beta_o_rad: t.z.asin(),
+            ..s
+        };
+        let got = Pipeline::new(PipelineParams {
+            base_attitude: att,
+            ..PipelineParams::default()
+        })
+        .estimate(&tilted)
+        .unwrap();
+        assert!((got.position_m - want.position_m).norm() < 1e-9);
+        // Without the attitude the same reading is centimetres off.
+        let off = level.estimate(&tilted).unwrap();
+        assert!((off.position_m - want.position_m).norm() > 0.05);
     }
 
     #[test]
