@@ -154,6 +154,62 @@ fn replay_writes_one_row_per_sample() {
 }
 
 #[test]
+fn impossible_tether_states_are_rejected_never_ok() {
+    // Issue 14: βo = −1.5 rad went out 3.14 m below the ground as `ok`; a single 100 m
+    // length glitch went out 84 m away; length_m = 1e300 gave `ok` with a NaN covariance.
+    let dir = scratch("implausible");
+    let log = dir.join("f.csv");
+    let mut w = LogWriter::new(std::fs::File::create(&log).unwrap()).unwrap();
+    for i in 0..60 {
+        let (beta_o_rad, length_m) = match i {
+            20 => (-1.5, 3.0),
+            30 => (0.5, 100.0),
+            40 => (0.5, 1e300),
+            _ => (0.5, 3.0 + 0.005 * i as f64),
+        };
+        w.write(&LogRow {
+            t_s: 0.02 * i as f64,
+            alpha_o_rad: 0.3,
+            beta_o_rad,
+            beta_d_rad: Some(0.9),
+            gimbal: None,
+            q_wxyz: None,
+            length_m,
+            tension_n: Some(3.5),
+            gt_m: None,
+        })
+        .unwrap();
+    }
+    w.finish().unwrap();
+    let o = run(&["replay", log.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    let status: Vec<&str> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.rsplit(',').next().unwrap())
+        .collect();
+    assert_eq!(status.len(), 60);
+    assert_eq!(status[20], "rejected:beta_o_guide");
+    assert_eq!(status[30], "rejected:held_jump");
+    assert_eq!(status[40], "rejected:envelope");
+    // Everything else goes out, and every estimate that does is finite.
+    for (i, st) in status.iter().enumerate() {
+        if ![20, 30, 40].contains(&i) {
+            assert_eq!(*st, "ok", "row {i}");
+        }
+    }
+    for line in text.lines().skip(1).filter(|l| l.ends_with(",ok")) {
+        let v: Vec<f64> = line
+            .split(',')
+            .take(10)
+            .map(|c| c.parse().unwrap())
+            .collect();
+        assert!(v.iter().all(|x| x.is_finite()) && v[3] > -1.0, "{line}");
+    }
+}
+
+#[test]
 fn evaluate_reports_known_error_and_skips_rows_without_truth() {
     let dir = scratch("evaluate");
     let (a, b) = (dir.join("a.csv"), dir.join("b.csv"));

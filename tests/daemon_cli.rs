@@ -45,6 +45,17 @@ fn config_errors_exit_78_and_name_the_key() {
             "[daemon]\noutput_rate_hz = 100\n",
             "daemon.output_rate_hz",
         ),
+        (
+            "sigma.toml",
+            "[estimator]\nimpossible_sigma = 1e9\n",
+            "estimator.impossible_sigma",
+        ),
+        (
+            "guide.toml",
+            "[estimator]\nbeta_o_range_rad = [0.5, 0.1]\n",
+            "estimator.beta_o_range_rad",
+        ),
+        ("gate.toml", "[gp]\ns_max_m = 1e300\n", "gp.s_max_m"),
     ] {
         let cfg = temp_file(name, text);
         let out = sim_dry_run(&cfg).output().unwrap();

@@ -89,9 +89,10 @@ impl GpConfig {
         let file = v.file();
         let v = v.section("gp");
         let invalid = |key: &str, message: String| v.invalid(key, message);
-        v.positive("s_min_m", raw.s_min_m)?;
-        v.positive("s_max_m", raw.s_max_m)?;
-        v.positive("coverage_margin", raw.coverage_margin)?;
+        // σ_GP beyond 10 m (or a margin beyond 100 clouds) gates nothing a tether covers.
+        v.positive_max("s_min_m", raw.s_min_m, 10.0)?;
+        v.positive_max("s_max_m", raw.s_max_m, 10.0)?;
+        v.positive_max("coverage_margin", raw.coverage_margin, 100.0)?;
         if !is_valid_gravity(raw.gravity_mps2) {
             return Err(invalid(
                 "gravity_mps2",

@@ -12,11 +12,12 @@ pub use validate::ConfigError;
 use validate::Validator;
 
 use crate::estimator::catenary::{SensorSigmas, SolveOptions};
-use crate::estimator::checks::MonitorParams;
+use crate::estimator::checks::{MonitorParams, PlausibilityParams};
 use crate::estimator::frames::BaseFrame;
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
 use nalgebra::Vector3;
 use serde::Deserialize;
+use std::f64::consts::FRAC_PI_2;
 use std::path::{Path, PathBuf};
 
 /// Largest angle std-dev in `[sensors]` (rad, about 29°): beyond it the linearised
@@ -26,6 +27,11 @@ pub const MAX_SIGMA_RAD: f64 = 0.5;
 pub const MAX_SIGMA_LENGTH_M: f64 = 1.0;
 /// Largest component of `[frame] base_offset_ned_m` (m): PX4's local frame is local.
 pub const MAX_BASE_OFFSET_M: f64 = 10_000.0;
+
+/// Largest `[estimator] impossible_sigma`: beyond it every angle pair is "possible".
+pub const MAX_IMPOSSIBLE_SIGMA: f64 = 100.0;
+/// Deepest `[estimator] ground_z_m` (m): the base exit at most this high above the ground.
+pub const MAX_GROUND_M: f64 = 1_000.0;
 
 /// `[sensors]`: measurement noise (std-devs), defaults from the paper's Table II.
 #[derive(Debug, Clone, Deserialize)]
@@ -83,12 +89,23 @@ pub struct RawEstimator {
     pub max_speed_mps: f64,
     /// How long a fired check keeps its effect (s).
     pub monitor_latch_s: f64,
+    /// Height of the ground in the base frame (m, z up): no estimate below it.
+    pub ground_z_m: f64,
+    /// How many of its vertical σ an estimate may lie below the ground.
+    pub below_ground_sigma: f64,
+    /// Mechanical range of the base elevation in the exit guide (rad): `[min, max]`.
+    pub beta_o_range_rad: [f64; 2],
+    /// Largest per-axis σ an estimate may carry (m).
+    pub max_sigma_m: f64,
+    /// Largest drone acceleration (m/s²), jump gate.
+    pub max_accel_mps2: f64,
 }
 
 impl Default for RawEstimator {
     fn default() -> Self {
         let h = HealthLimits::default();
         let m = MonitorParams::default();
+        let g = PlausibilityParams::default();
         Self {
             impossible_sigma: SolveOptions::default().impossible_sigma,
             min_tension_n: h.min_tension_n,
@@ -103,6 +120,11 @@ impl Default for RawEstimator {
             plane_gate: m.plane_gate,
             max_speed_mps: m.max_speed_mps,
             monitor_latch_s: m.latch_s,
+            ground_z_m: g.ground_z_m,
+            below_ground_sigma: g.below_ground_sigma,
+            beta_o_range_rad: [g.beta_o_range_rad.0, g.beta_o_range_rad.1],
+            max_sigma_m: g.max_sigma_m,
+            max_accel_mps2: g.max_accel_mps2,
         }
     }
 }
@@ -226,7 +248,11 @@ impl Config {
         };
         let e = &raw.estimator;
         let solve = SolveOptions {
-            impossible_sigma: v.positive("estimator.impossible_sigma", e.impossible_sigma)?,
+            impossible_sigma: v.positive_max(
+                "estimator.impossible_sigma",
+                e.impossible_sigma,
+                MAX_IMPOSSIBLE_SIGMA,
+            )?,
         };
         let model_error = crate::estimator::pipeline::ModelError {
             floor_m: v.range("estimator.model_error_m", e.model_error_m, 0.0, 10.0)?,
@@ -261,7 +287,7 @@ impl Config {
                 e.tension_gate_sigma,
                 100.0,
             )?,
-            max_tension_n: v.positive("estimator.max_tension_n", e.max_tension_n)?,
+            max_tension_n: v.positive_max("estimator.max_tension_n", e.max_tension_n, 1e3)?,
             plane_gate: v.positive_max("estimator.plane_gate", e.plane_gate, 1.0)?,
             max_speed_mps: v.positive_max("estimator.max_speed_mps", e.max_speed_mps, 100.0)?,
             latch_s: v.range("estimator.monitor_latch_s", e.monitor_latch_s, 0.0, 60.0)?,
@@ -275,6 +301,42 @@ impl Config {
                 ),
             ));
         }
+        let br = e.beta_o_range_rad;
+        let guide = (
+            v.range(
+                "estimator.beta_o_range_rad[0]",
+                br[0],
+                -FRAC_PI_2,
+                3.0 * FRAC_PI_2,
+            )?,
+            v.range(
+                "estimator.beta_o_range_rad[1]",
+                br[1],
+                -FRAC_PI_2,
+                3.0 * FRAC_PI_2,
+            )?,
+        );
+        if guide.1 <= guide.0 {
+            return Err(v.invalid(
+                "estimator.beta_o_range_rad",
+                format!("must be [min, max] with min < max, got {br:?}"),
+            ));
+        }
+        let plausibility = PlausibilityParams {
+            ground_z_m: v.range("estimator.ground_z_m", e.ground_z_m, -MAX_GROUND_M, 0.0)?,
+            below_ground_sigma: v.range(
+                "estimator.below_ground_sigma",
+                e.below_ground_sigma,
+                0.0,
+                10.0,
+            )?,
+            beta_o_range_rad: guide,
+            // The envelope: no tether longer than the TMS's calibrated range.
+            max_length_m: daemon.tms.tether.length_range_m.1,
+            max_sigma_m: v.positive_max("estimator.max_sigma_m", e.max_sigma_m, 1e3)?,
+            max_speed_mps: monitor.max_speed_mps,
+            max_accel_mps2: v.positive_max("estimator.max_accel_mps2", e.max_accel_mps2, 1e3)?,
+        };
         let f = &raw.frame;
         let psi = v.range("frame.base_bearing_deg", f.base_bearing_deg, -360.0, 360.0)?;
         for (i, c) in f.base_offset_ned_m.iter().enumerate() {
@@ -299,6 +361,7 @@ impl Config {
                 model_error,
                 frame,
                 monitor,
+                plausibility,
             },
             daemon,
             sim,
@@ -339,6 +402,53 @@ mod tests {
         let c = parse("[estimator]\nmonitor = false\n[gp]\ngravity_mps2 = 3.71\n").unwrap();
         assert!(!c.pipeline.monitor.enabled);
         assert_eq!(c.pipeline.monitor.gravity_mps2, 3.71);
+    }
+
+    #[test]
+    fn every_estimator_and_gp_number_is_bounded() {
+        // Issue 14: these were accepted (1e155 made every covariance NaN).
+        for (text, key) in [
+            (
+                "[sensors]\nsigma_beta_d_rad = 1e155\n",
+                "sensors.sigma_beta_d_rad",
+            ),
+            (
+                "[estimator]\nimpossible_sigma = 1e9\n",
+                "estimator.impossible_sigma",
+            ),
+            (
+                "[estimator]\nmax_tension_n = 1e9\n",
+                "estimator.max_tension_n",
+            ),
+            ("[estimator]\nground_z_m = 5.0\n", "estimator.ground_z_m"),
+            (
+                "[estimator]\nbelow_ground_sigma = -1.0\n",
+                "estimator.below_ground_sigma",
+            ),
+            (
+                "[estimator]\nbeta_o_range_rad = [-9.0, 1.0]\n",
+                "estimator.beta_o_range_rad[0]",
+            ),
+            (
+                "[estimator]\nbeta_o_range_rad = [1.0, 0.5]\n",
+                "estimator.beta_o_range_rad",
+            ),
+            ("[estimator]\nmax_sigma_m = 1e9\n", "estimator.max_sigma_m"),
+            (
+                "[estimator]\nmax_accel_mps2 = 0.0\n",
+                "estimator.max_accel_mps2",
+            ),
+            ("[gp]\ns_max_m = 1e300\n", "gp.s_max_m"),
+            ("[gp]\ncoverage_margin = inf\n", "gp.coverage_margin"),
+            ("[tms]\nlength_range_m = [0.2, 1e9]\n", "tms.length_range_m"),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(e.contains(&format!("key `{key}`")), "{text}: {e}");
+            assert_eq!(e.lines().count(), 1, "{e}");
+        }
+        // The envelope is the TMS's longest tether.
+        let c = parse("[tms]\nlength_range_m = [0.2, 30.0]\n").unwrap();
+        assert_eq!(c.pipeline.plausibility.max_length_m, 30.0);
     }
 
     #[test]

@@ -10,7 +10,7 @@
 //! The simulator and log replay deliver complete samples.
 
 use crate::estimator::catenary::CatenaryError;
-use crate::estimator::checks::Check;
+use crate::estimator::checks::{Check, Implausible};
 use crate::estimator::frames::Gimbal;
 use crate::estimator::pipeline::{DroneSide, Rejection, Sample};
 use std::collections::BTreeMap;
@@ -335,6 +335,18 @@ counters! {
     TmsOversized = "tms_oversized",
     /// TMS: the serial port failed to open or read (retried with back-off).
     TmsIoError = "tms_io_error",
+    /// Plausibility: the base elevation outside the exit guide's range.
+    BetaOGuide = "beta_o_guide",
+    /// Plausibility: a tether longer than the winch holds, or a position beyond its reach.
+    Envelope = "envelope",
+    /// Plausibility: an estimate below the ground by more than its σ.
+    BelowGround = "below_ground",
+    /// Plausibility: a covariance not finite, negative or absurd.
+    BadCovariance = "bad_covariance",
+    /// Plausibility: a position not finite.
+    NonFiniteEstimate = "non_finite_estimate",
+    /// Plausibility: held back, a jump off the recent track no drone can make.
+    HeldJump = "held_jump",
 }
 
 /// Counters sort by name, so summaries list them alphabetically.
@@ -378,6 +390,14 @@ impl From<&Rejection> for Counter {
             Rejection::BadAttitude => Counter::BadAttitude,
             Rejection::Slack { .. } => Counter::Slack,
             Rejection::NonPlanar { .. } => Counter::NonPlanar,
+            Rejection::Implausible(i) => match i {
+                Implausible::BetaOGuide { .. } => Counter::BetaOGuide,
+                Implausible::Envelope { .. } => Counter::Envelope,
+                Implausible::BelowGround { .. } => Counter::BelowGround,
+                Implausible::BadCovariance { .. } => Counter::BadCovariance,
+                Implausible::NonFinite => Counter::NonFiniteEstimate,
+                Implausible::Jump { .. } => Counter::HeldJump,
+            },
             Rejection::Held { check } => match check {
                 Check::Tension => Counter::HeldTension,
                 Check::OverTension => Counter::HeldOverTension,

@@ -1,7 +1,9 @@
 //! The names of the consistency monitor's checks ([`Check`]), a small set of them
 //! ([`Checks`], carried by every estimate; a held-back sample names its check) and their
-//! thresholds ([`MonitorParams`], `[estimator]` keys). A leaf module: the pipeline's
-//! types name the checks, the monitor (`consistency.rs`) runs them.
+//! thresholds ([`MonitorParams`], `[estimator]` keys), and the same for the physical
+//! plausibility checks ([`Implausible`], [`PlausibilityParams`]). A leaf module: the
+//! pipeline's types name the checks, the monitor (`consistency.rs`) and
+//! `plausibility.rs` run them.
 
 /// One check of the consistency monitor (`docs/estimator.md`, "Consistency monitor").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -123,6 +125,105 @@ impl Default for MonitorParams {
             plane_gate: 0.1,
             max_speed_mps: 3.0,
             latch_s: 0.5,
+        }
+    }
+}
+
+/// The plausibility limits (`[estimator]` and `[tms]` keys, validated in `config`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlausibilityParams {
+    /// Height of the ground in the base frame (m, z up; negative: the exit is above it).
+    pub ground_z_m: f64,
+    /// How many of its own vertical σ an estimate may lie below the ground.
+    pub below_ground_sigma: f64,
+    /// Mechanical range of the base elevation `βo` in the exit guide (rad).
+    pub beta_o_range_rad: (f64, f64),
+    /// Longest free tether the winch holds (m): the envelope's radius.
+    pub max_length_m: f64,
+    /// Largest per-axis σ an estimate may carry (m); larger is "no information".
+    pub max_sigma_m: f64,
+    /// Fastest the drone can move (m/s), the jump gate's speed limit.
+    pub max_speed_mps: f64,
+    /// Largest acceleration of the drone (m/s²), the jump gate's limit on speed changes.
+    pub max_accel_mps2: f64,
+}
+
+impl Default for PlausibilityParams {
+    fn default() -> Self {
+        Self {
+            ground_z_m: -1.0,
+            below_ground_sigma: 1.0,
+            beta_o_range_rad: (-0.35, std::f64::consts::PI + 0.35),
+            max_length_m: 100.0,
+            max_sigma_m: 10.0,
+            max_speed_mps: 3.0,
+            max_accel_mps2: 10.0,
+        }
+    }
+}
+
+/// Why an estimate is physically implausible.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Implausible {
+    /// `βo` outside the exit guide's range.
+    #[error("base elevation {beta_o_rad:.3} rad outside the exit guide's [{min:.3}, {max:.3}]")]
+    BetaOGuide {
+        /// Measured `βo` (rad).
+        beta_o_rad: f64,
+        /// Guide's lower limit (rad).
+        min: f64,
+        /// Guide's upper limit (rad).
+        max: f64,
+    },
+    /// Longer than the winch's tether, or farther than the tether reaches.
+    #[error("outside the tether's reach: {what} {value:.3} m beyond {max:.3} m")]
+    Envelope {
+        /// `length` or `range` (distance from the base).
+        what: &'static str,
+        /// Its value (m).
+        value: f64,
+        /// The limit (m).
+        max: f64,
+    },
+    /// Below the ground plane by more than allowed.
+    #[error("{depth_m:.3} m below the ground (σz {sigma_z_m:.3} m)")]
+    BelowGround {
+        /// How far below the ground (m).
+        depth_m: f64,
+        /// The estimate's vertical σ (m).
+        sigma_z_m: f64,
+    },
+    /// Non-finite, negative or absurd covariance.
+    #[error("covariance not finite or absurd (largest σ {sigma_m} m)")]
+    BadCovariance {
+        /// Largest per-axis σ (m), NaN when not finite.
+        sigma_m: f64,
+    },
+    /// Non-finite position.
+    #[error("position not finite")]
+    NonFinite,
+    /// The jump gate held it back.
+    #[error("jump of {jump_m:.3} m in {dt_s:.3} s, beyond the {allowed_m:.3} m a drone can move")]
+    Jump {
+        /// Distance from the track's last estimate (m).
+        jump_m: f64,
+        /// Time since it (s).
+        dt_s: f64,
+        /// What the drone could have moved, noise included (m).
+        allowed_m: f64,
+    },
+}
+
+impl Implausible {
+    /// Short machine-readable reason (status columns, counters).
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Implausible::BetaOGuide { .. } => "beta_o_guide",
+            Implausible::Envelope { .. } => "envelope",
+            Implausible::BelowGround { .. } => "below_ground",
+            Implausible::BadCovariance { .. } => "bad_covariance",
+            Implausible::NonFinite => "non_finite_estimate",
+            Implausible::Jump { .. } => "held_jump",
         }
     }
 }

@@ -34,6 +34,7 @@
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
+use crate::estimator::plausibility::{self, Track};
 use nalgebra::{Matrix3, Vector3};
 
 /// Shortest interval between estimates the motion check compares (s).
@@ -68,6 +69,8 @@ pub struct Monitor {
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
     latched: [Option<Latched>; 4],
+    /// The plausibility jump gate's track (`plausibility.rs`), run before the checks.
+    track: Track,
 }
 
 /// Wraps an angle to `[−π/2, 3π/2)`, the catenary's elevation range.
@@ -108,6 +111,7 @@ impl Monitor {
             params,
             prev: None,
             latched: [None; 4],
+            track: Track::new(),
         }
     }
 
@@ -220,6 +224,10 @@ impl Monitor {
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
         let mut e = pipe.estimate(s)?;
+        // Physically impossible estimates and jumps off the track never reach the checks.
+        let limits = &pipe.params.plausibility;
+        plausibility::check_static(s, &e, limits)?;
+        self.track.gate(&e, limits)?;
         let v = self.check(s, &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });
@@ -229,7 +237,9 @@ impl Monitor {
             e.covariance_m2 += v.inflate_m2;
             e.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&e.covariance_m2);
             e.checks = v.reasons;
+            plausibility::check_estimate(&e, limits)?;
         }
+        self.track.accept(&e);
         Ok(e)
     }
 }
@@ -352,8 +362,12 @@ mod tests {
     fn a_jump_no_drone_can_make_is_covered() {
         let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
         est.estimate(&consistent(0.0, 0.7, 3.0, 3.5)).unwrap();
-        // 1 m farther out in 20 ms (50 m/s).
-        let e = est.estimate(&consistent(0.02, 0.7, 4.0, 3.5)).unwrap();
+        // 1 m farther out in 20 ms (50 m/s): held back by the plausibility jump gate.
+        let r = est.estimate(&consistent(0.02, 0.7, 4.0, 3.5)).unwrap_err();
+        assert_eq!(r.reason(), "held_jump");
+        // 0.35 m in 20 ms: within the gate's 3σ of the whole covariance, beyond the
+        // motion check's 3σ of the sensor noise alone.
+        let e = est.estimate(&consistent(0.02, 0.7, 3.35, 3.5)).unwrap();
         assert!(e.checks.contains(Check::Motion), "{:?}", e.checks);
         // A slow move is not.
         let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));

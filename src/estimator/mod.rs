@@ -12,3 +12,4 @@ pub mod checks;
 pub mod consistency;
 pub mod frames;
 pub mod pipeline;
+pub mod plausibility;

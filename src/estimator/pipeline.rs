@@ -7,7 +7,7 @@
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
-use crate::estimator::checks::{Check, Checks, MonitorParams};
+use crate::estimator::checks::{Check, Checks, Implausible, MonitorParams, PlausibilityParams};
 use crate::estimator::frames::{self, BaseFrame, Gimbal};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -79,6 +79,9 @@ pub enum Rejection {
         /// Threshold.
         max: f64,
     },
+    /// Physically implausible, or off the recent track (`plausibility.rs`).
+    #[error("implausible: {0}")]
+    Implausible(#[from] Implausible),
     /// The consistency monitor held the estimate back (`consistency.rs`).
     #[error("held back by the consistency monitor: {}", check.as_str())]
     Held {
@@ -97,6 +100,7 @@ impl Rejection {
             Rejection::BadAttitude => "bad_attitude",
             Rejection::Slack { .. } => "slack",
             Rejection::NonPlanar { .. } => "non_planar",
+            Rejection::Implausible(i) => i.reason(),
             Rejection::Held { check } => match check {
                 Check::Tension => "held_tension",
                 Check::OverTension => "held_over_tension",
@@ -199,8 +203,10 @@ pub struct PipelineParams {
     pub model_error: ModelError,
     /// Base frame placement in local NED.
     pub frame: BaseFrame,
-    /// The consistency monitor's thresholds (run by `consistency::Estimator`, not here).
+    /// The consistency monitor's thresholds (run by `consistency::Monitor`, not here).
     pub monitor: MonitorParams,
+    /// Physical plausibility limits (run by `consistency::Monitor` too).
+    pub plausibility: PlausibilityParams,
 }
 
 /// One estimate.
