@@ -9,7 +9,7 @@
 use crate::estimator::pipeline::Correction;
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
-    Check, GpError, ModelFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM, INPUT_NAMES,
+    Check, GpError, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM, INPUT_NAMES,
     MIN_VERSION, OUTPUT_DIM, VERSION,
 };
 use crate::gp::simd::{dot, AlignedF64};
@@ -39,6 +39,42 @@ pub struct Prediction {
     pub var_m2: Vector3<f64>,
     /// Coverage distance `ρ` (≤ 1 inside the training cloud; 0 without a coverage map).
     pub coverage: f64,
+}
+
+/// Largest `max_abs_residual_m` any model may state (m): a catenary wrong by more than this
+/// is not one a correction can fix.
+pub const MAX_RESIDUAL_BOUND_M: f64 = 10.0;
+
+/// Checks an output's stored residual bound against the training data's summary in the
+/// file: at most [`MAX_RESIDUAL_BOUND_M`], and (when the file says how many training
+/// samples `n` there were) at most `|output_mean| + output_scale·√(n − 1)`, the largest
+/// distance from its mean any of `n` values with that mean and (population) std-dev can
+/// have (Samuelson's inequality). A bound beyond it did not come from that data.
+fn check_residual_bound(o: &OutputFile, n: usize, at: &str, c: &Check) -> Result<(), GpError> {
+    let Some(r) = o.max_abs_residual_m else {
+        return Ok(());
+    };
+    let field = format!("{at}.max_abs_residual_m");
+    if !(r.is_finite() && r > 0.0 && r <= MAX_RESIDUAL_BOUND_M) {
+        return Err(c.invalid(
+            field,
+            format!("must be > 0 and <= {MAX_RESIDUAL_BOUND_M} m, got {r}"),
+        ));
+    }
+    if n > 0 && o.output_mean.is_finite() && o.output_scale.is_finite() {
+        let most = o.output_mean.abs() + o.output_scale * ((n - 1) as f64).sqrt();
+        // 1e-6: the trainer floors the bound there; 1e-9 relative: rounding.
+        if r > most * (1.0 + 1e-9) + 1e-6 {
+            return Err(c.invalid(
+                field,
+                format!(
+                    "{r} m cannot come from {n} training samples of mean {} m and std-dev {} m (at most {most:.6} m)",
+                    o.output_mean, o.output_scale
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 impl GpModel {
@@ -98,6 +134,9 @@ impl GpModel {
                 "outputs",
                 format!("has {} outputs, expected {OUTPUT_DIM}", file.outputs.len()),
             ));
+        }
+        for (j, o) in file.outputs.iter().enumerate() {
+            check_residual_bound(o, file.training.samples, &format!("outputs[{j}]"), &c)?;
         }
         // The three factorisations are independent: one thread each.
         let outputs = std::thread::scope(|scope| {
@@ -407,6 +446,31 @@ mod tests {
     use crate::gp::model::{synthetic_model, KernelKind};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn a_residual_bound_the_training_data_cannot_have_is_refused() {
+        // Issue 14: a model with max_abs_residual_m = 1e6 was accepted (RMSE 18.9 km).
+        let mut f = synthetic_model(4, 3, KernelKind::Se);
+        f.training.samples = 100;
+        for o in &mut f.outputs {
+            (o.output_mean, o.output_scale, o.max_abs_residual_m) = (0.01, 0.02, Some(0.2));
+        }
+        // √99·0.02 + 0.01 ≈ 0.209 m: 0.2 m is possible.
+        GpModel::from_file(f.clone(), "m.json").unwrap();
+        for (bad, what) in [(0.25, "cannot come from 100 training samples"), (1e6, "<= 10")] {
+            let mut g = f.clone();
+            g.outputs[1].max_abs_residual_m = Some(bad);
+            let e = GpModel::from_file(g, "m.json").unwrap_err().to_string();
+            assert!(e.contains("outputs[1].max_abs_residual_m") && e.contains(what), "{e}");
+        }
+        // Without a sample count, the absolute cap alone.
+        let mut g = f.clone();
+        g.training.samples = 0;
+        g.outputs[0].max_abs_residual_m = Some(5.0);
+        GpModel::from_file(g.clone(), "m.json").unwrap();
+        g.outputs[0].max_abs_residual_m = Some(f64::INFINITY);
+        assert!(GpModel::from_file(g, "m.json").is_err());
+    }
 
     fn random_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
         synthetic_model(m, seed, kind)
