@@ -472,3 +472,52 @@ fn an_impossible_mavlink_port_exits_78_instead_of_retrying() {
         assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     }
 }
+
+#[test]
+fn sigterm_during_a_long_model_load_stops_at_once() {
+    // Issue 14: SIGTERM was ignored while a large model loaded (20 s for 17.5 MB). A
+    // synthetic model of 1200 inducing points (about 15 MB) takes a second or more to
+    // parse and factorise; the signal comes as soon as the load is announced.
+    use tetherloc::gp::model::{synthetic_model, KernelKind};
+    let model = temp_file(
+        "big-model.json",
+        &serde_json::to_string(&synthetic_model(1200, 7, KernelKind::Se)).unwrap(),
+    );
+    let cfg = temp_file(
+        "big-model.toml",
+        &format!(
+            "[gp]\nmodel = {:?}\nmax_model_bytes = 67108864\n",
+            model.to_str().unwrap()
+        ),
+    );
+    let mut child = sim_dry_run(&cfg)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut seen = String::new();
+    for line in err.by_ref() {
+        let line = line.unwrap();
+        seen.push_str(&line);
+        seen.push('\n');
+        if line.contains("loading GP model") {
+            break;
+        }
+    }
+    assert!(seen.contains("loading GP model"), "{seen}");
+    let status = signal_and_wait(&mut child, libc::SIGTERM);
+    for line in err {
+        seen.push_str(&line.unwrap());
+        seen.push('\n');
+    }
+    let _ = std::fs::remove_file(&model);
+    assert_eq!(status.code(), Some(0), "{seen}");
+    assert!(seen.contains("SIGTERM: shutting down"), "{seen}");
+    assert!(seen.contains("stopped during start-up"), "{seen}");
+    assert!(
+        !seen.contains("running: "),
+        "the load finished first: {seen}"
+    );
+}

@@ -200,14 +200,27 @@ pub async fn start(
     plan: Plan,
     out: Box<dyn Write + Send>,
 ) -> Result<Running, DaemonError> {
-    let (pipe, gp) =
-        crate::gp::load::pipeline_and_use(&cfg, None, plan.gravity_mps2).map_err(|e| {
-            DaemonError::Config(ConfigError::Invalid {
-                file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
-                key: "gp.model".into(),
-                message: format!("{e:#}"),
-            })
-        })?;
+    // A large model takes a while to parse and factorise: on a blocking thread, so that
+    // `run` can still answer a stop signal (the thread is abandoned then).
+    if let Some(m) = &cfg.gp.model {
+        tracing::info!("loading GP model {}", m.display());
+    }
+    let (load_cfg, gravity) = (cfg.clone(), plan.gravity_mps2);
+    let (pipe, gp) = tokio::task::spawn_blocking(move || {
+        crate::gp::load::pipeline_and_use(&load_cfg, None, gravity)
+    })
+    .await
+    .map_err(|e| DaemonError::Io {
+        context: "GP model load".into(),
+        source: std::io::Error::other(e.to_string()),
+    })?
+    .map_err(|e| {
+        DaemonError::Config(ConfigError::Invalid {
+            file: cfg.source.clone().unwrap_or_else(|| "<defaults>".into()),
+            key: "gp.model".into(),
+            message: format!("{e:#}"),
+        })
+    })?;
     if gp == GpUse::Refused {
         tracing::warn!("every estimate is catenary-only (gp=refused in each estimate)");
     }
@@ -426,7 +439,15 @@ pub async fn run(
     out: Box<dyn Write + Send>,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<RunSummary, DaemonError> {
-    let running = start(cfg, plan, out).await?;
+    let mut stop = std::pin::pin!(stop);
+    // A stop during start-up (a model still loading) ends the run before it began.
+    let running = tokio::select! {
+        r = start(cfg, plan, out) => r?,
+        _ = &mut stop => {
+            tracing::info!("stopped during start-up");
+            return Ok(RunSummary::default());
+        }
+    };
     let sd = running.shutdown.clone();
     let mut joined = Box::pin(running.join());
     tokio::select! {

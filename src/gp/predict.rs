@@ -9,8 +9,8 @@
 use crate::estimator::pipeline::Correction;
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
-    Check, GpError, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM, INPUT_NAMES,
-    MIN_VERSION, OUTPUT_DIM, VERSION,
+    Check, GpError, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM,
+    INPUT_NAMES, MIN_VERSION, OUTPUT_DIM, VERSION,
 };
 use crate::gp::simd::{dot, AlignedF64};
 use nalgebra::{DVector, Matrix3, Vector3};
@@ -457,11 +457,17 @@ mod tests {
         }
         // √99·0.02 + 0.01 ≈ 0.209 m: 0.2 m is possible.
         GpModel::from_file(f.clone(), "m.json").unwrap();
-        for (bad, what) in [(0.25, "cannot come from 100 training samples"), (1e6, "<= 10")] {
+        for (bad, what) in [
+            (0.25, "cannot come from 100 training samples"),
+            (1e6, "<= 10"),
+        ] {
             let mut g = f.clone();
             g.outputs[1].max_abs_residual_m = Some(bad);
             let e = GpModel::from_file(g, "m.json").unwrap_err().to_string();
-            assert!(e.contains("outputs[1].max_abs_residual_m") && e.contains(what), "{e}");
+            assert!(
+                e.contains("outputs[1].max_abs_residual_m") && e.contains(what),
+                "{e}"
+            );
         }
         // Without a sample count, the absolute cap alone.
         let mut g = f.clone();
