@@ -109,14 +109,10 @@ pub enum LogError {
     },
 }
 
-/// Reads a whole log file.
+/// Reads a whole log file (for logs that must be held: training, the daemon's replay
+/// source; [`open_log`] streams).
 pub fn read_log(path: &Path) -> Result<Vec<LogRow>, LogError> {
-    let name = path.display().to_string();
-    let file = std::fs::File::open(path).map_err(|source| LogError::Io {
-        file: name.clone(),
-        source,
-    })?;
-    parse_log(BufReader::with_capacity(1 << 16, file), &name)
+    open_log(path)?.collect()
 }
 
 /// Column positions of the header, `None` for absent optional columns.
@@ -209,162 +205,236 @@ impl RowParser<'_> {
     }
 }
 
-/// Parses a log from any reader; `name` is used in error messages.
+/// Parses a whole log from any reader; `name` is used in error messages.
 pub fn parse_log<R: Read>(reader: R, name: &str) -> Result<Vec<LogRow>, LogError> {
-    let mut reader = BufReader::new(reader);
-    let err = |line: usize, column: &str, message: String| LogError::Malformed {
-        file: name.to_string(),
-        line,
-        column: column.to_string(),
-        message,
-    };
-    let io = |source| LogError::Io {
-        file: name.to_string(),
+    LogReader::new(BufReader::new(reader), name)?.collect()
+}
+
+/// Opens a log file for streaming: its header is read and checked now, the rows one at a
+/// time as the [`LogReader`] is iterated (memory independent of the file's length).
+pub fn open_log(path: &Path) -> Result<LogReader<BufReader<std::fs::File>>, LogError> {
+    let name = path.display().to_string();
+    let file = std::fs::File::open(path).map_err(|source| LogError::Io {
+        file: name.clone(),
         source,
-    };
-    let mut buf = String::new();
-    let mut lineno = 0usize;
-    // Header: the first non-empty line.
-    let layout = loop {
-        buf.clear();
-        if reader.read_line(&mut buf).map_err(io)? == 0 {
-            return Err(err(
-                lineno.max(1),
-                "header",
-                "empty file, no header row".into(),
-            ));
-        }
-        lineno += 1;
-        let line = buf
-            .trim_end_matches(['\n', '\r'])
-            .trim_start_matches('\u{feff}');
-        if line.trim().is_empty() {
-            continue;
-        }
-        let mut layout = Layout::default();
-        for (pos, cell) in line.split(',').enumerate() {
-            let cell = cell.trim();
-            let known = COLUMNS.iter().position(|c| *c == cell);
-            if let Some(k) = known {
-                if layout.idx[k].is_some() {
+    })?;
+    LogReader::new(BufReader::with_capacity(1 << 16, file), &name)
+}
+
+/// The rows of a log, one at a time (an iterator of `Result<LogRow, LogError>`; it ends
+/// after the first error).
+pub struct LogReader<R: BufRead> {
+    /// The rest of the file.
+    reader: R,
+    /// File name for messages.
+    name: String,
+    /// The header's column layout.
+    layout: Layout,
+    /// Line buffer, reused.
+    buf: String,
+    /// Lines read so far (1-based number of the last one).
+    lineno: usize,
+    /// Time of the previous row (s): time must not go backwards.
+    last_t: f64,
+    /// An error or the end was reached: nothing more.
+    done: bool,
+}
+
+impl<R: BufRead> LogReader<R> {
+    /// Reads and checks the header of `reader`; `name` is used in error messages.
+    pub fn new(mut reader: R, name: &str) -> Result<Self, LogError> {
+        let err = |line: usize, column: &str, message: String| LogError::Malformed {
+            file: name.to_string(),
+            line,
+            column: column.to_string(),
+            message,
+        };
+        let io = |source| LogError::Io {
+            file: name.to_string(),
+            source,
+        };
+        let mut buf = String::new();
+        let mut lineno = 0usize;
+        // Header: the first non-empty line.
+        let layout = loop {
+            buf.clear();
+            if reader.read_line(&mut buf).map_err(io)? == 0 {
+                return Err(err(
+                    lineno.max(1),
+                    "header",
+                    "empty file, no header row".into(),
+                ));
+            }
+            lineno += 1;
+            let line = buf
+                .trim_end_matches(['\n', '\r'])
+                .trim_start_matches('\u{feff}');
+            if line.trim().is_empty() {
+                continue;
+            }
+            let mut layout = Layout::default();
+            for (pos, cell) in line.split(',').enumerate() {
+                let cell = cell.trim();
+                let known = COLUMNS.iter().position(|c| *c == cell);
+                if let Some(k) = known {
+                    if layout.idx[k].is_some() {
+                        return Err(err(
+                            lineno,
+                            cell,
+                            "column appears twice in the header".into(),
+                        ));
+                    }
+                    layout.idx[k] = Some(pos);
+                }
+                layout.column_at.push(known);
+                layout.width = pos + 1;
+            }
+            for req in REQUIRED {
+                let k = COLUMNS.iter().position(|c| *c == req).unwrap_or(0);
+                if layout.idx[k].is_none() {
                     return Err(err(
                         lineno,
-                        cell,
-                        "column appears twice in the header".into(),
+                        req,
+                        "required column is missing from the header".into(),
                     ));
                 }
-                layout.idx[k] = Some(pos);
             }
-            layout.column_at.push(known);
-            layout.width = pos + 1;
-        }
-        for req in REQUIRED {
-            let k = COLUMNS.iter().position(|c| *c == req).unwrap_or(0);
-            if layout.idx[k].is_none() {
+            let has_gimbal = layout.idx[GA].is_some() && layout.idx[GB].is_some();
+            let has_q = (QW..QW + 4).all(|k| layout.idx[k].is_some());
+            if layout.idx[BETA_D].is_none() && !(has_gimbal && has_q) {
                 return Err(err(
                     lineno,
-                    req,
-                    "required column is missing from the header".into(),
+                    "beta_d_rad",
+                    "neither beta_d_rad nor the gimbal (drone_gimbal_a_rad, drone_gimbal_b_rad) and \
+                     attitude (qw, qx, qy, qz) columns are present"
+                        .into(),
                 ));
             }
-        }
-        let has_gimbal = layout.idx[GA].is_some() && layout.idx[GB].is_some();
-        let has_q = (QW..QW + 4).all(|k| layout.idx[k].is_some());
-        if layout.idx[BETA_D].is_none() && !(has_gimbal && has_q) {
-            return Err(err(
-                lineno,
-                "beta_d_rad",
-                "neither beta_d_rad nor the gimbal (drone_gimbal_a_rad, drone_gimbal_b_rad) and \
-                 attitude (qw, qx, qy, qz) columns are present"
-                    .into(),
-            ));
-        }
-        break layout;
-    };
-
-    let mut rows = Vec::new();
-    let mut last_t = f64::NEG_INFINITY;
-    loop {
-        buf.clear();
-        if reader.read_line(&mut buf).map_err(io)? == 0 {
-            break;
-        }
-        lineno += 1;
-        let line = buf.trim_end_matches(['\n', '\r']);
-        if line.trim().is_empty() {
-            continue;
-        }
-        let cells: Vec<&str> = line.split(',').collect();
-        if cells.len() < layout.width {
-            let missing = layout.column_at[cells.len()..]
-                .iter()
-                .flatten()
-                .next()
-                .map_or("?", |k| COLUMNS[*k]);
-            return Err(err(
-                lineno,
-                missing,
-                format!("truncated row: {} of {} cells", cells.len(), layout.width),
-            ));
-        }
-        if cells.len() > layout.width {
-            return Err(err(
-                lineno,
-                "row",
-                format!("row has {} cells, the header {}", cells.len(), layout.width),
-            ));
-        }
-        let rp = RowParser {
-            cells: &cells,
-            layout: &layout,
-            file: name,
-            line: lineno,
+            break layout;
         };
-        let t_s = rp.need(T)?;
-        if t_s < last_t {
-            return Err(err(
-                lineno,
-                "t_s",
-                format!("time goes backwards ({t_s} after {last_t})"),
-            ));
-        }
-        last_t = t_s;
-        let gimbal = rp.group::<2>(GA)?.map(|v| Gimbal {
-            a_rad: v[0],
-            b_rad: v[1],
-        });
-        let q_wxyz = rp.group::<4>(QW)?;
-        if let Some(q) = q_wxyz {
-            let n2: f64 = q.iter().map(|c| c * c).sum();
-            if (n2.sqrt() - 1.0).abs() > 0.01 {
+        Ok(Self {
+            reader,
+            name: name.to_string(),
+            layout,
+            buf,
+            lineno,
+            last_t: f64::NEG_INFINITY,
+            done: false,
+        })
+    }
+
+    /// The next row, `Ok(None)` at the end of the file.
+    fn next_row(&mut self) -> Result<Option<LogRow>, LogError> {
+        let name = self.name.as_str();
+        let err = |line: usize, column: &str, message: String| LogError::Malformed {
+            file: name.to_string(),
+            line,
+            column: column.to_string(),
+            message,
+        };
+        let io = |source| LogError::Io {
+            file: name.to_string(),
+            source,
+        };
+        let (reader, buf, layout) = (&mut self.reader, &mut self.buf, &self.layout);
+        loop {
+            buf.clear();
+            if reader.read_line(buf).map_err(io)? == 0 {
+                return Ok(None);
+            }
+            self.lineno += 1;
+            let lineno = self.lineno;
+            let line = buf.trim_end_matches(['\n', '\r']);
+            if line.trim().is_empty() {
+                continue;
+            }
+            let cells: Vec<&str> = line.split(',').collect();
+            if cells.len() < layout.width {
+                let missing = layout.column_at[cells.len()..]
+                    .iter()
+                    .flatten()
+                    .next()
+                    .map_or("?", |k| COLUMNS[*k]);
                 return Err(err(
                     lineno,
-                    "qw",
-                    format!("quaternion norm {:.4} is not 1", n2.sqrt()),
+                    missing,
+                    format!("truncated row: {} of {} cells", cells.len(), layout.width),
                 ));
             }
+            if cells.len() > layout.width {
+                return Err(err(
+                    lineno,
+                    "row",
+                    format!("row has {} cells, the header {}", cells.len(), layout.width),
+                ));
+            }
+            let rp = RowParser {
+                cells: &cells,
+                layout,
+                file: name,
+                line: lineno,
+            };
+            let t_s = rp.need(T)?;
+            let last_t = self.last_t;
+            if t_s < last_t {
+                return Err(err(
+                    lineno,
+                    "t_s",
+                    format!("time goes backwards ({t_s} after {last_t})"),
+                ));
+            }
+            self.last_t = t_s;
+            let gimbal = rp.group::<2>(GA)?.map(|v| Gimbal {
+                a_rad: v[0],
+                b_rad: v[1],
+            });
+            let q_wxyz = rp.group::<4>(QW)?;
+            if let Some(q) = q_wxyz {
+                let n2: f64 = q.iter().map(|c| c * c).sum();
+                if (n2.sqrt() - 1.0).abs() > 0.01 {
+                    return Err(err(
+                        lineno,
+                        "qw",
+                        format!("quaternion norm {:.4} is not 1", n2.sqrt()),
+                    ));
+                }
+            }
+            let beta_d_rad = rp.get(BETA_D)?;
+            if beta_d_rad.is_none() && !(gimbal.is_some() && q_wxyz.is_some()) {
+                return Err(err(
+                    lineno,
+                    "beta_d_rad",
+                    "empty, and the gimbal angles and attitude are not all present".into(),
+                ));
+            }
+            return Ok(Some(LogRow {
+                t_s,
+                alpha_o_rad: rp.need(ALPHA)?,
+                beta_o_rad: rp.need(BETA_O)?,
+                beta_d_rad,
+                gimbal,
+                q_wxyz,
+                length_m: rp.need(LEN)?,
+                tension_n: rp.get(TENSION)?,
+                gt_m: rp.group::<3>(GT)?,
+            }));
         }
-        let beta_d_rad = rp.get(BETA_D)?;
-        if beta_d_rad.is_none() && !(gimbal.is_some() && q_wxyz.is_some()) {
-            return Err(err(
-                lineno,
-                "beta_d_rad",
-                "empty, and the gimbal angles and attitude are not all present".into(),
-            ));
-        }
-        rows.push(LogRow {
-            t_s,
-            alpha_o_rad: rp.need(ALPHA)?,
-            beta_o_rad: rp.need(BETA_O)?,
-            beta_d_rad,
-            gimbal,
-            q_wxyz,
-            length_m: rp.need(LEN)?,
-            tension_n: rp.get(TENSION)?,
-            gt_m: rp.group::<3>(GT)?,
-        });
     }
-    Ok(rows)
+}
+
+impl<R: BufRead> Iterator for LogReader<R> {
+    type Item = Result<LogRow, LogError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        let r = self.next_row().transpose();
+        if !matches!(r, Some(Ok(_))) {
+            self.done = true;
+        }
+        r
+    }
 }
 
 /// Writes logs in format v1 with every column; absent values are empty cells.
@@ -449,6 +519,23 @@ mod tests {
             (r.gimbal, r.q_wxyz, r.tension_n, r.gt_m),
             (None, None, None, None)
         );
+    }
+
+    #[test]
+    fn the_reader_streams_rows_and_stops_at_the_first_error() {
+        let text = "t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m\n\
+                    0,1,0.5,1.0,3\n\
+                    0.1,1,0.5,1.0,3.1\n\
+                    0.2,1,0.5,oops,3.2\n\
+                    0.3,1,0.5,1.0,3.3\n";
+        let mut r = LogReader::new(text.as_bytes(), "s.csv").unwrap();
+        assert_eq!(r.next().unwrap().unwrap().length_m, 3.0);
+        assert_eq!(r.next().unwrap().unwrap().length_m, 3.1);
+        let e = r.next().unwrap().unwrap_err().to_string();
+        assert!(e.starts_with("s.csv:4: column `beta_d_rad`"), "{e}");
+        assert!(r.next().is_none());
+        // The header is checked when the reader is made.
+        assert!(LogReader::new("t_s,length_m\n".as_bytes(), "h.csv").is_err());
     }
 
     #[test]

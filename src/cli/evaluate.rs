@@ -2,11 +2,12 @@
 //! (NEES, coverage of the 95 % ellipsoid) against ground truth, per flight and pooled;
 //! text, JSON, Markdown and SVG figures.
 
-use crate::cli::replay::estimate_rows;
+use crate::cli::replay::estimate_row;
 use crate::config::Config;
+use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
-use crate::flightlog::read_log;
+use crate::flightlog::open_log;
 use crate::gp::load::pipeline_with_model;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
@@ -40,12 +41,17 @@ pub struct EvaluateArgs {
     pub markdown: Option<PathBuf>,
 }
 
-/// Evaluates one log.
-pub fn evaluate_log(pipe: &Pipeline, path: &Path) -> Result<FlightEval> {
-    let rows = read_log(path)?;
-    let est = estimate_rows(pipe, &rows);
-    let mut fe = FlightEval::default();
-    for (row, e) in rows.iter().zip(&est) {
+/// Evaluates one log, streaming its rows: what is kept per row is its error and NEES
+/// (16 bytes, 32 with a GP), and with `trace` (for `--plot`) its point of the figures.
+pub fn evaluate_log(pipe: &Pipeline, path: &Path, trace: bool) -> Result<FlightEval> {
+    let mut monitor = Monitor::new(pipe.params.monitor);
+    let mut fe = FlightEval {
+        keep_trace: trace,
+        ..FlightEval::default()
+    };
+    for row in open_log(path)? {
+        let row = row?;
+        let e = estimate_row(&mut monitor, pipe, &row);
         fe.record(row.t_s, row.gt_m, e.as_ref().map_err(|r| *r));
     }
     Ok(fe)
@@ -98,7 +104,10 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
 pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Result<()> {
     let mut flights = Vec::with_capacity(args.logs.len());
     for path in &args.logs {
-        flights.push((path.display().to_string(), evaluate_log(pipe, path)?));
+        flights.push((
+            path.display().to_string(),
+            evaluate_log(pipe, path, args.plot.is_some())?,
+        ));
     }
     let mut overall = FlightEval::default();
     for (_, f) in &flights {

@@ -6,12 +6,12 @@
 use crate::config::Config;
 use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::{Estimate, Pipeline};
-use crate::flightlog::{read_log, LogRow};
+use crate::flightlog::{open_log, LogRow};
 use crate::gp::load::pipeline_with_model;
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// `tetherloc replay`: the pipeline over one log, one output row per input row.
 #[derive(Debug, clap::Args)]
@@ -33,16 +33,56 @@ pub struct ReplayArgs {
 /// Header of replay's output.
 pub const REPLAY_HEADER: &str = "t_s,x_m,y_m,z_m,cov_xx,cov_xy,cov_xz,cov_yy,cov_yz,cov_zz,status";
 
+/// One row through the pipeline and `monitor` (in row order): its estimate or the reason
+/// it has none.
+pub fn estimate_row(
+    monitor: &mut Monitor,
+    pipe: &Pipeline,
+    row: &LogRow,
+) -> Result<Estimate, &'static str> {
+    match row.sample() {
+        Some(s) => monitor.estimate(pipe, &s).map_err(|r| r.reason()),
+        None => Err("no_drone_angle"),
+    }
+}
+
 /// Runs every row of a log (one flight) through the pipeline and a fresh consistency
 /// monitor, in order: what the daemon would have sent.
 pub fn estimate_rows(pipe: &Pipeline, rows: &[LogRow]) -> Vec<Result<Estimate, &'static str>> {
     let mut monitor = Monitor::new(pipe.params.monitor);
     rows.iter()
-        .map(|row| match row.sample() {
-            Some(s) => monitor.estimate(pipe, &s).map_err(|r| r.reason()),
-            None => Err("no_drone_angle"),
-        })
+        .map(|row| estimate_row(&mut monitor, pipe, row))
         .collect()
+}
+
+/// Appends one replay row (with its newline) to `line`.
+fn format_row(row: &LogRow, e: &Result<Estimate, &'static str>, line: &mut String) {
+    // `+ 0.0`: a sample at t = -0 is written as `0`.
+    let t_s = row.t_s + 0.0;
+    match e {
+        Ok(e) => {
+            let (p, c) = (e.position_m, e.covariance_m2);
+            let _ = write!(
+                line,
+                "{},{},{},{},{},{},{},{},{},{},{}",
+                t_s,
+                p.x,
+                p.y,
+                p.z,
+                c[(0, 0)],
+                c[(0, 1)],
+                c[(0, 2)],
+                c[(1, 1)],
+                c[(1, 2)],
+                c[(2, 2)],
+                e.status.as_str()
+            );
+        }
+        Err(reason) => {
+            let _ = write!(line, "{t_s},,,,,,,,,,rejected:{reason}");
+        }
+    }
+    line.push('\n');
 }
 
 /// Writes replay rows for estimates (empty cells and the reason for rejected rows).
@@ -55,32 +95,21 @@ pub fn write_replay(
     writeln!(out, "{REPLAY_HEADER}")?;
     for (row, e) in rows.iter().zip(est) {
         line.clear();
-        // `+ 0.0`: a sample at t = -0 is written as `0`.
-        let t_s = row.t_s + 0.0;
-        match e {
-            Ok(e) => {
-                let (p, c) = (e.position_m, e.covariance_m2);
-                let _ = write!(
-                    line,
-                    "{},{},{},{},{},{},{},{},{},{},{}",
-                    t_s,
-                    p.x,
-                    p.y,
-                    p.z,
-                    c[(0, 0)],
-                    c[(0, 1)],
-                    c[(0, 2)],
-                    c[(1, 1)],
-                    c[(1, 2)],
-                    c[(2, 2)],
-                    e.status.as_str()
-                );
-            }
-            Err(reason) => {
-                let _ = write!(line, "{t_s},,,,,,,,,,rejected:{reason}");
-            }
-        }
-        line.push('\n');
+        format_row(row, e, &mut line);
+        out.write_all(line.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// Streams the log at `path` through `pipe` into `out`, one row at a time.
+fn stream_replay(path: &Path, pipe: &Pipeline, out: &mut dyn Write) -> Result<()> {
+    let mut monitor = Monitor::new(pipe.params.monitor);
+    let mut line = String::with_capacity(256);
+    writeln!(out, "{REPLAY_HEADER}")?;
+    for row in open_log(path)? {
+        let row = row?;
+        line.clear();
+        format_row(&row, &estimate_row(&mut monitor, pipe, &row), &mut line);
         out.write_all(line.as_bytes())?;
     }
     Ok(())
@@ -92,22 +121,25 @@ pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()
     replay(args, &pipe, stdout)
 }
 
-/// Replays `args.log` through `pipe`.
+/// Replays `args.log` through `pipe`, streaming (memory independent of the log's
+/// length). The log is read twice: once to check every row, so that a bad log writes
+/// nothing, then to estimate.
 pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Result<()> {
-    let rows = read_log(&args.log)?;
-    let est = estimate_rows(pipe, &rows);
+    for row in open_log(&args.log)? {
+        row?;
+    }
     match &args.output {
         Some(path) => {
             let f = std::fs::File::create(path)
                 .with_context(|| format!("cannot create {}", path.display()))?;
             let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
-            write_replay(&rows, &est, &mut w)?;
+            stream_replay(&args.log, pipe, &mut w)?;
             w.flush()
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
         None => {
             let mut w = std::io::BufWriter::new(stdout);
-            write_replay(&rows, &est, &mut w)?;
+            stream_replay(&args.log, pipe, &mut w)?;
             w.flush()?;
         }
     }

@@ -138,8 +138,11 @@ pub struct FlightEval {
     pub corrected: Option<ErrorAccumulator>,
     /// Sum of the gate λ over corrected samples.
     pub lambda_sum: f64,
-    /// Every evaluated sample, in order (for the figures).
+    /// Every evaluated sample, in order (for the figures), when `keep_trace`.
     pub trace: Vec<TracePoint>,
+    /// Whether `record` keeps the trace (`evaluate --plot`; off, a long log costs
+    /// 16 bytes per evaluated row instead of about 130).
+    pub keep_trace: bool,
 }
 
 impl FlightEval {
@@ -168,17 +171,19 @@ impl FlightEval {
                 }
                 self.catenary.push(&(e.catenary_m - gt), &e.catenary_cov_m2);
                 let c = &e.catenary_cov_m2;
-                self.trace.push(TracePoint {
-                    t_s,
-                    truth_m: gt,
-                    catenary_m: e.catenary_m,
-                    catenary_sd_m: Vector3::new(
-                        c[(0, 0)].sqrt(),
-                        c[(1, 1)].sqrt(),
-                        c[(2, 2)].sqrt(),
-                    ),
-                    corrected_m: e.lambda.map(|_| e.position_m),
-                });
+                if self.keep_trace {
+                    self.trace.push(TracePoint {
+                        t_s,
+                        truth_m: gt,
+                        catenary_m: e.catenary_m,
+                        catenary_sd_m: Vector3::new(
+                            c[(0, 0)].sqrt(),
+                            c[(1, 1)].sqrt(),
+                            c[(2, 2)].sqrt(),
+                        ),
+                        corrected_m: e.lambda.map(|_| e.position_m),
+                    });
+                }
                 if let Some(lambda) = e.lambda {
                     self.corrected
                         .get_or_insert_with(ErrorAccumulator::default)
