@@ -1211,6 +1211,120 @@ mod tests {
         assert_eq!(requests(&a), vec![(31.0, 1, 1, Counter::AttitudeRequested)]);
     }
 
+    /// One received message of the property test: sender, version, signature, kind.
+    #[derive(Debug, Clone)]
+    struct Rx {
+        system: u8,
+        component: u8,
+        v1: bool,
+        signed: bool,
+        /// 0 PX4 heartbeat, 1 GCS heartbeat (no autopilot), 2 attitude, 3 TIMESYNC.
+        kind: u8,
+        q: [f32; 4],
+    }
+
+    fn rx_strategy() -> impl proptest::strategy::Strategy<Value = Rx> {
+        use proptest::prelude::*;
+        let component = prop_oneof![Just(1u8), any::<u8>()];
+        (
+            any::<u8>(),
+            component,
+            any::<bool>(),
+            any::<bool>(),
+            0u8..4,
+            any::<[f32; 4]>(),
+        )
+            .prop_map(|(system, component, v1, signed, kind, q)| Rx {
+                system,
+                component,
+                v1,
+                // A MAVLink 1 frame cannot carry a signature.
+                signed: signed && !v1,
+                kind,
+                q,
+            })
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 256, ..Default::default() })]
+
+        /// Issue 14, item 6: whatever arrives, in any order (spoofed system ids, foreign
+        /// heartbeats, unsigned frames with signing on), the autopilot is the configured
+        /// system, the component of its first admitted heartbeat, and only its messages
+        /// (signed MAVLink 2 ones when signing is on) bring an attitude in; every
+        /// attitude passed on is a finite unit quaternion.
+        #[test]
+        fn no_other_system_steers_the_estimate(
+            target in 1u8..=255,
+            signing in proptest::prelude::any::<bool>(),
+            msgs in proptest::collection::vec(rx_strategy(), 1..60),
+        ) {
+            use proptest::prelude::*;
+            let cfg = mavlink_config(|m| {
+                m.target_system = target;
+                if signing {
+                    m.signing = Some(([7; 32], 1));
+                }
+            });
+            let mut link = AutopilotLink::new(BaseFrame::default(), Trust::new(&cfg), 50.0, false);
+            let mut listener = AttitudeListener { frame: BaseFrame::default(), trust: Trust::new(&cfg) };
+            let mut autopilot: Option<u8> = None;
+            for (k, m) in msgs.iter().enumerate() {
+                // One message in two claims the autopilot's system, so that the trust
+                // paths are reached.
+                let system = if m.system % 2 == 0 { target } else { m.system };
+                let mut rx = from(system, m.component);
+                rx.version = if m.v1 { MavlinkVersion::V1 } else { MavlinkVersion::V2 };
+                rx.signed = m.signed;
+                let msg = match m.kind {
+                    0 => px4_heartbeat(),
+                    1 => MavMessage::HEARTBEAT(heartbeat_data()),
+                    2 => MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                        q1: m.q[0], q2: m.q[1], q3: m.q[2], q4: m.q[3],
+                        ..Default::default()
+                    }),
+                    _ => timesync(0, 3),
+                };
+                let trusted_frame = !signing || (rx.signed && !m.v1);
+                let from_autopilot = system == target
+                    && trusted_frame
+                    && autopilot.is_none_or(|c| c == m.component);
+                let t = 1.0 + k as f64 * 0.01;
+                for actions in [
+                    link.on_message(&rx, &msg, t, 1),
+                    listener.on_message(&rx, &msg, t, 1),
+                ] {
+                    for a in &actions {
+                        match a {
+                            Action::Attitude(Reading::Attitude { q_wxyz, .. }) => {
+                                prop_assert!(from_autopilot && autopilot.is_some(), "{m:?}");
+                                prop_assert_eq!(m.kind, 2);
+                                let n: f64 = q_wxyz.iter().map(|c| c * c).sum();
+                                prop_assert!(q_wxyz.iter().all(|c| c.is_finite()));
+                                prop_assert!((n.sqrt() - 1.0).abs() < 1e-6, "{q_wxyz:?}");
+                            }
+                            Action::LockPeer => {
+                                prop_assert!(from_autopilot && autopilot.is_none() && m.kind == 0, "{m:?}");
+                            }
+                            Action::Request { msg: MavMessage::COMMAND_LONG(c), .. } => {
+                                prop_assert_eq!(c.target_system, target);
+                            }
+                            Action::Reply(_) => prop_assert!(from_autopilot && autopilot.is_some()),
+                            Action::Count(_) | Action::Request { .. } | Action::Truth(_) => {}
+                            Action::Attitude(_) => prop_assert!(false, "not an attitude reading"),
+                        }
+                    }
+                }
+                if from_autopilot && autopilot.is_none() && m.kind == 0 {
+                    autopilot = Some(m.component);
+                }
+                let expected = autopilot.map(|c| (target, c));
+                prop_assert_eq!(link.trust.autopilot(), expected);
+                prop_assert_eq!(listener.trust.autopilot(), expected);
+            }
+        }
+    }
+
     #[test]
     fn the_autopilot_is_the_configured_system_and_component() {
         let t = Trust::new(&mavlink_config(|m| {
