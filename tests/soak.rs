@@ -85,6 +85,9 @@ fn stop(
     (status, reader.join().unwrap())
 }
 
+/// An estimate the autopilot received: when (s since the start), position (m, NED).
+type Received = (f64, [f32; 3]);
+
 /// A frame from `system`.
 fn frame_from(system: u8, msg: &MavMessage, seq: u8) -> Vec<u8> {
     let mut buf = Vec::new();
@@ -178,7 +181,7 @@ fn floods_leave_memory_bounded_and_steer_nothing() {
         })
     };
     // What the autopilot receives: estimates, by 20 s window.
-    let estimates: Arc<Mutex<Vec<(f64, [f32; 3])>>> = Arc::default();
+    let estimates: Arc<Mutex<Vec<Received>>> = Arc::default();
     let px4_rx = {
         let (px4, done, estimates) = (px4.clone(), done.clone(), estimates.clone());
         std::thread::spawn(move || {
