@@ -210,6 +210,30 @@ fn impossible_tether_states_are_rejected_never_ok() {
 }
 
 #[test]
+fn train_refuses_more_samples_than_its_cap() {
+    let dir = scratch("train-cap");
+    let log = dir.join("f.csv");
+    write_offset_log(&log, 100, [0.01, 0.0, 0.0]);
+    let model = dir.join("m.json");
+    let o = run(&[
+        "train",
+        log.to_str().unwrap(),
+        "-o",
+        model.to_str().unwrap(),
+        "--max-samples",
+        "50",
+    ]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("more than --max-samples 50") && err.contains("f.csv"),
+        "{err}"
+    );
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(!model.exists());
+}
+
+#[test]
 fn evaluate_reports_known_error_and_skips_rows_without_truth() {
     let dir = scratch("evaluate");
     let (a, b) = (dir.join("a.csv"), dir.join("b.csv"));

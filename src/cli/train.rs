@@ -3,7 +3,7 @@
 
 use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
-use crate::flightlog::read_log;
+use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
 use crate::gp::train::{self as gp_train, TrainData, TrainOptions};
 use crate::gp::KernelKind;
@@ -61,6 +61,10 @@ pub struct TrainArgs {
     /// `[gp] gravity_mps2` (9.81).
     #[arg(long)]
     pub gravity: Option<f64>,
+    /// Most training samples held in memory (80 bytes each; the default is about 160 MB):
+    /// more is refused before training, naming the log where the cap was passed.
+    #[arg(long, default_value_t = 2_000_000)]
+    pub max_samples: usize,
 }
 
 /// UTC `YYYY-MM-DDTHH:MM:SSZ` of a Unix time (civil-from-days, no time-zone database).
@@ -91,12 +95,23 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let mut sources = Vec::new();
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
     check_gravity_arg(gravity_mps2)?;
+    // The logs are streamed; the training data (80 bytes a sample) is what is held, at
+    // most --max-samples of it.
     for path in &args.logs {
-        let rows = read_log(path)?;
         let name = path
             .file_name()
             .map_or(path.display().to_string(), |n| n.to_string_lossy().into());
-        data.extend_from_log(&name, &rows, &pipe);
+        data.start_flight(&name);
+        for row in open_log(path)? {
+            data.push_row(&row?, &pipe);
+            if data.x.len() > args.max_samples {
+                anyhow::bail!(
+                    "{}: more than --max-samples {} training samples (with the logs before it); train on fewer or shorter logs, or raise --max-samples",
+                    path.display(),
+                    args.max_samples
+                );
+            }
+        }
         sources.push(name);
     }
     let opts = TrainOptions {

@@ -28,10 +28,19 @@ impl TrainData {
     pub fn extend_from_log(&mut self, name: &str, rows: &[LogRow], pipe: &Pipeline) {
         self.start_flight(name);
         for row in rows {
+            self.push_row(row, pipe);
+        }
+    }
+
+    /// Appends the residual sample of one row of the current flight, if it has ground
+    /// truth and a catenary estimate (rows streamed from a log; see
+    /// [`TrainData::extend_from_log`]).
+    pub fn push_row(&mut self, row: &LogRow, pipe: &Pipeline) {
+        {
             let (Some(gt), Some(s)) = (row.gt_m, row.sample()) else {
-                continue;
+                return;
             };
-            let Ok(e) = pipe.estimate(&s) else { continue };
+            let Ok(e) = pipe.estimate(&s) else { return };
             let m = TetherMeasurement {
                 alpha_o_rad: s.alpha_o_rad,
                 beta_o_rad: s.beta_o_rad,
