@@ -2,12 +2,13 @@
 //! (NEES, coverage of the 95 % ellipsoid) against ground truth, per flight and pooled;
 //! text, JSON, Markdown and SVG figures.
 
-use crate::cli::replay::estimate_rows;
+use crate::cli::replay::estimate_row;
 use crate::config::Config;
+use crate::estimator::consistency::Monitor;
 use crate::estimator::fused::{Outcome, Solver};
 use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
-use crate::flightlog::read_log;
+use crate::flightlog::open_log;
 use crate::gp::load::pipeline_with_model;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
@@ -82,13 +83,23 @@ impl FusionCounts {
     }
 }
 
-/// Evaluates one log, and counts the fused solve's outcomes.
-pub fn evaluate_log(pipe: &Pipeline, path: &Path) -> Result<(FlightEval, FusionCounts)> {
-    let rows = read_log(path)?;
-    let est = estimate_rows(pipe, &rows);
-    let mut fe = FlightEval::default();
+/// Evaluates one log, streaming its rows: what is kept per row is its error and NEES
+/// (16 bytes, 32 with a GP), and with `trace` (for `--plot`) its point of the figures;
+/// and counts the fused solve's outcomes.
+pub fn evaluate_log(
+    pipe: &Pipeline,
+    path: &Path,
+    trace: bool,
+) -> Result<(FlightEval, FusionCounts)> {
+    let mut monitor = Monitor::new(pipe.params.monitor);
+    let mut fe = FlightEval {
+        keep_trace: trace,
+        ..FlightEval::default()
+    };
     let mut fc = FusionCounts::default();
-    for (row, e) in rows.iter().zip(&est) {
+    for row in open_log(path)? {
+        let row = row?;
+        let e = estimate_row(&mut monitor, pipe, &row);
         fe.record(row.t_s, row.gt_m, e.as_ref().map_err(|r| *r));
         if let Ok(e) = e {
             fc.record(e.fusion);
@@ -206,7 +217,7 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
     let mut flights = Vec::with_capacity(args.logs.len());
     let mut fusion = FusionCounts::default();
     for path in &args.logs {
-        let (fe, fc) = evaluate_log(pipe, path)?;
+        let (fe, fc) = evaluate_log(pipe, path, args.plot.is_some())?;
         fusion.add(&fc);
         flights.push((path.display().to_string(), fe));
     }

@@ -36,6 +36,7 @@ use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::fused::tension_angle;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
+use crate::estimator::plausibility::{self, Track};
 use nalgebra::{Matrix3, Vector3};
 
 /// Shortest interval between estimates the motion check compares (s).
@@ -72,6 +73,8 @@ pub struct Monitor {
     latched: [Option<Latched>; 4],
     /// The chord azimuth's filter (`azimuth.rs`), run before the pipeline.
     blend: AzimuthBlend,
+    /// The plausibility jump gate's track (`plausibility.rs`), run before the checks.
+    track: Track,
 }
 
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
@@ -91,6 +94,7 @@ impl Monitor {
             prev: None,
             latched: [None; 4],
             blend: AzimuthBlend::default(),
+            track: Track::new(),
         }
     }
 
@@ -222,6 +226,10 @@ impl Monitor {
             e.sensor_cov_m2 += add;
             e.covariance_ned_m2 = pp.frame.covariance_to_ned(&e.covariance_m2);
         }
+        // Physically impossible estimates and jumps off the track never reach the checks.
+        let limits = &pipe.params.plausibility;
+        plausibility::check_static(s, &e, limits)?;
+        self.track.gate(&e, limits)?;
         let v = self.check(s, &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });
@@ -231,7 +239,9 @@ impl Monitor {
             e.covariance_m2 += v.inflate_m2;
             e.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&e.covariance_m2);
             e.checks = v.reasons;
+            plausibility::check_estimate(&e, limits)?;
         }
+        self.track.accept(&e);
         Ok(e)
     }
 }
@@ -354,8 +364,12 @@ mod tests {
     fn a_jump_no_drone_can_make_is_covered() {
         let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
         est.estimate(&consistent(0.0, 0.7, 3.0, 3.5)).unwrap();
-        // 1 m farther out in 20 ms (50 m/s).
-        let e = est.estimate(&consistent(0.02, 0.7, 4.0, 3.5)).unwrap();
+        // 1 m farther out in 20 ms (50 m/s): held back by the plausibility jump gate.
+        let r = est.estimate(&consistent(0.02, 0.7, 4.0, 3.5)).unwrap_err();
+        assert_eq!(r.reason(), "held_jump");
+        // 0.35 m in 20 ms: within the gate's 3σ of the whole covariance, beyond the
+        // motion check's 3σ of the sensor noise alone.
+        let e = est.estimate(&consistent(0.02, 0.7, 3.35, 3.5)).unwrap();
         assert!(e.checks.contains(Check::Motion), "{:?}", e.checks);
         // A slow move is not.
         let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));

@@ -16,3 +16,4 @@ pub mod consistency;
 pub mod frames;
 pub mod fused;
 pub mod pipeline;
+pub mod plausibility;

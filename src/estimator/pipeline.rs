@@ -8,7 +8,7 @@ use crate::estimator::azimuth::AzimuthParams;
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
-use crate::estimator::checks::{Check, Checks, MonitorParams};
+use crate::estimator::checks::{Check, Checks, Implausible, MonitorParams, PlausibilityParams};
 use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
 use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -81,6 +81,9 @@ pub enum Rejection {
         /// Threshold.
         max: f64,
     },
+    /// Physically implausible, or off the recent track (`plausibility.rs`).
+    #[error("implausible: {0}")]
+    Implausible(#[from] Implausible),
     /// The consistency monitor held the estimate back (`consistency.rs`).
     #[error("held back by the consistency monitor: {}", check.as_str())]
     Held {
@@ -99,6 +102,7 @@ impl Rejection {
             Rejection::BadAttitude => "bad_attitude",
             Rejection::Slack { .. } => "slack",
             Rejection::NonPlanar { .. } => "non_planar",
+            Rejection::Implausible(i) => i.reason(),
             Rejection::Held { check } => match check {
                 Check::Tension => "held_tension",
                 Check::OverTension => "held_over_tension",
@@ -201,7 +205,7 @@ pub struct PipelineParams {
     pub model_error: ModelError,
     /// Base frame placement in local NED.
     pub frame: BaseFrame,
-    /// The consistency monitor's thresholds (run by `consistency::Estimator`, not here).
+    /// The consistency monitor's thresholds (run by `consistency::Monitor`, not here).
     pub monitor: MonitorParams,
     /// The chord azimuth's blend of both tether ends (run with the monitor, not here).
     pub azimuth: AzimuthParams,
@@ -210,6 +214,8 @@ pub struct PipelineParams {
     /// Attitude of the base sensor frame against gravity (`[frame] base_roll_deg`,
     /// `base_pitch_deg`): the base angles are levelled before anything else.
     pub base_attitude: BaseAttitude,
+    /// Physical plausibility limits (run by `consistency::Monitor` too).
+    pub plausibility: PlausibilityParams,
 }
 
 impl PipelineParams {
