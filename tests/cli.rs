@@ -190,6 +190,49 @@ fn evaluate_reports_known_error_and_skips_rows_without_truth() {
     );
 }
 
+/// A real flight without motion capture: evaluate says there is no truth and fails
+/// (it used to print RMSE 0.0000 and exit 0); replay of the same log still works.
+#[test]
+fn evaluate_without_ground_truth_says_so_and_fails() {
+    let dir = scratch("evaluate-no-gt");
+    let (a, b) = (dir.join("with.csv"), dir.join("none.csv"));
+    write_offset_log(&a, 20, [0.0, 0.0, 0.05]);
+    let text = std::fs::read_to_string(&a).unwrap();
+    // The same rows with every ground-truth cell empty.
+    let bare: String = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            let mut cells: Vec<&str> = l.split(',').collect();
+            if i > 0 {
+                let n = cells.len();
+                for c in &mut cells[n - 3..] {
+                    *c = "";
+                }
+            }
+            cells.join(",") + "\n"
+        })
+        .collect();
+    std::fs::write(&b, bare).unwrap();
+    for args in [
+        vec!["evaluate", b.to_str().unwrap()],
+        vec!["evaluate", a.to_str().unwrap(), b.to_str().unwrap(), "--json"],
+    ] {
+        let o = run(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        assert!(stdout(&o).is_empty(), "{}", stdout(&o));
+        let e = stderr(&o);
+        assert!(
+            e.contains("none.csv: no ground truth") && e.contains("20 rows"),
+            "{e}"
+        );
+    }
+    let o = run(&["replay", b.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(stdout(&o).lines().count(), 21);
+    assert!(run(&["evaluate", a.to_str().unwrap()]).status.success());
+}
+
 #[test]
 fn bad_logs_fail_with_file_line_and_column() {
     let dir = scratch("bad");

@@ -40,9 +40,17 @@ pub struct EvaluateArgs {
     pub markdown: Option<PathBuf>,
 }
 
-/// Evaluates one log.
+/// Evaluates one log. A log with no ground truth in any row is an error (an RMSE over
+/// nothing is no result): `replay` gives its estimates, `merge-gt` adds motion capture.
 pub fn evaluate_log(pipe: &Pipeline, path: &Path) -> Result<FlightEval> {
     let rows = read_log(path)?;
+    if !rows.iter().any(|r| r.gt_m.is_some()) {
+        anyhow::bail!(
+            "{}: no ground truth (gt_x_m, gt_y_m, gt_z_m) in any of its {} rows: nothing to evaluate against (`tetherloc replay` gives the estimates; `tetherloc merge-gt` adds motion-capture truth)",
+            path.display(),
+            rows.len()
+        );
+    }
     let est = estimate_rows(pipe, &rows);
     let mut fe = FlightEval::default();
     for (row, e) in rows.iter().zip(&est) {
