@@ -413,6 +413,11 @@ impl<W: Write> LogWriter<W> {
         self.out.write_all(l.as_bytes())
     }
 
+    /// The inner writer.
+    pub fn get_ref(&self) -> &W {
+        &self.out
+    }
+
     /// Flushes and returns the inner writer.
     pub fn finish(mut self) -> std::io::Result<W> {
         self.out.flush()?;

@@ -216,7 +216,12 @@ fn evaluate_without_ground_truth_says_so_and_fails() {
     std::fs::write(&b, bare).unwrap();
     for args in [
         vec!["evaluate", b.to_str().unwrap()],
-        vec!["evaluate", a.to_str().unwrap(), b.to_str().unwrap(), "--json"],
+        vec![
+            "evaluate",
+            a.to_str().unwrap(),
+            b.to_str().unwrap(),
+            "--json",
+        ],
     ] {
         let o = run(&args);
         assert_eq!(o.status.code(), Some(1), "{args:?}");

@@ -4,11 +4,15 @@
 //! one the daemon would send: grown by the consistency monitor where it fired.
 
 use crate::config::Config;
+use crate::daemon::runtime::Output;
+use crate::daemon::sinks::{format_json, format_text};
 use crate::estimator::consistency::Monitor;
+use crate::estimator::frames::BaseFrame;
 use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{read_log, LogRow};
-use crate::gp::load::pipeline_with_model;
+use crate::gp::load::{pipeline_and_use, GpUse};
 use anyhow::{Context, Result};
+use nalgebra::Vector3;
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::PathBuf;
@@ -28,6 +32,22 @@ pub struct ReplayArgs {
     /// trained at another gravity is refused (catenary-only).
     #[arg(long)]
     pub gravity: Option<f64>,
+    /// `csv`: one base-frame row per sample; `text`, `json`: the daemon's dry-run line
+    /// (local NED) per estimate, as `tetherloc run --dry-run` prints it.
+    #[arg(long, value_enum, default_value_t)]
+    pub format: ReplayFormat,
+}
+
+/// What `replay` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ReplayFormat {
+    /// One CSV row per sample, base frame.
+    #[default]
+    Csv,
+    /// The daemon's text line per estimate.
+    Text,
+    /// The daemon's JSON line per estimate.
+    Json,
 }
 
 /// Header of replay's output.
@@ -86,28 +106,66 @@ pub fn write_replay(
     Ok(())
 }
 
-/// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
-pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
-    let pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
-    replay(args, &pipe, stdout)
+/// Writes the daemon's dry-run line (NED, [`format_text`] or [`format_json`]) for every
+/// estimate, the truth taken from the log's ground truth as the daemon takes it.
+pub fn write_daemon_lines(
+    rows: &[LogRow],
+    est: &[Result<Estimate, &'static str>],
+    frame: &BaseFrame,
+    gp: GpUse,
+    json: bool,
+    out: &mut dyn Write,
+) -> Result<()> {
+    for (row, e) in rows.iter().zip(est) {
+        let Ok(estimate) = e else { continue };
+        let o = Output {
+            estimate: *estimate,
+            truth_ned_m: row.gt_m.map(|g| frame.point_to_ned(&Vector3::from(g))),
+            gp,
+        };
+        let line = if json {
+            format_json(&o)
+        } else {
+            format_text(&o)
+        };
+        writeln!(out, "{line}")?;
+    }
+    Ok(())
 }
 
-/// Replays `args.log` through `pipe`.
-pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Result<()> {
+/// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
+pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
+    let (pipe, gp) = pipeline_and_use(cfg, args.model.as_deref(), args.gravity)?;
+    replay(args, &pipe, gp, stdout)
+}
+
+/// Replays `args.log` through `pipe` (`gp`: whether its GP is used, for the daemon lines).
+pub fn replay(args: &ReplayArgs, pipe: &Pipeline, gp: GpUse, stdout: &mut dyn Write) -> Result<()> {
     let rows = read_log(&args.log)?;
     let est = estimate_rows(pipe, &rows);
+    let write = |w: &mut dyn Write| match args.format {
+        ReplayFormat::Csv => write_replay(&rows, &est, w),
+        f => write_daemon_lines(
+            &rows,
+            &est,
+            &pipe.params.frame,
+            gp,
+            f == ReplayFormat::Json,
+            w,
+        ),
+    };
     match &args.output {
         Some(path) => {
             let f = std::fs::File::create(path)
                 .with_context(|| format!("cannot create {}", path.display()))?;
             let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
-            write_replay(&rows, &est, &mut w)?;
+            write(&mut w)?;
             w.flush()
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
         None => {
             let mut w = std::io::BufWriter::new(stdout);
-            write_replay(&rows, &est, &mut w)?;
+            write(&mut w)?;
             w.flush()?;
         }
     }

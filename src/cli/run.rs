@@ -8,6 +8,7 @@ use crate::config::Config;
 use crate::daemon;
 use crate::daemon::mavlink::LinkParams;
 use crate::daemon::plan::{Plan, Sink, Source};
+use crate::daemon::recorder::RecordSpec;
 use crate::daemon::runtime::{DaemonError, RunSummary};
 use crate::daemon::sinks::Format;
 use crate::daemon::sources::{Outage, RowPacing};
@@ -66,6 +67,16 @@ pub struct RunArgs {
     /// Also write every estimate (with the truth, when known) as one JSON line to FILE.
     #[arg(long, value_name = "FILE")]
     pub trace: Option<PathBuf>,
+    /// Record every sample the estimator runs (any source) as a flight log (format v1):
+    /// `replay` of it reproduces the estimates bit for bit.
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// Size of one recording file (MB, 1..=100000); the next goes to FILE-2, FILE-3, ….
+    #[arg(long, default_value_t = 256, value_name = "MB", requires = "record")]
+    pub record_max_mb: u64,
+    /// Most recording files; then recording stops (the estimates go on) (1..=10000).
+    #[arg(long, default_value_t = 16, value_name = "N", requires = "record")]
+    pub record_max_files: u32,
     /// The SITL link's tether simulator (set by `tetherloc sitl`, not a `run` option).
     #[arg(skip)]
     pub sitl: Option<SitlOptions>,
@@ -140,10 +151,33 @@ impl RunArgs {
         } else {
             Sink::Mavlink(link)
         };
+        let record = match &self.record {
+            Some(path) => {
+                if !(1..=100_000).contains(&self.record_max_mb) {
+                    return Err(DaemonError::Usage(format!(
+                        "--record-max-mb must be 1..=100000, got {}",
+                        self.record_max_mb
+                    )));
+                }
+                if !(1..=10_000).contains(&self.record_max_files) {
+                    return Err(DaemonError::Usage(format!(
+                        "--record-max-files must be 1..=10000, got {}",
+                        self.record_max_files
+                    )));
+                }
+                Some(RecordSpec {
+                    path: path.clone(),
+                    max_bytes: self.record_max_mb * 1_000_000,
+                    max_files: self.record_max_files,
+                })
+            }
+            None => None,
+        };
         Ok(Plan {
             source,
             sink,
             trace: self.trace.clone(),
+            record,
             gravity_mps2,
         })
     }

@@ -226,6 +226,13 @@ pub struct RawAdc {
     pub gimbal_a: RawAxis,
     /// Drone gimbal angle b.
     pub gimbal_b: RawAxis,
+    /// 7-bit I²C address of a second ADS1115 carrying the base angles; 0 = the base
+    /// angles, when mapped, are on spare channels of the first.
+    pub base_address: u8,
+    /// Base azimuth potentiometer, when the base angles are read by an ADS1115.
+    pub alpha_o: Option<RawAxis>,
+    /// Base elevation potentiometer (with `alpha_o`).
+    pub beta_o: Option<RawAxis>,
 }
 
 impl Default for RawAdc {
@@ -237,6 +244,9 @@ impl Default for RawAdc {
             rate_sps: 860,
             gimbal_a: RawAxis::pot(Some(0)),
             gimbal_b: RawAxis::pot(Some(1)),
+            base_address: 0,
+            alpha_o: None,
+            beta_o: None,
         }
     }
 }
@@ -329,6 +339,9 @@ pub struct AdcConfig {
     pub rate_sps: u32,
     /// Channel and calibration per mapped axis.
     pub scan: crate::sensors::adc::AdcScan,
+    /// The second ADS1115 the base axes (`alpha_o`, `beta_o`) are read from; `None` =
+    /// the same device.
+    pub base_address: Option<u8>,
 }
 
 /// The raw sections [`DaemonConfig::from_raw`] validates together.
@@ -652,11 +665,45 @@ impl DaemonConfig {
             .map_err(|e| v.invalid("adc.full_scale_v", e.to_string()))?;
         crate::sensors::adc::config_word(0, 4.096, a.rate_sps)
             .map_err(|e| v.invalid("adc.rate_sps", e.to_string()))?;
+        let base_address = match a.base_address {
+            0 => None,
+            b if !I2C_ADDRESSES.contains(&b) => return Err(v.invalid(
+                "adc.base_address",
+                format!(
+                    "must be 0 (same device) or a 7-bit I²C address 0x03..=0x77 (3..=119), got {b}"
+                ),
+            )),
+            b => Some(b),
+        };
+        let base_axes = match (&a.alpha_o, &a.beta_o) {
+            (Some(al), Some(be)) => {
+                vec![("adc.alpha_o", "alpha_o", al), ("adc.beta_o", "beta_o", be)]
+            }
+            (None, None) if base_address.is_some() => {
+                return Err(v.invalid(
+                    "adc.base_address",
+                    "is set but [adc.alpha_o] and [adc.beta_o] are not",
+                ))
+            }
+            (None, None) => vec![],
+            (Some(_), None) => {
+                return Err(v.invalid("adc.beta_o", "is required with [adc.alpha_o]"))
+            }
+            (None, Some(_)) => {
+                return Err(v.invalid("adc.alpha_o", "is required with [adc.beta_o]"))
+            }
+        };
+        let separate = base_address.is_some_and(|b| b != a.address);
         let mut axes = Vec::new();
+        // (channel, on the second device) of every mapped axis: a channel is used once per device.
+        let mut used: Vec<(u8, bool)> = Vec::new();
         for (key, name, ax) in [
             ("adc.gimbal_a", "gimbal_a", &a.gimbal_a),
             ("adc.gimbal_b", "gimbal_b", &a.gimbal_b),
-        ] {
+        ]
+        .into_iter()
+        .chain(base_axes)
+        {
             let cal = axis(v, key, name, ax)?;
             let ch = ax
                 .channel
@@ -667,12 +714,14 @@ impl DaemonConfig {
                     format!("must be 0..=3, got {ch}"),
                 ));
             }
-            if axes.iter().any(|(c, _)| *c == ch) {
+            let on_second = separate && (name == "alpha_o" || name == "beta_o");
+            if used.contains(&(ch, on_second)) {
                 return Err(v.invalid(
                     &format!("{key}.channel"),
                     format!("channel {ch} is used twice"),
                 ));
             }
+            used.push((ch, on_second));
             axes.push((ch, cal));
         }
         Ok(DaemonConfig {
@@ -731,6 +780,7 @@ impl DaemonConfig {
                 full_scale_v: a.full_scale_v,
                 rate_sps: a.rate_sps,
                 scan: crate::sensors::adc::AdcScan { axes },
+                base_address,
             },
         })
     }

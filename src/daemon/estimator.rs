@@ -5,10 +5,12 @@
 //! [`Liveness`] and the periodic status line, and ends when the last input sender is gone.
 
 use crate::daemon::notify::Notifier;
+use crate::daemon::recorder;
 use crate::daemon::runtime::{Clock, Delivery, Input, Liveness, Output};
 use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
 use crate::estimator::consistency::Monitor;
 use crate::estimator::pipeline::Pipeline;
+use crate::flightlog::LogRow;
 use crate::gp::load::GpUse;
 use nalgebra::Vector3;
 use std::sync::atomic::Ordering;
@@ -34,6 +36,8 @@ pub struct EstimatorParams {
     pub live: Arc<Liveness>,
     /// Whether a full sink queue makes the task wait or drop (chosen by the source).
     pub delivery: Delivery,
+    /// `--record`: every sample run, as a log row, to the recorder (same delivery).
+    pub record: Option<mpsc::Sender<LogRow>>,
 }
 
 /// Runs until every input sender is gone; returns the counters.
@@ -52,6 +56,7 @@ pub async fn estimator(
         notifier,
         live,
         delivery,
+        mut record,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -111,7 +116,25 @@ pub async fn estimator(
                 } => (sample, truth_base_m),
             },
         };
-        match monitor.estimate(&pipe, &sample) {
+        let result = monitor.estimate(&pipe, &sample);
+        if let Some(tx) = &record {
+            let row = recorder::record_row(&sample, result.as_ref().ok(), truth);
+            let sent = match delivery {
+                Delivery::Wait => tx.send(row).await.map_err(|_| true),
+                Delivery::DropWhenFull => tx
+                    .try_send(row)
+                    .map_err(|e| matches!(e, mpsc::error::TrySendError::Closed(_))),
+            };
+            match sent {
+                Ok(()) => {}
+                // The recorder is gone (it only ends with its queue): stop recording.
+                Err(true) => record = None,
+                Err(false) => {
+                    counters.bump(Counter::RecordQueueFull);
+                }
+            }
+        }
+        match result {
             Ok(estimate) => {
                 counters.bump(Counter::Estimates);
                 for check in estimate.checks.iter() {

@@ -22,6 +22,7 @@ pub mod i2c;
 pub mod mavlink;
 pub mod notify;
 pub mod plan;
+pub mod recorder;
 pub mod runtime;
 pub mod sinks;
 pub mod sources;
@@ -153,6 +154,7 @@ struct SourceTasks {
 
 fn spawn_source(
     opened: Opened,
+    i2c: Arc<dyn sources::I2cOpener>,
     clock: Clock,
     tx: &mpsc::Sender<Input>,
     sd: &ShutdownRx,
@@ -185,7 +187,7 @@ fn spawn_source(
             SourceTasks {
                 hardware: vec![
                     tokio::spawn(sources::run_tms(tms, udp, log_interval_s, clock, tx, sd)),
-                    tokio::spawn(sources::run_adc(adc, log_interval_s, clock, tx2, sd2)),
+                    tokio::spawn(sources::run_adc(adc, i2c, log_interval_s, clock, tx2, sd2)),
                 ],
                 ..SourceTasks::default()
             }
@@ -199,6 +201,16 @@ pub async fn start(
     cfg: Config,
     plan: Plan,
     out: Box<dyn Write + Send>,
+) -> Result<Running, DaemonError> {
+    start_with(cfg, plan, out, Arc::new(sources::LinuxI2c)).await
+}
+
+/// [`start`] with the ADS1115s opened by `i2c` (simulated devices in the tests).
+pub async fn start_with(
+    cfg: Config,
+    plan: Plan,
+    out: Box<dyn Write + Send>,
+    i2c: Arc<dyn sources::I2cOpener>,
 ) -> Result<Running, DaemonError> {
     let (pipe, gp) =
         crate::gp::load::pipeline_and_use(&cfg, None, plan.gravity_mps2).map_err(|e| {
@@ -256,8 +268,23 @@ pub async fn start(
     let (in_tx, in_rx) = mpsc::channel::<Input>(1024);
     let (out_tx, tee_rx) = mpsc::channel::<Output>(256);
     let (tee_tx, out_rx) = mpsc::channel::<Output>(256);
+    let recorder = match &plan.record {
+        Some(r) => {
+            let io = |source| DaemonError::Io {
+                context: format!("--record {}", r.path.display()),
+                source,
+            };
+            let files = recorder::DiskFiles::create(&r.path).map_err(io)?;
+            Some(recorder::spawn(Box::new(files), r.max_bytes, r.max_files).map_err(io)?)
+        }
+        None => None,
+    };
+    let (record_tx, record_done) = match recorder {
+        Some(r) => (Some(r.tx), Some(r.done)),
+        None => (None, None),
+    };
     let tee_task = tokio::spawn(sinks::tee(tee_rx, tee_tx, trace));
-    let source = spawn_source(opened, clock, &in_tx, &sd_rx);
+    let source = spawn_source(opened, i2c, clock, &in_tx, &sd_rx);
     let est = tokio::spawn(estimator::estimator(
         EstimatorParams {
             pipe,
@@ -272,6 +299,7 @@ pub async fn start(
             notifier: notifier.enabled().then(|| notifier.clone()),
             live: live.clone(),
             delivery,
+            record: record_tx,
         },
         in_rx,
         out_tx,
@@ -314,6 +342,7 @@ pub async fn start(
         finite: source.finite,
         hardware: source.hardware,
         estimator: est,
+        recorder: record_done,
         tee: tee_task,
         listener,
         sink,
@@ -365,6 +394,8 @@ struct Tasks {
     hardware: Vec<JoinHandle<()>>,
     /// The estimator.
     estimator: JoinHandle<Counters>,
+    /// `--record`: the writer thread's counters, once it has written everything.
+    recorder: Option<tokio::sync::oneshot::Receiver<Counters>>,
     /// The truth statistics and trace writer.
     tee: JoinHandle<(Counters, TruthStats)>,
     /// The attitude-only link of a dry run on the real sensors.
@@ -397,6 +428,15 @@ async fn supervise(
     }
     let c = join_task("estimator", tasks.estimator, &mut counters).await;
     counters.merge(&c);
+    if let Some(r) = tasks.recorder {
+        match r.await {
+            Ok(c) => counters.merge(&c),
+            Err(_) => {
+                tracing::error!("recorder thread failed");
+                counters.bump(crate::estimator::assembly::Counter::TaskFailed);
+            }
+        }
+    }
     let (c, truth) = join_task("trace/truth tee", tasks.tee, &mut counters).await;
     counters.merge(&c);
     if let Some(l) = tasks.listener {

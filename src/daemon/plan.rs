@@ -6,6 +6,7 @@
 
 use crate::config::daemon::{AdcConfig, DaemonConfig, TmsConfig};
 use crate::daemon::mavlink::LinkParams;
+use crate::daemon::recorder::RecordSpec;
 use crate::daemon::runtime::{DaemonError, Delivery};
 use crate::daemon::sinks::Format;
 use crate::daemon::sources::RowPacing;
@@ -22,6 +23,8 @@ pub struct Plan {
     pub sink: Sink,
     /// `--trace`: also write every estimate (with the truth) as one JSON line here.
     pub trace: Option<PathBuf>,
+    /// `--record`: write every sample the estimator ran as a flight log.
+    pub record: Option<RecordSpec>,
     /// The planet the GP model must have been trained for (m/s²): the simulated tether's
     /// gravity with a simulator source, else `None` (`[gp] gravity_mps2`).
     pub gravity_mps2: Option<f64>,

@@ -407,8 +407,9 @@ fn tokio_serial_open(
 pub trait AdcWorld {
     /// The opened device.
     type Bus: I2cBus;
-    /// Opens the device.
-    fn open(&mut self) -> std::io::Result<Self::Bus>;
+    /// Opens the device at 7-bit `address` (the gimbal's `[adc] address`, or the base
+    /// angles' `base_address` when they are on a second ADS1115).
+    fn open(&mut self, address: u8) -> std::io::Result<Self::Bus>;
     /// Sleeps (blocking).
     fn sleep(&mut self, d: Duration);
     /// The daemon clock (s).
@@ -435,11 +436,12 @@ fn pause<W: AdcWorld>(w: &mut W, d: Duration) {
 }
 
 /// The ADC scan loop until shutdown: each scan of the mapped channels becomes a gimbal
-/// reading stamped at the scan's midpoint. A device that fails to open or to convert is
-/// counted (`adc_io_error`), reopened after an exponential back-off ([`device_backoff`])
-/// and logged at most once per `log_interval_s`.
+/// reading (and a base-angle reading when `[adc.alpha_o]`, `[adc.beta_o]` are mapped,
+/// on spare channels or a second ADS1115) stamped at the scan's midpoint. A device that
+/// fails to open or to convert is counted (`adc_io_error`), reopened after an
+/// exponential back-off ([`device_backoff`]) and logged at most once per `log_interval_s`.
 pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
-    let mut dev: Option<W::Bus> = None;
+    let mut dev = Devices::<W::Bus>::default();
     let mut counts = vec![0i16; cfg.scan.axes.len()];
     let mut backoff = device_backoff();
     let mut log = RateLimiter::new(log_interval_s);
@@ -447,7 +449,7 @@ pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
         let t0 = match scan_once(cfg, &mut dev, &mut counts, w) {
             Ok(t0) => t0,
             Err(e) => {
-                dev = None;
+                dev = Devices::default();
                 let wait = backoff.next_delay();
                 if let Some(n) = log.check(Counter::AdcIoError, w.now_s()) {
                     tracing::warn!(
@@ -464,7 +466,12 @@ pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
         };
         backoff.reset();
         let t_s = 0.5 * (t0 + w.now_s());
-        let input = match cfg.scan.calibrate(&counts) {
+        let angles = cfg.scan.calibrate(&counts);
+        let base = match angles {
+            Ok(a) => a.alpha_o_rad.zip(a.beta_o_rad),
+            Err(_) => None,
+        };
+        let input = match angles {
             Ok(a) => match (a.gimbal_a_rad, a.gimbal_b_rad) {
                 (Some(a_rad), Some(b_rad)) => Input::Reading(Reading::Gimbal {
                     t_s,
@@ -474,27 +481,68 @@ pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
             },
             Err(_) => Input::Bad(Counter::AdcOutOfRange),
         };
+        if let Some((alpha_o_rad, beta_o_rad)) = base {
+            let r = Reading::Base {
+                t_s,
+                alpha_o_rad,
+                beta_o_rad,
+            };
+            if !w.send(Input::Reading(r)) {
+                return;
+            }
+        }
         if !w.send(input) {
             return;
         }
     }
 }
 
+/// The open devices of a scan: the gimbal's ADS1115, and a second one for the base
+/// angles when they are on another address.
+struct Devices<B> {
+    /// `[adc] address`.
+    main: Option<B>,
+    /// `[adc] base_address`, when it differs.
+    base: Option<B>,
+}
+
+impl<B> Default for Devices<B> {
+    fn default() -> Self {
+        Self {
+            main: None,
+            base: None,
+        }
+    }
+}
+
+/// Whether an axis is a base angle (read from `base_address` when that is set).
+fn is_base_axis(axis: &str) -> bool {
+    matches!(axis, "alpha_o" | "beta_o")
+}
+
 /// One scan of the mapped channels into `counts`, opening the device first when `dev` is
 /// `None`: its start time (s), or the error of the open or of any conversion.
 fn scan_once<W: AdcWorld>(
     cfg: &AdcConfig,
-    dev: &mut Option<W::Bus>,
+    dev: &mut Devices<W::Bus>,
     counts: &mut [i16],
     w: &mut W,
 ) -> std::io::Result<f64> {
-    let d = match dev {
-        Some(d) => d,
-        None => dev.insert(w.open()?),
-    };
+    if dev.main.is_none() {
+        dev.main = Some(w.open(cfg.address)?);
+    }
+    let second = cfg.base_address.filter(|a| *a != cfg.address);
+    if let (Some(a), None) = (second, &dev.base) {
+        dev.base = Some(w.open(a)?);
+    }
     let t0 = w.now_s();
     let mut failed = None;
-    for (i, (ch, _)) in cfg.scan.axes.iter().enumerate() {
+    for (i, (ch, cal)) in cfg.scan.axes.iter().enumerate() {
+        let d = match (&mut dev.main, &mut dev.base) {
+            (_, Some(b)) if is_base_axis(cal.axis) => b,
+            (Some(m), _) => m,
+            (None, _) => continue,
+        };
         let mut sleep = |t| w.sleep(t);
         match read_channel(d, *ch, cfg.full_scale_v, cfg.rate_sps, &mut sleep) {
             Ok(c) => counts[i] = c,
@@ -504,10 +552,28 @@ fn scan_once<W: AdcWorld>(
     failed.map_or(Ok(t0), Err)
 }
 
-/// The daemon's ADC world: the i2c-dev device, the thread's sleep, the daemon clock.
+/// Opens the I²C devices the ADC scan reads: Linux i2c-dev in the daemon
+/// ([`LinuxI2c`]), simulated ADS1115s in the tests (`crate::sim::devices`).
+pub trait I2cOpener: Send + Sync {
+    /// Opens the device at `path`, bound to the 7-bit `address`.
+    fn open(&self, path: &std::path::Path, address: u8) -> std::io::Result<Box<dyn I2cBus + Send>>;
+}
+
+/// The real bus: [`I2cDev`].
+pub struct LinuxI2c;
+
+impl I2cOpener for LinuxI2c {
+    fn open(&self, path: &std::path::Path, address: u8) -> std::io::Result<Box<dyn I2cBus + Send>> {
+        Ok(Box::new(I2cDev::open(path, address)?))
+    }
+}
+
+/// The daemon's ADC world: the opened I²C device, the thread's sleep, the daemon clock.
 struct DeviceAdc {
     /// `[adc] device`, `address`.
     cfg: AdcConfig,
+    /// Opens the device.
+    opener: std::sync::Arc<dyn I2cOpener>,
     /// The daemon clock.
     clock: Clock,
     /// The estimator's channel.
@@ -517,9 +583,9 @@ struct DeviceAdc {
 }
 
 impl AdcWorld for DeviceAdc {
-    type Bus = I2cDev;
-    fn open(&mut self) -> std::io::Result<I2cDev> {
-        I2cDev::open(&self.cfg.device, self.cfg.address)
+    type Bus = Box<dyn I2cBus + Send>;
+    fn open(&mut self, address: u8) -> std::io::Result<Self::Bus> {
+        self.opener.open(&self.cfg.device, address)
     }
     fn sleep(&mut self, d: Duration) {
         std::thread::sleep(d);
@@ -538,6 +604,7 @@ impl AdcWorld for DeviceAdc {
 /// Runs the ADC scan loop ([`scan_adc`]) on a blocking thread until shutdown.
 pub async fn run_adc(
     cfg: AdcConfig,
+    opener: std::sync::Arc<dyn I2cOpener>,
     log_interval_s: f64,
     clock: Clock,
     tx: mpsc::Sender<Input>,
@@ -548,6 +615,7 @@ pub async fn run_adc(
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
     let mut world = DeviceAdc {
         cfg: cfg.clone(),
+        opener,
         clock,
         tx,
         shutdown,
@@ -671,7 +739,7 @@ mod tests {
 
     impl AdcWorld for FailingBus {
         type Bus = Broken;
-        fn open(&mut self) -> std::io::Result<Broken> {
+        fn open(&mut self, _address: u8) -> std::io::Result<Broken> {
             self.opens += 1;
             Ok(Broken)
         }

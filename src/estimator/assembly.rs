@@ -335,6 +335,15 @@ counters! {
     TmsOversized = "tms_oversized",
     /// TMS: the serial port failed to open or read (retried with back-off).
     TmsIoError = "tms_io_error",
+    // Recording, base angles on the ADC (issue 13).
+    /// `--record`: samples written to the recording.
+    Recorded = "recorded",
+    /// `--record`: a write failed; recording stopped, the estimates went on.
+    RecordError = "record_error",
+    /// `--record`: the last file allowed was full; recording stopped.
+    RecordFull = "record_full",
+    /// `--record`: a sample dropped because the recorder's queue was full (live sources).
+    RecordQueueFull = "record_queue_full",
 }
 
 /// Counters sort by name, so summaries list them alphabetically.

@@ -111,6 +111,15 @@ pub trait I2cBus {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<()>;
 }
 
+impl<B: I2cBus + ?Sized> I2cBus for Box<B> {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        (**self).write(bytes)
+    }
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<()> {
+        (**self).read(buf)
+    }
+}
+
 /// Reads one channel: start the conversion, wait, read the result.
 pub fn read_channel(
     bus: &mut dyn I2cBus,

@@ -19,6 +19,7 @@
 //! sensor samples at [`SimConfig::sample_rate_hz`]; the winch controller runs at
 //! [`SimConfig::control_rate_hz`] on the tension sensor's reading.
 
+pub mod devices;
 pub mod drone;
 pub mod sensors;
 pub mod sitl;
