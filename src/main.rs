@@ -38,6 +38,8 @@ enum Command {
     Evaluate(cli::evaluate::EvaluateArgs),
     /// Train the residual GP on flight logs with ground truth.
     Train(cli::train::TrainArgs),
+    /// Add motion-capture ground truth to a flight log (clock offset estimated).
+    MergeGt(cli::merge_gt::MergeGtArgs),
     /// Simulate a tethered flight, or the paper's campaign.
     Sim(cli::sim::SimArgs),
     /// Time a part against a baseline measured in the same run
@@ -77,6 +79,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Replay(a) => cli::replay::run(a, &cfg, &mut out),
         Command::Evaluate(a) => cli::evaluate::run(a, &cfg, &mut out),
         Command::Train(a) => cli::train::run(a, &cfg, &mut out),
+        Command::MergeGt(a) => cli::merge_gt::run(a, &cfg, &mut out),
         Command::Sim(a) => cli::sim::run(a, &cfg.sim, &mut out),
         Command::Bench(a) => cli::bench::run(a, &cfg, &mut out),
     }

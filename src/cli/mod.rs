@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod evaluate;
+pub mod merge_gt;
 pub mod replay;
 pub mod run;
 pub mod sim;

@@ -101,6 +101,53 @@ pub struct SimArgs {
     /// Write the paper's campaign into DIR/train/*.csv and DIR/test/*.csv instead.
     #[arg(long, value_name = "DIR", conflicts_with = "output")]
     pub campaign: Option<PathBuf>,
+    /// Also write the flight as a motion-capture system would record it (a simulated
+    /// mocap CSV for `tetherloc merge-gt`): the drone's pose in the mocap frame below.
+    #[arg(long, value_name = "FILE", conflicts_with = "campaign")]
+    pub mocap: Option<PathBuf>,
+    /// The mocap clock runs this far ahead of the flight's (s).
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "S",
+        allow_hyphen_values = true
+    )]
+    pub mocap_clock_offset: f64,
+    /// The base frame's origin in the mocap frame (m).
+    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_hyphen_values = true,
+          default_values_t = [0.0, 0.0, 0.0])]
+    pub mocap_base_origin: Vec<f64>,
+    /// The base frame's x axis, counter-clockwise from the mocap x axis (°).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub mocap_base_yaw_deg: f64,
+    /// The tether attachment point in the tracked body's frame (m).
+    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_hyphen_values = true,
+          default_values_t = [0.0, 0.0, 0.0])]
+    pub mocap_attach: Vec<f64>,
+}
+
+/// The simulated mocap recording of `rows`: each row with a truth and an attitude, the
+/// body placed so that its attachment point is the truth.
+fn mocap_of(rows: &[LogRow], args: &SimArgs) -> Vec<crate::sensors::mocap::MocapSample> {
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+    let v3 = |v: &[f64]| Vector3::new(v[0], v[1], v[2]);
+    let frame = crate::sensors::mocap::MocapFrame {
+        base_origin_m: v3(&args.mocap_base_origin),
+        base_yaw_rad: args.mocap_base_yaw_deg.to_radians(),
+        attach_body_m: v3(&args.mocap_attach),
+    };
+    rows.iter()
+        .filter_map(|r| {
+            let (g, q) = (r.gt_m?, r.q_wxyz?);
+            let q_base = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
+            let attitude = frame.attitude_in_mocap(&q_base);
+            Some(crate::sensors::mocap::MocapSample {
+                t_s: r.t_s + args.mocap_clock_offset,
+                position_m: frame.body_in_mocap(&Vector3::from(g), &attitude),
+                attitude,
+            })
+        })
+        .collect()
 }
 
 /// Rejects flights the simulator cannot fly sensibly.
@@ -148,11 +195,19 @@ pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
     );
     if path.as_os_str() == "-" {
         // The log itself goes to standard output; the summary to stderr.
-        write_rows(LogWriter::new(out)?, &rows).context("writing the log to standard output")?;
+        write_rows(LogWriter::new(&mut *out)?, &rows)
+            .context("writing the log to standard output")?;
         eprintln!("{summary}");
     } else {
         write_log(path, &rows)?;
         writeln!(out, "{summary}")?;
+    }
+    if let Some(m) = &args.mocap {
+        let samples = mocap_of(&rows, args);
+        let file = std::fs::File::create(m).with_context(|| format!("creating {}", m.display()))?;
+        crate::sensors::mocap::write_mocap(BufWriter::new(file), &samples)
+            .with_context(|| format!("writing {}", m.display()))?;
+        writeln!(out, "{}: {} mocap poses", m.display(), samples.len())?;
     }
     Ok(())
 }

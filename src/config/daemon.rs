@@ -667,12 +667,14 @@ impl DaemonConfig {
             .map_err(|e| v.invalid("adc.rate_sps", e.to_string()))?;
         let base_address = match a.base_address {
             0 => None,
-            b if !I2C_ADDRESSES.contains(&b) => return Err(v.invalid(
-                "adc.base_address",
-                format!(
+            b if !I2C_ADDRESSES.contains(&b) => {
+                return Err(v.invalid(
+                    "adc.base_address",
+                    format!(
                     "must be 0 (same device) or a 7-bit I²C address 0x03..=0x77 (3..=119), got {b}"
                 ),
-            )),
+                ))
+            }
             b => Some(b),
         };
         let base_axes = match (&a.alpha_o, &a.beta_o) {

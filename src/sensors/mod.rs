@@ -3,4 +3,5 @@
 
 pub mod adc;
 pub mod calib;
+pub mod mocap;
 pub mod tms;
