@@ -799,6 +799,50 @@ mod tests {
             .to_string()
     }
 
+    const POT: &str =
+        "offset_rad = -2.6\nrad_per_count = 2e-4\nmin_counts = 0.0\nmax_counts = 26400.0\n";
+
+    #[test]
+    fn base_angles_on_the_adc_spare_channels_or_a_second_device() {
+        let spare = format!("[adc.alpha_o]\nchannel = 2\n{POT}[adc.beta_o]\nchannel = 3\n{POT}");
+        let c = Config::parse(&spare, Path::new("d.toml")).unwrap();
+        let axes: Vec<(u8, &str)> = c
+            .daemon
+            .adc
+            .scan
+            .axes
+            .iter()
+            .map(|(ch, a)| (*ch, a.axis))
+            .collect();
+        assert_eq!(
+            axes,
+            [
+                (0, "gimbal_a"),
+                (1, "gimbal_b"),
+                (2, "alpha_o"),
+                (3, "beta_o")
+            ]
+        );
+        assert_eq!(c.daemon.adc.base_address, None);
+        // On the same device a channel is used once...
+        let clash = format!("[adc.alpha_o]\nchannel = 1\n{POT}[adc.beta_o]\nchannel = 3\n{POT}");
+        assert!(
+            err(&clash).contains("key `adc.alpha_o.channel`: channel 1 is used twice"),
+            "{}",
+            err(&clash)
+        );
+        // ...on a second ADS1115 the same channels are free.
+        let second = format!(
+            "[adc]\nbase_address = 73\n{}",
+            clash.replace("channel = 3", "channel = 0")
+        );
+        let c = Config::parse(&second, Path::new("d.toml")).unwrap();
+        assert_eq!(c.daemon.adc.base_address, Some(73));
+        assert!(err(&format!("[adc.alpha_o]\nchannel = 2\n{POT}")).contains("key `adc.beta_o`"));
+        assert!(err("[adc]\nbase_address = 73\n").contains("key `adc.base_address`: is set but"));
+        assert!(err("[adc]\nbase_address = 200\n").contains("key `adc.base_address`"));
+    }
+
     #[test]
     fn shipped_daemon_sections_equal_the_defaults() {
         let cfg =
