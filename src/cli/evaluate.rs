@@ -85,7 +85,9 @@ impl FusionCounts {
 
 /// Evaluates one log, streaming its rows: what is kept per row is its error and NEES
 /// (16 bytes, 32 with a GP), and with `trace` (for `--plot`) its point of the figures;
-/// and counts the fused solve's outcomes.
+/// and counts the fused solve's outcomes. A log with no ground truth in any row is an
+/// error (an RMSE over nothing is no result): `replay` gives its estimates, `merge-gt`
+/// adds motion capture.
 pub fn evaluate_log(
     pipe: &Pipeline,
     path: &Path,
@@ -97,13 +99,22 @@ pub fn evaluate_log(
         ..FlightEval::default()
     };
     let mut fc = FusionCounts::default();
+    let (mut rows, mut with_gt) = (0usize, false);
     for row in open_log(path)? {
         let row = row?;
+        rows += 1;
+        with_gt |= row.gt_m.is_some();
         let e = estimate_row(&mut monitor, pipe, &row);
         fe.record(row.t_s, row.gt_m, e.as_ref().map_err(|r| *r));
         if let Ok(e) = e {
             fc.record(e.fusion);
         }
+    }
+    if !with_gt {
+        anyhow::bail!(
+            "{}: no ground truth (gt_x_m, gt_y_m, gt_z_m) in any of its {rows} rows: nothing to evaluate against (`tetherloc replay` gives the estimates; `tetherloc merge-gt` adds motion-capture truth)",
+            path.display(),
+        );
     }
     Ok((fe, fc))
 }

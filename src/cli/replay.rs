@@ -4,12 +4,16 @@
 //! one the daemon would send: grown by the consistency monitor where it fired.
 
 use crate::config::Config;
+use crate::daemon::runtime::Output;
+use crate::daemon::sinks::{format_json, format_text};
 use crate::estimator::consistency::Monitor;
+use crate::estimator::frames::BaseFrame;
 use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::{Estimate, Pipeline};
 use crate::flightlog::{open_log, LogRow};
-use crate::gp::load::pipeline_with_model;
+use crate::gp::load::{pipeline_and_use, GpUse};
 use anyhow::{Context, Result};
+use nalgebra::Vector3;
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -33,6 +37,22 @@ pub struct ReplayArgs {
     /// form.
     #[arg(long, value_parser = ["closed_form", "fused"])]
     pub solver: Option<String>,
+    /// `csv`: one base-frame row per sample; `text`, `json`: the daemon's dry-run line
+    /// (local NED) per estimate, as `tetherloc run --dry-run` prints it.
+    #[arg(long, value_enum, default_value_t)]
+    pub format: ReplayFormat,
+}
+
+/// What `replay` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ReplayFormat {
+    /// One CSV row per sample, base frame.
+    #[default]
+    Csv,
+    /// The daemon's text line per estimate.
+    Text,
+    /// The daemon's JSON line per estimate.
+    Json,
 }
 
 /// Header of replay's output.
@@ -106,15 +126,53 @@ pub fn write_replay(
     Ok(())
 }
 
-/// Streams the log at `path` through `pipe` into `out`, one row at a time.
-fn stream_replay(path: &Path, pipe: &Pipeline, out: &mut dyn Write) -> Result<()> {
+/// The daemon's dry-run line (NED, [`format_text`] or [`format_json`]) for an estimate,
+/// the truth taken from the log's ground truth as the daemon takes it.
+fn daemon_line(row: &LogRow, e: &Estimate, frame: &BaseFrame, gp: GpUse, json: bool) -> String {
+    let o = Output {
+        estimate: *e,
+        truth_ned_m: row.gt_m.map(|g| frame.point_to_ned(&Vector3::from(g))),
+        gp,
+    };
+    if json {
+        format_json(&o)
+    } else {
+        format_text(&o)
+    }
+}
+
+/// Streams the log at `path` through `pipe` into `out`, one row at a time, in `format`
+/// (`gp`: whether its GP is used, for the daemon lines).
+fn stream_replay(
+    path: &Path,
+    pipe: &Pipeline,
+    gp: GpUse,
+    format: ReplayFormat,
+    out: &mut dyn Write,
+) -> Result<()> {
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut line = String::with_capacity(256);
-    writeln!(out, "{REPLAY_HEADER}")?;
+    if format == ReplayFormat::Csv {
+        writeln!(out, "{REPLAY_HEADER}")?;
+    }
     for row in open_log(path)? {
         let row = row?;
+        let e = estimate_row(&mut monitor, pipe, &row);
         line.clear();
-        format_row(&row, &estimate_row(&mut monitor, pipe, &row), &mut line);
+        match (format, &e) {
+            (ReplayFormat::Csv, _) => format_row(&row, &e, &mut line),
+            (_, Ok(e)) => {
+                line.push_str(&daemon_line(
+                    &row,
+                    e,
+                    &pipe.params.frame,
+                    gp,
+                    format == ReplayFormat::Json,
+                ));
+                line.push('\n');
+            }
+            (_, Err(_)) => continue,
+        }
         out.write_all(line.as_bytes())?;
     }
     Ok(())
@@ -122,7 +180,7 @@ fn stream_replay(path: &Path, pipe: &Pipeline, out: &mut dyn Write) -> Result<()
 
 /// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
 pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
-    let mut pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
+    let (mut pipe, gp) = pipeline_and_use(cfg, args.model.as_deref(), args.gravity)?;
     if let Some(name) = &args.solver {
         let solver = Solver::parse(name).context("unknown --solver")?;
         if pipe.corrector.is_some() && solver == Solver::Fused {
@@ -132,13 +190,13 @@ pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()
         }
         pipe.params.fusion.solver = solver;
     }
-    replay(args, &pipe, stdout)
+    replay(args, &pipe, gp, stdout)
 }
 
 /// Replays `args.log` through `pipe`, streaming (memory independent of the log's
 /// length). The log is read twice: once to check every row, so that a bad log writes
 /// nothing, then to estimate.
-pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Result<()> {
+pub fn replay(args: &ReplayArgs, pipe: &Pipeline, gp: GpUse, stdout: &mut dyn Write) -> Result<()> {
     for row in open_log(&args.log)? {
         row?;
     }
@@ -147,13 +205,13 @@ pub fn replay(args: &ReplayArgs, pipe: &Pipeline, stdout: &mut dyn Write) -> Res
             let f = std::fs::File::create(path)
                 .with_context(|| format!("cannot create {}", path.display()))?;
             let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
-            stream_replay(&args.log, pipe, &mut w)?;
+            stream_replay(&args.log, pipe, gp, args.format, &mut w)?;
             w.flush()
                 .with_context(|| format!("cannot write {}", path.display()))?;
         }
         None => {
             let mut w = std::io::BufWriter::new(stdout);
-            stream_replay(&args.log, pipe, &mut w)?;
+            stream_replay(&args.log, pipe, gp, args.format, &mut w)?;
             w.flush()?;
         }
     }

@@ -5,11 +5,13 @@
 //! [`Liveness`] and the periodic status line, and ends when the last input sender is gone.
 
 use crate::daemon::notify::Notifier;
+use crate::daemon::recorder;
 use crate::daemon::runtime::{Clock, Delivery, Input, Liveness, Output};
 use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLimiter};
 use crate::estimator::consistency::Monitor;
 use crate::estimator::fused::Outcome;
 use crate::estimator::pipeline::Pipeline;
+use crate::flightlog::LogRow;
 use crate::gp::load::GpUse;
 use nalgebra::Vector3;
 use std::sync::atomic::Ordering;
@@ -38,6 +40,8 @@ pub struct EstimatorParams {
     /// The newest reason a reading made no estimate, and when (s): the MAVLink link tells
     /// the pilot why estimates stopped.
     pub rejections: watch::Sender<Option<(Counter, f64)>>,
+    /// `--record`: every sample run, as a log row, to the recorder (same delivery).
+    pub record: Option<mpsc::Sender<LogRow>>,
 }
 
 /// What the log says when a reading made no estimate (and the reason is passed on).
@@ -60,6 +64,7 @@ pub async fn estimator(
         live,
         delivery,
         rejections,
+        mut record,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -122,7 +127,25 @@ pub async fn estimator(
                 } => (sample, truth_base_m),
             },
         };
-        match monitor.estimate(&pipe, &sample) {
+        let result = monitor.estimate(&pipe, &sample);
+        if let Some(tx) = &record {
+            let row = recorder::record_row(&sample, result.as_ref().ok(), truth);
+            let sent = match delivery {
+                Delivery::Wait => tx.send(row).await.map_err(|_| true),
+                Delivery::DropWhenFull => tx
+                    .try_send(row)
+                    .map_err(|e| matches!(e, mpsc::error::TrySendError::Closed(_))),
+            };
+            match sent {
+                Ok(()) => {}
+                // The recorder is gone (it only ends with its queue): stop recording.
+                Err(true) => record = None,
+                Err(false) => {
+                    counters.bump(Counter::RecordQueueFull);
+                }
+            }
+        }
+        match result {
             Ok(estimate) => {
                 counters.bump(Counter::Estimates);
                 if let Some(Outcome::Inconsistent { residual_sigma }) = estimate.fusion {
