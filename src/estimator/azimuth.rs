@@ -23,28 +23,9 @@
 //! in a swing, near 0 on a quiet tether, where blending would only add the gimbal's and
 //! the attitude's noise. Pure and stateful, no clock.
 
+pub use crate::estimator::checks::AzimuthParams;
 use crate::estimator::frames;
 use crate::estimator::pipeline::{DroneSide, Sample};
-
-/// `[estimator] azimuth_blend` and `azimuth_blend_tau_s`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AzimuthParams {
-    /// Largest weight of the drone-side azimuth's fast offset (0 = the base's azimuth
-    /// alone; 0.5 cancels the first transverse mode).
-    pub weight: f64,
-    /// Time constant of the high-pass (s): offsets slower than this are left to the base.
-    /// Measured (see [`FAST_TAU_S`]'s flight and the simulator's test flights): 0.6 s.
-    pub tau_s: f64,
-}
-
-impl Default for AzimuthParams {
-    fn default() -> Self {
-        Self {
-            weight: 0.5,
-            tau_s: 0.6,
-        }
-    }
-}
 
 /// Smallest horizontal part of the drone-side unit tangent with a usable azimuth (a
 /// tether steeper than about 73° at the drone says little about its direction).
@@ -130,7 +111,7 @@ impl AzimuthBlend {
     /// The base azimuth to solve with for sample `s` (in sample order): `alpha_o_rad`
     /// plus `weight` times the high-passed offset of the drone-side tangent's azimuth.
     /// Unchanged without a gimbal and attitude, for a steep tether, a non-finite input or
-    /// an offset beyond [`MAX_OFFSET_RAD`].
+    /// an offset beyond `MAX_OFFSET_RAD`.
     pub fn chord_azimuth(&mut self, p: &AzimuthParams, s: &Sample) -> f64 {
         self.blend(p, s, 0.0).0
     }

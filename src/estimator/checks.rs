@@ -228,6 +228,28 @@ impl Implausible {
     }
 }
 
+/// The chord azimuth's blend of both tether ends (`azimuth.rs`).
+/// `[estimator] azimuth_blend` and `azimuth_blend_tau_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AzimuthParams {
+    /// Largest weight of the drone-side azimuth's fast offset (0 = the base's azimuth
+    /// alone; 0.5 cancels the first transverse mode).
+    pub weight: f64,
+    /// Time constant of the high-pass (s): offsets slower than this are left to the base.
+    /// Measured (`azimuth.rs`, `FAST_TAU_S`'s flight, and the simulator's test flights):
+    /// 0.6 s.
+    pub tau_s: f64,
+}
+
+impl Default for AzimuthParams {
+    fn default() -> Self {
+        Self {
+            weight: 0.5,
+            tau_s: 0.6,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,11 +4,12 @@
 //! an optional residual corrector (the sparse GP of `gp.rs`) and the base → NED frame
 //! change. Pure: no I/O, no clock.
 
-use crate::estimator::azimuth::AzimuthParams;
 use crate::estimator::catenary::{
     self, CatenaryError, SensorSigmas, SolveOptions, SolveStatus, TetherMeasurement,
 };
-use crate::estimator::checks::{Check, Checks, Implausible, MonitorParams, PlausibilityParams};
+use crate::estimator::checks::{
+    AzimuthParams, Check, Checks, Implausible, MonitorParams, PlausibilityParams,
+};
 use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
 use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
