@@ -296,6 +296,10 @@ fn pymavlink_decodes_and_agrees_on_every_field() {
             MavMessage::COMMAND_LONG(m) => {
                 assert!(same(m.param1, "param1") && same(m.param2, "param2"));
             }
+            MavMessage::STATUSTEXT(m) => {
+                assert_eq!(m.severity as u64, f["severity"].as_u64().unwrap());
+                assert_eq!(m.text.to_str().unwrap(), f["text"].as_str().unwrap());
+            }
             other => panic!("unexpected {other:?}"),
         }
     }

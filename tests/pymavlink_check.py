@@ -107,6 +107,10 @@ while True:
                 fail("TIMESYNC answer tc1 <= 0")
             if m.ts1 <= 0 or m.ts1 > int((time.monotonic() - t0) * 1e9):
                 fail("TIMESYNC answer ts1 not our request time")
+        elif name == "STATUSTEXT":
+            # the pilot's notices (src/daemon/pilot.rs): a known severity, a non-empty text
+            if m.severity > mavlink2.MAV_SEVERITY_DEBUG or not m.text.startswith("tetherloc"):
+                fail(f"STATUSTEXT severity {m.severity} text {m.text!r}")
         elif name == "COMMAND_LONG":
             if m.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL or m.param1 != 31:
                 fail("COMMAND_LONG is not SET_MESSAGE_INTERVAL(ATTITUDE_QUATERNION)")
