@@ -231,8 +231,18 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     // Position and covariance: the NED output of the pipeline and consistency monitor
     // (`estimate_rows`, what `evaluate` measures) for the same row, rotated into NED with
     // bearing 30°, and close to the simulator's truth.
+    // The rows the daemon was given: all but the outage's (the monitor and the chord
+    // azimuth are stateful, so the offline run must see the same sequence).
     let pipe = Pipeline::new(cfg.pipeline);
-    let offline = estimate_rows(&pipe, &rows);
+    let t0 = rows[0].t_s;
+    let given: Vec<usize> = (0..rows.len())
+        .filter(|&k| !(outage.start_s..outage.start_s + outage.len_s).contains(&(rows[k].t_s - t0)))
+        .collect();
+    let given_rows: Vec<LogRow> = given.iter().map(|&k| rows[k].clone()).collect();
+    let mut offline = vec![Err("not given"); rows.len()];
+    for (&k, e) in given.iter().zip(estimate_rows(&pipe, &given_rows)) {
+        offline[k] = e;
+    }
     let r = bearing30_to_ned();
     let mut errs = vec![];
     for (_, v) in &vpe {
