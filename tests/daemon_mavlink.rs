@@ -238,7 +238,7 @@ async fn sim_daemon_feeds_a_mock_autopilot() {
     let given: Vec<usize> = (0..rows.len())
         .filter(|&k| !(outage.start_s..outage.start_s + outage.len_s).contains(&(rows[k].t_s - t0)))
         .collect();
-    let given_rows: Vec<LogRow> = given.iter().map(|&k| rows[k].clone()).collect();
+    let given_rows: Vec<LogRow> = given.iter().map(|&k| rows[k]).collect();
     let mut offline = vec![Err("not given"); rows.len()];
     for (&k, e) in given.iter().zip(estimate_rows(&pipe, &given_rows)) {
         offline[k] = e;
