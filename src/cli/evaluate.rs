@@ -83,8 +83,8 @@ impl FusionCounts {
     }
 }
 
-/// Evaluates one log, streaming its rows: what is kept per row is its error and NEES
-/// (16 bytes, 32 with a GP), and with `trace` (for `--plot`) its point of the figures;
+/// Evaluates one log, streaming its rows in memory independent of their number
+/// (`ErrorAccumulator`), except with `trace` (for `--plot`): each row's point of the figures;
 /// and counts the fused solve's outcomes. A log with no ground truth in any row is an
 /// error (an RMSE over nothing is no result): `replay` gives its estimates, `merge-gt`
 /// adds motion capture.
@@ -137,7 +137,7 @@ pub fn flight_json(fe: &FlightEval) -> serde_json::Map<String, Value> {
     let mut m = serde_json::Map::new();
     m.insert("duration_s".into(), json!(fe.duration_s()));
     m.insert("samples".into(), json!(fe.samples));
-    m.insert("evaluated".into(), json!(fe.catenary.errors_m().len()));
+    m.insert("evaluated".into(), json!(fe.catenary.len()));
     m.insert("skipped_no_gt".into(), json!(fe.skipped_no_gt));
     m.insert(
         "rejected".into(),
@@ -238,7 +238,7 @@ pub fn evaluate(args: &EvaluateArgs, pipe: &Pipeline, out: &mut dyn Write) -> Re
     }
     let rmses: Vec<f64> = flights
         .iter()
-        .filter(|(_, f)| !f.catenary.errors_m().is_empty())
+        .filter(|(_, f)| !f.catenary.is_empty())
         .map(|(_, f)| f.catenary.stats().rmse_m)
         .collect();
     let mean_flight_rmse = if rmses.is_empty() {

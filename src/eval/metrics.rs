@@ -37,11 +37,44 @@ pub struct ErrorStats {
     pub nees_beyond3s: f64,
 }
 
-/// Accumulates errors and NEES values.
+/// Accumulates errors and NEES values in memory independent of their number (a 1 GB
+/// log streams through `evaluate`): running sums and counts, and for the 95th percentile
+/// a sparse histogram of the errors in log-spaced bins [`P95_BIN_LN`] wide, each holding
+/// its count and its largest error. The p95 is the largest error of the bin where the
+/// nearest rank falls: exact when that bin holds one value, otherwise at most 0.1 % above
+/// the exact one. At most about 25,000 bins exist between 1 µm and 10 km.
 #[derive(Debug, Clone, Default)]
 pub struct ErrorAccumulator {
-    errors_m: Vec<f64>,
-    nees: Vec<f64>,
+    /// Errors pushed.
+    n: usize,
+    /// Sum of the errors (m) and of their squares (m²).
+    sum_m: f64,
+    sum_sq_m2: f64,
+    /// Largest error (m); NaN ones count as the largest, as `f64::total_cmp` sorts them.
+    max_m: f64,
+    /// Finite NEES values: their number and sum.
+    nees_finite: usize,
+    nees_sum: f64,
+    /// NEES inside the 95 % bound, and beyond the 3σ one.
+    in95: usize,
+    beyond3s: usize,
+    /// Bin index → (count, largest error in the bin (m)).
+    hist: std::collections::BTreeMap<i32, (u64, f64)>,
+}
+
+/// Width of the p95 histogram's bins, in natural log of the error: 0.1 %.
+pub const P95_BIN_LN: f64 = 1e-3;
+
+/// The histogram bin of an error (m): zero and tiny errors in the lowest, NaN in the
+/// highest.
+fn p95_bin(e_m: f64) -> i32 {
+    if e_m.is_nan() {
+        i32::MAX
+    } else if e_m <= 1e-6 {
+        i32::MIN
+    } else {
+        (e_m.ln() / P95_BIN_LN).floor().min(f64::from(i32::MAX - 1)) as i32
+    }
 }
 
 /// NEES of an error under a covariance (∞ when the covariance is not positive definite).
@@ -55,51 +88,92 @@ pub fn nees(err: &Vector3<f64>, cov: &Matrix3<f64>) -> f64 {
 impl ErrorAccumulator {
     /// Adds one estimate's error `est − truth` and covariance.
     pub fn push(&mut self, err: &Vector3<f64>, cov: &Matrix3<f64>) {
-        self.errors_m.push(err.norm());
-        self.nees.push(nees(err, cov));
+        let e = err.norm();
+        self.n += 1;
+        self.sum_m += e;
+        self.sum_sq_m2 += e * e;
+        if e.total_cmp(&self.max_m).is_gt() || self.n == 1 {
+            self.max_m = e;
+        }
+        let v = nees(err, cov);
+        if v.is_finite() {
+            self.nees_finite += 1;
+            self.nees_sum += v;
+        }
+        self.in95 += usize::from(v <= CHI2_3_95);
+        self.beyond3s += usize::from(v > CHI2_3_3SIGMA);
+        let bin = self.hist.entry(p95_bin(e)).or_insert((0, e));
+        bin.0 += 1;
+        if e.total_cmp(&bin.1).is_gt() {
+            bin.1 = e;
+        }
     }
 
-    /// Appends another accumulator (pooling).
+    /// Adds another accumulator (pooling).
     pub fn extend(&mut self, other: &ErrorAccumulator) {
-        self.errors_m.extend_from_slice(&other.errors_m);
-        self.nees.extend_from_slice(&other.nees);
+        if other.n == 0 {
+            return;
+        }
+        if self.n == 0 || other.max_m.total_cmp(&self.max_m).is_gt() {
+            self.max_m = other.max_m;
+        }
+        self.n += other.n;
+        self.sum_m += other.sum_m;
+        self.sum_sq_m2 += other.sum_sq_m2;
+        self.nees_finite += other.nees_finite;
+        self.nees_sum += other.nees_sum;
+        self.in95 += other.in95;
+        self.beyond3s += other.beyond3s;
+        for (k, (c, m)) in &other.hist {
+            let bin = self.hist.entry(*k).or_insert((0, *m));
+            bin.0 += c;
+            if m.total_cmp(&bin.1).is_gt() {
+                bin.1 = *m;
+            }
+        }
     }
 
-    /// The 3-D errors pushed so far (m), in order.
-    pub fn errors_m(&self) -> &[f64] {
-        &self.errors_m
+    /// Errors pushed so far.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether none was pushed.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
     }
 
     /// Statistics; all zero when empty.
     pub fn stats(&self) -> ErrorStats {
-        let n = self.errors_m.len();
+        let n = self.n;
         if n == 0 {
             return ErrorStats::default();
         }
         let nf = n as f64;
-        let mut sorted = self.errors_m.clone();
-        sorted.sort_by(f64::total_cmp);
-        // Nearest-rank percentile.
-        let p95 = sorted[((0.95 * nf).ceil() as usize).clamp(1, n) - 1];
-        let finite_nees: Vec<f64> = self
-            .nees
-            .iter()
-            .copied()
-            .filter(|v| v.is_finite())
-            .collect();
+        // Nearest-rank percentile, from the histogram.
+        let rank = ((0.95 * nf).ceil() as u64).clamp(1, n as u64);
+        let mut seen = 0;
+        let mut p95 = self.max_m;
+        for (count, largest) in self.hist.values() {
+            seen += count;
+            if seen >= rank {
+                p95 = *largest;
+                break;
+            }
+        }
         ErrorStats {
             n,
-            rmse_m: (sorted.iter().map(|e| e * e).sum::<f64>() / nf).sqrt(),
-            mean_m: sorted.iter().sum::<f64>() / nf,
+            rmse_m: (self.sum_sq_m2 / nf).sqrt(),
+            mean_m: self.sum_m / nf,
             p95_m: p95,
-            max_m: sorted[n - 1],
-            nees_mean: if finite_nees.is_empty() {
+            max_m: self.max_m,
+            nees_mean: if self.nees_finite == 0 {
                 f64::INFINITY
             } else {
-                finite_nees.iter().sum::<f64>() / finite_nees.len() as f64
+                self.nees_sum / self.nees_finite as f64
             },
-            nees_in95: self.nees.iter().filter(|v| **v <= CHI2_3_95).count() as f64 / nf,
-            nees_beyond3s: self.nees.iter().filter(|v| **v > CHI2_3_3SIGMA).count() as f64 / nf,
+            nees_in95: self.in95 as f64 / nf,
+            nees_beyond3s: self.beyond3s as f64 / nf,
         }
     }
 }
@@ -140,8 +214,8 @@ pub struct FlightEval {
     pub lambda_sum: f64,
     /// Every evaluated sample, in order (for the figures), when `keep_trace`.
     pub trace: Vec<TracePoint>,
-    /// Whether `record` keeps the trace (`evaluate --plot`; off, a long log costs
-    /// 16 bytes per evaluated row instead of about 130).
+    /// Whether `record` keeps the trace (`evaluate --plot`, about 130 bytes per evaluated
+    /// row; off, the memory does not grow with the log).
     pub keep_trace: bool,
 }
 
@@ -203,8 +277,8 @@ impl FlightEval {
     pub fn lambda_mean(&self) -> Option<f64> {
         self.corrected
             .as_ref()
-            .filter(|c| !c.errors_m().is_empty())
-            .map(|c| self.lambda_sum / c.errors_m().len() as f64)
+            .filter(|c| !c.is_empty())
+            .map(|c| self.lambda_sum / c.len() as f64)
     }
 
     /// Pools another flight into this one (for the overall row).
@@ -247,6 +321,34 @@ mod tests {
         assert!((s.nees_mean - 7.5).abs() < 1e-9);
         assert_eq!(s.nees_in95, 0.5);
         assert_eq!(s.nees_beyond3s, 0.25);
+    }
+
+    #[test]
+    fn p95_from_the_histogram_is_within_a_bin_of_the_exact_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let cov = Matrix3::identity() * 0.01;
+        let (mut a, mut b) = (ErrorAccumulator::default(), ErrorAccumulator::default());
+        let mut all = Vec::new();
+        for k in 0..20_000 {
+            let e = 0.05 * (-rng.random::<f64>().ln()).powf(1.5);
+            all.push(e);
+            let acc = if k % 3 == 0 { &mut a } else { &mut b };
+            acc.push(&Vector3::new(0.0, e, 0.0), &cov);
+        }
+        a.extend(&b);
+        all.sort_by(f64::total_cmp);
+        let exact = all[(0.95 * all.len() as f64).ceil() as usize - 1];
+        let s = a.stats();
+        assert!(
+            s.p95_m >= exact && s.p95_m <= exact * (1.0 + 1.01 * P95_BIN_LN),
+            "{} vs {exact}",
+            s.p95_m
+        );
+        assert_eq!(s.max_m, all[all.len() - 1]);
+        assert_eq!(s.n, 20_000);
+        // Bounded: bins, not samples.
+        assert!(a.hist.len() < 20_000 / 2, "{} bins", a.hist.len());
     }
 
     #[test]
