@@ -109,6 +109,26 @@ pub enum LogError {
     },
 }
 
+impl LogError {
+    /// Malformed content of `file` at `line` (1-based), in `column`.
+    pub fn malformed(file: &str, line: usize, column: &str, message: String) -> Self {
+        LogError::Malformed {
+            file: file.to_string(),
+            line,
+            column: column.to_string(),
+            message,
+        }
+    }
+
+    /// Reading `file` failed.
+    pub fn io(file: &str, source: std::io::Error) -> Self {
+        LogError::Io {
+            file: file.to_string(),
+            source,
+        }
+    }
+}
+
 /// Reads a whole log file (for logs that must be held: training, the daemon's replay
 /// source; [`open_log`] streams).
 pub fn read_log(path: &Path) -> Result<Vec<LogRow>, LogError> {
@@ -243,16 +263,8 @@ pub struct LogReader<R: BufRead> {
 impl<R: BufRead> LogReader<R> {
     /// Reads and checks the header of `reader`; `name` is used in error messages.
     pub fn new(mut reader: R, name: &str) -> Result<Self, LogError> {
-        let err = |line: usize, column: &str, message: String| LogError::Malformed {
-            file: name.to_string(),
-            line,
-            column: column.to_string(),
-            message,
-        };
-        let io = |source| LogError::Io {
-            file: name.to_string(),
-            source,
-        };
+        let err = |line, column: &str, message| LogError::malformed(name, line, column, message);
+        let io = |source| LogError::io(name, source);
         let mut buf = String::new();
         let mut lineno = 0usize;
         // Header: the first non-empty line.
@@ -326,16 +338,8 @@ impl<R: BufRead> LogReader<R> {
     /// The next row, `Ok(None)` at the end of the file.
     fn next_row(&mut self) -> Result<Option<LogRow>, LogError> {
         let name = self.name.as_str();
-        let err = |line: usize, column: &str, message: String| LogError::Malformed {
-            file: name.to_string(),
-            line,
-            column: column.to_string(),
-            message,
-        };
-        let io = |source| LogError::Io {
-            file: name.to_string(),
-            source,
-        };
+        let err = |line, column: &str, message| LogError::malformed(name, line, column, message);
+        let io = |source| LogError::io(name, source);
         let (reader, buf, layout) = (&mut self.reader, &mut self.buf, &self.layout);
         loop {
             buf.clear();
