@@ -88,6 +88,13 @@ def parse_args():
                    help="extra argument for fly.py (repeatable, e.g. --fly-arg=--max-lag=0.4)")
     p.add_argument("--tetherloc-arg", action="append", default=[],
                    help="extra argument for `tetherloc sitl` (repeatable)")
+    p.add_argument("--ev-source", choices=["tetherloc", "oracle", "none"], default="tetherloc",
+                   help="what sends the external vision: tetherloc sitl (default); the "
+                        "control experiment sitl/oracle_ev.py (PX4's truth plus noise); or "
+                        "nothing (none: a GNSS baseline, with --params "
+                        "sitl/gnss-baseline.params; fly.py then waits for any position)")
+    p.add_argument("--oracle-arg", action="append", default=[],
+                   help="extra argument for oracle_ev.py (repeatable, e.g. --oracle-arg=--sigma=0.05)")
     p.add_argument("--note", default="", help="one line for the table's note")
     p.add_argument("--list", action="store_true", help="list the flights and exit")
     a = p.parse_args()
@@ -329,14 +336,22 @@ def fly_one(args, k, flight, out_dir, log):
                              60, px4):
             rec.update(outcome="setup", reason="PX4 did not start (px4.log)")
             return rec
-        tl, f = start([os.path.abspath(args.tetherloc), "sitl", "--px4", "udpin:0.0.0.0:14540",
-                       "--trace", os.path.join(d, "trace.jsonl"), *args.tetherloc_arg],
-                      os.path.join(d, "tetherloc.log"), cwd=d)
+        if args.ev_source == "oracle":
+            ev_cmd = [args.python, os.path.join(HERE, "oracle_ev.py"), "--px4",
+                      "udpin:0.0.0.0:14540", "--trace", os.path.join(d, "trace.jsonl"),
+                      *args.oracle_arg]
+        elif args.ev_source == "none":
+            ev_cmd = ["sleep", "infinity"]
+        else:
+            ev_cmd = [os.path.abspath(args.tetherloc), "sitl", "--px4", "udpin:0.0.0.0:14540",
+                      "--trace", os.path.join(d, "trace.jsonl"), *args.tetherloc_arg]
+        rec["ev_cmd"] = " ".join(shlex.quote(c) for c in ev_cmd)
+        tl, f = start(ev_cmd, os.path.join(d, "tetherloc.log"), cwd=d)
         files.append(f)
         fly_cmd = [args.python, os.path.join(HERE, "fly.py"), "--shape", shape,
                    "--size", f"{size:g}", "--height", f"{height:g}", "--laps", f"{args.laps:g}",
                    "--json", os.path.join(d, "fly.json"), "--log", os.path.join(d, "fly.csv"),
-                   *args.fly_arg]
+                   *(["--aid", "any"] if args.ev_source == "none" else []), *args.fly_arg]
         rec["fly_cmd"] = " ".join(shlex.quote(c) for c in fly_cmd)
         fly, f = start(fly_cmd, os.path.join(d, "fly.log"), cwd=d)
         files.append(f)

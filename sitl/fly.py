@@ -120,6 +120,10 @@ def parse_args():
                    help="end the flight (Land, exit 3, 'timeout') after this many wall-clock "
                         "seconds in OFFBOARD (default 0: twice the path's duration + 60 s)")
     p.add_argument("--json", help="write the outcome and the summary to this JSON file")
+    p.add_argument("--aid", choices=["ev", "any"], default="ev",
+                   help="before arming wait for EV position and height fused (ev, the "
+                        "default) or for any local position (any: a GNSS baseline flight "
+                        "without external vision, sitl/gnss-baseline.params)")
     p.add_argument("--wait", type=float, default=60.0,
                    help="seconds to wait for EV fusion before giving up (default 60)")
     p.add_argument("--log", help="write every sample to this CSV file")
@@ -474,12 +478,18 @@ def main():
                   f"LOCAL_POSITION_NED {fmt3((px4.lpos.x, px4.lpos.y, px4.lpos.z)) if px4.lpos else 'n/a'}")
             if ev_pos and ev_hgt and px4.lpos and px4.yaw is not None:
                 break
+            # ESTIMATOR_STATUS: relative horizontal and absolute vertical position valid
+            if (args.aid == "any" and px4.est_flags is not None and px4.lpos
+                    and px4.yaw is not None and px4.est_flags & 8 and px4.est_flags & 32
+                    and now - t_wait > 10.0):
+                break
             if now - t_wait > args.wait:
                 print("EKF2 does not fuse EV position and height: is `tetherloc sitl` "
                       "running and were the parameters of sitl/tether.params set?")
                 res.finish("setup", "no EV fusion")
         time.sleep(0.01)
-    print(f"EV position and height fused after {time.time() - t_wait:.1f} s of waiting")
+    print(f"{'EV position and height fused' if args.aid == 'ev' else 'local position valid'} "
+          f"after {time.time() - t_wait:.1f} s of waiting")
     res.data["ev_wait_s"] = time.time() - t_wait
 
     start = (px4.lpos.x, px4.lpos.y, px4.lpos.z)
