@@ -8,7 +8,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::gp::model::{Check, GpError, OutputFile, INPUT_DIM};
-use crate::gp::simd::{self, dot, pack_upper, packed_quad, AlignedF64, KernelPoints};
+use crate::gp::simd::{self, dot, pack_upper, packed_quad, AlignedF64, KernelPoints, PredictPath};
 use nalgebra::{DMatrix, DVector, Dyn, MatrixView};
 
 /// One output, ready to predict.
@@ -151,26 +151,23 @@ impl OutputModel {
         })
     }
 
-    /// `k(Z, x)` into `k`: `m` kernel values, then zeros up to the padded length.
-    pub(super) fn kernel_vector(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) {
+    /// `k(Z, x)` into `k` on `path`: `m` kernel values, then zeros up to the padded length.
+    pub(super) fn kernel_vector(
+        &self,
+        xn: &[f64; INPUT_DIM],
+        k: &mut AlignedF64,
+        path: PredictPath,
+    ) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
         k.reset(self.alpha.len());
-        simd::kernel_vector(&self.points, &xs, k);
-    }
-
-    /// [`OutputModel::predict`] on the portable path (no intrinsics): what a CPU without
-    /// AVX2/FMA runs (an ARM companion computer); for the tests and the benchmark.
-    pub(super) fn predict_generic(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
-        let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
-        k.reset(self.alpha.len());
-        simd::kernel_vector_portable(&self.points, &xs, k);
-        let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = simd::packed_quad_portable(&self.q_packed, k);
-        (mean, (self.prior_var - quad).max(0.0))
+        match path {
+            PredictPath::Native => simd::kernel_vector(&self.points, &xs, k),
+            PredictPath::Portable => simd::kernel_vector_portable(&self.points, &xs, k),
+        }
     }
 
     /// The portable path before it was vectorised (scalar `exp`, one add chain per row of
-    /// the quadratic form): `bench gp`'s baseline for [`OutputModel::predict_generic`].
+    /// the quadratic form): `bench gp`'s baseline for the portable path.
     pub(super) fn predict_scalar(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
         k.reset(self.alpha.len());
@@ -180,11 +177,19 @@ impl OutputModel {
         (mean, (self.prior_var - quad).max(0.0))
     }
 
-    /// Normalised mean and latent variance; `k` is scratch space.
-    pub(super) fn predict(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
-        self.kernel_vector(xn, k);
+    /// Normalised mean and latent variance on `path`; `k` is scratch space.
+    pub(super) fn predict(
+        &self,
+        xn: &[f64; INPUT_DIM],
+        k: &mut AlignedF64,
+        path: PredictPath,
+    ) -> (f64, f64) {
+        self.kernel_vector(xn, k, path);
         let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = packed_quad(&self.q_packed, k);
+        let quad = match path {
+            PredictPath::Native => packed_quad(&self.q_packed, k),
+            PredictPath::Portable => simd::packed_quad_portable(&self.q_packed, k),
+        };
         (mean, (self.prior_var - quad).max(0.0))
     }
 }

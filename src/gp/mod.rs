@@ -90,4 +90,4 @@ pub mod train;
 pub use corrector::GpCorrector;
 pub use load::load_model;
 pub use model::{synthetic_model, GpError, KernelKind, ModelFile, INPUT_DIM};
-pub use predict::{Gate, GpModel, Prediction};
+pub use predict::{Gate, GpModel, PredictPath, Prediction};

@@ -12,6 +12,7 @@ use crate::gp::model::{
     Check, GpError, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM,
     INPUT_NAMES, MIN_VERSION, OUTPUT_DIM, VERSION,
 };
+pub use crate::gp::simd::PredictPath;
 use crate::gp::simd::{dot, AlignedF64};
 use nalgebra::{DVector, Matrix3, Vector3};
 
@@ -37,6 +38,8 @@ pub struct GpModel {
     model_error: Option<ModelError>,
     /// The correction's learnt residual error by tether length, if the model has one.
     gp_error: Option<ModelError>,
+    /// The code [`GpModel::predict`] runs ([`PredictPath::Native`] unless set otherwise).
+    path: PredictPath,
     /// The file it came from (metadata kept for status reports).
     pub file: ModelFile,
 }
@@ -284,6 +287,7 @@ impl GpModel {
             cov_scale,
             model_error,
             gp_error,
+            path: PredictPath::Native,
             file,
         })
     }
@@ -383,9 +387,22 @@ impl GpModel {
         best.sqrt()
     }
 
-    /// Predictive mean and latent variance (m, m²) with the precomputed factors.
+    /// Predictive mean and latent variance (m, m²) with the precomputed factors, on the
+    /// model's [`PredictPath`].
     pub fn predict(&self, x: &[f64; INPUT_DIM]) -> Prediction {
-        self.predict_on(x, OutputModel::predict)
+        let path = self.path;
+        self.predict_on(x, |o, xn, k| o.predict(xn, k, path))
+    }
+
+    /// Chooses the code [`GpModel::predict`] and [`GpModel::predict_mean`] run:
+    /// [`PredictPath::Portable`] makes an x86_64 machine run what an ARM companion computer runs.
+    pub fn set_path(&mut self, path: PredictPath) {
+        self.path = path;
+    }
+
+    /// The code [`GpModel::predict`] runs.
+    pub fn path(&self) -> PredictPath {
+        self.path
     }
 
     /// The prediction with `output` computing one output's normalised mean and latent
@@ -415,7 +432,7 @@ impl GpModel {
     /// vectorises for SSE2 or NEON): the code a CPU without AVX2/FMA runs, such as an ARM
     /// companion computer (`tetherloc bench gp` times it).
     pub fn predict_portable(&self, x: &[f64; INPUT_DIM]) -> Prediction {
-        self.predict_on(x, OutputModel::predict_generic)
+        self.predict_on(x, |o, xn, k| o.predict(xn, k, PredictPath::Portable))
     }
 
     /// The portable path as it was before it was vectorised (scalar `exp` and add
@@ -424,14 +441,14 @@ impl GpModel {
         self.predict_on(x, OutputModel::predict_scalar)
     }
 
-    /// Predictive mean only (m): the kernel vectors and one dot product per axis, no
-    /// variance (the benchmark uses it to split the cost).
+    /// Predictive mean only (m) on the model's [`PredictPath`]: the kernel vectors and one dot
+    /// product per axis, no variance (the benchmark uses it to split the cost).
     pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
         let xn = self.normalise(x);
         let mut k = AlignedF64::default();
         Vector3::from_fn(|j, _| {
             let o = &self.outputs[j];
-            o.kernel_vector(&xn, &mut k);
+            o.kernel_vector(&xn, &mut k, self.path);
             o.output_mean + o.output_scale * (o.mean_constant + dot(&k, &o.alpha))
         })
     }
@@ -607,6 +624,9 @@ mod tests {
         for m in [1, 2, 3, 4, 5, 17, 40, 63, 64, 65, 130] {
             for kind in [KernelKind::Se, KernelKind::Matern52] {
                 let model = GpModel::from_file(random_model(m, 1 + m as u64, kind), "t").unwrap();
+                assert_eq!(model.path(), PredictPath::Native);
+                let mut forced = model.clone();
+                forced.set_path(PredictPath::Portable);
                 let mut rng = ChaCha8Rng::seed_from_u64(9);
                 for _ in 0..50 {
                     let x: [f64; 7] = std::array::from_fn(|d| {
@@ -629,6 +649,12 @@ mod tests {
                         );
                     }
                     assert_eq!(a.coverage, b.coverage);
+                    // Forcing the portable path runs exactly the portable code.
+                    assert_eq!(forced.predict(&x), model.predict_portable(&x));
+                    let mean = forced.predict_mean(&x);
+                    let fast_mean = model.predict_mean(&x);
+                    assert!((mean - fast_mean).abs().max() <= 1e-12 * (1.0 + mean.abs().max()));
+                    assert!((mean - a.mean_m).abs().max() <= 1e-12 * (1.0 + mean.abs().max()));
                     // The portable paths (no intrinsics) give the same prediction.
                     for p in [
                         model.predict_portable(&x),

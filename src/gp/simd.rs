@@ -66,6 +66,29 @@ impl KernelPoints {
     }
 }
 
+/// Which code computes the kernel vectors and quadratic forms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PredictPath {
+    /// The fastest the CPU has: AVX2/FMA on an x86_64 CPU that has them (asked once at
+    /// run time), else the portable code.
+    #[default]
+    Native,
+    /// The portable code (no intrinsics), whatever the CPU: what an ARM (aarch64)
+    /// companion computer runs; forced by `tetherloc bench gp --portable`.
+    Portable,
+}
+
+impl PredictPath {
+    /// The code this path runs on this CPU, for reports: `"AVX2/FMA"` or `"portable"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            PredictPath::Native if has_avx2_fma() => "AVX2/FMA",
+            _ => "portable",
+        }
+    }
+}
+
 /// `k(Z, x)` into `k` (`k.len()` = `m_pad`) for the scaled input `xs = x_n/ℓ`: `m` kernel
 /// values, then zeros; AVX2/FMA when the CPU has it.
 pub(super) fn kernel_vector(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
@@ -505,38 +528,93 @@ fn packed_len(m_pad: usize) -> usize {
     8 * nb * (nb + 1)
 }
 
-/// `kᵀ Q k` without intrinsics, lane-wise like [`quad_block_avx2`]: per block, four rows
-/// of four lane accumulators (each tile row times the same four entries of `k`), summed
-/// and weighted by the rows' own `k` at the block's end. Sixteen independent chains keep
-/// the adds in flight; fixed-size lane loops the compiler vectorises for SSE2 and NEON.
+/// Two `f64` lanes: the width of a 128-bit vector register, SSE2's and NEON's alike, so
+/// each operation on a `V2` below is one vector instruction on both (written as whole
+/// two-lane values, the compiler's straight-line vectoriser maps them one to one; written
+/// as loops over four lanes, it paired the lanes crosswise and spent a shuffle per load).
+type V2 = [f64; 2];
+
+/// `acc + a·b` lane-wise (a multiply and an add: Rust never fuses them by itself).
+#[inline(always)]
+fn mul_add2(acc: V2, a: V2, b: V2) -> V2 {
+    [acc[0] + a[0] * b[0], acc[1] + a[1] * b[1]]
+}
+
+/// `s[i], s[i + 1]`.
+#[inline(always)]
+fn load2(s: &[f64], i: usize) -> V2 {
+    [s[i], s[i + 1]]
+}
+
+/// One tile's contribution to its four rows' accumulators: `a[r] += (tile row r)·k_t`,
+/// as two-lane halves (`k0, k1`: the two halves of the tile's four entries of `k`); one
+/// add on each accumulator's chain per tile.
+#[inline(always)]
+fn tile_rows(a: &mut [V2; 4], tile: &[f64], k0: V2, k1: V2) {
+    for r in 0..4 {
+        let (lo, hi) = (load2(tile, 4 * r), load2(tile, 4 * r + 2));
+        a[r] = add2(a[r], add2(mul2(lo, k0), mul2(hi, k1)));
+    }
+}
+
+/// `a + b` lane-wise.
+#[inline(always)]
+fn add2(a: V2, b: V2) -> V2 {
+    [a[0] + b[0], a[1] + b[1]]
+}
+
+/// `a·b` lane-wise.
+#[inline(always)]
+fn mul2(a: V2, b: V2) -> V2 {
+    [a[0] * b[0], a[1] * b[1]]
+}
+
+/// `kᵀ Q k` without intrinsics, in two-lane vectors ([`V2`]). Two blocks of rows at a
+/// time (rows `4b .. 4b+8`): each load of a tile's `k` entries serves both blocks' tiles
+/// of that column, so a tile costs 8 loads of `Q` and 1 of `k` (a load port, not the
+/// arithmetic, is the limit on SSE2), with eight independent add chains (one per row), at
+/// the end weighted by the rows' own `k`. Accumulators and operands fit in SSE2's 16
+/// vector registers (NEON has 32).
 pub(super) fn packed_quad_portable(q: &[f64], k: &[f64]) -> f64 {
     let nb = k.len() / 4;
     assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
-    let mut tiles = q.chunks_exact(16);
-    let mut tot = [0.0f64; 16];
-    for b in 0..nb {
-        // a[4r + l] accumulates tile row r's lane l: one element-wise loop over the tile,
-        // against k's four entries repeated per row (what vectorises without shuffles).
-        let mut a = [0.0f64; 16];
-        for kt in k[4 * b..].chunks_exact(4) {
-            let tile: &[f64; 16] = tiles
-                .next()
-                .expect("length checked")
-                .try_into()
-                .expect("16 entries");
-            let kk: [f64; 16] = std::array::from_fn(|i| kt[i % 4]);
-            for i in 0..16 {
-                a[i] += tile[i] * kk[i];
-            }
+    let mut tot = [[0.0f64; 2]; 4];
+    let mut weigh = |a: &[V2; 4], b: usize| {
+        for r in 0..4 {
+            tot[r] = mul_add2(tot[r], [k[4 * b + r]; 2], a[r]);
         }
-        let w: [f64; 16] = std::array::from_fn(|i| k[4 * b + i / 4]);
-        for i in 0..16 {
-            tot[i] += w[i] * a[i];
+    };
+    // `rest`: the packed tiles from block `b` on; block b has `nb − b` tiles, columns b..nb.
+    let mut rest = q;
+    let mut b = 0;
+    while b < nb {
+        let kb = &k[4 * b..];
+        let (block0, after) = rest.split_at(16 * (nb - b));
+        let mut a0 = [[0.0f64; 2]; 4];
+        // The diagonal tile (column b) belongs to block b alone.
+        tile_rows(&mut a0, &block0[..16], load2(kb, 0), load2(kb, 2));
+        if b + 1 == nb {
+            weigh(&a0, b);
+            break;
         }
+        let (block1, after) = after.split_at(16 * (nb - b - 1));
+        let mut a1 = [[0.0f64; 2]; 4];
+        for ((kt, t0), t1) in kb[4..]
+            .chunks_exact(4)
+            .zip(block0[16..].chunks_exact(16))
+            .zip(block1.chunks_exact(16))
+        {
+            let (k0, k1) = (load2(kt, 0), load2(kt, 2));
+            tile_rows(&mut a0, t0, k0, k1);
+            tile_rows(&mut a1, t1, k0, k1);
+        }
+        weigh(&a0, b);
+        weigh(&a1, b + 1);
+        rest = after;
+        b += 2;
     }
-    let lanes: [f64; 4] =
-        std::array::from_fn(|l| (tot[l] + tot[4 + l]) + (tot[8 + l] + tot[12 + l]));
-    2.0 * ((lanes[0] + lanes[1]) + (lanes[2] + lanes[3]))
+    let s = add2(add2(tot[0], tot[1]), add2(tot[2], tot[3]));
+    2.0 * (s[0] + s[1])
 }
 
 /// `kᵀ Q k` one row's dot product at a time (the tiles of [`packed_quad_portable`], one

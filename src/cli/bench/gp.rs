@@ -1,5 +1,6 @@
-//! `tetherloc bench gp`: GP prediction (fast path against the naive per-sample
-//! triangular solve, measured in the same run) and model loading.
+//! `tetherloc bench gp`: GP prediction (the CPU's fastest path, or with `--portable` the
+//! portable one, against the naive per-sample triangular solve and the other path,
+//! measured in the same run) and model loading.
 
 use crate::gp::{self, GpModel, KernelKind, INPUT_DIM};
 use anyhow::{Context, Result};
@@ -19,18 +20,16 @@ pub struct BenchGpArgs {
     /// Predictions per timing.
     #[arg(long, default_value_t = 20_000)]
     pub samples: usize,
+    /// Force the portable path (no intrinsics; what an ARM companion computer runs) for
+    /// the whole prediction, even on a CPU with AVX2/FMA: the headline figures and their
+    /// split are then the portable path's, the AVX2/FMA path a comparison line.
+    #[arg(long)]
+    pub portable: bool,
 }
 
-/// This thread's CPU time (s), `CLOCK_THREAD_CPUTIME_ID`.
+/// This thread's CPU time (s).
 fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid timespec to write to; the clock id is a constant of Linux.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID) failed");
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+    super::timing::thread_cpu().as_secs_f64()
 }
 
 /// Runs the benchmark and prints the figures.
@@ -56,7 +55,14 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         std::hint::black_box(&f);
     }
     let parse_ms = t1.elapsed().as_secs_f64() * 1e3 / loads as f64;
-    let model = model.expect("loaded at least once");
+    let mut model = model.expect("loaded at least once");
+    if args.portable {
+        model.set_path(gp::PredictPath::Portable);
+    }
+    let path = model.path().name();
+    // The other path, for comparison: the AVX2/FMA one when the portable one is forced.
+    let mut native = model.clone();
+    native.set_path(gp::PredictPath::Native);
     let f = &model.file;
     // Inputs spread around the normalisation centre (±2 sd).
     let xs: Vec<[f64; INPUT_DIM]> = (0..args.samples.max(1))
@@ -86,7 +92,13 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let _ = time(&|x| model.predict(x)); // warm-up
     let (fast_us, a) = time(&|x| model.predict(x));
     let (naive_us, b) = time(&|x| model.predict_naive(x));
-    let (portable_us, _) = time(&|x| model.predict_portable(x));
+    // The other path: the AVX2/FMA one (--portable), or the portable one.
+    let (other_us, _) = if args.portable {
+        time(&|x| native.predict(x))
+    } else {
+        time(&|x| model.predict_portable(x))
+    };
+    let portable_us = if args.portable { fast_us } else { other_us };
     let (scalar_us, _) = time(&|x| model.predict_portable_scalar(x));
     let (mean_us, _) = time(&|x| gp::Prediction {
         mean_m: model.predict_mean(x),
@@ -114,7 +126,8 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     )?;
     writeln!(
         out,
-        "predict mean+variance, 3 outputs (thread CPU time, best of 5 batches): fast {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
+        "predict mean+variance, 3 outputs, {path} path{} (thread CPU time, best of 5 batches): {fast_us:.2} us/sample, naive (per-sample triangular solve) {naive_us:.2} us/sample, speed-up x{:.1}",
+        if args.portable { " (forced by --portable)" } else { "" },
         naive_us / fast_us
     )?;
     writeln!(
@@ -122,12 +135,21 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         "  of which kernel vectors + mean: {mean_us:.2} us/sample, variance quadratic forms: {:.2} us/sample",
         fast_us - mean_us
     )?;
-    writeln!(
-        out,
-        "  portable path (no intrinsics: what an ARM companion computer runs): {portable_us:.2} us/sample, x{:.2} the fast path, speed-up x{:.1} over naive",
-        portable_us / fast_us,
-        naive_us / portable_us
-    )?;
+    if args.portable {
+        writeln!(
+            out,
+            "  {} path, same run: {other_us:.2} us/sample, the portable path is x{:.2} its time",
+            native.path().name(),
+            fast_us / other_us
+        )?;
+    } else {
+        writeln!(
+            out,
+            "  portable path (no intrinsics: what an ARM companion computer runs; --portable times it alone): {portable_us:.2} us/sample, x{:.2} the {path} path, speed-up x{:.1} over naive",
+            other_us / fast_us,
+            naive_us / other_us
+        )?;
+    }
     writeln!(
         out,
         "  portable path before vectorising (scalar exp, one add chain per row): {scalar_us:.2} us/sample, the portable path is x{:.2} faster",
@@ -135,7 +157,7 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     )?;
     writeln!(
         out,
-        "agreement fast vs naive: max relative difference {max_rel:.1e} (checksums {a:.6e} / {b:.6e})"
+        "agreement {path} path vs naive: max relative difference {max_rel:.1e} (checksums {a:.6e} / {b:.6e})"
     )?;
     Ok(())
 }
