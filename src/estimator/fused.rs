@@ -213,28 +213,147 @@ pub struct TensionAngle {
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
 /// predicts for a free tether of weight `weight_n` (module docs), with its derivatives.
 pub fn tension_angle(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> TensionAngle {
-    let (sb, cb) = beta_o_rad.sin_cos();
-    let (x, y) = (cb, sb + weight_n / tension_n);
-    let r2 = x * x + y * y;
-    let beta = y.atan2(x);
-    let beta = if beta < -std::f64::consts::FRAC_PI_2 {
-        beta + std::f64::consts::TAU
-    } else {
-        beta
-    };
-    let d_weight = x / r2 / tension_n;
-    TensionAngle {
-        beta_d_rad: beta,
-        d_beta_o: (cb * cb + y * sb) / r2,
-        d_tension: -d_weight * weight_n / tension_n,
-        d_weight,
+    Anchor::at(beta_o_rad, tension_n, weight_n).angle
+}
+
+/// Largest angle [`small_sin_cos`] and [`small_atan`] take (rad); their series are then
+/// within 1e-20 relative.
+const SMALL_ANGLE: f64 = 1.0 / 16.0;
+
+/// `(sin d, cos d)` for `|d| ≤ SMALL_ANGLE`, by their Taylor series to `d⁹` and `d¹⁰`
+/// (the first omitted terms, `d¹¹/11!` and `d¹²/12!`, are below 1e-20 relative there), in
+/// Horner form with the coefficients as constants (a division per term would cost more
+/// than the library call it replaces).
+#[inline]
+fn small_sin_cos(d: f64) -> (f64, f64) {
+    const SIN: [f64; 4] = [-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5_040.0, 1.0 / 362_880.0];
+    const COS: [f64; 5] = [
+        -1.0 / 2.0,
+        1.0 / 24.0,
+        -1.0 / 720.0,
+        1.0 / 40_320.0,
+        -1.0 / 3_628_800.0,
+    ];
+    let d2 = d * d;
+    let ps = SIN[0] + d2 * (SIN[1] + d2 * (SIN[2] + d2 * SIN[3]));
+    let pc = COS[0] + d2 * (COS[1] + d2 * (COS[2] + d2 * (COS[3] + d2 * COS[4])));
+    (d + d * d2 * ps, 1.0 + d2 * pc)
+}
+
+/// `atan u` for `|u| ≤ SMALL_ANGLE`, by its series to `u¹³` (the first omitted term,
+/// `u¹⁵/15`, is below 1e-19 relative there), in Horner form.
+#[inline]
+fn small_atan(u: f64) -> f64 {
+    const C: [f64; 6] = [
+        -1.0 / 3.0,
+        1.0 / 5.0,
+        -1.0 / 7.0,
+        1.0 / 9.0,
+        -1.0 / 11.0,
+        1.0 / 13.0,
+    ];
+    let u2 = u * u;
+    let p = C[0] + u2 * (C[1] + u2 * (C[2] + u2 * (C[3] + u2 * (C[4] + u2 * C[5]))));
+    u + u * u2 * p
+}
+
+/// [`tension_angle`] at one point with the intermediate values a nearby evaluation starts
+/// from ([`Anchor::near`]): the Gauss–Newton iterates move `βo` and the predicted angle
+/// by a few σ, so their `sin`, `cos` and `atan2` follow from the anchor's by
+/// angle-addition and short series instead of three more library calls each.
+#[derive(Debug, Clone, Copy)]
+struct Anchor {
+    /// `βo` (rad) and its sine and cosine.
+    beta_o_rad: f64,
+    sin_o: f64,
+    cos_o: f64,
+    /// The tension vector's direction at the drone, `(cos βo, sin βo + w/T)`.
+    dir: (f64, f64),
+    /// The value there.
+    angle: TensionAngle,
+}
+
+impl Anchor {
+    /// The full evaluation (one `sin_cos`, one `atan2`).
+    fn at(beta_o_rad: f64, tension_n: f64, weight_n: f64) -> Anchor {
+        let (sin_o, cos_o) = beta_o_rad.sin_cos();
+        let inv_t = 1.0 / tension_n;
+        let dir = (cos_o, sin_o + weight_n * inv_t);
+        let beta = dir.1.atan2(dir.0);
+        let beta = if beta < -std::f64::consts::FRAC_PI_2 {
+            beta + std::f64::consts::TAU
+        } else {
+            beta
+        };
+        Anchor::finish(beta_o_rad, sin_o, cos_o, dir, beta, inv_t, weight_n)
+    }
+
+    /// The same evaluation at a point whose `βo` and predicted angle are within
+    /// [`SMALL_ANGLE`] of the anchor's, without library calls: `sin`, `cos` of `βo` by
+    /// angle addition from the anchor's, the angle as the anchor's plus the (small) angle
+    /// between the two directions. Equal to [`Anchor::at`] within a few ulp (a test checks
+    /// it); farther away it is [`Anchor::at`].
+    fn near(&self, beta_o_rad: f64, tension_n: f64, weight_n: f64) -> Anchor {
+        let d = beta_o_rad - self.beta_o_rad;
+        if d.abs() > SMALL_ANGLE {
+            return Anchor::at(beta_o_rad, tension_n, weight_n);
+        }
+        let (sd, cd) = small_sin_cos(d);
+        let sin_o = self.sin_o * cd + self.cos_o * sd;
+        let cos_o = self.cos_o * cd - self.sin_o * sd;
+        let inv_t = 1.0 / tension_n;
+        let dir = (cos_o, sin_o + weight_n * inv_t);
+        let (x0, y0) = self.dir;
+        // tan of the angle from the anchor's direction to this one.
+        let cross = x0 * dir.1 - y0 * dir.0;
+        let dot = x0 * dir.0 + y0 * dir.1;
+        let u = cross / dot;
+        if !(dot > 0.0 && u.abs() <= SMALL_ANGLE) {
+            return Anchor::at(beta_o_rad, tension_n, weight_n);
+        }
+        let beta = self.angle.beta_d_rad + small_atan(u);
+        Anchor::finish(beta_o_rad, sin_o, cos_o, dir, beta, inv_t, weight_n)
+    }
+
+    /// The derivatives from the direction (`inv_t = 1/T`). Reciprocals once and products
+    /// after them: the iterates are a serial chain, and a division takes as long as
+    /// three or four multiplications one after the other.
+    fn finish(
+        beta_o_rad: f64,
+        sin_o: f64,
+        cos_o: f64,
+        dir: (f64, f64),
+        beta: f64,
+        inv_t: f64,
+        weight_n: f64,
+    ) -> Anchor {
+        let (x, y) = dir;
+        let inv_r2 = 1.0 / (x * x + y * y);
+        let d_weight = x * inv_r2 * inv_t;
+        Anchor {
+            beta_o_rad,
+            sin_o,
+            cos_o,
+            dir,
+            angle: TensionAngle {
+                beta_d_rad: beta,
+                d_beta_o: (cos_o * cos_o + y * sin_o) * inv_r2,
+                d_tension: -d_weight * weight_n * inv_t,
+                d_weight,
+            },
+        }
     }
 }
 
-/// Wraps an angle difference to `(−π, π]`.
+/// Wraps an angle difference to `(−π, π]` (a difference already there is returned as it
+/// is, without the rounding of `± 2π` or a call to `ceil`, which baseline x86_64 has
+/// no instruction for).
 #[inline]
 fn wrap_pi(d: f64) -> f64 {
     use std::f64::consts::{PI, TAU};
+    if d > -PI && d <= PI {
+        return d;
+    }
     d - TAU * ((d + PI) / TAU).ceil() + TAU
 }
 
@@ -271,14 +390,15 @@ pub fn solve(
         p.tension_sigma_rel * t,
     );
     let var = sig.component_mul(&sig);
-    // Constraint value and gradient at x.
-    let constraint = |x: &Vector4<f64>| {
-        let ta = tension_angle(x[0], x[3], mu_g * x[2]);
+    // Constraint value and gradient from the tension's angle at x.
+    let constraint = |x: &Vector4<f64>, ta: &TensionAngle| {
         let c = wrap_pi(x[1] - ta.beta_d_rad);
         let g = Vector4::new(-ta.d_beta_o, 1.0, -ta.d_weight * mu_g, -ta.d_tension);
         (c, g)
     };
-    let (c0, g0) = constraint(&y);
+    // The measurement is the anchor every iterate's evaluation starts from.
+    let anchor = Anchor::at(y[0], y[3], mu_g * y[2]);
+    let (c0, g0) = constraint(&y, &anchor.angle);
     let s0 = g0.dot(&var.component_mul(&g0));
     let residual_sigma = c0 / s0.sqrt();
     if !residual_sigma.is_finite() {
@@ -294,7 +414,7 @@ pub fn solve(
         let next = y - var.component_mul(&g) * (r / s);
         let step = (next - x).amax();
         x = next;
-        (c, g) = constraint(&x);
+        (c, g) = constraint(&x, &anchor.near(x[0], x[3], mu_g * x[2]).angle);
         s = g.dot(&var.component_mul(&g));
         if step < 1e-13 {
             break;
@@ -480,6 +600,171 @@ mod tests {
             &fused_params()
         )
         .is_err());
+    }
+
+    #[test]
+    fn the_short_series_are_within_an_ulp_or_two_of_the_library() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let (mut worst_sin, mut worst_cos, mut worst_atan) = (0.0f64, 0.0f64, 0.0f64);
+        let mut xs: Vec<f64> = vec![0.0, -0.0, 1e-300, 1e-9, SMALL_ANGLE, -SMALL_ANGLE];
+        xs.extend((0..200_000).map(|_| rng.random_range(-SMALL_ANGLE..=SMALL_ANGLE)));
+        for d in xs {
+            let (s, c) = small_sin_cos(d);
+            let rel = |a: f64, b: f64| {
+                if b == 0.0 {
+                    a.abs()
+                } else {
+                    ((a - b) / b).abs()
+                }
+            };
+            worst_sin = worst_sin.max(rel(s, d.sin()));
+            worst_cos = worst_cos.max(rel(c, d.cos()));
+            worst_atan = worst_atan.max(rel(small_atan(d), d.atan()));
+        }
+        println!(
+            "max relative error: sin {worst_sin:.1e}, cos {worst_cos:.1e}, atan {worst_atan:.1e}"
+        );
+        // f64's epsilon is 2.2e-16: within two of them.
+        for (name, e) in [("sin", worst_sin), ("cos", worst_cos), ("atan", worst_atan)] {
+            assert!(e <= 2.0 * f64::EPSILON, "{name}: {e:e}");
+        }
+    }
+
+    #[test]
+    fn an_evaluation_near_the_anchor_equals_the_full_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(18);
+        let mut worst = [0.0f64; 4];
+        let mut nearby = 0;
+        for _ in 0..20_000 {
+            let bo = rng.random_range(0.0..1.55);
+            let (t, l) = (rng.random_range(0.3..20.0), rng.random_range(0.5..8.0));
+            let a = Anchor::at(bo, t, MU_G * l);
+            // Iterates a few σ away, and some beyond the series' range.
+            let bo2 = bo + rng.random_range(-0.1..0.1);
+            let t2 = t * (1.0 + rng.random_range(-0.3..0.3));
+            let l2 = l + rng.random_range(-0.05..0.05);
+            let near = a.near(bo2, t2, MU_G * l2).angle;
+            let full = tension_angle(bo2, t2, MU_G * l2);
+            let d = wrap_pi(near.beta_d_rad - full.beta_d_rad).abs();
+            // Each derivative's difference against its natural size: near vertical
+            // (cos βo → 0) angle addition has cos βo to an absolute, not relative, ulp, so
+            // a plain relative difference of ∂/∂w ∝ cos βo would be meaningless there.
+            let (w2, sb) = (MU_G * l2, bo2.sin());
+            let r = (bo2.cos().powi(2) + (sb + w2 / t2).powi(2)).sqrt();
+            let scaled = |x: f64, y: f64, size: f64| (x - y).abs() / size;
+            for (w, e) in worst.iter_mut().zip([
+                d,
+                scaled(near.d_beta_o, full.d_beta_o, (1.0 + w2 / t2) / (r * r)),
+                scaled(near.d_tension, full.d_tension, w2 / (r * t2 * t2)),
+                scaled(near.d_weight, full.d_weight, 1.0 / (r * t2)),
+            ]) {
+                *w = w.max(e);
+            }
+            nearby += usize::from((bo2 - bo).abs() <= SMALL_ANGLE);
+        }
+        println!("near vs full: angle {:.1e} rad, derivatives {:.1e} {:.1e} {:.1e} of their size ({nearby} of 20000 by the series)", worst[0], worst[1], worst[2], worst[3]);
+        assert!(nearby > 10_000, "{nearby}");
+        assert!(worst[0] <= 2e-15, "angle {:e}", worst[0]);
+        for e in &worst[1..] {
+            assert!(*e <= 1e-14, "derivative {e:e}");
+        }
+    }
+
+    /// The fused solve as it was before the evaluations near the anchor: every iterate
+    /// with the full [`tension_angle`], the same steps and the same stop. Returns the
+    /// fused `(βo, βd, L, T)` and the final constraint gradient.
+    fn reference_iterates(m: &TetherMeasurement, t: f64) -> (Vector4<f64>, Vector4<f64>) {
+        let sig = SensorSigmas::TABLE_II;
+        let p = fused_params();
+        let mu_g = p.linear_density_kg_m * p.gravity_mps2;
+        let y = Vector4::new(m.beta_o_rad, m.beta_d_rad, m.length_m, t);
+        let sd = Vector4::new(
+            sig.beta_o_rad,
+            sig.beta_d_rad,
+            sig.length_m,
+            p.tension_sigma_rel * t,
+        );
+        let var = sd.component_mul(&sd);
+        let constraint = |x: &Vector4<f64>| {
+            let ta = tension_angle(x[0], x[3], mu_g * x[2]);
+            let d = x[1] - ta.beta_d_rad;
+            let c = d - std::f64::consts::TAU
+                * ((d + std::f64::consts::PI) / std::f64::consts::TAU).ceil()
+                + std::f64::consts::TAU;
+            (
+                c,
+                Vector4::new(-ta.d_beta_o, 1.0, -ta.d_weight * mu_g, -ta.d_tension),
+            )
+        };
+        let (mut c, mut g) = constraint(&y);
+        let mut s = g.dot(&var.component_mul(&g));
+        let mut x = y;
+        for _ in 0..ITERATIONS {
+            let r = c + g.dot(&(y - x));
+            let next = y - var.component_mul(&g) * (r / s);
+            let step = (next - x).amax();
+            x = next;
+            (c, g) = constraint(&x);
+            s = g.dot(&var.component_mul(&g));
+            if step < 1e-13 {
+                break;
+            }
+        }
+        (x, g)
+    }
+
+    #[test]
+    fn noisy_measurements_fuse_as_with_full_evaluations() {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::StandardNormal;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+        let sig = SensorSigmas::TABLE_II;
+        let (mut worst_x, mut worst_pos, mut fused_n) = (0.0f64, 0.0f64, 0);
+        for _ in 0..5_000 {
+            let truth = consistent(
+                rng.random_range(0.05..1.45),
+                rng.random_range(0.5..6.0),
+                rng.random_range(0.5..8.0),
+            );
+            let mut g = || rng.sample::<f64, _>(StandardNormal);
+            let m = TetherMeasurement {
+                alpha_o_rad: truth.alpha_o_rad,
+                beta_o_rad: truth.beta_o_rad + sig.beta_o_rad * g(),
+                beta_d_rad: truth.beta_d_rad + sig.beta_d_rad * g(),
+                length_m: truth.length_m + sig.length_m * g(),
+            };
+            let t = 3.0 * (1.0 + 0.05 * g());
+            let f = run(&m, Some(t));
+            if !matches!(f.outcome, Outcome::Fused { .. }) {
+                continue;
+            }
+            fused_n += 1;
+            let (x, _) = reference_iterates(&m, t);
+            let u = f.solution.used;
+            for (a, b) in [
+                (u.beta_o_rad, x[0]),
+                (u.beta_d_rad, x[1]),
+                (u.length_m, x[2]),
+            ] {
+                worst_x = worst_x.max((a - b).abs());
+            }
+            let reference = TetherMeasurement {
+                alpha_o_rad: m.alpha_o_rad,
+                beta_o_rad: x[0],
+                beta_d_rad: x[1],
+                length_m: x[2],
+            };
+            worst_pos =
+                worst_pos.max((f.solution.position_m - catenary::position(&reference)).amax());
+        }
+        println!("{fused_n} fused: angles/length within {worst_x:.1e}, positions within {worst_pos:.1e} m");
+        assert!(fused_n > 2_000, "{fused_n}");
+        assert!(
+            worst_x <= 1e-12 && worst_pos <= 1e-11,
+            "{worst_x:e} {worst_pos:e}"
+        );
     }
 
     #[test]

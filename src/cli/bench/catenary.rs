@@ -3,7 +3,7 @@
 //! derivatives and `J Σ Jᵀ`, and the fused estimate (`fused::solve`) against the closed
 //! form, measured in the same run (never asserted anywhere).
 
-use super::timing::time;
+use super::timing::cpu_time;
 use crate::estimator::catenary::{self, SensorSigmas, SolveOptions, TetherMeasurement};
 use crate::estimator::fused::{self, FusedParams, Outcome};
 use anyhow::Result;
@@ -162,7 +162,7 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     let fp = FusedParams::default();
     writeln!(
         out,
-        "solve + Jacobian + covariance, {} samples per case (median of {}):",
+        "solve + Jacobian + covariance, {} samples per case (thread CPU time, median of {}):",
         args.samples, args.repeat
     )?;
     let cases = [
@@ -181,12 +181,12 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
     ];
     for (name, ms) in &cases {
         let n = ms.len() as f64;
-        let ours = time(args.repeat, || {
+        let ours = cpu_time(args.repeat, || {
             for (m, _) in ms {
                 black_box(catenary::solve(black_box(m), &sig, &opts).ok());
             }
         });
-        let paper = time(args.repeat, || {
+        let paper = cpu_time(args.repeat, || {
             for (m, _) in ms {
                 black_box(paper_solve(black_box(m), &sig));
             }
@@ -197,7 +197,7 @@ pub fn run(args: &CatenaryArgs, out: &mut dyn Write) -> Result<()> {
                 fused_n += usize::from(matches!(f.outcome, Outcome::Fused { .. }));
             }
         }
-        let fusedt = time(args.repeat, || {
+        let fusedt = cpu_time(args.repeat, || {
             for (m, t) in ms {
                 black_box(fused::solve(black_box(m), black_box(*t), &sig, &opts, &fp).ok());
             }
