@@ -641,3 +641,23 @@ fn sitl_offline_turns_a_recorded_truth_into_a_flight_log() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("truth.csv:1502"), "{}", stderr(&o));
 }
+
+#[test]
+fn bench_gp_portable_times_the_portable_path_and_names_it() {
+    // Issue 15 item 6: one bench command with a flag that forces the generic path. Tiny
+    // model and sample count: the output's shape is checked, never a timing.
+    let args = ["bench", "gp", "--inducing", "8", "--samples", "20"];
+    let forced = run(&[&args[..], &["--portable"]].concat());
+    assert!(forced.status.success(), "{}", stderr(&forced));
+    let out = stdout(&forced);
+    assert!(
+        out.contains("portable path (forced by --portable)"),
+        "{out}"
+    );
+    assert!(out.contains("agreement portable path vs naive"), "{out}");
+    let native = run(&args);
+    assert!(native.status.success(), "{}", stderr(&native));
+    let out = stdout(&native);
+    assert!(!out.contains("forced by --portable"), "{out}");
+    assert!(out.contains("--portable times it alone"), "{out}");
+}
