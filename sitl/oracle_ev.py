@@ -80,7 +80,7 @@ def main():
     trace = open(args.trace, "w") if args.trace else None
     origin = None
     target = None
-    last_sent = -1e9
+    next_due = 0.0
     last_hb = 0.0
     pending = collections.deque()   # (due wall time, message fields, trace line)
     var = args.sigma ** 2
@@ -124,9 +124,10 @@ def main():
                    s[2] - (alt - alt0))
             arm = rotate(tuple(msg.attitude_quaternion), args.attach)
             truth = tuple(cog[k] + arm[k] for k in range(3))
-            if now - last_sent < 1.0 / args.rate - 0.002:
+            # a schedule, not a minimum interval: 30 Hz out of 50 Hz truths is 30 Hz
+            if now < next_due:
                 continue
-            last_sent = now
+            next_due = max(next_due + 1.0 / args.rate, now - 0.5 / args.rate)
             est = tuple(truth[k] + rng.gauss(0.0, args.sigma) for k in range(3))
             line = json.dumps({"t_s": now, "ned_m": est, "truth_ned_m": truth,
                                "cov_ned_m2": [[var if r == c else 0.0 for c in range(3)]
