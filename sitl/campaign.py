@@ -290,6 +290,13 @@ def ulog_stats(rootfs):
             out["vio_hz"] = (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e6)
             gaps = [(b - a) / 1e6 for a, b in zip(ts[:-1], ts[1:])]
             out["vio_max_gap_s"] = max(gaps)
+            if air:
+                # estimates PX4 received in each second from 5 s before to 20 s after
+                # the take-off (issue 16: at least 25 Hz throughout the take-off)
+                up = air[0][0]
+                counts = [sum(1 for t in ts if up + k * 1e6 <= t < up + (k + 1) * 1e6)
+                          for k in range(-5, 20)]
+                out["vio_takeoff_min_per_s"] = min(counts)
     return out
 
 
@@ -465,12 +472,18 @@ def command_line():
     return "python3 sitl/campaign.py " + " ".join(out)
 
 
-def table(args, recs, t0):
+def git_state():
+    """(short commit, uncommitted changes?) of the repository now."""
     commit = subprocess.run(["git", "-C", REPO, "rev-parse", "--short", "HEAD"],
                             capture_output=True, text=True).stdout.strip() or "?"
     dirty = subprocess.run(["git", "-C", REPO, "status", "--porcelain", "--untracked-files=no"],
                            capture_output=True, text=True).stdout.strip()
-    lines = [f"Measured {t0:%Y-%m-%d} · commit `{commit}`{' (with uncommitted changes)' if dirty else ''}"
+    return commit, bool(dirty)
+
+
+def table(args, recs, t0, state):
+    commit, dirty = state
+    lines = [f"Measured {t0:%Y-%m-%d} · commit `{commit}` (at the start){' with uncommitted changes' if dirty else ''}"
              f" · {machine()} · PX4 SIH in lockstep, fresh parameters per flight"
              f" (`{os.path.relpath(os.path.abspath(args.params), REPO)}`) · "
              f"command: `{command_line()}`", ""]
@@ -478,8 +491,8 @@ def table(args, recs, t0):
         lines += [args.note, ""]
     lines += ["| # | flight | laps | load avg (1 min) | result | landed | EKF2 vs truth | "
               "truth vs setpoint | tetherloc vs truth | beyond 3σ / in 95 % | "
-              "EV pos fused / rejected (in air) | range hgt fused (in air) | EV rate | PX4 clock | path held |",
-              "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "EV pos fused / rejected (in air) | range hgt fused (in air) | EV rate | EV in take-off | PX4 clock | path held |",
+              "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for k, r in enumerate(recs, 1):
         fl = r.get("fly") or {}
         sh = fl.get("shape") or {}
@@ -495,6 +508,7 @@ def table(args, recs, t0):
         else:
             ev = "–"
         rate = ul.get("vio_hz")
+        tko = ul.get("vio_takeoff_min_per_s")
         clock = fl.get("clock_rate")
         lines.append(
             f"| {k} | {r['shape']} {r['size_m']:g} m, h {r['height_m']:g} m | {r['laps']:g} | "
@@ -503,6 +517,7 @@ def table(args, recs, t0):
             f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))} / {pct(tr.get('in_95'))} | "
             f"{ev} | {pct(ul.get('rng_hgt_fused', 0.0 if ul.get('ev_pos_samples') else None))} | "
             f"{'–' if rate is None else f'{rate:.1f} Hz'} | "
+            f"{'–' if tko is None else f'≥ {tko} / s'} | "
             f"{'–' if clock is None or clock != clock else f'{clock:.2f}'} | "
             f"{'–' if fl.get('held_s') is None else '%.0f s' % fl['held_s']} |")
     n_ok = sum(r["outcome"] == "completed" and (r.get("fly") or {}).get("landed") for r in recs)
@@ -512,7 +527,8 @@ def table(args, recs, t0):
               "airborne (its trace), beyond 3σ = Mahalanobis distance with its covariance > 3 "
               "(2.9 % expected for a Gaussian), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "
-              "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: vehicle_visual_odometry in PX4's ULog. PX4 clock: "
+              "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: vehicle_visual_odometry in PX4's ULog; EV in take-off: the fewest of them "
+              "in any second from 5 s before to 20 s after the take-off. PX4 clock: "
               "PX4 time / wall time. Path held: time fly.py held the setpoint while EKF2 lagged "
               "more than 0.3 m."]
     return "\n".join(lines) + "\n"
@@ -539,6 +555,7 @@ def main():
         logf.write(line + "\n")
         logf.flush()
 
+    state = git_state()
     log(f"campaign of {len(flights)} flight(s) into {out}")
     recs = []
     interrupted = False
@@ -551,7 +568,7 @@ def main():
             break
     if not recs:
         sys.exit(1)
-    md = table(args, recs, t0)
+    md = table(args, recs, t0, state)
     with open(os.path.join(out, "campaign.md"), "w") as f:
         f.write(md)
     with open(os.path.join(out, "campaign.json"), "w") as f:
