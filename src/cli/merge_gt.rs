@@ -1,6 +1,6 @@
 //! `tetherloc merge-gt LOG.csv MOCAP.csv -o OUT.csv`: adds motion-capture ground truth to
 //! a recorded flight log. The mocap poses are moved to the tether attachment point in the
-//! base frame (`--attach`, `--base-origin`, `--base-yaw-deg`), the clock offset between
+//! base frame (`[mocap]`'s frame, or `--attach`, `--base-origin`, `--base-yaw-deg`), the clock offset between
 //! the two recordings is estimated by cross-correlating the motion of the log's catenary
 //! estimates with the mocap track (or given with `--offset`) and reported, and each log
 //! row gets the truth interpolated at its time. The maths is `crate::sensors::mocap`.
@@ -25,15 +25,18 @@ pub struct MergeGtArgs {
     /// The log with the `gt_*` columns filled.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// The tether attachment point in the tracked body's frame (m).
-    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_negative_numbers = true, default_values_t = [0.0, 0.0, 0.0])]
-    pub attach: Vec<f64>,
-    /// The base frame's origin (the tether exit point) in the mocap frame (m).
-    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_negative_numbers = true, default_values_t = [0.0, 0.0, 0.0])]
-    pub base_origin: Vec<f64>,
-    /// The base frame's x axis, counter-clockwise from the mocap x axis seen from above (°).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub base_yaw_deg: f64,
+    /// The tether attachment point in the tracked body's frame (m) [default: `[mocap]
+    /// attach_body_m`].
+    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_negative_numbers = true)]
+    pub attach: Option<Vec<f64>>,
+    /// The base frame's origin (the tether exit point) in the mocap frame (m) [default:
+    /// `[mocap] base_origin_m`].
+    #[arg(long, num_args = 3, value_names = ["X", "Y", "Z"], allow_negative_numbers = true)]
+    pub base_origin: Option<Vec<f64>>,
+    /// The base frame's x axis, counter-clockwise from the mocap x axis seen from above (°)
+    /// [default: `[mocap] base_yaw_deg`].
+    #[arg(long, allow_negative_numbers = true)]
+    pub base_yaw_deg: Option<f64>,
     /// Use this clock offset (`t_log = t_mocap + S`) instead of estimating it.
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
     pub offset: Option<f64>,
@@ -59,14 +62,24 @@ pub fn run(args: &MergeGtArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
             anyhow::bail!("{name} must be > 0 and ≤ 3600 s, got {v}");
         }
     }
-    if !args.base_yaw_deg.is_finite() || args.offset.is_some_and(|o| !o.is_finite()) {
-        anyhow::bail!("--base-yaw-deg and --offset must be finite numbers");
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+    let flags = [
+        args.attach.as_deref(),
+        args.base_origin.as_deref(),
+        args.base_yaw_deg.as_ref().map(std::slice::from_ref),
+        args.offset.as_ref().map(std::slice::from_ref),
+    ];
+    if !flags.into_iter().flatten().all(finite) {
+        anyhow::bail!("--attach, --base-origin, --base-yaw-deg and --offset must be finite numbers");
     }
+    // The configuration's `[mocap]` frame (the live path's too), each part replaced by
+    // its flag when given.
     let v3 = |v: &[f64]| Vector3::new(v[0], v[1], v[2]);
+    let c = cfg.mocap.frame;
     let frame = MocapFrame {
-        base_origin_m: v3(&args.base_origin),
-        base_yaw_rad: args.base_yaw_deg.to_radians(),
-        attach_body_m: v3(&args.attach),
+        base_origin_m: args.base_origin.as_deref().map_or(c.base_origin_m, v3),
+        base_yaw_rad: args.base_yaw_deg.map_or(c.base_yaw_rad, f64::to_radians),
+        attach_body_m: args.attach.as_deref().map_or(c.attach_body_m, v3),
     };
     let rows = read_log(&args.log)?;
     let name = args.mocap.display().to_string();

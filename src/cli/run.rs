@@ -6,8 +6,8 @@
 use crate::cli::sim::FlightArgs;
 use crate::config::Config;
 use crate::daemon;
-use crate::daemon::mavlink::LinkParams;
-use crate::daemon::plan::{Plan, Sink, Source};
+use crate::daemon::mavlink::{LinkParams, MocapFilter};
+use crate::daemon::plan::{MocapPlan, Plan, Sink, Source};
 use crate::daemon::recorder::RecordSpec;
 use crate::daemon::runtime::{DaemonError, RunSummary};
 use crate::daemon::sinks::Format;
@@ -140,8 +140,8 @@ impl RunArgs {
             Source::Sim { spec, .. } => Some(spec.gravity_mps2),
             Source::Replay { .. } | Source::Hardware { .. } => None,
         };
-        let link = LinkParams::new(d, mav, cfg.pipeline.frame);
-        let sink = if self.dry_run {
+        let link = LinkParams::new(d, mav.clone(), cfg.pipeline.frame);
+        let mut sink = if self.dry_run {
             let hardware = matches!(source, Source::Hardware { .. });
             Sink::DryRun {
                 format: self.format.into(),
@@ -173,14 +173,72 @@ impl RunArgs {
             }
             None => None,
         };
+        let mocap = mocap_plan(cfg, &mav, &mut sink)?;
         Ok(Plan {
             source,
             sink,
             trace: self.trace.clone(),
             record,
             gravity_mps2,
+            mocap,
         })
     }
+}
+
+/// The live mocap source of `[mocap]`, if any: on a link of its own (`[mocap] address`,
+/// with `[mavlink]`'s signing rule) or on the sink's link (`mav`, as `--mavlink` left
+/// it), which a dry run on the simulator or a log does not open.
+fn mocap_plan(
+    cfg: &Config,
+    mav: &crate::config::daemon::MavlinkConfig,
+    sink: &mut Sink,
+) -> Result<Option<MocapPlan>, DaemonError> {
+    let Some(live) = &cfg.mocap.live else {
+        return Ok(None);
+    };
+    let filter = MocapFilter {
+        message: live.message,
+        sender: live.sender,
+        frame: cfg.mocap.frame,
+        require_signed: mav.signing.is_some(),
+    };
+    let listen = match &live.address {
+        Some((address, link)) => {
+            if *address == mav.address {
+                return Err(DaemonError::Usage(format!(
+                    "[mocap] address {address} is the MAVLink link's (--mavlink): leave it empty to use that link"
+                )));
+            }
+            let mut m = mav.clone();
+            m.address = address.clone();
+            m.link = link.clone();
+            m.peer = None;
+            Some(LinkParams::new(&cfg.daemon, m, cfg.pipeline.frame))
+        }
+        None => {
+            match sink {
+                Sink::Mavlink(p)
+                | Sink::DryRun {
+                    attitude_link: Some(p),
+                    ..
+                } => p.mocap = Some(filter),
+                Sink::DryRun {
+                    attitude_link: None,
+                    ..
+                } => {
+                    return Err(DaemonError::Usage(
+                        "[mocap] source needs a MAVLink link, and a dry run on the simulator or a log opens none: set [mocap] address".into(),
+                    ))
+                }
+            }
+            None
+        }
+    };
+    Ok(Some(MocapPlan {
+        filter,
+        max_age_s: live.max_age_s,
+        listen,
+    }))
 }
 
 /// `tetherloc run` (and `sitl`, through its [`RunArgs`]): the plan, then the daemon until

@@ -5,6 +5,7 @@
 
 pub mod daemon;
 pub mod gp;
+pub mod mocap;
 pub mod sim;
 pub mod validate;
 
@@ -182,6 +183,8 @@ pub struct RawConfig {
     pub adc: crate::config::daemon::RawAdc,
     /// `[sim]` (see `sim::config`)
     pub sim: crate::config::sim::RawSim,
+    /// `[mocap]` (see `mocap`)
+    pub mocap: crate::config::mocap::RawMocap,
 }
 
 /// The validated configuration.
@@ -197,6 +200,8 @@ pub struct Config {
     pub daemon: crate::config::daemon::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
     pub sim: crate::sim::SimConfig,
+    /// Motion-capture ground truth: its frame (merge-gt and live) and live source.
+    pub mocap: crate::config::mocap::MocapConfig,
 }
 
 impl Default for Config {
@@ -242,6 +247,7 @@ impl Config {
             &v,
         )?;
         let sim = raw.sim.validate(&v)?;
+        let mocap = mocap::MocapConfig::from_raw(&raw.mocap, &daemon.mavlink, &v)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive_max(
@@ -412,6 +418,7 @@ impl Config {
             },
             daemon,
             sim,
+            mocap,
         })
     }
 }

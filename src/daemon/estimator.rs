@@ -13,6 +13,7 @@ use crate::estimator::fused::Outcome;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::LogRow;
 use crate::gp::load::GpUse;
+use crate::sensors::mocap::LiveTruth;
 use nalgebra::Vector3;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -42,6 +43,9 @@ pub struct EstimatorParams {
     pub rejections: watch::Sender<Option<(Counter, f64)>>,
     /// `--record`: every sample run, as a log row, to the recorder (same delivery).
     pub record: Option<mpsc::Sender<LogRow>>,
+    /// `[mocap] source`: the newest mocap pose is the truth of each sample (recorded in
+    /// the `gt_*` columns, compared in the output) instead of the source's.
+    pub mocap: Option<LiveTruth>,
 }
 
 /// What the log says when a reading made no estimate (and the reason is passed on).
@@ -65,6 +69,7 @@ pub async fn estimator(
         delivery,
         rejections,
         mut record,
+        mut mocap,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -110,6 +115,13 @@ pub async fn estimator(
                 note(&mut counters, "source", counter, &detail);
                 continue;
             }
+            Input::Mocap { t_s, p_base_m } => {
+                if let Some(m) = &mut mocap {
+                    m.push(t_s, p_base_m);
+                    counters.bump(Counter::MocapPoses);
+                }
+                continue;
+            }
             Input::Reading(r) => match asm.push(r) {
                 Assembled::Updated => continue,
                 Assembled::Refused(reason) => {
@@ -126,6 +138,23 @@ pub async fn estimator(
                     truth_base_m,
                 } => (sample, truth_base_m),
             },
+        };
+        // With live motion capture its pose is the truth, the source's (the simulator's)
+        // is not used.
+        let truth = match &mocap {
+            None => truth,
+            Some(m) => {
+                let t = m.at(sample.t_s);
+                if t.is_none() {
+                    note(
+                        &mut counters,
+                        "ground truth",
+                        Counter::GtMissing,
+                        &"no mocap pose within [mocap] max_age_ms of the sample: gt_* left empty",
+                    );
+                }
+                t
+            }
         };
         let result = monitor.estimate(&pipe, &sample);
         if let Some(tx) = &record {

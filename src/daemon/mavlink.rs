@@ -22,6 +22,7 @@
 //! ([`crate::daemon::runtime::Clock`]).
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
+use crate::config::mocap::MocapMessage;
 use crate::daemon::pilot::{Notice, Pilot, Severity};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
@@ -29,10 +30,11 @@ use crate::daemon::transport::{Incoming, Link, Received};
 use crate::estimator::assembly::{Counter, Counters, RateLimiter, Reading};
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
 use crate::gp::load::GpUse;
+use crate::sensors::mocap::{pose_from_mavlink, BodyFrame, MocapFrame, WorldFrame};
 use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavSeverity,
-    MavState, MavType, ATTITUDE_QUATERNION_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA,
+    MavState, MavType, ATTITUDE_QUATERNION_DATA, ATT_POS_MOCAP_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA,
     STATUSTEXT_DATA, TIMESYNC_DATA, VISION_POSITION_ESTIMATE_DATA,
 };
 use mavlink::{MavHeader, MavlinkVersion, Message};
@@ -269,6 +271,8 @@ pub struct LinkParams {
     pub statustext_interval_s: f64,
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
+    /// `[mocap] source` on this link: the mocap poses it also takes ([`mocap_action`]).
+    pub mocap: Option<MocapFilter>,
 }
 
 /// What the link receives from the estimator task.
@@ -293,6 +297,7 @@ impl LinkParams {
             log_interval_s: d.log_interval_s,
             statustext_interval_s: d.statustext_interval_s,
             frame,
+            mocap: None,
         }
     }
 }
@@ -315,6 +320,14 @@ pub enum Action {
     Attitude(Reading),
     /// Pass PX4's true state to the SITL source (`truth_queue_full` when it cannot).
     Truth(GroundTruth),
+    /// Pass a mocap pose to the estimator as the ground truth (`input_queue_full` when
+    /// it cannot).
+    Mocap {
+        /// Arrival time (s, daemon clock).
+        t_s: f64,
+        /// The tether attachment point in the base frame (m).
+        p_base_m: [f64; 3],
+    },
     /// Count a message that was refused.
     Count(Counter),
     /// The autopilot's first heartbeat: a `udpin` link without a configured peer takes
@@ -407,6 +420,122 @@ fn attitude_action(frame: &BaseFrame, a: &ATTITUDE_QUATERNION_DATA, now_s: f64) 
     }
 }
 
+/// The live mocap source of a link (`[mocap]`): which message, from whom, and where
+/// its frame sits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MocapFilter {
+    /// ATT_POS_MOCAP or ODOMETRY.
+    pub message: MocapMessage,
+    /// The only `(system, component)` it is taken from (never the autopilot's: checked
+    /// in the configuration and again against the autopilot heard).
+    pub sender: (u8, u8),
+    /// The mocap frame against the base and the tracked body.
+    pub frame: MocapFrame,
+    /// `[mavlink]` has a signing key: only signed MAVLink 2 frames are taken, as from
+    /// the autopilot.
+    pub require_signed: bool,
+}
+
+/// An ODOMETRY's world and body frames as the mocap path reads them, or `None` for a
+/// frame it does not (the velocity frames, global frames, `BODY_NED`).
+// Bridges still send the frames MAVLink deprecated in 2019 (MOCAP_NED/ENU, VISION_*,
+// ESTIM_*, BODY_FLU), now RESERVED_13..19.
+#[allow(deprecated)]
+fn odometry_frames(o: &ODOMETRY_DATA) -> Option<(WorldFrame, BodyFrame)> {
+    use MavFrame::*;
+    let world = match o.frame_id {
+        MAV_FRAME_LOCAL_NED | MAV_FRAME_RESERVED_14 | MAV_FRAME_RESERVED_16
+        | MAV_FRAME_RESERVED_18 => WorldFrame::Ned,
+        MAV_FRAME_LOCAL_FRD => WorldFrame::Frd,
+        MAV_FRAME_LOCAL_ENU | MAV_FRAME_LOCAL_FLU | MAV_FRAME_RESERVED_15
+        | MAV_FRAME_RESERVED_17 | MAV_FRAME_RESERVED_19 => WorldFrame::ZUp,
+        _ => return None,
+    };
+    let body = match o.child_frame_id {
+        MAV_FRAME_BODY_FRD => BodyFrame::Frd,
+        // MAV_FRAME_BODY_FLU in older definitions.
+        MAV_FRAME_RESERVED_13 => BodyFrame::Flu,
+        _ => return None,
+    };
+    Some((world, body))
+}
+
+/// The mocap part of every receiver, pure: `None` when `msg` is not the configured mocap
+/// message (the receiver goes on with it); otherwise the pose as the tether attachment
+/// point in the base frame, stamped `now_s` (its arrival: the message's own `time_usec`
+/// is on the bridge's clock), or the counter refusing it. The sender must be
+/// `f.sender` and not the autopilot heard (`autopilot`), so PX4's own ODOMETRY is
+/// never the truth; with signing on, the frame must be signed MAVLink 2.
+pub fn mocap_action(
+    f: &MocapFilter,
+    rx: &Received,
+    msg: &MavMessage,
+    now_s: f64,
+    autopilot: Option<(u8, u8)>,
+) -> Option<Action> {
+    let pose = match (f.message, msg) {
+        (MocapMessage::AttPosMocap, MavMessage::ATT_POS_MOCAP(m)) => {
+            let ATT_POS_MOCAP_DATA { q, x, y, z, .. } = *m;
+            Some(([x, y, z], q, WorldFrame::Ned, BodyFrame::Frd))
+        }
+        (MocapMessage::Odometry, MavMessage::ODOMETRY(o)) => odometry_frames(o)
+            .filter(|_| o.quality != -1)
+            .map(|(w, b)| ([o.x, o.y, o.z], o.q, w, b)),
+        _ => return None,
+    };
+    if f.require_signed {
+        if rx.version == MavlinkVersion::V1 {
+            return Some(Action::Count(Counter::MavlinkV1));
+        }
+        if !rx.signed {
+            return Some(Action::Count(Counter::MavlinkUnsigned));
+        }
+    }
+    let h = &rx.header;
+    let sender = (h.system_id, h.component_id);
+    let is = |(s, c): (u8, u8)| sender == (u32::from(s), c);
+    if !is(f.sender) || autopilot.is_some_and(is) {
+        return Some(Action::Count(Counter::MocapOtherSender));
+    }
+    let sample = pose.and_then(|(p, q, w, b)| {
+        pose_from_mavlink(now_s, p.map(f64::from), q.map(f64::from), w, b)
+    });
+    Some(match sample {
+        Some(s) => {
+            let p = f.frame.attachment_in_base(&s);
+            Action::Mocap {
+                t_s: now_s,
+                p_base_m: [p.x, p.y, p.z],
+            }
+        }
+        None => Action::Count(Counter::MocapBadPose),
+    })
+}
+
+/// The receiver of a mocap-only link (`[mocap] address`): takes the mocap poses, answers
+/// and forwards nothing else; a `udpin` link without a peer takes datagrams from the
+/// sender of the first pose it took, from then on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MocapListener {
+    /// What to take.
+    pub filter: MocapFilter,
+    /// A pose has been taken on this connection (the peer is locked).
+    pub locked: bool,
+}
+
+impl OnMessage for MocapListener {
+    fn on_message(&mut self, rx: &Received, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
+        match mocap_action(&self.filter, rx, msg, now_s, None) {
+            Some(a @ Action::Mocap { .. }) if !self.locked => {
+                self.locked = true;
+                vec![Action::LockPeer, a]
+            }
+            Some(a) => vec![a],
+            None => vec![],
+        }
+    }
+}
+
 /// The receiver of a link that sends nothing (dry run with hardware sources): it only
 /// brings the autopilot's attitude in, which PX4 must then stream on its own. The same
 /// [`Trust`] as the full link.
@@ -416,10 +545,16 @@ pub struct AttitudeListener {
     pub frame: BaseFrame,
     /// Whom to listen to.
     pub trust: Trust,
+    /// `[mocap] source` on this link.
+    pub mocap: Option<MocapFilter>,
 }
 
 impl OnMessage for AttitudeListener {
     fn on_message(&mut self, rx: &Received, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
+        let ap = self.trust.autopilot();
+        if let Some(a) = self.mocap.and_then(|f| mocap_action(&f, rx, msg, now_s, ap)) {
+            return vec![a];
+        }
         match self.trust.admit(rx, msg) {
             Err(c) => vec![Action::Count(c)],
             Ok(first) => {
@@ -482,6 +617,8 @@ pub struct AutopilotLink {
     attitude: Option<Wanted>,
     /// HIL_STATE_QUATERNION, only when there is a SITL source to forward it to.
     truth: Option<Wanted>,
+    /// `[mocap] source` on this link.
+    mocap: Option<MocapFilter>,
 }
 
 impl AutopilotLink {
@@ -506,7 +643,13 @@ impl AutopilotLink {
                     Counter::TruthRequested,
                 )
             }),
+            mocap: None,
         }
+    }
+
+    /// The same link also taking the mocap poses of `mocap` ([`mocap_action`]).
+    pub fn with_mocap(self, mocap: Option<MocapFilter>) -> Self {
+        Self { mocap, ..self }
     }
 }
 
@@ -518,6 +661,10 @@ impl OnMessage for AutopilotLink {
         now_s: f64,
         now_ns: i64,
     ) -> Vec<Action> {
+        let ap = self.trust.autopilot();
+        if let Some(a) = self.mocap.and_then(|f| mocap_action(&f, rx, msg, now_s, ap)) {
+            return vec![a];
+        }
         let first = match self.trust.admit(rx, msg) {
             Ok(first) => first,
             Err(c) => return vec![Action::Count(c)],
@@ -599,7 +746,8 @@ pub async fn run_link(
         Trust::new(&p.mavlink),
         p.mavlink.attitude_rate_hz,
         truth.is_some(),
-    );
+    )
+    .with_mocap(p.mocap);
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
@@ -714,6 +862,30 @@ pub async fn run_listener(
     let state = AttitudeListener {
         frame: p.frame,
         trust: Trust::new(&p.mavlink),
+        mocap: p.mocap,
+    };
+    let exec = Executor {
+        header: our_header(&p.mavlink),
+        inputs,
+        truth: None,
+    };
+    receive_loop(p, udp, state, exec, clock, conn_tx, shutdown).await
+}
+
+/// Runs the mocap-only link of `[mocap] address` until shutdown: `p` is that link
+/// (`p.mocap` what it takes); it sends nothing.
+pub async fn run_mocap_listener(
+    p: LinkParams,
+    filter: MocapFilter,
+    udp: Option<tokio::net::UdpSocket>,
+    clock: Clock,
+    inputs: mpsc::Sender<Input>,
+    shutdown: ShutdownRx,
+) -> Counters {
+    let (conn_tx, _) = watch::channel::<Option<Arc<Link>>>(None);
+    let state = MocapListener {
+        filter,
+        locked: false,
     };
     let exec = Executor {
         header: our_header(&p.mavlink),
@@ -759,6 +931,11 @@ impl Executor {
                     counters.bump(Counter::InputQueueFull);
                 }
             }
+            Action::Mocap { t_s, p_base_m } => {
+                if self.inputs.try_send(Input::Mocap { t_s, p_base_m }).is_err() {
+                    counters.bump(Counter::InputQueueFull);
+                }
+            }
             Action::Truth(g) => {
                 if let Some(tx) = &self.truth {
                     if tx.try_send(g).is_err() {
@@ -773,7 +950,7 @@ impl Executor {
                 if conn.lock_peer(from) {
                     if let Some(peer) = conn.peer() {
                         tracing::info!(
-                            "mavlink: the autopilot is at {peer}; only it is heard from now on"
+                            "mavlink: the peer is at {peer}; only it is heard from now on"
                         );
                     }
                 }
@@ -1336,7 +1513,7 @@ mod tests {
                 }
             });
             let mut link = AutopilotLink::new(BaseFrame::default(), Trust::new(&cfg), 50.0, false);
-            let mut listener = AttitudeListener { frame: BaseFrame::default(), trust: Trust::new(&cfg) };
+            let mut listener = AttitudeListener { frame: BaseFrame::default(), trust: Trust::new(&cfg), mocap: None };
             let mut autopilot: Option<u8> = None;
             for (k, m) in msgs.iter().enumerate() {
                 // One message in two claims the autopilot's system, so that the trust
@@ -1380,6 +1557,7 @@ mod tests {
                             }
                             Action::Reply(_) => prop_assert!(from_autopilot && autopilot.is_some()),
                             Action::Count(_) | Action::Request { .. } | Action::Truth(_) => {}
+                            Action::Mocap { .. } => prop_assert!(false, "no mocap configured"),
                             Action::Attitude(_) => prop_assert!(false, "not an attitude reading"),
                         }
                     }
@@ -1504,6 +1682,7 @@ mod tests {
         let mut l = AttitudeListener {
             frame: BaseFrame::default(),
             trust: trust(),
+            mocap: None,
         };
         assert_eq!(
             l.on_message(&from(1, 1), &level(), 0.1, 1),
@@ -1530,5 +1709,147 @@ mod tests {
         s.on_message(&from(1, 1), &px4_heartbeat(), 0.0, 1);
         let other = vision_position_estimate(&output(), 1);
         assert!(s.on_message(&from(1, 1), &other, 0.0, 1).is_empty());
+    }
+
+    /// `[mocap]` for the tests: ODOMETRY from 1/158, the base 2 m along the mocap x axis
+    /// turned 90°, the attachment 10 cm below the tracked body.
+    fn mocap_filter(message: MocapMessage) -> MocapFilter {
+        MocapFilter {
+            message,
+            sender: (1, 158),
+            frame: MocapFrame {
+                base_origin_m: nalgebra::Vector3::new(2.0, 0.0, 0.0),
+                base_yaw_rad: std::f64::consts::FRAC_PI_2,
+                attach_body_m: nalgebra::Vector3::new(0.0, 0.0, -0.1),
+            },
+            require_signed: false,
+        }
+    }
+
+    fn odometry_msg(x: f32, frame_id: MavFrame, quality: i8) -> MavMessage {
+        MavMessage::ODOMETRY(ODOMETRY_DATA {
+            x,
+            y: 1.0,
+            z: -3.0,
+            q: [1.0, 0.0, 0.0, 0.0],
+            frame_id,
+            child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+            quality,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn mocap_poses_come_from_the_configured_sender_only_never_px4s_odometry() {
+        let mut s = link(50.0, false).with_mocap(Some(mocap_filter(MocapMessage::Odometry)));
+        let pose = odometry_msg(2.0, MavFrame::MAV_FRAME_LOCAL_NED, 100);
+        // The mocap bridge, before and after the autopilot is heard: NED (2, 1, −3), level,
+        // nose North → ENU mocap (1, 2, 3), body x on the mocap y; the attachment at
+        // mocap (1, 2, 2.9), (−1, 2, 2.9) from the base's origin, whose x axis is the
+        // mocap y and y axis the mocap −x: base (2, 1, 2.9).
+        for t in [0.5, 2.0] {
+            let a = s.on_message(&from(1, 158), &pose, t, 1);
+            let [Action::Mocap { t_s, p_base_m }] = a.as_slice() else {
+                panic!("{a:?}")
+            };
+            assert_eq!(*t_s, t, "stamped on arrival");
+            let want = [2.0, 1.0, 2.9];
+            for k in 0..3 {
+                assert!((p_base_m[k] - want[k]).abs() < 1e-6, "{p_base_m:?}");
+            }
+            if t == 0.5 {
+                s.on_message(&from(1, 1), &px4_heartbeat(), 1.0, 1);
+            }
+        }
+        // PX4's own ODOMETRY (the autopilot, 1/1), another system's, a GCS's: not the truth.
+        for (sys, comp) in [(1, 1), (2, 158), (255, 190)] {
+            assert_eq!(
+                s.on_message(&from(sys, comp), &pose, 2.1, 1),
+                vec![Action::Count(Counter::MocapOtherSender)]
+            );
+        }
+        // Not a pose: a global frame, a failed quality, a zero quaternion.
+        let zero_q = match odometry_msg(2.0, MavFrame::MAV_FRAME_LOCAL_NED, 0) {
+            MavMessage::ODOMETRY(o) => MavMessage::ODOMETRY(ODOMETRY_DATA { q: [0.0; 4], ..o }),
+            _ => unreachable!(),
+        };
+        for bad in [
+            odometry_msg(2.0, MavFrame::MAV_FRAME_GLOBAL, 100),
+            odometry_msg(2.0, MavFrame::MAV_FRAME_LOCAL_NED, -1),
+            zero_q,
+        ] {
+            assert_eq!(
+                s.on_message(&from(1, 158), &bad, 2.2, 1),
+                vec![Action::Count(Counter::MocapBadPose)]
+            );
+        }
+        // ATT_POS_MOCAP when ODOMETRY is configured means nothing (and the bridge is no
+        // autopilot); the autopilot's own messages still work.
+        let apm = MavMessage::ATT_POS_MOCAP(ATT_POS_MOCAP_DATA {
+            q: [1.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        });
+        assert_eq!(
+            s.on_message(&from(1, 158), &apm, 2.3, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
+        assert!(matches!(
+            s.on_message(&from(1, 1), &level(), 2.4, 1).as_slice(),
+            [Action::Attitude(_)]
+        ));
+        // ATT_POS_MOCAP configured: taken (NED, body FRD), ODOMETRY from the bridge ignored.
+        let mut a = link(50.0, false).with_mocap(Some(mocap_filter(MocapMessage::AttPosMocap)));
+        assert!(matches!(
+            a.on_message(&from(1, 158), &apm, 1.0, 1).as_slice(),
+            [Action::Mocap { .. }]
+        ));
+        assert_eq!(
+            a.on_message(&from(1, 158), &pose, 1.0, 1),
+            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+        );
+    }
+
+    #[test]
+    fn the_autopilot_heard_is_never_the_mocap_and_signing_applies_to_mocap_too() {
+        // A configuration whose mocap sender turns out to be the autopilot heard (its
+        // component learnt from the first heartbeat): refused from then on.
+        let mut f = mocap_filter(MocapMessage::Odometry);
+        f.sender = (1, 7);
+        let mut s = link(50.0, false).with_mocap(Some(f));
+        let pose = odometry_msg(2.0, MavFrame::MAV_FRAME_LOCAL_NED, 100);
+        assert!(matches!(
+            s.on_message(&from(1, 7), &pose, 0.5, 1).as_slice(),
+            [Action::Mocap { .. }]
+        ));
+        s.on_message(&from(1, 7), &px4_heartbeat(), 1.0, 1);
+        assert_eq!(
+            s.on_message(&from(1, 7), &pose, 1.5, 1),
+            vec![Action::Count(Counter::MocapOtherSender)]
+        );
+        // Signing on: unsigned and MAVLink 1 mocap frames are refused, signed ones taken.
+        let f = MocapFilter {
+            require_signed: true,
+            ..mocap_filter(MocapMessage::Odometry)
+        };
+        let mut l = MocapListener {
+            filter: f,
+            locked: false,
+        };
+        assert_eq!(
+            l.on_message(&from(1, 158), &pose, 1.0, 1),
+            vec![Action::Count(Counter::MavlinkUnsigned)]
+        );
+        assert_eq!(
+            l.on_message(&v1(1, 158), &pose, 1.0, 1),
+            vec![Action::Count(Counter::MavlinkV1)]
+        );
+        // The mocap-only listener locks its peer at the first pose taken, once.
+        let a = l.on_message(&signed(1, 158), &pose, 1.1, 1);
+        assert!(matches!(a.as_slice(), [Action::LockPeer, Action::Mocap { .. }]), "{a:?}");
+        let a = l.on_message(&signed(1, 158), &pose, 1.2, 1);
+        assert!(matches!(a.as_slice(), [Action::Mocap { .. }]), "{a:?}");
+        // It answers and forwards nothing else.
+        assert!(l.on_message(&signed(1, 1), &px4_heartbeat(), 1.3, 1).is_empty());
+        assert!(l.on_message(&signed(1, 1), &level(), 1.3, 1).is_empty());
     }
 }

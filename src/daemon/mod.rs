@@ -61,6 +61,8 @@ pub struct Running {
     pub tms_addr: Option<SocketAddr>,
     /// The MAVLink link's UDP socket's address, when it is UDP (tests send to a `udpin`).
     pub mavlink_addr: Option<SocketAddr>,
+    /// The `[mocap] address` link's UDP socket's address, when it is UDP.
+    pub mocap_addr: Option<SocketAddr>,
     /// The daemon's clock (the benchmark measures latency on it).
     pub clock: Clock,
     /// Resolves when the pipeline has stopped.
@@ -269,6 +271,17 @@ pub async fn start_with(
         None => None,
     };
     let mavlink_addr = udp.as_ref().and_then(|s| s.local_addr().ok());
+    let mocap_plan = plan.mocap.clone();
+    let mocap_udp = match mocap_plan.as_ref().and_then(|m| m.listen.as_ref()) {
+        Some(p) => transport::bind_udp(&p.mavlink)
+            .await
+            .map_err(|source| DaemonError::Io {
+                context: format!("[mocap] address {}", p.mavlink.address),
+                source,
+            })?,
+        None => None,
+    };
+    let mocap_addr = mocap_udp.as_ref().and_then(|s| s.local_addr().ok());
     let tms_addr = match &opened {
         Opened::Hardware { udp: Some(s), .. } => sources::local_addr(s),
         _ => None,
@@ -316,6 +329,9 @@ pub async fn start_with(
             delivery,
             rejections: rej_tx,
             record: record_tx,
+            mocap: mocap_plan
+                .as_ref()
+                .map(|m| crate::sensors::mocap::LiveTruth::new(m.max_age_s)),
         },
         in_rx,
         out_tx,
@@ -352,6 +368,17 @@ pub async fn start_with(
             sd_rx.clone(),
         )),
     };
+    let mocap = mocap_plan.and_then(|m| {
+        let p = m.listen?;
+        Some(tokio::spawn(mavlink::run_mocap_listener(
+            p,
+            m.filter,
+            mocap_udp,
+            clock,
+            in_tx.clone(),
+            sd_rx.clone(),
+        )))
+    });
     drop(in_tx);
 
     let watchdog = spawn_watchdog(&notifier, &live, clock, &sd_rx);
@@ -365,6 +392,7 @@ pub async fn start_with(
         recorder: record_done,
         tee: tee_task,
         listener,
+        mocap,
         sink,
         watchdog,
     };
@@ -373,6 +401,7 @@ pub async fn start_with(
         shutdown,
         tms_addr,
         mavlink_addr,
+        mocap_addr,
         clock,
         handle,
     })
@@ -420,6 +449,8 @@ struct Tasks {
     tee: JoinHandle<(Counters, TruthStats)>,
     /// The attitude-only link of a dry run on the real sensors.
     listener: Option<JoinHandle<Counters>>,
+    /// The mocap-only link of `[mocap] address`.
+    mocap: Option<JoinHandle<Counters>>,
     /// The printer or the MAVLink link.
     sink: JoinHandle<Counters>,
     /// The systemd watchdog feeder.
@@ -461,6 +492,10 @@ async fn supervise(
     counters.merge(&c);
     if let Some(l) = tasks.listener {
         let c = join_task("mavlink listener", l, &mut counters).await;
+        counters.merge(&c);
+    }
+    if let Some(m) = tasks.mocap {
+        let c = join_task("mocap listener", m, &mut counters).await;
         counters.merge(&c);
     }
     let c = join_task("sink", tasks.sink, &mut counters).await;

@@ -5,7 +5,7 @@
 //! it is in.
 
 use crate::config::daemon::{AdcConfig, DaemonConfig, TmsConfig};
-use crate::daemon::mavlink::LinkParams;
+use crate::daemon::mavlink::{LinkParams, MocapFilter};
 use crate::daemon::recorder::RecordSpec;
 use crate::daemon::runtime::{DaemonError, Delivery};
 use crate::daemon::sinks::Format;
@@ -28,6 +28,21 @@ pub struct Plan {
     /// The planet the GP model must have been trained for (m/s²): the simulated tether's
     /// gravity with a simulator source, else `None` (`[gp] gravity_mps2`).
     pub gravity_mps2: Option<f64>,
+    /// `[mocap] source`: live motion-capture ground truth.
+    pub mocap: Option<MocapPlan>,
+}
+
+/// Live motion-capture ground truth: the poses of one MAVLink sender become the truth of
+/// the samples (the recording's `gt_*` columns) instead of the source's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MocapPlan {
+    /// Which message, from whom, in which frame.
+    pub filter: MocapFilter,
+    /// The longest time between a sample and its truth (s).
+    pub max_age_s: f64,
+    /// `[mocap] address`: a link of its own that only takes the poses; `None` = the
+    /// sink's link takes them (its [`LinkParams::mocap`]).
+    pub listen: Option<LinkParams>,
 }
 
 /// Where the readings come from.

@@ -147,6 +147,13 @@ pub enum Input {
         /// What to log.
         detail: String,
     },
+    /// A motion-capture pose (`[mocap] source`), the ground truth of the samples near it.
+    Mocap {
+        /// Arrival time (s, daemon clock).
+        t_s: f64,
+        /// The tether attachment point in the base frame (m).
+        p_base_m: [f64; 3],
+    },
 }
 
 /// What the estimator sends to the sink.

@@ -361,6 +361,18 @@ counters! {
     RecordFull = "record_full",
     /// `--record`: a sample dropped because the recorder's queue was full (live sources).
     RecordQueueFull = "record_queue_full",
+    // Live motion capture (issue 13, `[mocap] source`).
+    /// Mocap poses taken as the ground truth.
+    MocapPoses = "mocap_poses",
+    /// A mocap-kind message (ATT_POS_MOCAP, ODOMETRY) from another sender than `[mocap]`'s
+    /// (PX4's own ODOMETRY), ignored.
+    MocapOtherSender = "mocap_other_sender",
+    /// A mocap message that is no pose: a number not finite, a quaternion not a unit one,
+    /// an ODOMETRY frame not understood, or a quality of −1 (failed).
+    MocapBadPose = "mocap_bad_pose",
+    /// A sample without a mocap pose within `[mocap] max_age_ms`: recorded with empty
+    /// `gt_*` columns.
+    GtMissing = "gt_missing",
 }
 
 /// Counters sort by name, so summaries list them alphabetically.

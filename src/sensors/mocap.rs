@@ -4,13 +4,17 @@
 //! flight log and a mocap recording by cross-correlation of the motion
 //! ([`estimate_offset`]), and interpolation of the truth at a log row's time
 //! ([`MocapTrack::at`]). `tetherloc merge-gt` (in `crate::cli`) does the file I/O.
+//! The live path (`tetherloc run` with `[mocap] source`) turns a MAVLink mocap pose
+//! into a [`MocapSample`] ([`pose_from_mavlink`]), moves it with the same
+//! [`MocapFrame::attachment_in_base`], and keeps the newest for the recorder
+//! ([`LiveTruth`]).
 //!
 //! Frames (docs/mocap.md): the mocap frame is z-up (OptiTrack and Vicon "Z up"); the base
 //! frame's origin is at `base_origin_m` in it and its x axis at `base_yaw_rad`
 //! counter-clockwise from the mocap x axis; the attachment point is `attach_body_m` in the
 //! tracked rigid body's frame.
 
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use std::io::{BufRead, BufReader, Read};
 
 /// One mocap sample: the tracked body's pose in the mocap frame.
@@ -166,18 +170,18 @@ pub fn parse_mocap<R: Read>(reader: R, name: &str) -> Result<Vec<MocapSample>, M
         if out.last().is_some_and(|p| v[0] < p.t_s) {
             return Err(err(i + 1, "t_s", format!("time goes backwards ({})", v[0])));
         }
-        let q = nalgebra::Quaternion::new(v[4], v[5], v[6], v[7]);
-        if (q.norm() - 1.0).abs() > 0.01 {
+        let Some(attitude) = unit_quaternion([v[4], v[5], v[6], v[7]]) else {
+            let norm = nalgebra::Quaternion::new(v[4], v[5], v[6], v[7]).norm();
             return Err(err(
                 i + 1,
                 "qw",
-                format!("quaternion norm {:.4} is not 1", q.norm()),
+                format!("quaternion norm {norm:.4} is not 1"),
             ));
-        }
+        };
         out.push(MocapSample {
             t_s: v[0],
             position_m: Vector3::new(v[1], v[2], v[3]),
-            attitude: UnitQuaternion::from_quaternion(q),
+            attitude,
         });
     }
     Ok(out)
@@ -196,6 +200,120 @@ pub fn write_mocap<W: std::io::Write>(mut w: W, samples: &[MocapSample]) -> std:
     }
     w.flush()?;
     Ok(w)
+}
+
+/// A mocap attitude `(w, x, y, z)` as a rotation: finite, with a norm within 1 % of 1
+/// (then normalised), else `None`. The mocap CSV and the live MAVLink path share it.
+pub fn unit_quaternion(q_wxyz: [f64; 4]) -> Option<UnitQuaternion<f64>> {
+    let q = nalgebra::Quaternion::new(q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3]);
+    (q_wxyz.iter().all(|c| c.is_finite()) && (q.norm() - 1.0).abs() <= 0.01)
+        .then(|| UnitQuaternion::from_quaternion(q))
+}
+
+/// The world frame a MAVLink mocap message is given in, by the way it is turned z-up into
+/// the mocap frame of [`MocapFrame`] (docs/mocap.md, "Live"): each z-down frame becomes
+/// its z-up sibling as MAVLink and ROS REP 147 pair them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorldFrame {
+    /// North-East-Down (ATT_POS_MOCAP; ODOMETRY `LOCAL_NED`, `MOCAP_NED`, …): the mocap
+    /// frame is its East-North-Up twin, `(x, y, z) = (y_ned, x_ned, −z_ned)`.
+    Ned,
+    /// Forward-Right-Down (ODOMETRY `LOCAL_FRD`): the mocap frame is its
+    /// Forward-Left-Up twin, `(x, y, z) = (x_frd, −y_frd, −z_frd)`.
+    Frd,
+    /// Already z up (ODOMETRY `LOCAL_ENU`, `LOCAL_FLU`, `MOCAP_ENU`, …): the mocap frame
+    /// itself.
+    ZUp,
+}
+
+/// The body frame a MAVLink mocap attitude rotates from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodyFrame {
+    /// Forward-Right-Down (ATT_POS_MOCAP as PX4 reads it; ODOMETRY `BODY_FRD`): turned into
+    /// the tracked body's Forward-Left-Up frame, `(x, −y, −z)`.
+    Frd,
+    /// Forward-Left-Up (ODOMETRY `BODY_FLU`): the tracked body's frame itself.
+    Flu,
+}
+
+/// The rotation taking a vector in `w` to the z-up mocap frame.
+fn world_to_mocap(w: WorldFrame) -> Matrix3<f64> {
+    match w {
+        WorldFrame::Ned => Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+        WorldFrame::Frd => Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)),
+        WorldFrame::ZUp => Matrix3::identity(),
+    }
+}
+
+/// The rotation taking a vector in the tracked body's FLU frame to `b`.
+fn body_from_flu(b: BodyFrame) -> Matrix3<f64> {
+    match b {
+        BodyFrame::Frd => Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)),
+        BodyFrame::Flu => Matrix3::identity(),
+    }
+}
+
+/// A pose as a MAVLink mocap message carries it — `position_m` in `world`, the attitude
+/// `q_wxyz` rotating `body` into `world` — as a [`MocapSample`] in the z-up mocap frame
+/// (body FLU → mocap), stamped `t_s`; `None` when a number is not finite or the
+/// quaternion is not a unit one ([`unit_quaternion`]).
+pub fn pose_from_mavlink(
+    t_s: f64,
+    position_m: [f64; 3],
+    q_wxyz: [f64; 4],
+    world: WorldFrame,
+    body: BodyFrame,
+) -> Option<MocapSample> {
+    let q = unit_quaternion(q_wxyz)?;
+    if !position_m.iter().all(|c| c.is_finite()) {
+        return None;
+    }
+    let w = world_to_mocap(world);
+    // body FLU → mocap = (world → mocap) · (body → world) · (body FLU → body); every
+    // factor is a proper rotation, so the product is one.
+    let r = w * q.to_rotation_matrix().matrix() * body_from_flu(body);
+    Some(MocapSample {
+        t_s,
+        position_m: w * Vector3::from(position_m),
+        attitude: UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+    })
+}
+
+/// The live ground truth of the daemon: the newest mocap pose (already the attachment
+/// point in the base frame, stamped on the daemon clock when it arrived) and the
+/// longest time it may be from the sample it is written with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveTruth {
+    /// `[mocap] max_age_ms` (s): a pose further from a sample's time is not its truth.
+    max_age_s: f64,
+    /// The newest pose: arrival time (s) and the attachment point in the base frame (m).
+    latest: Option<(f64, [f64; 3])>,
+}
+
+impl LiveTruth {
+    /// No pose yet; poses at most `max_age_s` from a sample are its truth.
+    pub fn new(max_age_s: f64) -> Self {
+        Self {
+            max_age_s,
+            latest: None,
+        }
+    }
+
+    /// A pose arrived at `t_s` (daemon clock): it replaces the previous one unless older.
+    pub fn push(&mut self, t_s: f64, p_base_m: [f64; 3]) {
+        if self.latest.is_none_or(|(t, _)| t_s >= t) {
+            self.latest = Some((t_s, p_base_m));
+        }
+    }
+
+    /// The truth of a sample stamped `t_s`: the newest pose when it is at most
+    /// `max_age_s` from it (either side: a pose may arrive between a reading and its
+    /// estimate), else `None` (a tracking dropout, or the mocap stream stopped).
+    pub fn at(&self, t_s: f64) -> Option<[f64; 3]> {
+        self.latest
+            .filter(|(t, _)| (t_s - t).abs() <= self.max_age_s)
+            .map(|(_, p)| p)
+    }
 }
 
 /// A time series of positions (s, m), in time order.
@@ -420,6 +538,110 @@ mod tests {
         }
         let e = estimate_offset(&log, &other, 0.01, 2.0).unwrap_err();
         assert!(e.to_string().contains("no clear alignment"), "{e}");
+    }
+
+    /// The NED / FRD encoding of a z-up sample, written independently of
+    /// [`pose_from_mavlink`] (axis by axis, as a mocap bridge does): ENU → NED is
+    /// `(y, x, −z)`, and the body's FRD axes are its FLU forward, −left, −up.
+    fn to_ned_frd(s: &MocapSample) -> ([f64; 3], [f64; 4]) {
+        let enu_to_ned = |v: Vector3<f64>| Vector3::new(v.y, v.x, -v.z);
+        let r = s.attitude.to_rotation_matrix();
+        let cols = [
+            enu_to_ned(r * Vector3::x()),
+            enu_to_ned(-(r * Vector3::y())),
+            enu_to_ned(-(r * Vector3::z())),
+        ];
+        let m = Matrix3::from_columns(&cols);
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
+        let p = enu_to_ned(s.position_m);
+        ([p.x, p.y, p.z], [q.w, q.i, q.j, q.k])
+    }
+
+    #[test]
+    fn mavlink_poses_are_turned_z_up_as_worked_by_hand() {
+        // Level, nose East (yaw 90° in NED), at NED (2, 1, −3): in the ENU mocap frame at
+        // (1, 2, 3) with the body's FLU axes on the mocap's (forward = East = x).
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let s = pose_from_mavlink(
+            4.0,
+            [2.0, 1.0, -3.0],
+            [h, 0.0, 0.0, h],
+            WorldFrame::Ned,
+            BodyFrame::Frd,
+        )
+        .unwrap();
+        assert_eq!(s.t_s, 4.0);
+        assert!((s.position_m - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-12);
+        assert!(s.attitude.angle() < 1e-9, "{}", s.attitude.angle());
+        // FRD world: (x, −y, −z); z-up world and FLU body: unchanged.
+        let q = UnitQuaternion::from_euler_angles(0.2, -0.1, 0.7);
+        let qa = [q.w, q.i, q.j, q.k];
+        let f = pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::Frd, BodyFrame::Flu)
+            .unwrap();
+        assert!((f.position_m - Vector3::new(1.0, -2.0, -3.0)).norm() < 1e-12);
+        let u = pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::ZUp, BodyFrame::Flu)
+            .unwrap();
+        assert_eq!(u.position_m, Vector3::new(1.0, 2.0, 3.0));
+        assert!(u.attitude.angle_to(&q) < 1e-12);
+        // A body FRD attitude in a z-up world: the body's up is its −z (FRD).
+        let d = pose_from_mavlink(0.0, [0.0; 3], [1.0, 0.0, 0.0, 0.0], WorldFrame::ZUp, BodyFrame::Frd)
+            .unwrap();
+        assert!((d.attitude * Vector3::z() + Vector3::z()).norm() < 1e-12);
+        // Not a pose: refused.
+        for (p, q) in [
+            ([f64::NAN, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]),
+            ([0.0; 3], [0.0; 4]),
+            ([0.0; 3], [2.0, 0.0, 0.0, 0.0]),
+            ([0.0; 3], [f64::INFINITY, 0.0, 0.0, 0.0]),
+        ] {
+            assert!(pose_from_mavlink(0.0, p, q, WorldFrame::Ned, BodyFrame::Frd).is_none());
+        }
+    }
+
+    /// Issue 13, item 2: the same mocap pose gives the same ground truth whether it comes
+    /// through a mocap CSV and `merge-gt`'s path (write, parse, transform) or live as an
+    /// ATT_POS_MOCAP (NED, body FRD, `f32` on the wire) through [`pose_from_mavlink`].
+    #[test]
+    fn the_live_and_the_offline_routes_give_the_same_truth() {
+        let f = frame();
+        let mut samples = Vec::new();
+        for i in 0..50 {
+            let u = i as f64 * 0.37;
+            let q = UnitQuaternion::from_euler_angles(0.3 * u.sin(), -0.2 * u.cos(), 2.0 * u);
+            let p_base = Vector3::new(1.5 * u.cos(), 1.2 * u.sin(), 2.0 + 0.4 * u.sin());
+            samples.push(MocapSample {
+                t_s: 0.01 * i as f64,
+                position_m: f.body_in_mocap(&p_base, &q),
+                attitude: q,
+            });
+        }
+        let csv = write_mocap(Vec::new(), &samples).unwrap();
+        let parsed = parse_mocap(csv.as_slice(), "m.csv").unwrap();
+        assert_eq!(parsed.len(), samples.len());
+        for (s, offline) in samples.iter().zip(&parsed) {
+            let (p, q) = to_ned_frd(s);
+            // On the wire: f32.
+            let p32 = p.map(|c| f64::from(c as f32));
+            let q32 = q.map(|c| f64::from(c as f32));
+            let live = pose_from_mavlink(s.t_s, p32, q32, WorldFrame::Ned, BodyFrame::Frd).unwrap();
+            let (a, b) = (f.attachment_in_base(offline), f.attachment_in_base(&live));
+            assert!((a - b).norm() < 2e-6, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn the_live_truth_is_the_newest_pose_within_its_age() {
+        let mut l = LiveTruth::new(0.05);
+        assert_eq!(l.at(1.0), None);
+        l.push(1.0, [1.0, 2.0, 3.0]);
+        assert_eq!(l.at(1.0), Some([1.0, 2.0, 3.0]));
+        assert_eq!(l.at(1.05), Some([1.0, 2.0, 3.0]));
+        assert_eq!(l.at(0.96), Some([1.0, 2.0, 3.0]));
+        assert_eq!(l.at(1.051), None, "older than its age");
+        l.push(1.02, [4.0, 5.0, 6.0]);
+        l.push(1.01, [7.0, 8.0, 9.0]); // out of order: not newer, ignored
+        assert_eq!(l.at(1.03), Some([4.0, 5.0, 6.0]));
+        assert_eq!(l.at(2.0), None, "the stream stopped");
     }
 
     #[test]
