@@ -428,4 +428,37 @@ mod tests {
         };
         assert_eq!(send.plan(&cfg).unwrap().sink.name(), "mavlink");
     }
+
+    #[test]
+    fn live_mocap_rides_on_the_link_or_its_own_and_needs_one() {
+        let on_link = "[mocap]\nsource = \"att_pos_mocap\"\ncomponent_id = 158\n";
+        let cfg = Config::parse(on_link, std::path::Path::new("m.toml")).unwrap();
+        let p = sim().plan(&cfg).unwrap();
+        let m = p.mocap.unwrap();
+        assert_eq!((m.filter.sender, m.max_age_s, m.listen), ((1, 158), 0.05, None));
+        let Sink::Mavlink(link) = &p.sink else {
+            panic!("{:?}", p.sink)
+        };
+        assert_eq!(link.mocap, Some(m.filter), "the sink's link takes the poses");
+        // A dry run on the simulator opens no link: the mocap needs its own address.
+        let dry = RunArgs {
+            dry_run: true,
+            ..sim()
+        };
+        assert!(usage(&dry, &cfg).contains("set [mocap] address"));
+        let own = format!("{on_link}address = \"udpin:127.0.0.1:0\"\n");
+        let cfg = Config::parse(&own, std::path::Path::new("m.toml")).unwrap();
+        let p = dry.plan(&cfg).unwrap();
+        let listen = p.mocap.unwrap().listen.unwrap();
+        assert_eq!(listen.mavlink.address, "udpin:127.0.0.1:0");
+        assert_eq!(listen.mocap, None);
+        // --mavlink onto the mocap's address: refused.
+        let clash = RunArgs {
+            mavlink: Some("udpin:127.0.0.1:0".into()),
+            ..sim()
+        };
+        assert!(usage(&clash, &cfg).contains("[mocap] address"));
+        // Off: nothing.
+        assert_eq!(sim().plan(&Config::default()).unwrap().mocap, None);
+    }
 }

@@ -1803,9 +1803,10 @@ mod tests {
             a.on_message(&from(1, 158), &apm, 1.0, 1).as_slice(),
             [Action::Mocap { .. }]
         ));
+        // (No autopilot heard on this one yet: refused as such, never a pose.)
         assert_eq!(
             a.on_message(&from(1, 158), &pose, 1.0, 1),
-            vec![Action::Count(Counter::MavlinkNotAutopilot)]
+            vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
         );
     }
 

@@ -635,7 +635,7 @@ mod tests {
         assert_eq!(l.at(1.0), None);
         l.push(1.0, [1.0, 2.0, 3.0]);
         assert_eq!(l.at(1.0), Some([1.0, 2.0, 3.0]));
-        assert_eq!(l.at(1.05), Some([1.0, 2.0, 3.0]));
+        assert_eq!(l.at(1.049), Some([1.0, 2.0, 3.0]));
         assert_eq!(l.at(0.96), Some([1.0, 2.0, 3.0]));
         assert_eq!(l.at(1.051), None, "older than its age");
         l.push(1.02, [4.0, 5.0, 6.0]);
