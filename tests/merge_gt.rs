@@ -2,7 +2,7 @@
 //! frame: the offset it reports is the true one within one sample period, and the truth
 //! it writes is the simulator's, so `train` and `evaluate` accept the merged log.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use tetherloc::flightlog::{read_log, LogWriter};
 
@@ -126,6 +126,30 @@ fn the_clock_offset_and_the_frame_are_recovered() {
     let e = ok(&["evaluate", &out, "--json"]);
     let v: serde_json::Value = serde_json::from_str(e.trim()).unwrap();
     assert!(v["overall"]["rmse_m"].as_f64().unwrap() < 0.1, "{e}");
+    // The same frame from the configuration's `[mocap]` (the live path's keys) instead
+    // of the flags: the same truth, row for row; a flag overrides its key.
+    let cfg = p("mocap.toml");
+    std::fs::write(
+        &cfg,
+        "[mocap]\nattach_body_m = [0.0, 0.0, -0.1]\nbase_origin_m = [2.0, -1.0, 0.3]\nbase_yaw_deg = 40.0\n",
+    )
+    .unwrap();
+    let off = format!("{offset}");
+    let (by_flags, mocap) = (p("flags.csv"), p("mocap.csv"));
+    let mut args = vec!["merge-gt", &flight, &mocap, "-o", &by_flags, "--offset", &off];
+    args.extend_from_slice(&frame);
+    ok(&args);
+    let by_cfg = p("cfg.csv");
+    let cfg_args = ["--config", &cfg, "merge-gt", &flight, &mocap];
+    ok(&[&cfg_args[..], &["-o", &by_cfg, "--offset", &off]].concat());
+    let (a, b) = (read_log(Path::new(&by_flags)).unwrap(), read_log(Path::new(&by_cfg)).unwrap());
+    assert_eq!(a, b);
+    assert!(a.iter().filter(|r| r.gt_m.is_some()).count() * 10 >= a.len() * 9);
+    let yaw0 = p("yaw0.csv");
+    ok(&[&cfg_args[..], &["-o", &yaw0, "--offset", &off, "--base-yaw-deg", "0"]].concat());
+    let c = read_log(Path::new(&yaw0)).unwrap();
+    let moved = a.iter().zip(&c).filter(|(x, y)| x.gt_m.is_some() && x.gt_m != y.gt_m).count();
+    assert!(moved * 10 >= a.len() * 9, "--base-yaw-deg overrides the key");
     // Bad input: a mocap file without its columns is an error naming it.
     std::fs::write(p("bad.csv"), "t_s,x_m\n0,1\n").unwrap();
     let o = bin()
