@@ -136,20 +136,36 @@ fn the_clock_offset_and_the_frame_are_recovered() {
     .unwrap();
     let off = format!("{offset}");
     let (by_flags, mocap) = (p("flags.csv"), p("mocap.csv"));
-    let mut args = vec!["merge-gt", &flight, &mocap, "-o", &by_flags, "--offset", &off];
+    let mut args = vec![
+        "merge-gt", &flight, &mocap, "-o", &by_flags, "--offset", &off,
+    ];
     args.extend_from_slice(&frame);
     ok(&args);
     let by_cfg = p("cfg.csv");
     let cfg_args = ["--config", &cfg, "merge-gt", &flight, &mocap];
     ok(&[&cfg_args[..], &["-o", &by_cfg, "--offset", &off]].concat());
-    let (a, b) = (read_log(Path::new(&by_flags)).unwrap(), read_log(Path::new(&by_cfg)).unwrap());
+    let (a, b) = (
+        read_log(Path::new(&by_flags)).unwrap(),
+        read_log(Path::new(&by_cfg)).unwrap(),
+    );
     assert_eq!(a, b);
     assert!(a.iter().filter(|r| r.gt_m.is_some()).count() * 10 >= a.len() * 9);
     let yaw0 = p("yaw0.csv");
-    ok(&[&cfg_args[..], &["-o", &yaw0, "--offset", &off, "--base-yaw-deg", "0"]].concat());
+    ok(&[
+        &cfg_args[..],
+        &["-o", &yaw0, "--offset", &off, "--base-yaw-deg", "0"],
+    ]
+    .concat());
     let c = read_log(Path::new(&yaw0)).unwrap();
-    let moved = a.iter().zip(&c).filter(|(x, y)| x.gt_m.is_some() && x.gt_m != y.gt_m).count();
-    assert!(moved * 10 >= a.len() * 9, "--base-yaw-deg overrides the key");
+    let moved = a
+        .iter()
+        .zip(&c)
+        .filter(|(x, y)| x.gt_m.is_some() && x.gt_m != y.gt_m)
+        .count();
+    assert!(
+        moved * 10 >= a.len() * 9,
+        "--base-yaw-deg overrides the key"
+    );
     // Bad input: a mocap file without its columns is an error naming it.
     std::fs::write(p("bad.csv"), "t_s,x_m\n0,1\n").unwrap();
     let o = bin()

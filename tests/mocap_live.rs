@@ -75,7 +75,9 @@ fn frame_from(ids: (u8, u8), seq: u8, msg: &MavMessage) -> Vec<u8> {
 /// being paced from time 0: linear between the 50 Hz rows.
 fn truth_at(rows: &[LogRow], tau_s: f64) -> Vector3<f64> {
     let t = rows[0].t_s + tau_s;
-    let k = rows.partition_point(|r| r.t_s <= t).clamp(1, rows.len() - 1);
+    let k = rows
+        .partition_point(|r| r.t_s <= t)
+        .clamp(1, rows.len() - 1);
     let (a, b) = (&rows[k - 1], &rows[k]);
     let w = (t - a.t_s) / (b.t_s - a.t_s);
     Vector3::from(a.gt_m.unwrap()) * (1.0 - w) + Vector3::from(b.gt_m.unwrap()) * w
@@ -330,17 +332,29 @@ fn check_truth(f: &Flown) -> usize {
     for (k, r) in f.recorded.iter().enumerate() {
         let s = &f.sim[k];
         // Paced from daemon time 0 (the premise of `truth_at`).
-        assert!((r.t_s - (s.t_s - t0)).abs() < 1e-9, "row {k}: {} vs {}", r.t_s, s.t_s);
+        assert!(
+            (r.t_s - (s.t_s - t0)).abs() < 1e-9,
+            "row {k}: {} vs {}",
+            r.t_s,
+            s.t_s
+        );
         match (r.gt_m, expected(&f.sent, r.t_s)) {
             (Some(gt), Some((t_sent, want))) => {
                 let gt = Vector3::from(gt);
                 // The pose sent, moved back by the daemon: f32 on the wire.
-                assert!((gt - want).norm() < 1e-5, "row {k} at {}: {gt} vs {want}", r.t_s);
+                assert!(
+                    (gt - want).norm() < 1e-5,
+                    "row {k} at {}: {gt} vs {want}",
+                    r.t_s
+                );
                 // …and the simulator's own truth of that sample, as far as the drone
                 // (under 1.5 m/s) moved since the pose was sent.
                 let truth = Vector3::from(s.gt_m.unwrap());
                 let moved = 1e-3 + 1.5 * (r.t_s - t_sent);
-                assert!((gt - truth).norm() < moved, "row {k}: {gt} vs truth {truth}");
+                assert!(
+                    (gt - truth).norm() < moved,
+                    "row {k}: {gt} vs truth {truth}"
+                );
                 with_gt += 1;
             }
             (None, None) => {}
@@ -402,7 +416,10 @@ async fn att_pos_mocap_becomes_the_recorded_truth_and_its_stop_empties_it() {
     assert_eq!(c.get(Counter::Recorded), n as u64);
     // The estimates went on after the mocap stopped: about 30 Hz to the autopilot.
     let after = f.vpe_s.iter().filter(|&&t| t > 12.5).count();
-    assert!(after > 150, "{after} position messages after the mocap stopped");
+    assert!(
+        after > 150,
+        "{after} position messages after the mocap stopped"
+    );
     // PX4's ODOMETRY on the same link is not the configured message: never taken.
     assert_eq!(c.get(Counter::MocapOtherSender), 0);
 

@@ -70,7 +70,9 @@ pub fn run(args: &MergeGtArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
         args.offset.as_ref().map(std::slice::from_ref),
     ];
     if !flags.into_iter().flatten().all(finite) {
-        anyhow::bail!("--attach, --base-origin, --base-yaw-deg and --offset must be finite numbers");
+        anyhow::bail!(
+            "--attach, --base-origin, --base-yaw-deg and --offset must be finite numbers"
+        );
     }
     // The configuration's `[mocap]` frame (the live path's too), each part replaced by
     // its flag when given.

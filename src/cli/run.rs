@@ -435,11 +435,18 @@ mod tests {
         let cfg = Config::parse(on_link, std::path::Path::new("m.toml")).unwrap();
         let p = sim().plan(&cfg).unwrap();
         let m = p.mocap.unwrap();
-        assert_eq!((m.filter.sender, m.max_age_s, m.listen), ((1, 158), 0.05, None));
+        assert_eq!(
+            (m.filter.sender, m.max_age_s, m.listen),
+            ((1, 158), 0.05, None)
+        );
         let Sink::Mavlink(link) = &p.sink else {
             panic!("{:?}", p.sink)
         };
-        assert_eq!(link.mocap, Some(m.filter), "the sink's link takes the poses");
+        assert_eq!(
+            link.mocap,
+            Some(m.filter),
+            "the sink's link takes the poses"
+        );
         // A dry run on the simulator opens no link: the mocap needs its own address.
         let dry = RunArgs {
             dry_run: true,

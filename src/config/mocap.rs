@@ -185,7 +185,9 @@ impl MocapConfig {
         if (system, component) == (mavlink.system_id, mavlink.component_id) {
             return Err(v.invalid(
                 "mocap.component_id",
-                format!("{system}/{component} is tetherloc itself ([mavlink] system_id/component_id)"),
+                format!(
+                    "{system}/{component} is tetherloc itself ([mavlink] system_id/component_id)"
+                ),
             ));
         }
         let address = if r.address.is_empty() {
@@ -242,14 +244,19 @@ mod tests {
         assert_eq!(live.message, MocapMessage::Odometry);
         assert_eq!(live.sender, (1, 158), "system: [mavlink] target_system");
         assert_eq!(live.max_age_s, 0.02);
-        assert!(matches!(live.address, Some((ref a, LinkAddress::UdpIn(_))) if a == "udpin:127.0.0.1:0"));
+        assert!(
+            matches!(live.address, Some((ref a, LinkAddress::UdpIn(_))) if a == "udpin:127.0.0.1:0")
+        );
         assert_eq!(c.mocap.frame.attach_body_m, Vector3::new(0.0, 0.0, -0.1));
         assert_eq!(c.mocap.frame.base_origin_m, Vector3::new(2.0, -1.0, 0.3));
         assert!((c.mocap.frame.base_yaw_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
         let c = parse("[mocap]\nsource = \"att_pos_mocap\"\nsystem_id = 2\ncomponent_id = 1\n")
             .unwrap();
         let live = c.mocap.live.unwrap();
-        assert_eq!((live.message, live.sender, live.address), (MocapMessage::AttPosMocap, (2, 1), None));
+        assert_eq!(
+            (live.message, live.sender, live.address),
+            (MocapMessage::AttPosMocap, (2, 1), None)
+        );
     }
 
     /// Every bad `[mocap]` value is one line naming its key; the sender can be neither the
@@ -259,21 +266,35 @@ mod tests {
         for (text, key) in [
             ("source = \"vicon\"", "mocap.source"),
             ("source = \"odometry\"", "mocap.component_id"),
-            ("source = \"odometry\"\ncomponent_id = 1", "mocap.component_id"),
-            ("source = \"odometry\"\nsystem_id = 1\ncomponent_id = 197", "mocap.component_id"),
+            (
+                "source = \"odometry\"\ncomponent_id = 1",
+                "mocap.component_id",
+            ),
+            (
+                "source = \"odometry\"\nsystem_id = 1\ncomponent_id = 197",
+                "mocap.component_id",
+            ),
             (
                 "source = \"odometry\"\ncomponent_id = 158\naddress = \"udpin:0.0.0.0:14540\"",
                 "mocap.address",
             ),
-            ("source = \"odometry\"\ncomponent_id = 158\naddress = \"bogus\"", "mocap.address"),
+            (
+                "source = \"odometry\"\ncomponent_id = 158\naddress = \"bogus\"",
+                "mocap.address",
+            ),
             ("max_age_ms = 0.0", "mocap.max_age_ms"),
             ("max_age_ms = 5000.0", "mocap.max_age_ms"),
             ("attach_body_m = [0.0, 0.0, 50.0]", "mocap.attach_body_m[2]"),
             ("base_origin_m = [nan, 0.0, 0.0]", "mocap.base_origin_m[0]"),
             ("base_yaw_deg = 1e9", "mocap.base_yaw_deg"),
         ] {
-            let e = parse(&format!("[mocap]\n{text}\n")).unwrap_err().to_string();
-            assert!(e.starts_with(&format!("m.toml: key `{key}`: ")), "{text} → {e}");
+            let e = parse(&format!("[mocap]\n{text}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with(&format!("m.toml: key `{key}`: ")),
+                "{text} → {e}"
+            );
             assert_eq!(e.lines().count(), 1, "{e}");
         }
         // With a configured autopilot component, its component is the one refused.

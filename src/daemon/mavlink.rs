@@ -34,8 +34,8 @@ use crate::sensors::mocap::{pose_from_mavlink, BodyFrame, MocapFrame, WorldFrame
 use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavSeverity,
-    MavState, MavType, ATTITUDE_QUATERNION_DATA, ATT_POS_MOCAP_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, ODOMETRY_DATA,
-    STATUSTEXT_DATA, TIMESYNC_DATA, VISION_POSITION_ESTIMATE_DATA,
+    MavState, MavType, ATTITUDE_QUATERNION_DATA, ATT_POS_MOCAP_DATA, COMMAND_LONG_DATA,
+    HEARTBEAT_DATA, ODOMETRY_DATA, STATUSTEXT_DATA, TIMESYNC_DATA, VISION_POSITION_ESTIMATE_DATA,
 };
 use mavlink::{MavHeader, MavlinkVersion, Message};
 use nalgebra::Matrix3;
@@ -444,11 +444,16 @@ pub struct MocapFilter {
 fn odometry_frames(o: &ODOMETRY_DATA) -> Option<(WorldFrame, BodyFrame)> {
     use MavFrame::*;
     let world = match o.frame_id {
-        MAV_FRAME_LOCAL_NED | MAV_FRAME_RESERVED_14 | MAV_FRAME_RESERVED_16
+        MAV_FRAME_LOCAL_NED
+        | MAV_FRAME_RESERVED_14
+        | MAV_FRAME_RESERVED_16
         | MAV_FRAME_RESERVED_18 => WorldFrame::Ned,
         MAV_FRAME_LOCAL_FRD => WorldFrame::Frd,
-        MAV_FRAME_LOCAL_ENU | MAV_FRAME_LOCAL_FLU | MAV_FRAME_RESERVED_15
-        | MAV_FRAME_RESERVED_17 | MAV_FRAME_RESERVED_19 => WorldFrame::ZUp,
+        MAV_FRAME_LOCAL_ENU
+        | MAV_FRAME_LOCAL_FLU
+        | MAV_FRAME_RESERVED_15
+        | MAV_FRAME_RESERVED_17
+        | MAV_FRAME_RESERVED_19 => WorldFrame::ZUp,
         _ => return None,
     };
     let body = match o.child_frame_id {
@@ -552,7 +557,10 @@ pub struct AttitudeListener {
 impl OnMessage for AttitudeListener {
     fn on_message(&mut self, rx: &Received, msg: &MavMessage, now_s: f64, _: i64) -> Vec<Action> {
         let ap = self.trust.autopilot();
-        if let Some(a) = self.mocap.and_then(|f| mocap_action(&f, rx, msg, now_s, ap)) {
+        if let Some(a) = self
+            .mocap
+            .and_then(|f| mocap_action(&f, rx, msg, now_s, ap))
+        {
             return vec![a];
         }
         match self.trust.admit(rx, msg) {
@@ -662,7 +670,10 @@ impl OnMessage for AutopilotLink {
         now_ns: i64,
     ) -> Vec<Action> {
         let ap = self.trust.autopilot();
-        if let Some(a) = self.mocap.and_then(|f| mocap_action(&f, rx, msg, now_s, ap)) {
+        if let Some(a) = self
+            .mocap
+            .and_then(|f| mocap_action(&f, rx, msg, now_s, ap))
+        {
             return vec![a];
         }
         let first = match self.trust.admit(rx, msg) {
@@ -932,7 +943,11 @@ impl Executor {
                 }
             }
             Action::Mocap { t_s, p_base_m } => {
-                if self.inputs.try_send(Input::Mocap { t_s, p_base_m }).is_err() {
+                if self
+                    .inputs
+                    .try_send(Input::Mocap { t_s, p_base_m })
+                    .is_err()
+                {
                     counters.bump(Counter::InputQueueFull);
                 }
             }
@@ -1846,11 +1861,16 @@ mod tests {
         );
         // The mocap-only listener locks its peer at the first pose taken, once.
         let a = l.on_message(&signed(1, 158), &pose, 1.1, 1);
-        assert!(matches!(a.as_slice(), [Action::LockPeer, Action::Mocap { .. }]), "{a:?}");
+        assert!(
+            matches!(a.as_slice(), [Action::LockPeer, Action::Mocap { .. }]),
+            "{a:?}"
+        );
         let a = l.on_message(&signed(1, 158), &pose, 1.2, 1);
         assert!(matches!(a.as_slice(), [Action::Mocap { .. }]), "{a:?}");
         // It answers and forwards nothing else.
-        assert!(l.on_message(&signed(1, 1), &px4_heartbeat(), 1.3, 1).is_empty());
+        assert!(l
+            .on_message(&signed(1, 1), &px4_heartbeat(), 1.3, 1)
+            .is_empty());
         assert!(l.on_message(&signed(1, 1), &level(), 1.3, 1).is_empty());
     }
 }

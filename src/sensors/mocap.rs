@@ -576,16 +576,22 @@ mod tests {
         // FRD world: (x, −y, −z); z-up world and FLU body: unchanged.
         let q = UnitQuaternion::from_euler_angles(0.2, -0.1, 0.7);
         let qa = [q.w, q.i, q.j, q.k];
-        let f = pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::Frd, BodyFrame::Flu)
-            .unwrap();
+        let f =
+            pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::Frd, BodyFrame::Flu).unwrap();
         assert!((f.position_m - Vector3::new(1.0, -2.0, -3.0)).norm() < 1e-12);
-        let u = pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::ZUp, BodyFrame::Flu)
-            .unwrap();
+        let u =
+            pose_from_mavlink(0.0, [1.0, 2.0, 3.0], qa, WorldFrame::ZUp, BodyFrame::Flu).unwrap();
         assert_eq!(u.position_m, Vector3::new(1.0, 2.0, 3.0));
         assert!(u.attitude.angle_to(&q) < 1e-12);
         // A body FRD attitude in a z-up world: the body's up is its −z (FRD).
-        let d = pose_from_mavlink(0.0, [0.0; 3], [1.0, 0.0, 0.0, 0.0], WorldFrame::ZUp, BodyFrame::Frd)
-            .unwrap();
+        let d = pose_from_mavlink(
+            0.0,
+            [0.0; 3],
+            [1.0, 0.0, 0.0, 0.0],
+            WorldFrame::ZUp,
+            BodyFrame::Frd,
+        )
+        .unwrap();
         assert!((d.attitude * Vector3::z() + Vector3::z()).norm() < 1e-12);
         // Not a pose: refused.
         for (p, q) in [
