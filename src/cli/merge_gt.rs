@@ -44,9 +44,9 @@ pub struct MergeGtArgs {
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub max_offset: f64,
     /// Leave a row without truth when the mocap poses around it are further apart (s)
-    /// (a tracking dropout).
-    #[arg(long, default_value_t = 0.05, value_name = "S")]
-    pub max_gap: f64,
+    /// (a tracking dropout) [default: `[mocap] max_age_ms`, 0.05 s as shipped].
+    #[arg(long, value_name = "S")]
+    pub max_gap: Option<f64>,
 }
 
 /// Grid of the cross-correlation (s).
@@ -54,10 +54,8 @@ const GRID_S: f64 = 0.01;
 
 /// Runs `tetherloc merge-gt`.
 pub fn run(args: &MergeGtArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
-    for (name, v) in [
-        ("--max-offset", args.max_offset),
-        ("--max-gap", args.max_gap),
-    ] {
+    let max_gap = args.max_gap.unwrap_or(cfg.mocap.max_age_s);
+    for (name, v) in [("--max-offset", args.max_offset), ("--max-gap", max_gap)] {
         if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
             anyhow::bail!("{name} must be > 0 and ≤ 3600 s, got {v}");
         }
@@ -114,9 +112,7 @@ pub fn run(args: &MergeGtArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
     let merged: Vec<LogRow> = rows
         .iter()
         .map(|r| LogRow {
-            gt_m: truth
-                .at(r.t_s - offset_s, args.max_gap)
-                .map(|p| [p.x, p.y, p.z]),
+            gt_m: truth.at(r.t_s - offset_s, max_gap).map(|p| [p.x, p.y, p.z]),
             ..*r
         })
         .collect();

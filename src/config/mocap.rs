@@ -98,7 +98,7 @@ pub struct MocapConfig {
     pub frame: MocapFrame,
     /// The live source, `None` when `source = "off"`.
     pub live: Option<LiveMocap>,
-    /// `max_age_ms` (s), also without a live source (merge-gt's `--max-gap` default).
+    /// `max_age_ms` (s), also without a live source: merge-gt's `--max-gap` default.
     pub max_age_s: f64,
 }
 

@@ -1872,5 +1872,25 @@ mod tests {
             .on_message(&signed(1, 1), &px4_heartbeat(), 1.3, 1)
             .is_empty());
         assert!(l.on_message(&signed(1, 1), &level(), 1.3, 1).is_empty());
+        // The dry run's attitude listener takes the poses too (recording on the real
+        // sensors without sending), the autopilot's attitude as before.
+        let mut d = AttitudeListener {
+            frame: BaseFrame::default(),
+            trust: trust(),
+            mocap: Some(mocap_filter(MocapMessage::Odometry)),
+        };
+        assert!(matches!(
+            d.on_message(&from(1, 158), &pose, 0.1, 1).as_slice(),
+            [Action::Mocap { .. }]
+        ));
+        assert_eq!(
+            d.on_message(&from(1, 1), &pose, 0.2, 1),
+            vec![Action::Count(Counter::MocapOtherSender)]
+        );
+        d.on_message(&from(1, 1), &px4_heartbeat(), 0.3, 1);
+        assert!(matches!(
+            d.on_message(&from(1, 1), &level(), 0.4, 1).as_slice(),
+            [Action::Attitude(_)]
+        ));
     }
 }

@@ -272,6 +272,18 @@ pub async fn start_with(
     };
     let mavlink_addr = udp.as_ref().and_then(|s| s.local_addr().ok());
     let mocap_plan = plan.mocap.clone();
+    let plan_mocap_line = mocap_plan.as_ref().map(|m| {
+        let (sys, comp) = m.filter.sender;
+        let on = m.listen.as_ref().map_or_else(
+            || "the MAVLink link".to_string(),
+            |p| p.mavlink.address.clone(),
+        );
+        format!(
+            "ground truth: {} from {sys}/{comp} on {on}, within {:.0} ms of each sample",
+            m.filter.message.as_str().to_uppercase(),
+            m.max_age_s * 1e3
+        )
+    });
     let mocap_udp = match mocap_plan.as_ref().and_then(|m| m.listen.as_ref()) {
         Some(p) => transport::bind_udp(&p.mavlink)
             .await
@@ -384,6 +396,9 @@ pub async fn start_with(
     let watchdog = spawn_watchdog(&notifier, &live, clock, &sd_rx);
     notifier.notify("READY=1");
     tracing::info!("{running_line}");
+    if let Some(m) = &plan_mocap_line {
+        tracing::info!("{m}");
+    }
 
     let tasks = Tasks {
         finite: source.finite,
