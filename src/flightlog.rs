@@ -7,14 +7,15 @@
 //! components, time going backwards) is a [`LogError`] naming the file, the line and the
 //! column. Writing is [`LogWriter`], used by the simulator and by tests.
 
-use crate::estimator::frames::Gimbal;
+use crate::estimator::frames::{BaseAttitude, Gimbal};
 use crate::estimator::pipeline::{DroneSide, Sample};
 use std::fmt::Write as _;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 
-/// Every column of format v1, in the order [`LogWriter`] writes them.
-pub const COLUMNS: [&str; 15] = [
+/// Every column of format v1, in the order [`LogWriter`] writes them; the last two (the
+/// base's measured attitude) only with [`LogWriter::with_base_attitude`].
+pub const COLUMNS: [&str; 17] = [
     "t_s",
     "alpha_o_rad",
     "beta_o_rad",
@@ -30,7 +31,12 @@ pub const COLUMNS: [&str; 15] = [
     "gt_x_m",
     "gt_y_m",
     "gt_z_m",
+    "base_roll_rad",
+    "base_pitch_rad",
 ];
+
+/// The columns every log written by [`LogWriter::new`] has (the first fifteen).
+const WRITTEN: usize = 15;
 
 /// Columns every log must have.
 const REQUIRED: [&str; 4] = ["t_s", "alpha_o_rad", "beta_o_rad", "length_m"];
@@ -56,6 +62,10 @@ pub struct LogRow {
     pub tension_n: Option<f64>,
     /// Ground-truth drone position in the base frame (m), if known for this row.
     pub gt_m: Option<[f64; 3]>,
+    /// The base sensor's attitude against gravity measured with this row (a rover's
+    /// roll and pitch, `base_roll_rad`, `base_pitch_rad`, the convention of `[frame]
+    /// base_roll_deg`), if logged; without it the configured static attitude applies.
+    pub base_attitude: Option<BaseAttitude>,
 }
 
 impl LogRow {
@@ -80,6 +90,7 @@ impl LogRow {
             drone,
             length_m: row.length_m,
             tension_n: row.tension_n,
+            base_attitude: row.base_attitude,
         })
     }
 }
@@ -156,6 +167,7 @@ const QW: usize = 6;
 const LEN: usize = 10;
 const TENSION: usize = 11;
 const GT: usize = 12;
+const BASE_ROLL: usize = 15;
 
 /// One data row being parsed: cell access with errors that name file, line and column.
 struct RowParser<'a> {
@@ -403,6 +415,18 @@ impl<R: BufRead> LogReader<R> {
                     ));
                 }
             }
+            let base_attitude = rp.group::<2>(BASE_ROLL)?;
+            if let Some(k) = base_attitude
+                .into_iter()
+                .flatten()
+                .position(|a| a.abs() > std::f64::consts::FRAC_PI_2)
+            {
+                return Err(err(
+                    lineno,
+                    COLUMNS[BASE_ROLL + k],
+                    "a base tilted beyond ±π/2 rad".into(),
+                ));
+            }
             let beta_d_rad = rp.get(BETA_D)?;
             if beta_d_rad.is_none() && !(gimbal.is_some() && q_wxyz.is_some()) {
                 return Err(err(
@@ -421,6 +445,10 @@ impl<R: BufRead> LogReader<R> {
                 length_m: rp.need(LEN)?,
                 tension_n: rp.get(TENSION)?,
                 gt_m: rp.group::<3>(GT)?,
+                base_attitude: base_attitude.map(|[roll_rad, pitch_rad]| BaseAttitude {
+                    roll_rad,
+                    pitch_rad,
+                }),
             }));
         }
     }
@@ -441,19 +469,35 @@ impl<R: BufRead> Iterator for LogReader<R> {
     }
 }
 
-/// Writes logs in format v1 with every column; absent values are empty cells.
+/// Writes logs in format v1 with its fifteen columns (and the base attitude's two when
+/// asked for); absent values are empty cells.
 pub struct LogWriter<W: Write> {
     out: W,
     line: String,
+    /// The `base_roll_rad`, `base_pitch_rad` columns are written.
+    base_attitude: bool,
 }
 
 impl<W: Write> LogWriter<W> {
-    /// Writes the header and returns the writer.
-    pub fn new(mut out: W) -> std::io::Result<Self> {
-        writeln!(out, "{}", COLUMNS.join(","))?;
+    /// Writes the header of the fifteen columns and returns the writer.
+    pub fn new(out: W) -> std::io::Result<Self> {
+        Self::with_columns(out, false)
+    }
+
+    /// Writes the header with the base attitude's columns too (a rocking base: each row's
+    /// measured attitude, empty where none was measured) and returns the writer.
+    pub fn with_base_attitude(out: W) -> std::io::Result<Self> {
+        Self::with_columns(out, true)
+    }
+
+    /// [`Self::with_base_attitude`] when `base_attitude`, else [`Self::new`].
+    pub fn with_columns(mut out: W, base_attitude: bool) -> std::io::Result<Self> {
+        let n = if base_attitude { COLUMNS.len() } else { WRITTEN };
+        writeln!(out, "{}", COLUMNS[..n].join(","))?;
         Ok(Self {
             out,
             line: String::with_capacity(256),
+            base_attitude,
         })
     }
 
@@ -481,6 +525,10 @@ impl<W: Write> LogWriter<W> {
         put(row.tension_n);
         for i in 0..3 {
             put(row.gt_m.map(|g| g[i]));
+        }
+        if self.base_attitude {
+            put(row.base_attitude.map(|a| a.roll_rad));
+            put(row.base_attitude.map(|a| a.pitch_rad));
         }
         l.pop();
         l.push('\n');
@@ -582,6 +630,7 @@ mod tests {
             length_m: 4.284,
             tension_n: Some(3.5),
             gt_m: Some([-0.1, 0.2, 0.3]),
+            base_attitude: None,
         };
         let bare = LogRow {
             gimbal: None,
@@ -597,6 +646,55 @@ mod tests {
         let bytes = w.finish().unwrap();
         let back = parse_log(bytes.as_slice(), "rt").unwrap();
         assert_eq!(back, vec![row, bare]);
+        // The fifteen columns of v1, unchanged.
+        let text = String::from_utf8(bytes).unwrap();
+        assert_eq!(text.lines().next().unwrap(), COLUMNS[..15].join(","));
+    }
+
+    #[test]
+    fn base_attitude_columns_round_trip_and_are_optional() {
+        let tilted = LogRow {
+            t_s: 0.0,
+            alpha_o_rad: 1.0,
+            beta_o_rad: 0.8,
+            beta_d_rad: Some(1.1),
+            gimbal: None,
+            q_wxyz: None,
+            length_m: 3.0,
+            tension_n: None,
+            gt_m: None,
+            base_attitude: Some(BaseAttitude {
+                roll_rad: 0.03,
+                pitch_rad: -0.02,
+            }),
+        };
+        let unknown = LogRow {
+            t_s: 0.02,
+            base_attitude: None,
+            ..tilted
+        };
+        let mut w = LogWriter::with_base_attitude(Vec::new()).unwrap();
+        w.write(&tilted).unwrap();
+        w.write(&unknown).unwrap();
+        let bytes = w.finish().unwrap();
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        assert!(
+            text.lines().next().unwrap().ends_with(",base_roll_rad,base_pitch_rad"),
+            "{text}"
+        );
+        let back = parse_log(bytes.as_slice(), "rt").unwrap();
+        assert_eq!(back, vec![tilted, unknown]);
+        assert_eq!(back[0].sample().unwrap().base_attitude, tilted.base_attitude);
+        // Half a group is refused, naming the column.
+        let e = msg("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
+                     0,1,0.8,1.1,3,0.01,\n");
+        assert!(e.contains("test.csv:2: column `base_pitch_rad`"), "{e}");
+        let e = msg("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
+                     0,1,0.8,1.1,3,0.01,2.0\n");
+        assert!(e.contains("column `base_pitch_rad`: a base tilted"), "{e}");
+        // A log without them (every log before) reads as before: no measured attitude.
+        let old = parse("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m\n0,1,0.8,1.1,3\n").unwrap();
+        assert_eq!(old[0].base_attitude, None);
     }
 
     #[test]

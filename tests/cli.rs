@@ -53,6 +53,7 @@ fn write_offset_log(path: &Path, n: usize, offset: [f64; 3]) {
             length_m: m.length_m,
             tension_n: Some(3.5),
             gt_m: gt,
+            base_attitude: None,
         })
         .unwrap();
     }
@@ -177,6 +178,7 @@ fn impossible_tether_states_are_rejected_never_ok() {
             length_m,
             tension_n: Some(3.5),
             gt_m: None,
+            base_attitude: None,
         })
         .unwrap();
     }

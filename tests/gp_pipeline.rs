@@ -37,6 +37,7 @@ fn sample() -> Sample {
         drone: DroneSide::Elevation { beta_d_rad: 1.117 },
         length_m: 4.284,
         tension_n: Some(3.0),
+        base_attitude: None,
     }
 }
 

@@ -161,6 +161,7 @@ async fn run_layout(layout: Layout) {
             },
             length_m: t.length_m(LENGTH_COUNTS as f64).unwrap(),
             tension_n: Some(t.tension_n(f64::from(TENSION_RAW)).unwrap()),
+            base_attitude: None,
         })
         .unwrap()
         .position_ned_m;

@@ -113,7 +113,10 @@ pub fn run(args: &MergeGtArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> 
     }
     let f = std::fs::File::create(&args.output)
         .with_context(|| format!("cannot create {}", args.output.display()))?;
-    let mut w = LogWriter::new(std::io::BufWriter::new(f))?;
+    let mut w = LogWriter::with_columns(
+        std::io::BufWriter::new(f),
+        crate::cli::sim::has_base_attitude(&merged),
+    )?;
     for r in &merged {
         w.write(r)?;
     }

@@ -220,7 +220,7 @@ pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
     );
     if path.as_os_str() == "-" {
         // The log itself goes to standard output; the summary to stderr.
-        write_rows(LogWriter::new(&mut *out)?, &rows)
+        write_rows(LogWriter::with_columns(&mut *out, has_base_attitude(&rows))?, &rows)
             .context("writing the log to standard output")?;
         eprintln!("{summary}");
     } else {
@@ -255,9 +255,15 @@ pub fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
     }
     let file =
         std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let w = LogWriter::new(BufWriter::new(file))
+    let w = LogWriter::with_columns(BufWriter::new(file), has_base_attitude(rows))
         .with_context(|| format!("writing {}", path.display()))?;
     write_rows(w, rows).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Whether any row carries the base's measured attitude (a moving base, `[sim.base]`):
+/// then the log gets its two columns.
+pub fn has_base_attitude(rows: &[LogRow]) -> bool {
+    rows.iter().any(|r| r.base_attitude.is_some())
 }
 
 /// Writes `rows` and flushes.

@@ -5,6 +5,7 @@
 
 pub mod daemon;
 pub mod gp;
+pub mod rover;
 pub mod sim;
 pub mod validate;
 
@@ -156,6 +157,9 @@ pub struct RawFrame {
     pub base_roll_deg: f64,
     /// Pitch of the base sensor frame against gravity (deg).
     pub base_pitch_deg: f64,
+    /// Height of the tether exit above the axis the base tilts about (m): a tilted base
+    /// has moved its exit (a rover rocking on its suspension).
+    pub base_exit_height_m: f64,
 }
 
 /// The whole file, as written.
@@ -182,6 +186,8 @@ pub struct RawConfig {
     pub adc: crate::config::daemon::RawAdc,
     /// `[sim]` (see `sim::config`)
     pub sim: crate::config::sim::RawSim,
+    /// `[rover]` (see `rover`)
+    pub rover: crate::config::rover::RawRover,
 }
 
 /// The validated configuration.
@@ -197,6 +203,8 @@ pub struct Config {
     pub daemon: crate::config::daemon::DaemonConfig,
     /// The simulator (`tetherloc sim`, the daemon's `--sim` source).
     pub sim: crate::sim::SimConfig,
+    /// The rover whose MAVLink ATTITUDE levels the base per sample, if any.
+    pub rover: Option<crate::config::rover::RoverConfig>,
 }
 
 impl Default for Config {
@@ -242,6 +250,7 @@ impl Config {
             &v,
         )?;
         let sim = raw.sim.validate(&v)?;
+        let rover = raw.rover.validate(&raw.mavlink, &v)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive_max(
@@ -408,10 +417,17 @@ impl Config {
                 azimuth,
                 fusion,
                 base_attitude,
+                base_exit_height_m: v.range(
+                    "frame.base_exit_height_m",
+                    f.base_exit_height_m,
+                    0.0,
+                    5.0,
+                )?,
                 plausibility,
             },
             daemon,
             sim,
+            rover,
         })
     }
 }

@@ -3,6 +3,7 @@
 //! an error naming the key. Defaults are [`SimConfig::default`].
 
 use crate::config::validate::{ConfigError, Validator};
+use crate::sim::base::BaseMotion;
 use crate::sim::drone::DroneParams;
 use crate::sim::sensors::SensorParams;
 use crate::sim::tether::TetherParams;
@@ -42,6 +43,29 @@ pub struct RawSim {
     pub drone: RawDrone,
     /// `[sim.sensors]`
     pub sensors: RawSensorErrors,
+    /// `[sim.base]`
+    pub base: RawBase,
+}
+
+/// `[sim.base]`: the base's own tilt and slow rocking (a rover on a slope, `sim::base`).
+/// With any of the angles non-zero the log carries the rover's measured roll and pitch.
+#[derive(Debug, Clone, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct RawBase {
+    /// Mean roll of the rover, the slope it stands on (deg).
+    pub roll_deg: f64,
+    /// Mean pitch of the rover (deg).
+    pub pitch_deg: f64,
+    /// Roll rocking amplitude (deg).
+    pub roll_amplitude_deg: f64,
+    /// Roll rocking frequency (Hz).
+    pub roll_frequency_hz: f64,
+    /// Pitch rocking amplitude (deg).
+    pub pitch_amplitude_deg: f64,
+    /// Pitch rocking frequency (Hz).
+    pub pitch_frequency_hz: f64,
+    /// Height of the tether exit above the axis the rover turns about (m).
+    pub exit_height_m: f64,
 }
 
 /// `[sim.tether]`: the cable.
@@ -120,6 +144,8 @@ pub struct RawSensorErrors {
     pub sigma_length_m: f64,
     /// σ tension (N).
     pub sigma_tension_n: f64,
+    /// σ of the rover's own roll and pitch, logged with a moving base (deg).
+    pub sigma_base_attitude_deg: f64,
     /// Quantisation on/off.
     pub quantisation: bool,
     /// Angle LSB (rad).
@@ -184,6 +210,7 @@ impl Default for RawSim {
             winch: RawWinch::default(),
             drone: RawDrone::default(),
             sensors: RawSensorErrors::default(),
+            base: RawBase::default(),
         }
     }
 }
@@ -245,6 +272,7 @@ impl Default for RawSensorErrors {
             sigma_gimbal_rad: s.sigma_gimbal_rad,
             sigma_length_m: s.sigma_length_m,
             sigma_tension_n: s.sigma_tension_n,
+            sigma_base_attitude_deg: deg(s.sigma_base_attitude_rad),
             quantisation: s.quantisation,
             angle_lsb_rad: s.angle_lsb_rad,
             length_lsb_m: s.length_lsb_m,
@@ -418,6 +446,12 @@ impl RawSim {
                     0.0,
                     10.0,
                 )?,
+                sigma_base_attitude_rad: rad(v.range(
+                    "sensors.sigma_base_attitude_deg",
+                    s.sigma_base_attitude_deg,
+                    0.0,
+                    10.0,
+                )?),
                 quantisation: s.quantisation,
                 angle_lsb_rad: v.range("sensors.angle_lsb_rad", s.angle_lsb_rad, 0.0, 0.1)?,
                 length_lsb_m: v.range("sensors.length_lsb_m", s.length_lsb_m, 0.0, 0.1)?,
@@ -516,7 +550,51 @@ impl RawSim {
                 self.sine_periods_per_lap,
                 100.0,
             )?,
+            base: self.base.validate(&v)?,
         })
+    }
+}
+
+impl RawBase {
+    /// Validates `[sim.base]` (keys named `sim.base.*` by the caller's section).
+    fn validate(&self, v: &Validator) -> Result<BaseMotion, ConfigError> {
+        let rad = |x: f64| x.to_radians();
+        let b = BaseMotion {
+            roll_rad: rad(v.range("base.roll_deg", self.roll_deg, -30.0, 30.0)?),
+            pitch_rad: rad(v.range("base.pitch_deg", self.pitch_deg, -30.0, 30.0)?),
+            roll_amplitude_rad: rad(v.range(
+                "base.roll_amplitude_deg",
+                self.roll_amplitude_deg,
+                0.0,
+                20.0,
+            )?),
+            roll_frequency_hz: v.range("base.roll_frequency_hz", self.roll_frequency_hz, 0.0, 5.0)?,
+            pitch_amplitude_rad: rad(v.range(
+                "base.pitch_amplitude_deg",
+                self.pitch_amplitude_deg,
+                0.0,
+                20.0,
+            )?),
+            pitch_frequency_hz: v.range(
+                "base.pitch_frequency_hz",
+                self.pitch_frequency_hz,
+                0.0,
+                5.0,
+            )?,
+            exit_height_m: v.range("base.exit_height_m", self.exit_height_m, 0.0, 5.0)?,
+        };
+        for (key, mean, amp) in [
+            ("base.roll_amplitude_deg", self.roll_deg, self.roll_amplitude_deg),
+            ("base.pitch_amplitude_deg", self.pitch_deg, self.pitch_amplitude_deg),
+        ] {
+            if mean.abs() + amp > 30.0 {
+                return Err(v.invalid(
+                    key,
+                    format!("the mean and the amplitude together must stay within 30°, got {mean} ± {amp}"),
+                ));
+            }
+        }
+        Ok(b)
     }
 }
 
@@ -564,6 +642,30 @@ mod tests {
         assert!((a.sigma_attitude_yaw_rad - b.sigma_attitude_yaw_rad).abs() < 1e-15);
         assert!((c.yaw_amplitude_rad - d.yaw_amplitude_rad).abs() < 1e-12);
         assert_eq!(c.pad_m, d.pad_m);
+    }
+
+    #[test]
+    fn base_section_in_degrees_and_bounded() {
+        let table: toml::Table = toml::from_str(
+            "[base]\nroll_deg = 2.0\npitch_amplitude_deg = 3.0\npitch_frequency_hz = 0.1\nexit_height_m = 0.4\n",
+        )
+        .unwrap();
+        let raw: RawSim = toml::Value::Table(table).try_into().unwrap();
+        let b = raw.validate(&v()).unwrap().base;
+        assert!((b.roll_rad - 2f64.to_radians()).abs() < 1e-15);
+        assert!((b.pitch_amplitude_rad - 3f64.to_radians()).abs() < 1e-15);
+        assert_eq!((b.pitch_frequency_hz, b.exit_height_m), (0.1, 0.4));
+        assert!(b.is_moving());
+        assert!(!RawSim::default().validate(&v()).unwrap().base.is_moving());
+        let mut r = RawSim::default();
+        r.base.roll_deg = 25.0;
+        r.base.roll_amplitude_deg = 10.0;
+        let e = r.validate(&v()).unwrap_err().to_string();
+        assert!(e.contains("sim.base.roll_amplitude_deg"), "{e}");
+        let mut r = RawSim::default();
+        r.base.exit_height_m = -1.0;
+        let e = r.validate(&v()).unwrap_err().to_string();
+        assert!(e.contains("sim.base.exit_height_m"), "{e}");
     }
 
     #[test]

@@ -124,7 +124,18 @@ pub async fn estimator(
                 Assembled::Sample {
                     sample,
                     truth_base_m,
-                } => (sample, truth_base_m),
+                    note: counted,
+                } => {
+                    if let Some(c) = counted {
+                        note(
+                            &mut counters,
+                            "the static base attitude instead of the rover's",
+                            c,
+                            &"the rover's ATTITUDE too old or missing",
+                        );
+                    }
+                    (sample, truth_base_m)
+                }
             },
         };
         let result = monitor.estimate(&pipe, &sample);

@@ -23,6 +23,8 @@
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
 use crate::daemon::pilot::{Notice, Pilot, Severity};
+use crate::config::rover::RoverConfig;
+use crate::daemon::rover::{RoverAttitude, WithRover};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
 use crate::daemon::transport::{Incoming, Link, Received};
@@ -269,6 +271,8 @@ pub struct LinkParams {
     pub statustext_interval_s: f64,
     /// Base frame, for converting PX4 attitudes.
     pub frame: BaseFrame,
+    /// The rover whose ATTITUDE levels the base (`[rover]`, `daemon::rover`).
+    pub rover: Option<RoverAttitude>,
 }
 
 /// What the link receives from the estimator task.
@@ -293,7 +297,15 @@ impl LinkParams {
             log_interval_s: d.log_interval_s,
             statustext_interval_s: d.statustext_interval_s,
             frame,
+            rover: None,
         }
+    }
+
+    /// With `rover`'s ATTITUDE taken as the base attitude (its frames signed when ours are).
+    pub fn with_rover(mut self, rover: Option<&RoverConfig>) -> Self {
+        let signed = self.mavlink.signing.is_some();
+        self.rover = rover.map(|r| RoverAttitude::new(r, signed));
+        self
     }
 }
 
@@ -594,11 +606,14 @@ pub async fn run_link(
         gp,
     } = from;
     let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Link>>>(None);
-    let state = AutopilotLink::new(
-        p.frame,
-        Trust::new(&p.mavlink),
-        p.mavlink.attitude_rate_hz,
-        truth.is_some(),
+    let state = WithRover::new(
+        p.rover,
+        AutopilotLink::new(
+            p.frame,
+            Trust::new(&p.mavlink),
+            p.mavlink.attitude_rate_hz,
+            truth.is_some(),
+        ),
     );
     let exec = Executor {
         header: our_header(&p.mavlink),
@@ -711,10 +726,13 @@ pub async fn run_listener(
     shutdown: ShutdownRx,
 ) -> Counters {
     let (conn_tx, _) = watch::channel::<Option<Arc<Link>>>(None);
-    let state = AttitudeListener {
-        frame: p.frame,
-        trust: Trust::new(&p.mavlink),
-    };
+    let state = WithRover::new(
+        p.rover,
+        AttitudeListener {
+            frame: p.frame,
+            trust: Trust::new(&p.mavlink),
+        },
+    );
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
@@ -975,6 +993,7 @@ mod tests {
                 drone: DroneSide::Elevation { beta_d_rad: 1.117 },
                 length_m: 4.284,
                 tension_n: Some(3.0),
+                base_attitude: None,
             })
             .unwrap();
         Output {

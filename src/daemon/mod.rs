@@ -24,6 +24,7 @@ pub mod notify;
 pub mod pilot;
 pub mod plan;
 pub mod recorder;
+pub mod rover;
 pub mod runtime;
 pub mod sinks;
 pub mod sources;
@@ -289,7 +290,11 @@ pub async fn start_with(
                 source,
             };
             let files = recorder::DiskFiles::create(&r.path).map_err(io)?;
-            Some(recorder::spawn(Box::new(files), r.max_bytes, r.max_files).map_err(io)?)
+            let base_attitude = cfg.rover.is_some() || cfg.sim.base.is_moving();
+            Some(
+                recorder::spawn(Box::new(files), r.max_bytes, r.max_files, base_attitude)
+                    .map_err(io)?,
+            )
         }
         None => None,
     };
@@ -304,11 +309,17 @@ pub async fn start_with(
         EstimatorParams {
             pipe,
             gp,
-            asm: Assembler::new(MaxAges {
-                base_s: d.max_age_base_s,
-                gimbal_s: d.max_age_gimbal_s,
-                attitude_s: d.max_age_attitude_s,
-            }),
+            asm: {
+                let asm = Assembler::new(MaxAges {
+                    base_s: d.max_age_base_s,
+                    gimbal_s: d.max_age_gimbal_s,
+                    attitude_s: d.max_age_attitude_s,
+                });
+                match &cfg.rover {
+                    Some(r) => asm.with_base_attitude(r.age),
+                    None => asm,
+                }
+            },
             log_interval_s: d.log_interval_s,
             status_interval_s: d.status_interval_s,
             notifier: notifier.enabled().then(|| notifier.clone()),

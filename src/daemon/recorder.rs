@@ -75,6 +75,7 @@ pub fn record_row(
         length_m: sample.length_m,
         tension_n: sample.tension_n,
         gt_m: truth_base_m,
+        base_attitude: sample.base_attitude,
     }
 }
 
@@ -137,12 +138,15 @@ impl Write for Counting {
 }
 
 /// Writes rows until every sender is gone: rotates at `max_bytes`, stops at `max_files`
-/// or at the first error (logged once). Blocking: run it on its own thread.
+/// or at the first error (logged once). Blocking: run it on its own thread. Each file has
+/// the base attitude's columns when `base_attitude` (a rover is configured, or the
+/// simulated base moves) or when its first row carries one.
 pub fn write_rows(
     mut rx: mpsc::Receiver<LogRow>,
     files: &mut dyn RecordFiles,
     max_bytes: u64,
     max_files: u32,
+    base_attitude: bool,
 ) -> Counters {
     let mut c = Counters::default();
     let mut index = 0u32;
@@ -159,7 +163,10 @@ pub fn write_rows(
         if w.is_none() {
             let opened = files
                 .open(index)
-                .and_then(|inner| LogWriter::new(Counting { inner, bytes: 0 }));
+                .and_then(|inner| {
+                    let columns = base_attitude || row.base_attitude.is_some();
+                    LogWriter::with_columns(Counting { inner, bytes: 0 }, columns)
+                });
             match opened {
                 Ok(lw) => w = Some(lw),
                 Err(e) => {
@@ -214,18 +221,19 @@ pub struct Recorder {
 /// at 100 samples a second.
 pub const QUEUE_ROWS: usize = 1024;
 
-/// Starts the writer thread over `files`.
+/// Starts the writer thread over `files` ([`write_rows`]).
 pub fn spawn(
     mut files: Box<dyn RecordFiles>,
     max_bytes: u64,
     max_files: u32,
+    base_attitude: bool,
 ) -> std::io::Result<Recorder> {
     let (tx, rx) = mpsc::channel(QUEUE_ROWS);
     let (done_tx, done) = tokio::sync::oneshot::channel();
     std::thread::Builder::new()
         .name("recorder".into())
         .spawn(move || {
-            let c = write_rows(rx, files.as_mut(), max_bytes, max_files);
+            let c = write_rows(rx, files.as_mut(), max_bytes, max_files, base_attitude);
             let _ = done_tx.send(c);
         })?;
     Ok(Recorder { tx, done })
@@ -290,6 +298,7 @@ mod tests {
             length_m: 3.0,
             tension_n: Some(2.0),
             gt_m: None,
+            base_attitude: None,
         }
     }
 
@@ -299,7 +308,7 @@ mod tests {
             tx.try_send(row(i)).unwrap();
         }
         drop(tx);
-        write_rows(rx, mem, max_bytes, max_files)
+        write_rows(rx, mem, max_bytes, max_files, false)
     }
 
     #[test]

@@ -149,6 +149,7 @@ mod tests {
             drone: DroneSide::Elevation { beta_d_rad },
             length_m: 3.0,
             tension_n: Some(3.5),
+            base_attitude: None,
         };
         Output {
             estimate: Pipeline::new(params).estimate(&s).unwrap(),

@@ -11,7 +11,7 @@
 
 use crate::estimator::catenary::CatenaryError;
 use crate::estimator::checks::{Check, Implausible};
-use crate::estimator::frames::Gimbal;
+use crate::estimator::frames::{BaseAttitude, Gimbal};
 use crate::estimator::pipeline::{DroneSide, Rejection, Sample};
 use std::collections::BTreeMap;
 
@@ -52,6 +52,14 @@ pub enum Reading {
         /// Quaternion.
         q_wxyz: [f64; 4],
     },
+    /// The base sensor's attitude against gravity (a rover's own MAVLink ATTITUDE,
+    /// converted by [`BaseAttitude::from_rover_frd`]).
+    BaseAttitude {
+        /// Arrival time (s).
+        t_s: f64,
+        /// Roll and pitch of the base sensor frame.
+        attitude: BaseAttitude,
+    },
     /// A complete sample (simulator, replay), with the truth when known.
     Full {
         /// The sample (t_s on the daemon clock).
@@ -72,11 +80,34 @@ pub struct MaxAges {
     pub attitude_s: f64,
 }
 
+/// What a sample does when the measured base attitude is too old or has not come.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StaleBaseAttitude {
+    /// Use the configured static attitude (`[frame] base_roll_deg`, `base_pitch_deg`),
+    /// counted as `stale_base_attitude`: a parked rover's resting attitude is still right.
+    Static,
+    /// Refuse the sample (`stale_base_attitude`): no estimate from an unknown tilt.
+    Refuse,
+}
+
+/// A measured base attitude expected with every sample (`[rover]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BaseAttitudeAge {
+    /// Oldest attitude paired with a sample (s).
+    pub max_age_s: f64,
+    /// What happens beyond it.
+    pub on_stale: StaleBaseAttitude,
+}
+
 /// Combines readings into samples.
 #[derive(Debug, Clone)]
 pub struct Assembler {
     /// Age limits.
     max_age: MaxAges,
+    /// The measured base attitude, when one is expected.
+    base_attitude_age: Option<BaseAttitudeAge>,
+    /// Newest measured base attitude.
+    base_attitude: Option<(f64, BaseAttitude)>,
     /// Newest base angles `(t_s, alpha_o, beta_o)`.
     base: Option<(f64, f64, f64)>,
     /// Newest gimbal reading.
@@ -96,6 +127,9 @@ pub enum Assembled {
         sample: Sample,
         /// Ground truth in the base frame (m), when the source knows it.
         truth_base_m: Option<[f64; 3]>,
+        /// Something to count although the sample was made (`stale_base_attitude`: the
+        /// static base attitude stood in for a measured one).
+        note: Option<Counter>,
     },
     /// No sample could be made (a part too old or missing: `stale_<part>`).
     Refused(Counter),
@@ -106,10 +140,19 @@ impl Assembler {
     pub fn new(max_age: MaxAges) -> Self {
         Self {
             max_age,
+            base_attitude_age: None,
+            base_attitude: None,
             base: None,
             gimbal: None,
             attitude: None,
         }
+    }
+
+    /// Expects a measured base attitude with every sample (a rover's ATTITUDE), paired
+    /// by time: the newest one at most `age.max_age_s` old.
+    pub fn with_base_attitude(mut self, age: BaseAttitudeAge) -> Self {
+        self.base_attitude_age = Some(age);
+        self
     }
 
     fn fresh<T: Copy>(part: Option<(f64, T)>, now: f64, max: f64) -> Option<T> {
@@ -137,12 +180,17 @@ impl Assembler {
                 self.attitude = Some((t_s, q_wxyz));
                 Assembled::Updated
             }
+            Reading::BaseAttitude { t_s, attitude } => {
+                self.base_attitude = Some((t_s, attitude));
+                Assembled::Updated
+            }
             Reading::Full {
                 sample,
                 truth_base_m,
             } => Assembled::Sample {
                 sample,
                 truth_base_m,
+                note: None,
             },
             Reading::Tether {
                 t_s,
@@ -150,9 +198,10 @@ impl Assembler {
                 tension_n,
                 base_rad,
             } => match self.assemble(t_s, length_m, tension_n, base_rad) {
-                Ok(sample) => Assembled::Sample {
+                Ok((sample, note)) => Assembled::Sample {
                     sample,
                     truth_base_m: None,
+                    note,
                 },
                 Err(c) => Assembled::Refused(c),
             },
@@ -165,7 +214,7 @@ impl Assembler {
         length_m: f64,
         tension_n: Option<f64>,
         base_rad: Option<(f64, f64)>,
-    ) -> Result<Sample, Counter> {
+    ) -> Result<(Sample, Option<Counter>), Counter> {
         let (alpha_o_rad, beta_o_rad) = match base_rad {
             Some(b) => b,
             None => Self::fresh(
@@ -179,14 +228,26 @@ impl Assembler {
             Self::fresh(self.gimbal, t_s, self.max_age.gimbal_s).ok_or(Counter::StaleGimbal)?;
         let q_wxyz = Self::fresh(self.attitude, t_s, self.max_age.attitude_s)
             .ok_or(Counter::StaleAttitude)?;
-        Ok(Sample {
+        let (base_attitude, note) = match self.base_attitude_age {
+            None => (None, None),
+            Some(age) => match Self::fresh(self.base_attitude, t_s, age.max_age_s) {
+                Some(a) => (Some(a), None),
+                None if age.on_stale == StaleBaseAttitude::Static => {
+                    (None, Some(Counter::StaleBaseAttitude))
+                }
+                None => return Err(Counter::StaleBaseAttitude),
+            },
+        };
+        let sample = Sample {
             t_s,
             alpha_o_rad,
             beta_o_rad,
             drone: DroneSide::Gimbal { gimbal, q_wxyz },
             length_m,
             tension_n,
-        })
+            base_attitude,
+        };
+        Ok((sample, note))
     }
 }
 
@@ -226,6 +287,13 @@ counters! {
     StaleGimbal = "stale_gimbal",
     /// No fresh attitude for a tether reading.
     StaleAttitude = "stale_attitude",
+    /// No fresh measured base attitude (the rover's ATTITUDE) for a tether reading: the
+    /// static one used instead, or the sample refused (`[rover] on_stale`).
+    StaleBaseAttitude = "stale_base_attitude",
+    /// MAVLink: a rover ATTITUDE with a non-finite or out-of-range roll or pitch.
+    BadBaseAttitudeMessage = "bad_base_attitude_message",
+    /// MAVLink: the rover's ATTITUDE messages taken as the base attitude.
+    BaseAttitudeReceived = "base_attitude_received",
     /// Pipeline: a non-finite measurement.
     NonFinite = "non_finite",
     /// Pipeline: tether length ≤ 0.
@@ -543,6 +611,7 @@ mod tests {
         let Assembled::Sample {
             sample: s,
             truth_base_m: None,
+            note: None,
         } = a.push(tether(0.1, Some((1.0, 0.8))))
         else {
             panic!()
@@ -573,6 +642,89 @@ mod tests {
             panic!()
         };
         assert_eq!((s.alpha_o_rad, s.beta_o_rad), (2.0, 0.5));
+    }
+
+    /// An assembler with the gimbal and attitude fresh at `t_s`.
+    fn primed(a: Assembler, t_s: f64) -> Assembler {
+        let mut a = a;
+        a.push(Reading::Gimbal {
+            t_s,
+            gimbal: Gimbal {
+                a_rad: 0.1,
+                b_rad: 0.2,
+            },
+        });
+        a.push(Reading::Attitude {
+            t_s,
+            q_wxyz: [1.0, 0.0, 0.0, 0.0],
+        });
+        a
+    }
+
+    #[test]
+    fn measured_base_attitude_is_paired_by_age_or_falls_back() {
+        let rover = BaseAttitude {
+            roll_rad: 0.05,
+            pitch_rad: -0.02,
+        };
+        let age = |on_stale| BaseAttitudeAge {
+            max_age_s: 0.2,
+            on_stale,
+        };
+        // Without `[rover]`: no measured attitude, nothing counted, even if one arrives.
+        let mut a = primed(Assembler::new(AGES), 0.0);
+        a.push(Reading::BaseAttitude {
+            t_s: 0.0,
+            attitude: rover,
+        });
+        let Assembled::Sample { sample, note, .. } = a.push(tether(0.05, Some((1.0, 0.8)))) else {
+            panic!()
+        };
+        assert_eq!((sample.base_attitude, note), (None, None));
+        for policy in [StaleBaseAttitude::Static, StaleBaseAttitude::Refuse] {
+            let mut a = primed(Assembler::new(AGES).with_base_attitude(age(policy)), 0.0);
+            // None received yet.
+            let got = a.push(tether(0.05, Some((1.0, 0.8))));
+            match policy {
+                StaleBaseAttitude::Static => {
+                    let Assembled::Sample { sample, note, .. } = got else {
+                        panic!("{got:?}")
+                    };
+                    assert_eq!(sample.base_attitude, None);
+                    assert_eq!(note, Some(Counter::StaleBaseAttitude));
+                }
+                StaleBaseAttitude::Refuse => {
+                    assert_eq!(got, Assembled::Refused(Counter::StaleBaseAttitude))
+                }
+            }
+            // Fresh: paired.
+            a.push(Reading::BaseAttitude {
+                t_s: 0.01,
+                attitude: rover,
+            });
+            let mut a = primed(a, 0.2);
+            let Assembled::Sample { sample, note, .. } = a.push(tether(0.2, Some((1.0, 0.8))))
+            else {
+                panic!()
+            };
+            assert_eq!((sample.base_attitude, note), (Some(rover), None));
+            // 0.21 s old: stale again.
+            let got = a.push(tether(0.22, Some((1.0, 0.8))));
+            match got {
+                Assembled::Sample { sample, note, .. } => {
+                    assert_eq!(policy, StaleBaseAttitude::Static);
+                    assert_eq!(sample.base_attitude, None);
+                    assert_eq!(note, Some(Counter::StaleBaseAttitude));
+                }
+                other => assert_eq!(
+                    (policy, other),
+                    (
+                        StaleBaseAttitude::Refuse,
+                        Assembled::Refused(Counter::StaleBaseAttitude)
+                    )
+                ),
+            }
+        }
     }
 
     #[test]

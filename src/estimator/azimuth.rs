@@ -207,6 +207,7 @@ mod tests {
             },
             length_m: 4.0,
             tension_n: Some(3.5),
+            base_attitude: None,
         }
     }
 

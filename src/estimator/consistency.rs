@@ -262,6 +262,7 @@ mod tests {
             drone: DroneSide::Elevation { beta_d_rad: beta_d },
             length_m,
             tension_n: Some(tension_n),
+            base_attitude: None,
         }
     }
 

@@ -45,6 +45,35 @@ impl BaseAttitude {
         UnitQuaternion::from_euler_angles(self.roll_rad, self.pitch_rad, 0.0)
     }
 
+    /// The base sensor's attitude from the rover's own attitude as MAVLink ATTITUDE reports
+    /// it (`roll_frd_rad`, `pitch_frd_rad`: body FRD against NED, pitch positive nose up),
+    /// the sensor mounted with its zero azimuth `mount_yaw_rad` counter-clockwise (seen
+    /// from above) from the rover's forward axis and its z axis along the rover's up axis.
+    /// The rover's yaw does not matter: the level frame keeps the sensor's heading.
+    pub fn from_rover_frd(roll_frd_rad: f64, pitch_frd_rad: f64, mount_yaw_rad: f64) -> Self {
+        // FRD → FLU conjugates by a half turn about x: the roll keeps its sign, the pitch
+        // flips (nose up in FRD is a negative rotation about FLU's y, which points left).
+        let body = UnitQuaternion::from_euler_angles(roll_frd_rad, -pitch_frd_rad, 0.0);
+        let sensor = body * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), mount_yaw_rad);
+        // `sensor` = Rz(heading) Ry(pitch) Rx(roll): the heading goes into the level frame.
+        let (roll_rad, pitch_rad, _) = sensor.euler_angles();
+        Self {
+            roll_rad,
+            pitch_rad,
+        }
+    }
+
+    /// How far the tether exit has moved in the level frame (m) when the sensor frame is
+    /// rotated about a point `exit_height_m` below the exit (the rover's rocking axis):
+    /// `R·(0, 0, h) − (0, 0, h)`. Zero on a level base or with `h = 0`.
+    pub fn exit_displacement_m(&self, exit_height_m: f64) -> Vector3<f64> {
+        if exit_height_m == 0.0 || self.is_level() {
+            return Vector3::zeros();
+        }
+        let up = Vector3::new(0.0, 0.0, exit_height_m);
+        self.rotation() * up - up
+    }
+
     /// The base azimuth and elevation measured in the tilted sensor frame, in the level
     /// frame: the tangent `(cos β cos α, cos β sin α, sin β)` rotated, and its angles read
     /// back in the same convention (an elevation beyond `π/2`, a tether leaning back over
@@ -229,6 +258,68 @@ mod tests {
                 be2 > std::f64::consts::FRAC_PI_2
             );
         }
+    }
+
+    #[test]
+    fn rover_attitude_from_mavlink_frd() {
+        let d = |x: f64| x.to_radians();
+        // Nose up 5° (FRD pitch +5°): the sensor's x axis (forward) rises, i.e. its z axis
+        // leans toward −x: a pitch of −5° in the sensor convention.
+        let a = BaseAttitude::from_rover_frd(0.0, d(5.0), 0.0);
+        assert!(a.roll_rad.abs() < 1e-12 && (a.pitch_rad + d(5.0)).abs() < 1e-12, "{a:?}");
+        let x = a.rotation() * Vector3::x();
+        assert!(x.z > 0.0, "{x}");
+        // Right side down 3° (FRD roll +3°): the sensor's y axis (left) rises.
+        let a = BaseAttitude::from_rover_frd(d(3.0), 0.0, 0.0);
+        assert!((a.roll_rad - d(3.0)).abs() < 1e-12 && a.pitch_rad.abs() < 1e-12);
+        assert!((a.rotation() * Vector3::y()).z > 0.0);
+        // A sensor mounted a quarter turn to the left sees the rover's nose-up as a roll:
+        // its y axis is the rover's backward axis, which sinks.
+        let a = BaseAttitude::from_rover_frd(0.0, d(4.0), FRAC_PI_2);
+        assert!((a.roll_rad + d(4.0)).abs() < 1e-9 && a.pitch_rad.abs() < 1e-9, "{a:?}");
+        // The sensor's axes, levelled by the attitude, are the rover's axes as tilted by
+        // ATTITUDE (FRD → NED with yaw 0, seen in the up frame), up to the heading.
+        let (r, p, g) = (d(-7.0), d(6.0), 0.6);
+        let a = BaseAttitude::from_rover_frd(r, p, g);
+        let flip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI);
+        let rover = flip * UnitQuaternion::from_euler_angles(r, p, 0.0) * flip;
+        let mount = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), g);
+        // Every sensor-frame direction gets its true elevation, and its azimuth shifted by
+        // one constant (the heading, which `[frame] base_bearing_deg` carries).
+        let mut shift = None;
+        for v in [
+            Vector3::x(),
+            Vector3::y(),
+            Vector3::new(0.3, -0.8, 0.5).normalize(),
+        ] {
+            let t_true = (rover * mount) * v;
+            let t_est = a.rotation() * v;
+            assert!((t_true.z - t_est.z).abs() < 1e-12, "{t_true} {t_est}");
+            let s = wrap_pi(t_true.y.atan2(t_true.x) - t_est.y.atan2(t_est.x));
+            let s0 = *shift.get_or_insert(s);
+            assert!((s - s0).abs() < 1e-9, "{s} {s0}");
+        }
+    }
+
+    #[test]
+    fn the_exit_moves_with_the_rocking() {
+        let a = BaseAttitude {
+            roll_rad: 0.0,
+            pitch_rad: 0.1,
+        };
+        // Pitch tilts z toward +x: an exit 0.5 m above the axis moves +x and down a little.
+        let e = a.exit_displacement_m(0.5);
+        assert!((e.x - 0.5 * 0.1f64.sin()).abs() < 1e-12, "{e}");
+        assert!((e.z - 0.5 * (0.1f64.cos() - 1.0)).abs() < 1e-12, "{e}");
+        assert_eq!(a.exit_displacement_m(0.0), Vector3::zeros());
+        assert_eq!(
+            BaseAttitude::default().exit_displacement_m(0.5),
+            Vector3::zeros()
+        );
+    }
+
+    fn wrap_pi(a: f64) -> f64 {
+        (a + PI).rem_euclid(2.0 * PI) - PI
     }
 
     fn frame(psi_deg: f64) -> BaseFrame {

@@ -55,6 +55,11 @@ pub struct Sample {
     pub length_m: f64,
     /// Tether tension (N), if measured.
     pub tension_n: Option<f64>,
+    /// Attitude of the base sensor frame against gravity measured with this sample (a
+    /// rover's own attitude, a log's `base_roll_rad`, `base_pitch_rad`); `None`: the
+    /// configured static one (`[frame] base_roll_deg`, `base_pitch_deg`). After
+    /// [`Pipeline::level`]: the attitude the base angles were levelled with.
+    pub base_attitude: Option<BaseAttitude>,
 }
 
 /// Why a sample produced no estimate.
@@ -213,8 +218,13 @@ pub struct PipelineParams {
     /// Closed form or the tension-redundant fused estimate (`fused.rs`).
     pub fusion: Fusion,
     /// Attitude of the base sensor frame against gravity (`[frame] base_roll_deg`,
-    /// `base_pitch_deg`): the base angles are levelled before anything else.
+    /// `base_pitch_deg`): the base angles are levelled before anything else. A sample's
+    /// own measured attitude ([`Sample::base_attitude`]) replaces it.
     pub base_attitude: BaseAttitude,
+    /// Height of the tether exit above the axis the base tilts about (m, `[frame]
+    /// base_exit_height_m`): a tilted base has moved its exit by
+    /// [`BaseAttitude::exit_displacement_m`], added to the position. 0: the exit stays put.
+    pub base_exit_height_m: f64,
     /// Physical plausibility limits (run by `consistency::Monitor` too).
     pub plausibility: PlausibilityParams,
 }
@@ -289,15 +299,16 @@ impl Pipeline {
     }
 
     /// The sample with its base angles rotated from the (tilted) sensor frame into the
-    /// level frame (`[frame] base_roll_deg`, `base_pitch_deg`); unchanged on a level base.
+    /// level frame, by the sample's own attitude or else the configured static one
+    /// (`[frame] base_roll_deg`, `base_pitch_deg`); unchanged on a level base. The
+    /// attitude used is kept in [`Sample::base_attitude`].
     pub fn level(&self, s: &Sample) -> Sample {
-        let (alpha_o_rad, beta_o_rad) = self
-            .params
-            .base_attitude
-            .level_angles(s.alpha_o_rad, s.beta_o_rad);
+        let attitude = s.base_attitude.unwrap_or(self.params.base_attitude);
+        let (alpha_o_rad, beta_o_rad) = attitude.level_angles(s.alpha_o_rad, s.beta_o_rad);
         Sample {
             alpha_o_rad,
             beta_o_rad,
+            base_attitude: Some(attitude),
             ..*s
         }
     }
@@ -385,9 +396,15 @@ impl Pipeline {
                 None => lambda = Some(0.0),
             }
         }
+        // The catenary starts at the exit, which a tilted base has moved (a rover rocking
+        // about an axis below it).
+        let exit_m = s
+            .base_attitude
+            .map_or(Vector3::zeros(), |a| a.exit_displacement_m(p.base_exit_height_m));
+        position_m += exit_m;
         Ok(Estimate {
             t_s: s.t_s,
-            catenary_m: sol.position_m,
+            catenary_m: sol.position_m + exit_m,
             catenary_cov_m2,
             sensor_cov_m2: sol.covariance_m2,
             position_m,
@@ -426,6 +443,7 @@ mod tests {
             drone,
             length_m: 4.284,
             tension_n: Some(3.5),
+            base_attitude: None,
         }
     }
 
@@ -501,6 +519,53 @@ mod tests {
         // Without the attitude the same reading is centimetres off.
         let off = level.estimate(&tilted).unwrap();
         assert!((off.position_m - want.position_m).norm() > 0.05);
+    }
+
+    #[test]
+    fn a_samples_own_base_attitude_replaces_the_static_one_and_moves_the_exit() {
+        let s = sample(DroneSide::Elevation { beta_d_rad: 1.117 });
+        let level = Pipeline::new(PipelineParams::default())
+            .estimate(&s)
+            .unwrap();
+        let att = BaseAttitude {
+            roll_rad: 2f64.to_radians(),
+            pitch_rad: -3f64.to_radians(),
+        };
+        let t = att.rotation().inverse() * frames::tangent_from_angles(s.alpha_o_rad, s.beta_o_rad);
+        let seen = Sample {
+            alpha_o_rad: t.y.atan2(t.x),
+            beta_o_rad: t.z.asin(),
+            ..s
+        };
+        // A configured static attitude that is wrong for this sample.
+        let params = PipelineParams {
+            base_attitude: BaseAttitude {
+                roll_rad: 0.0,
+                pitch_rad: 5f64.to_radians(),
+            },
+            base_exit_height_m: 0.5,
+            ..PipelineParams::default()
+        };
+        let pipe = Pipeline::new(params);
+        let measured = pipe
+            .estimate(&Sample {
+                base_attitude: Some(att),
+                ..seen
+            })
+            .unwrap();
+        // The catenary from the levelled angles, plus the exit's displacement.
+        let exit = att.exit_displacement_m(0.5);
+        assert!(exit.norm() > 0.02, "{exit}");
+        assert!((measured.position_m - (level.position_m + exit)).norm() < 1e-9);
+        assert!((measured.catenary_m - (level.catenary_m + exit)).norm() < 1e-9);
+        // Without its own attitude the sample is levelled by the static one: off.
+        let fallback = pipe.estimate(&seen).unwrap();
+        let static_exit = params.base_attitude.exit_displacement_m(0.5);
+        assert!((fallback.position_m - measured.position_m).norm() > 0.05);
+        assert!(
+            (pipe.level(&seen).base_attitude.unwrap() == params.base_attitude)
+                && (fallback.position_m - level.position_m - static_exit).norm() > 0.05
+        );
     }
 
     #[test]

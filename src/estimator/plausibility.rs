@@ -232,6 +232,7 @@ mod tests {
             drone: DroneSide::Elevation { beta_d_rad: 1.1 },
             length_m,
             tension_n: Some(3.5),
+            base_attitude: None,
         }
     }
 

@@ -19,6 +19,7 @@
 //! sensor samples at [`SimConfig::sample_rate_hz`]; the winch controller runs at
 //! [`SimConfig::control_rate_hz`] on the tension sensor's reading.
 
+pub mod base;
 pub mod devices;
 pub mod drone;
 pub mod sensors;
@@ -29,6 +30,7 @@ pub mod variants;
 pub mod winch;
 
 use crate::flightlog::LogRow;
+use base::{BaseMotion, BasePose};
 use drone::{Drone, DroneParams};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -119,6 +121,8 @@ pub struct SimConfig {
     pub wind_mps: [f64; 3],
     /// Altitude periods per lap of the sine trajectory.
     pub sine_periods_per_lap: f64,
+    /// The base's own tilt and rocking (`[sim.base]`); level and still by default.
+    pub base: BaseMotion,
 }
 
 impl Default for SimConfig {
@@ -140,6 +144,7 @@ impl Default for SimConfig {
             yaw_period_s: 60.0,
             wind_mps: [0.0; 3],
             sine_periods_per_lap: 3.0,
+            base: BaseMotion::default(),
         }
     }
 }
@@ -232,6 +237,8 @@ pub struct FlightSim {
     stuck_gimbal_rad: [Option<f64>; 2],
     /// Axes whose seizure has started but whose value is not yet taken.
     seizing: [bool; 2],
+    /// The base's attitude and exit position over time.
+    base: BasePose,
 }
 
 impl FlightSim {
@@ -276,9 +283,13 @@ impl FlightSim {
             tension_sensor_n: setpoint,
             payout_m: rest,
             drone_pos_m: pad,
+            base_q: UnitQuaternion::identity(),
+            base_attitude: None,
         };
         let sensors = Sensors::new(cfg.sensors, &truth0);
+        let base = BasePose::new(cfg.base, spec.seed);
         let mut sim = Self {
+            base,
             controller: TensionController::new(cfg.controller),
             winch: Winch::new(cfg.winch, rest, setpoint),
             cfg,
@@ -433,8 +444,15 @@ impl FlightSim {
         let wind = Vector3::from(self.cfg.wind_mps);
         let control_dt = 1.0 / self.cfg.control_rate_hz;
         let start = self.drone.pos_m;
+        let moving = self.base.motion().is_moving();
         for k in 0..n {
             let t_next = self.t_s + dt;
+            if moving {
+                self.tether.set_base(
+                    self.base.exit_m(t_next),
+                    self.base.exit_velocity_mps(t_next),
+                );
+            }
             match drive {
                 DroneDrive::Model => {
                     let r = self.traj.at(t_next - self.cfg.pad_time_s);
@@ -492,6 +510,12 @@ impl FlightSim {
             payout_m: self.winch.drum_payout_m()
                 + self.cfg.controller.setpoint_n / self.cfg.winch.arm_stiffness_n_m,
             drone_pos_m: self.drone.pos_m,
+            base_q: self.base.rotation(self.t_s),
+            base_attitude: self
+                .base
+                .motion()
+                .is_moving()
+                .then(|| self.base.roll_pitch_rad(self.t_s)),
         }
     }
 

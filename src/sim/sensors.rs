@@ -31,7 +31,7 @@
 //! Every error source has its own switch ([`SensorParams`]).
 
 use crate::estimator::frames::gimbal_from_tangent;
-use crate::estimator::frames::Gimbal;
+use crate::estimator::frames::{BaseAttitude, Gimbal};
 use crate::flightlog::LogRow;
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
@@ -55,6 +55,9 @@ pub struct SensorParams {
     pub sigma_length_m: f64,
     /// σ of the tension (N).
     pub sigma_tension_n: f64,
+    /// σ of the rover's own roll and pitch measurement (rad), logged with a moving base
+    /// (`sim::base`).
+    pub sigma_base_attitude_rad: f64,
     /// ADC / encoder quantisation on/off.
     pub quantisation: bool,
     /// Angle LSB (rad): 16-bit ADC (15 bits single-ended) over a 340° potentiometer.
@@ -112,6 +115,7 @@ impl Default for SensorParams {
             sigma_gimbal_rad: 0.026,
             sigma_length_m: 0.003,
             sigma_tension_n: 0.03,
+            sigma_base_attitude_rad: 0.1f64.to_radians(),
             quantisation: true,
             angle_lsb_rad: 340f64.to_radians() / 32768.0,
             length_lsb_m: PI * 0.02 / 4096.0,
@@ -174,6 +178,12 @@ pub struct Truth {
     pub payout_m: f64,
     /// Drone attachment point (m, base frame).
     pub drone_pos_m: Vector3<f64>,
+    /// The base (rover) body's attitude, body → truth frame: the base angle sensor turns
+    /// with it (`sim::base`).
+    pub base_q: UnitQuaternion<f64>,
+    /// The rover's true `(roll, pitch)` (rad) when the base moves: its own attitude sensor
+    /// reports it (with noise) in the log.
+    pub base_attitude: Option<(f64, f64)>,
 }
 
 /// One stick-slip axis: the arm's angle and its friction behaviour.
@@ -244,7 +254,7 @@ impl Sensors {
             last_t_s: None,
             attitude_history: VecDeque::new(),
         };
-        let t = s.base_sensor_tangent(&truth.base_tangent);
+        let t = s.base_sensor_tangent(&(truth.base_q.inverse() * truth.base_tangent));
         s.base_az.angle_rad = t.y.atan2(t.x);
         s.base_el.angle_rad = t.z.atan2((t.x * t.x + t.y * t.y).sqrt());
         let (a, b) =
@@ -259,7 +269,8 @@ impl Sensors {
         &self.params
     }
 
-    /// The base tangent in the (possibly tilted) base sensor frame.
+    /// The base tangent in the (possibly tilted) base sensor frame, from the tangent in
+    /// the rover body's frame (the mounting tilt of the sensor on the rover).
     fn base_sensor_tangent(&self, t_truth: &Vector3<f64>) -> Vector3<f64> {
         let p = &self.params;
         if !p.calibration_errors || p.base_tilt_rad == 0.0 {
@@ -365,8 +376,9 @@ impl Sensors {
     /// Measures one sample.
     pub fn measure(&mut self, truth: &Truth, rng: &mut ChaCha8Rng) -> LogRow {
         let p = self.params;
-        // Base gimbal: azimuth arm first, then the elevation in the arm's vertical plane.
-        let t = self.base_sensor_tangent(&truth.base_tangent);
+        // Base gimbal: azimuth arm first, then the elevation in the arm's vertical plane;
+        // the gimbal turns with the rover body.
+        let t = self.base_sensor_tangent(&(truth.base_q.inverse() * truth.base_tangent));
         let horiz = (t.x * t.x + t.y * t.y).sqrt();
         let leaning_back = self.base_el.angle_rad > FRAC_PI_2;
         let az_target = t.y.atan2(t.x) + if leaning_back { PI } else { 0.0 };
@@ -435,6 +447,14 @@ impl Sensors {
         }
         length += self.noise(rng, p.sigma_length_m);
         let tension = self.tension_reading_n(truth.tension_sensor_n, rng);
+        // The rover's own attitude sensor: white noise on roll and pitch.
+        let base_attitude = truth.base_attitude.map(|(roll, pitch)| {
+            let s = p.sigma_base_attitude_rad;
+            BaseAttitude {
+                roll_rad: roll + self.noise(rng, s),
+                pitch_rad: pitch + self.noise(rng, s),
+            }
+        });
 
         LogRow {
             t_s: truth.t_s,
@@ -453,6 +473,7 @@ impl Sensors {
                 truth.drone_pos_m.y,
                 truth.drone_pos_m.z,
             ]),
+            base_attitude,
         }
     }
 }
@@ -476,6 +497,8 @@ mod tests {
             q_body_to_base: UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7),
             payout_m: 3.0,
             drone_pos_m: Vector3::new(1.0, 2.0, 3.0),
+            base_q: UnitQuaternion::identity(),
+            base_attitude: None,
         }
     }
 

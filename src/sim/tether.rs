@@ -96,6 +96,8 @@ pub struct Tether {
     /// A free node caught on an obstacle (a snag, a fault scenario): its index and where
     /// it is held.
     pinned: Option<(usize, Vector3<f64>)>,
+    /// Velocity of the base exit (m/s): zero unless the base moves ([`Tether::set_base`]).
+    base_vel: Vector3<f64>,
 }
 
 impl Tether {
@@ -120,6 +122,7 @@ impl Tether {
             pos,
             rest_length_m,
             pinned: None,
+            base_vel: Vector3::zeros(),
         }
     }
 
@@ -138,6 +141,7 @@ impl Tether {
             pos: nodes_m,
             rest_length_m,
             pinned: None,
+            base_vel: Vector3::zeros(),
         }
     }
 
@@ -159,6 +163,14 @@ impl Tether {
     /// Sets the unstretched free length (the winch paid out or reeled in), m.
     pub fn set_rest_length_m(&mut self, length_m: f64) {
         self.rest_length_m = length_m;
+    }
+
+    /// Moves the base end (node 0, the tether exit) to `pos_m` with velocity `vel_mps`
+    /// (a rocking base); by default it stays at the origin.
+    pub fn set_base(&mut self, pos_m: Vector3<f64>, vel_mps: Vector3<f64>) {
+        self.pos[0] = pos_m;
+        self.base_vel = vel_mps;
+        self.vel[0] = vel_mps;
     }
 
     /// Catches free node `node` (`1..N`) where it is now, as an obstacle would (a snag):
@@ -231,7 +243,7 @@ impl Tether {
         }
         self.pos[n] = end_m;
         self.vel[n] = end_vel_mps;
-        self.vel[0] = Vector3::zeros();
+        self.vel[0] = self.base_vel;
         // Force on the drone: the last segment's pull plus half that segment's weight
         // (the end node's lumped mass rides on the drone).
         self.force[n] + Vector3::new(0.0, 0.0, -0.5 * m * self.params.gravity_mps2)

@@ -108,6 +108,26 @@ pub const VARIANTS: &[Variant] = &[
         apply: |c| c.winch.arm_stiffness_n_m *= 2.0,
     },
     Variant {
+        name: "sloped-base",
+        description: "the base on a rover standing on a slope: roll 4°, pitch −3°, exit 0.4 m above the rover's axis (its attitude logged)",
+        apply: |c| {
+            c.base.roll_rad = 4f64.to_radians();
+            c.base.pitch_rad = (-3f64).to_radians();
+            c.base.exit_height_m = 0.4;
+        },
+    },
+    Variant {
+        name: "rocking-base",
+        description: "the base on a rover rocking slowly: roll ±3° at 0.1 Hz, pitch ±2° at 0.23 Hz, exit 0.4 m above the rocking axis (its attitude logged)",
+        apply: |c| {
+            c.base.roll_amplitude_rad = 3f64.to_radians();
+            c.base.roll_frequency_hz = 0.1;
+            c.base.pitch_amplitude_rad = 2f64.to_radians();
+            c.base.pitch_frequency_hz = 0.23;
+            c.base.exit_height_m = 0.4;
+        },
+    },
+    Variant {
         name: "shifted",
         description: "one change of every physical kind (the mounting kept): EA ÷ 2, mass × 1.3, friction × 1.5 with kinetic 0.6, attitude-lag, arm stiffness ÷ 1.5",
         apply: |c| {

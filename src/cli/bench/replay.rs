@@ -55,6 +55,7 @@ fn write_bench_log(path: &std::path::Path, rows: usize) -> Result<()> {
             length_m: m.length_m,
             tension_n: Some(3.5),
             gt_m: Some([p.x + 0.01, p.y, p.z]),
+            base_attitude: None,
         })?;
     }
     w.finish()?.flush()?;
