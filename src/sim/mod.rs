@@ -264,8 +264,12 @@ impl FlightSim {
         let traj = Trajectory::new(&path);
         let pad = Vector3::from(cfg.pad_m);
         let setpoint = cfg.controller.setpoint_n;
-        let rest = pad.norm() / (1.0 + setpoint / cfg.tether.axial_stiffness_n);
-        let tether = Tether::straight(cfg.tether, cfg.segments, Vector3::zeros(), pad, rest);
+        // The exit where a moving base has it when the preroll starts (the origin on a
+        // level, still base), so the cable starts at rest instead of being kicked.
+        let base = BasePose::new(cfg.base, spec.seed);
+        let exit0 = base.exit_m(-cfg.preroll_s);
+        let rest = (pad - exit0).norm() / (1.0 + setpoint / cfg.tether.axial_stiffness_n);
+        let tether = Tether::straight(cfg.tether, cfg.segments, exit0, pad, rest);
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
         let yaw = (
             rng.random::<f64>() * std::f64::consts::TAU,
@@ -287,7 +291,6 @@ impl FlightSim {
             base_attitude: None,
         };
         let sensors = Sensors::new(cfg.sensors, &truth0);
-        let base = BasePose::new(cfg.base, spec.seed);
         let mut sim = Self {
             base,
             controller: TensionController::new(cfg.controller),
