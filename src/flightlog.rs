@@ -492,7 +492,11 @@ impl<W: Write> LogWriter<W> {
 
     /// [`Self::with_base_attitude`] when `base_attitude`, else [`Self::new`].
     pub fn with_columns(mut out: W, base_attitude: bool) -> std::io::Result<Self> {
-        let n = if base_attitude { COLUMNS.len() } else { WRITTEN };
+        let n = if base_attitude {
+            COLUMNS.len()
+        } else {
+            WRITTEN
+        };
         writeln!(out, "{}", COLUMNS[..n].join(","))?;
         Ok(Self {
             out,
@@ -679,18 +683,28 @@ mod tests {
         let bytes = w.finish().unwrap();
         let text = String::from_utf8(bytes.clone()).unwrap();
         assert!(
-            text.lines().next().unwrap().ends_with(",base_roll_rad,base_pitch_rad"),
+            text.lines()
+                .next()
+                .unwrap()
+                .ends_with(",base_roll_rad,base_pitch_rad"),
             "{text}"
         );
         let back = parse_log(bytes.as_slice(), "rt").unwrap();
         assert_eq!(back, vec![tilted, unknown]);
-        assert_eq!(back[0].sample().unwrap().base_attitude, tilted.base_attitude);
+        assert_eq!(
+            back[0].sample().unwrap().base_attitude,
+            tilted.base_attitude
+        );
         // Half a group is refused, naming the column.
-        let e = msg("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
-                     0,1,0.8,1.1,3,0.01,\n");
+        let e = msg(
+            "t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
+                     0,1,0.8,1.1,3,0.01,\n",
+        );
         assert!(e.contains("test.csv:2: column `base_pitch_rad`"), "{e}");
-        let e = msg("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
-                     0,1,0.8,1.1,3,0.01,2.0\n");
+        let e = msg(
+            "t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m,base_roll_rad,base_pitch_rad\n\
+                     0,1,0.8,1.1,3,0.01,2.0\n",
+        );
         assert!(e.contains("column `base_pitch_rad`: a base tilted"), "{e}");
         // A log without them (every log before) reads as before: no measured attitude.
         let old = parse("t_s,alpha_o_rad,beta_o_rad,beta_d_rad,length_m\n0,1,0.8,1.1,3\n").unwrap();

@@ -220,8 +220,11 @@ pub fn run(args: &SimArgs, cfg: &SimConfig, out: &mut dyn Write) -> Result<()> {
     );
     if path.as_os_str() == "-" {
         // The log itself goes to standard output; the summary to stderr.
-        write_rows(LogWriter::with_columns(&mut *out, has_base_attitude(&rows))?, &rows)
-            .context("writing the log to standard output")?;
+        write_rows(
+            LogWriter::with_columns(&mut *out, has_base_attitude(&rows))?,
+            &rows,
+        )
+        .context("writing the log to standard output")?;
         eprintln!("{summary}");
     } else {
         write_log(path, &rows)?;

@@ -77,8 +77,14 @@ impl RawRover {
             return Ok(None);
         }
         for (what, id) in [
-            ("mavlink.target_system (PX4's ATTITUDE is the drone's, not the base's)", mavlink.target_system),
-            ("mavlink.system_id (the drone's own system)", mavlink.system_id),
+            (
+                "mavlink.target_system (PX4's ATTITUDE is the drone's, not the base's)",
+                mavlink.target_system,
+            ),
+            (
+                "mavlink.system_id (the drone's own system)",
+                mavlink.system_id,
+            ),
         ] {
             if self.system_id == id {
                 return Err(v.invalid(

@@ -568,7 +568,12 @@ impl RawBase {
                 0.0,
                 20.0,
             )?),
-            roll_frequency_hz: v.range("base.roll_frequency_hz", self.roll_frequency_hz, 0.0, 5.0)?,
+            roll_frequency_hz: v.range(
+                "base.roll_frequency_hz",
+                self.roll_frequency_hz,
+                0.0,
+                5.0,
+            )?,
             pitch_amplitude_rad: rad(v.range(
                 "base.pitch_amplitude_deg",
                 self.pitch_amplitude_deg,
@@ -584,8 +589,16 @@ impl RawBase {
             exit_height_m: v.range("base.exit_height_m", self.exit_height_m, 0.0, 5.0)?,
         };
         for (key, mean, amp) in [
-            ("base.roll_amplitude_deg", self.roll_deg, self.roll_amplitude_deg),
-            ("base.pitch_amplitude_deg", self.pitch_deg, self.pitch_amplitude_deg),
+            (
+                "base.roll_amplitude_deg",
+                self.roll_deg,
+                self.roll_amplitude_deg,
+            ),
+            (
+                "base.pitch_amplitude_deg",
+                self.pitch_deg,
+                self.pitch_amplitude_deg,
+            ),
         ] {
             if mean.abs() + amp > 30.0 {
                 return Err(v.invalid(

@@ -22,8 +22,8 @@
 //! ([`crate::daemon::runtime::Clock`]).
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
-use crate::daemon::pilot::{Notice, Pilot, Severity};
 use crate::config::rover::RoverConfig;
+use crate::daemon::pilot::{Notice, Pilot, Severity};
 use crate::daemon::rover::{RoverAttitude, WithRover};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};

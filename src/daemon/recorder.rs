@@ -161,12 +161,10 @@ pub fn write_rows(
             continue; // drain, so the estimator never waits on a dead recorder
         }
         if w.is_none() {
-            let opened = files
-                .open(index)
-                .and_then(|inner| {
-                    let columns = base_attitude || row.base_attitude.is_some();
-                    LogWriter::with_columns(Counting { inner, bytes: 0 }, columns)
-                });
+            let opened = files.open(index).and_then(|inner| {
+                let columns = base_attitude || row.base_attitude.is_some();
+                LogWriter::with_columns(Counting { inner, bytes: 0 }, columns)
+            });
             match opened {
                 Ok(lw) => w = Some(lw),
                 Err(e) => {

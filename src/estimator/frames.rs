@@ -266,7 +266,10 @@ mod tests {
         // Nose up 5° (FRD pitch +5°): the sensor's x axis (forward) rises, i.e. its z axis
         // leans toward −x: a pitch of −5° in the sensor convention.
         let a = BaseAttitude::from_rover_frd(0.0, d(5.0), 0.0);
-        assert!(a.roll_rad.abs() < 1e-12 && (a.pitch_rad + d(5.0)).abs() < 1e-12, "{a:?}");
+        assert!(
+            a.roll_rad.abs() < 1e-12 && (a.pitch_rad + d(5.0)).abs() < 1e-12,
+            "{a:?}"
+        );
         let x = a.rotation() * Vector3::x();
         assert!(x.z > 0.0, "{x}");
         // Right side down 3° (FRD roll +3°): the sensor's y axis (left) rises.
@@ -276,7 +279,10 @@ mod tests {
         // A sensor mounted a quarter turn to the left sees the rover's nose-up as a roll:
         // its y axis is the rover's backward axis, which sinks.
         let a = BaseAttitude::from_rover_frd(0.0, d(4.0), FRAC_PI_2);
-        assert!((a.roll_rad + d(4.0)).abs() < 1e-9 && a.pitch_rad.abs() < 1e-9, "{a:?}");
+        assert!(
+            (a.roll_rad + d(4.0)).abs() < 1e-9 && a.pitch_rad.abs() < 1e-9,
+            "{a:?}"
+        );
         // The sensor's axes, levelled by the attitude, are the rover's axes as tilted by
         // ATTITUDE (FRD → NED with yaw 0, seen in the up frame), up to the heading.
         let (r, p, g) = (d(-7.0), d(6.0), 0.6);

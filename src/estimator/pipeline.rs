@@ -398,9 +398,9 @@ impl Pipeline {
         }
         // The catenary starts at the exit, which a tilted base has moved (a rover rocking
         // about an axis below it).
-        let exit_m = s
-            .base_attitude
-            .map_or(Vector3::zeros(), |a| a.exit_displacement_m(p.base_exit_height_m));
+        let exit_m = s.base_attitude.map_or(Vector3::zeros(), |a| {
+            a.exit_displacement_m(p.base_exit_height_m)
+        });
         position_m += exit_m;
         Ok(Estimate {
             t_s: s.t_s,

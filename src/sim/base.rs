@@ -130,10 +130,19 @@ mod tests {
             lo = (lo.0.min(r), lo.1.min(q));
             hi = (hi.0.max(r), hi.1.max(q));
         }
-        assert!((hi.0 - 0.07).abs() < 1e-4 && (lo.0 + 0.03).abs() < 1e-4, "{lo:?} {hi:?}");
-        assert!((hi.1 - 0.01).abs() < 1e-4 && (lo.1 + 0.07).abs() < 1e-4, "{lo:?} {hi:?}");
+        assert!(
+            (hi.0 - 0.07).abs() < 1e-4 && (lo.0 + 0.03).abs() < 1e-4,
+            "{lo:?} {hi:?}"
+        );
+        assert!(
+            (hi.1 - 0.01).abs() < 1e-4 && (lo.1 + 0.07).abs() < 1e-4,
+            "{lo:?} {hi:?}"
+        );
         // Another seed, another phase; the level base does not move.
-        assert_ne!(p.roll_pitch_rad(0.0), BasePose::new(rocking(), 8).roll_pitch_rad(0.0));
+        assert_ne!(
+            p.roll_pitch_rad(0.0),
+            BasePose::new(rocking(), 8).roll_pitch_rad(0.0)
+        );
         let level = BasePose::new(BaseMotion::default(), 7);
         assert!(!BaseMotion::default().is_moving());
         assert_eq!(level.exit_m(3.0), Vector3::zeros());
