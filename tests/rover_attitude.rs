@@ -120,7 +120,7 @@ async fn run(extra: &str, rover_until: u32) -> (Run, Config, Sample) {
     let (a, b) = gimbal_from_tangent(&tangent_from_angles(ALPHA_O, BETA_D), &q);
     let inputs: AdcInputs = Arc::new(Mutex::new([0; 4]));
     let adc = &cfg.daemon.adc;
-    let mut set = |axis: &str, angle: f64| -> f64 {
+    let set = |axis: &str, angle: f64| -> f64 {
         let (ch, c) = adc
             .scan
             .axes

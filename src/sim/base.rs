@@ -63,7 +63,7 @@ impl BasePose {
     /// The motion of a flight with seed `seed`.
     pub fn new(motion: BaseMotion, seed: u64) -> Self {
         // Its own generator: the flight's main stream is not touched.
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xBA5E_0F_5109E);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0BA5_E0F5_109E);
         let tau = std::f64::consts::TAU;
         let phase_rad = (rng.random::<f64>() * tau, rng.random::<f64>() * tau);
         Self { motion, phase_rad }
