@@ -327,3 +327,54 @@ async fn a_silent_rover_falls_back_to_the_static_attitude_or_refuses() {
         assert!(distance(p, &levelled) < 1e-9, "{p:?} vs {levelled}");
     }
 }
+
+/// The link's receiver, pure: the rover's ATTITUDE becomes a base attitude only with
+/// `[rover]`; PX4's messages always go to the autopilot's trust.
+#[test]
+fn the_link_takes_the_rovers_attitude_first_and_hears_the_rest() {
+    use tetherloc::daemon::mavlink::{Action, AttitudeListener, OnMessage, Trust, WithRover};
+    use tetherloc::daemon::rover::RoverAttitude;
+    use tetherloc::daemon::transport::Received;
+    use tetherloc::estimator::assembly::Reading;
+    use tetherloc::estimator::frames::BaseFrame;
+    let cfg = Config::parse("[rover]\nsystem_id = 2\n", std::path::Path::new("r.toml")).unwrap();
+    let listener = AttitudeListener {
+        frame: BaseFrame::default(),
+        trust: Trust::new(&cfg.daemon.mavlink),
+    };
+    let rover = RoverAttitude::new(&cfg.rover.unwrap(), false);
+    let mut with = WithRover::new(Some(rover), listener.clone());
+    let mut without = WithRover::new(None, listener);
+    let from = |system: u8| Received {
+        header: MavHeader {
+            system_id: system.into(),
+            component_id: 1,
+            sequence: 0,
+        },
+        version: mavlink::MavlinkVersion::V2,
+        signed: false,
+    };
+    let m = attitude(ROVER_ROLL_PITCH);
+    assert_eq!(
+        with.on_message(&from(2), &m, 1.5, 0),
+        vec![
+            Action::Count(Counter::BaseAttitudeReceived),
+            Action::Attitude(Reading::BaseAttitude {
+                t_s: 1.5,
+                attitude: frd(ROVER_ROLL_PITCH)
+            })
+        ]
+    );
+    assert_eq!(
+        without.on_message(&from(2), &m, 1.5, 0),
+        vec![Action::Count(Counter::MavlinkNotAutopilot)]
+    );
+    // PX4's ATTITUDE (the drone's) goes to the autopilot's trust in both: before its
+    // heartbeat, refused as such; never a base attitude.
+    for l in [&mut with, &mut without] {
+        assert_eq!(
+            l.on_message(&from(1), &attitude(DRONE_ROLL_PITCH), 1.5, 0),
+            vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
+        );
+    }
+}

@@ -24,7 +24,7 @@
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
 use crate::config::rover::RoverConfig;
 use crate::daemon::pilot::{Notice, Pilot, Severity};
-use crate::daemon::rover::{RoverAttitude, WithRover};
+use crate::daemon::rover::{Heard, RoverAttitude};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
 use crate::daemon::transport::{Incoming, Link, Received};
@@ -575,6 +575,47 @@ impl OnMessage for AutopilotLink {
             _ => {}
         }
         actions
+    }
+}
+
+/// A link's receiver with the rover's messages (`[rover]`, [`RoverAttitude`]) taken
+/// first: `inner` (the autopilot's link or listener) sees every message that is not the
+/// rover's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WithRover<H> {
+    /// The rover, when `[rover]` configures one.
+    rover: Option<RoverAttitude>,
+    /// The receiver of everything else.
+    inner: H,
+}
+
+impl<H> WithRover<H> {
+    /// `inner`, with `rover`'s messages taken before it.
+    pub fn new(rover: Option<RoverAttitude>, inner: H) -> Self {
+        Self { rover, inner }
+    }
+}
+
+impl<H: OnMessage> OnMessage for WithRover<H> {
+    fn on_message(
+        &mut self,
+        rx: &Received,
+        msg: &MavMessage,
+        now_s: f64,
+        now_ns: i64,
+    ) -> Vec<Action> {
+        match self.rover.and_then(|r| r.on_message(rx, msg)) {
+            None => self.inner.on_message(rx, msg, now_s, now_ns),
+            Some(Heard::Ignored) => Vec::new(),
+            Some(Heard::Refused(c)) => vec![Action::Count(c)],
+            Some(Heard::Attitude(attitude)) => vec![
+                Action::Count(Counter::BaseAttitudeReceived),
+                Action::Attitude(Reading::BaseAttitude {
+                    t_s: now_s,
+                    attitude,
+                }),
+            ],
+        }
     }
 }
 

@@ -1,8 +1,9 @@
 //! The rover's own attitude over MAVLink (`[rover]`): the base stands on a rover whose
 //! autopilot, another MAVLink system than the drone's PX4, reports its roll and pitch in
-//! ATTITUDE. [`RoverAttitude::on_message`] takes those messages, and only those, before the
-//! autopilot's [`Trust`](crate::daemon::mavlink::Trust) sees anything: PX4's ATTITUDE is
-//! the drone's attitude and never levels the base. Pure: one message in, actions out.
+//! ATTITUDE. [`RoverAttitude::on_message`] recognises those messages, and only those; the
+//! link (`mavlink::WithRover`) asks it before the autopilot's `Trust` sees anything: PX4's
+//! ATTITUDE is the drone's attitude and never levels the base. Pure: one message in, its
+//! meaning out.
 //!
 //! The rover's messages arrive on the daemon's one MAVLink link (a MAVLink router joins
 //! the rover's and the drone's links); on a `udpin` link locked to the autopilot's address
@@ -10,9 +11,8 @@
 //! too.
 
 use crate::config::rover::RoverConfig;
-use crate::daemon::mavlink::{Action, OnMessage};
 use crate::daemon::transport::Received;
-use crate::estimator::assembly::{Counter, Reading};
+use crate::estimator::assembly::Counter;
 use crate::estimator::frames::BaseAttitude;
 use mavlink::dialects::common::{MavMessage, ATTITUDE_DATA};
 use mavlink::MavlinkVersion;
@@ -28,6 +28,17 @@ pub struct RoverAttitude {
     sensor_yaw_rad: f64,
     /// A signing key is configured: only signed MAVLink 2 frames are taken.
     require_signed: bool,
+}
+
+/// What the rover's message means.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Heard {
+    /// Its attitude, as the base sensor's (counted `base_attitude_received`).
+    Attitude(BaseAttitude),
+    /// Refused, counted under this counter.
+    Refused(Counter),
+    /// Another message of the rover's: nothing to do.
+    Ignored,
 }
 
 /// The rover's ATTITUDE as the base sensor's attitude, `None` when its roll or pitch is
@@ -50,9 +61,9 @@ impl RoverAttitude {
     }
 
     /// `None` when `msg` is not the rover's (the autopilot's trust decides about it);
-    /// otherwise what to do with it: its ATTITUDE becomes a base attitude reading stamped
-    /// `now_s` (counted `base_attitude_received`), anything else it sends is ignored.
-    pub fn on_message(&self, rx: &Received, msg: &MavMessage, now_s: f64) -> Option<Vec<Action>> {
+    /// otherwise what it means: its ATTITUDE is the base's attitude, anything else it sends
+    /// is ignored.
+    pub fn on_message(&self, rx: &Received, msg: &MavMessage) -> Option<Heard> {
         let h = &rx.header;
         if h.system_id != u32::from(self.system)
             || self.component.is_some_and(|c| c != h.component_id)
@@ -61,57 +72,19 @@ impl RoverAttitude {
         }
         if self.require_signed {
             if rx.version == MavlinkVersion::V1 {
-                return Some(vec![Action::Count(Counter::MavlinkV1)]);
+                return Some(Heard::Refused(Counter::MavlinkV1));
             }
             if !rx.signed {
-                return Some(vec![Action::Count(Counter::MavlinkUnsigned)]);
+                return Some(Heard::Refused(Counter::MavlinkUnsigned));
             }
         }
         let MavMessage::ATTITUDE(a) = msg else {
-            return Some(Vec::new());
+            return Some(Heard::Ignored);
         };
         Some(match base_attitude(a, self.sensor_yaw_rad) {
-            Some(attitude) => vec![
-                Action::Count(Counter::BaseAttitudeReceived),
-                Action::Attitude(Reading::BaseAttitude {
-                    t_s: now_s,
-                    attitude,
-                }),
-            ],
-            None => vec![Action::Count(Counter::BadBaseAttitudeMessage)],
+            Some(attitude) => Heard::Attitude(attitude),
+            None => Heard::Refused(Counter::BadBaseAttitudeMessage),
         })
-    }
-}
-
-/// A link's receiver with the rover's attitude taken first: `inner` (the autopilot's
-/// link or listener) sees every message that is not the rover's.
-#[derive(Debug, Clone, PartialEq)]
-pub struct WithRover<H> {
-    /// The rover, when `[rover]` configures one.
-    rover: Option<RoverAttitude>,
-    /// The receiver of everything else.
-    inner: H,
-}
-
-impl<H> WithRover<H> {
-    /// `inner`, with `rover`'s messages taken before it.
-    pub fn new(rover: Option<RoverAttitude>, inner: H) -> Self {
-        Self { rover, inner }
-    }
-}
-
-impl<H: OnMessage> OnMessage for WithRover<H> {
-    fn on_message(
-        &mut self,
-        rx: &Received,
-        msg: &MavMessage,
-        now_s: f64,
-        now_ns: i64,
-    ) -> Vec<Action> {
-        if let Some(actions) = self.rover.and_then(|r| r.on_message(rx, msg, now_s)) {
-            return actions;
-        }
-        self.inner.on_message(rx, msg, now_s, now_ns)
     }
 }
 
@@ -163,60 +136,22 @@ mod tests {
         let r = rover(Some(1), false);
         let m = attitude(0.05, -0.03);
         // PX4 (system 1) sends ATTITUDE too: the drone's, left to the autopilot's trust.
-        assert_eq!(r.on_message(&from(1, 1, false), &m, 1.0), None);
+        assert_eq!(r.on_message(&from(1, 1, false), &m), None);
         // Another component of the rover's system, when one is configured: not the rover's.
-        assert_eq!(r.on_message(&from(2, 190, false), &m, 1.0), None);
-        let a = r.on_message(&from(2, 1, false), &m, 1.5).unwrap();
+        assert_eq!(r.on_message(&from(2, 190, false), &m), None);
+        let a = r.on_message(&from(2, 1, false), &m).unwrap();
         let want = BaseAttitude::from_rover_frd(0.05f32.into(), (-0.03f32).into(), 0.0);
-        assert_eq!(
-            a,
-            vec![
-                Action::Count(Counter::BaseAttitudeReceived),
-                Action::Attitude(Reading::BaseAttitude {
-                    t_s: 1.5,
-                    attitude: want
-                })
-            ]
-        );
+        assert_eq!(a, Heard::Attitude(want));
         // Any component when none is configured.
         assert!(rover(None, false)
-            .on_message(&from(2, 190, false), &m, 1.0)
+            .on_message(&from(2, 190, false), &m)
             .is_some());
         // The rover's other messages are its own business: ignored, not refused.
         let q = MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
             q1: 1.0,
             ..Default::default()
         });
-        assert_eq!(r.on_message(&from(2, 1, false), &q, 1.0), Some(vec![]));
-    }
-
-    #[test]
-    fn the_autopilot_link_hears_the_rest() {
-        use crate::config::daemon::MavlinkConfig;
-        use crate::daemon::mavlink::{AttitudeListener, Trust};
-        use crate::estimator::frames::BaseFrame;
-        let cfg: MavlinkConfig = crate::config::Config::default().daemon.mavlink;
-        let listener = AttitudeListener {
-            frame: BaseFrame::default(),
-            trust: Trust::new(&cfg),
-        };
-        let mut with = WithRover::new(Some(rover(Some(1), false)), listener.clone());
-        let mut without = WithRover::new(None, listener);
-        let m = attitude(0.05, -0.03);
-        // The rover's ATTITUDE: a base attitude with the rover, refused without it.
-        assert_eq!(with.on_message(&from(2, 1, false), &m, 1.0, 0).len(), 2);
-        assert_eq!(
-            without.on_message(&from(2, 1, false), &m, 1.0, 0),
-            vec![Action::Count(Counter::MavlinkNotAutopilot)]
-        );
-        // PX4's messages go to the autopilot's trust in both (before its heartbeat:
-        // refused as such).
-        for l in [&mut with, &mut without] {
-            assert_eq!(
-                l.on_message(&from(1, 1, false), &m, 1.0, 0),
-                vec![Action::Count(Counter::MavlinkBeforeAutopilot)]
-            );
-        }
+        assert_eq!(r.on_message(&from(2, 1, false), &q), Some(Heard::Ignored));
     }
 
     #[test]
@@ -224,26 +159,24 @@ mod tests {
         let r = rover(Some(1), false);
         for m in [attitude(f32::NAN, 0.0), attitude(0.0, 2.0)] {
             assert_eq!(
-                r.on_message(&from(2, 1, false), &m, 1.0),
-                Some(vec![Action::Count(Counter::BadBaseAttitudeMessage)])
+                r.on_message(&from(2, 1, false), &m),
+                Some(Heard::Refused(Counter::BadBaseAttitudeMessage))
             );
         }
         let signed = rover(Some(1), true);
         assert_eq!(
-            signed.on_message(&from(2, 1, false), &attitude(0.0, 0.0), 1.0),
-            Some(vec![Action::Count(Counter::MavlinkUnsigned)])
+            signed.on_message(&from(2, 1, false), &attitude(0.0, 0.0)),
+            Some(Heard::Refused(Counter::MavlinkUnsigned))
         );
         let mut v1 = from(2, 1, false);
         v1.version = MavlinkVersion::V1;
         assert_eq!(
-            signed.on_message(&v1, &attitude(0.0, 0.0), 1.0),
-            Some(vec![Action::Count(Counter::MavlinkV1)])
+            signed.on_message(&v1, &attitude(0.0, 0.0)),
+            Some(Heard::Refused(Counter::MavlinkV1))
         );
-        assert_eq!(
-            signed
-                .on_message(&from(2, 1, true), &attitude(0.0, 0.0), 1.0)
-                .map(|a| a.len()),
-            Some(2)
-        );
+        assert!(matches!(
+            signed.on_message(&from(2, 1, true), &attitude(0.0, 0.0)),
+            Some(Heard::Attitude(_))
+        ));
     }
 }
