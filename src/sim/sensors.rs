@@ -576,6 +576,56 @@ mod tests {
     }
 
     #[test]
+    fn the_base_sensor_turns_with_the_rover_and_its_attitude_is_logged() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut tr = truth(0.7, 0.8, 1.1, 3.5);
+        // The rover pitched 5° (its z axis toward +x): the sensor reads the tangent in the
+        // rover's frame, the truth rotated back.
+        let q = UnitQuaternion::from_euler_angles(0.0, 5f64.to_radians(), 0.0);
+        tr.base_q = q;
+        tr.base_attitude = Some((0.0, 5f64.to_radians()));
+        let mut s = Sensors::new(SensorParams::ideal(), &tr);
+        let row = s.measure(&tr, &mut rng);
+        let t = q.inverse() * tr.base_tangent;
+        assert!((row.alpha_o_rad - t.y.atan2(t.x)).abs() < 1e-12);
+        assert!((row.beta_o_rad - t.z.asin()).abs() < 1e-12);
+        assert!((row.beta_o_rad - 0.8).abs() > 0.02, "{}", row.beta_o_rad);
+        assert_eq!(
+            row.base_attitude,
+            Some(BaseAttitude {
+                roll_rad: 0.0,
+                pitch_rad: 5f64.to_radians()
+            })
+        );
+        // With noise: the rover's attitude sensor's own σ.
+        let p = SensorParams {
+            noise: true,
+            sigma_alpha_o_rad: 0.0,
+            sigma_beta_o_rad: 0.0,
+            sigma_gimbal_rad: 0.0,
+            sigma_length_m: 0.0,
+            sigma_tension_n: 0.0,
+            ..SensorParams::ideal()
+        };
+        let mut s = Sensors::new(p, &tr);
+        let n = 20_000;
+        let ss: f64 = (0..n)
+            .map(|_| {
+                s.measure(&tr, &mut rng)
+                    .base_attitude
+                    .unwrap()
+                    .roll_rad
+                    .powi(2)
+            })
+            .sum();
+        let sd = (ss / n as f64).sqrt();
+        assert!(
+            (sd - p.sigma_base_attitude_rad).abs() < 0.03 * p.sigma_base_attitude_rad,
+            "{sd}"
+        );
+    }
+
+    #[test]
     fn noise_has_the_table_ii_sigma() {
         let p = SensorParams {
             noise: true,

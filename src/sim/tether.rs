@@ -400,6 +400,24 @@ mod tests {
     }
 
     #[test]
+    fn a_moved_base_end_carries_the_cable() {
+        let p = TetherParams::default();
+        let end = Vector3::new(1.0, 0.0, 2.0);
+        let mut t = Tether::straight(p, 24, Vector3::zeros(), end, end.norm() * 0.999);
+        let dt = t.stable_dt_s();
+        // The exit moves 1 cm along +y at 1 cm/s, the drone end stays: the first free node
+        // follows it, the base tangent tilts toward −y.
+        for k in 0..(2.0 / dt) as usize {
+            let y = (k as f64 * dt * 0.01).min(0.01);
+            t.set_base(Vector3::new(0.0, y, 0.0), Vector3::new(0.0, 0.01, 0.0));
+            t.step(dt, end, Vector3::zeros(), Vector3::zeros());
+        }
+        assert_eq!(t.nodes_m()[0], Vector3::new(0.0, 0.01, 0.0));
+        assert!(t.nodes_m()[1].y > 0.005, "{}", t.nodes_m()[1]);
+        assert!(t.base_tangent().y < 0.0, "{}", t.base_tangent());
+    }
+
+    #[test]
     fn stable_step_shrinks_with_segment_length() {
         let p = TetherParams::default();
         let a = Tether::straight(p, 24, Vector3::zeros(), Vector3::z(), 4.0);
