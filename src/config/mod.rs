@@ -6,6 +6,7 @@
 pub mod daemon;
 pub mod gp;
 pub mod mocap;
+pub mod rover;
 pub mod sim;
 pub mod validate;
 
@@ -157,6 +158,9 @@ pub struct RawFrame {
     pub base_roll_deg: f64,
     /// Pitch of the base sensor frame against gravity (deg).
     pub base_pitch_deg: f64,
+    /// Height of the tether exit above the axis the base tilts about (m): a tilted base
+    /// has moved its exit (a rover rocking on its suspension).
+    pub base_exit_height_m: f64,
 }
 
 /// The whole file, as written.
@@ -185,6 +189,8 @@ pub struct RawConfig {
     pub sim: crate::config::sim::RawSim,
     /// `[mocap]` (see `mocap`)
     pub mocap: crate::config::mocap::RawMocap,
+    /// `[rover]` (see `rover`)
+    pub rover: crate::config::rover::RawRover,
 }
 
 /// The validated configuration.
@@ -202,6 +208,8 @@ pub struct Config {
     pub sim: crate::sim::SimConfig,
     /// Motion-capture ground truth: its frame (merge-gt and live) and live source.
     pub mocap: crate::config::mocap::MocapConfig,
+    /// The rover whose MAVLink ATTITUDE levels the base per sample, if any.
+    pub rover: Option<crate::config::rover::RoverConfig>,
 }
 
 impl Default for Config {
@@ -248,6 +256,7 @@ impl Config {
         )?;
         let sim = raw.sim.validate(&v)?;
         let mocap = mocap::MocapConfig::from_raw(&raw.mocap, &daemon.mavlink, &v)?;
+        let rover = raw.rover.validate(&raw.mavlink, &v)?;
         let s = &raw.sensors;
         let sigmas = SensorSigmas {
             alpha_o_rad: v.positive_max(
@@ -414,11 +423,18 @@ impl Config {
                 azimuth,
                 fusion,
                 base_attitude,
+                base_exit_height_m: v.range(
+                    "frame.base_exit_height_m",
+                    f.base_exit_height_m,
+                    0.0,
+                    5.0,
+                )?,
                 plausibility,
             },
             daemon,
             sim,
             mocap,
+            rover,
         })
     }
 }

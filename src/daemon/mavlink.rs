@@ -23,7 +23,9 @@
 
 use crate::config::daemon::{DaemonConfig, MavlinkConfig, OutputMessage};
 use crate::config::mocap::MocapMessage;
+use crate::config::rover::RoverConfig;
 use crate::daemon::pilot::{Notice, Pilot, Severity};
+use crate::daemon::rover::{Heard, RoverAttitude};
 use crate::daemon::runtime::Backoff;
 use crate::daemon::runtime::{join_task, Clock, Input, Output, ShutdownRx};
 use crate::daemon::transport::{Incoming, Link, Received};
@@ -273,6 +275,8 @@ pub struct LinkParams {
     pub frame: BaseFrame,
     /// `[mocap] source` on this link: the mocap poses it also takes ([`mocap_action`]).
     pub mocap: Option<MocapFilter>,
+    /// The rover whose ATTITUDE levels the base (`[rover]`, `daemon::rover`).
+    pub rover: Option<RoverAttitude>,
 }
 
 /// What the link receives from the estimator task.
@@ -298,7 +302,15 @@ impl LinkParams {
             statustext_interval_s: d.statustext_interval_s,
             frame,
             mocap: None,
+            rover: None,
         }
+    }
+
+    /// With `rover`'s ATTITUDE taken as the base attitude (its frames signed when ours are).
+    pub fn with_rover(mut self, rover: Option<&RoverConfig>) -> Self {
+        let signed = self.mavlink.signing.is_some();
+        self.rover = rover.map(|r| RoverAttitude::new(r, signed));
+        self
     }
 }
 
@@ -724,6 +736,47 @@ impl OnMessage for AutopilotLink {
     }
 }
 
+/// A link's receiver with the rover's messages (`[rover]`, [`RoverAttitude`]) taken
+/// first: `inner` (the autopilot's link or listener) sees every message that is not the
+/// rover's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WithRover<H> {
+    /// The rover, when `[rover]` configures one.
+    rover: Option<RoverAttitude>,
+    /// The receiver of everything else.
+    inner: H,
+}
+
+impl<H> WithRover<H> {
+    /// `inner`, with `rover`'s messages taken before it.
+    pub fn new(rover: Option<RoverAttitude>, inner: H) -> Self {
+        Self { rover, inner }
+    }
+}
+
+impl<H: OnMessage> OnMessage for WithRover<H> {
+    fn on_message(
+        &mut self,
+        rx: &Received,
+        msg: &MavMessage,
+        now_s: f64,
+        now_ns: i64,
+    ) -> Vec<Action> {
+        match self.rover.and_then(|r| r.on_message(rx, msg)) {
+            None => self.inner.on_message(rx, msg, now_s, now_ns),
+            Some(Heard::Ignored) => Vec::new(),
+            Some(Heard::Refused(c)) => vec![Action::Count(c)],
+            Some(Heard::Attitude(attitude)) => vec![
+                Action::Count(Counter::BaseAttitudeReceived),
+                Action::Attitude(Reading::BaseAttitude {
+                    t_s: now_s,
+                    attitude,
+                }),
+            ],
+        }
+    }
+}
+
 /// Our header: `[mavlink] system_id`, `component_id`.
 fn our_header(p: &MavlinkConfig) -> MavHeader {
     MavHeader {
@@ -752,13 +805,16 @@ pub async fn run_link(
         gp,
     } = from;
     let (conn_tx, conn_rx) = watch::channel::<Option<Arc<Link>>>(None);
-    let state = AutopilotLink::new(
-        p.frame,
-        Trust::new(&p.mavlink),
-        p.mavlink.attitude_rate_hz,
-        truth.is_some(),
-    )
-    .with_mocap(p.mocap);
+    let state = WithRover::new(
+        p.rover,
+        AutopilotLink::new(
+            p.frame,
+            Trust::new(&p.mavlink),
+            p.mavlink.attitude_rate_hz,
+            truth.is_some(),
+        )
+        .with_mocap(p.mocap),
+    );
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
@@ -870,11 +926,14 @@ pub async fn run_listener(
     shutdown: ShutdownRx,
 ) -> Counters {
     let (conn_tx, _) = watch::channel::<Option<Arc<Link>>>(None);
-    let state = AttitudeListener {
-        frame: p.frame,
-        trust: Trust::new(&p.mavlink),
-        mocap: p.mocap,
-    };
+    let state = WithRover::new(
+        p.rover,
+        AttitudeListener {
+            frame: p.frame,
+            trust: Trust::new(&p.mavlink),
+            mocap: p.mocap,
+        },
+    );
     let exec = Executor {
         header: our_header(&p.mavlink),
         inputs,
@@ -1167,6 +1226,7 @@ mod tests {
                 drone: DroneSide::Elevation { beta_d_rad: 1.117 },
                 length_m: 4.284,
                 tension_n: Some(3.0),
+                base_attitude: None,
             })
             .unwrap();
         Output {
