@@ -102,8 +102,11 @@ impl OutputGate {
             self.reset_counter = self.reset_counter.wrapping_add(1);
             self.next_due_s = t_s;
         }
-        // Tolerance: stamps from a fixed-rate source jitter by float rounding.
-        if t_s + 1e-6 < self.next_due_s {
+        // Tolerance of half a period: stamps jitter (a TMS's serial lines, the SITL
+        // source's de-bursted arrival clock), and a sample a little early for its slot
+        // is the one to send; with a tolerance of zero, 50 Hz out of jittered 50 Hz
+        // samples went out at 33 Hz. The slots keep the long-run rate.
+        if t_s < self.next_due_s - 0.5 * self.period_s {
             return Verdict::NotDue;
         }
         self.next_due_s = if t_s - self.next_due_s > self.period_s {
@@ -1199,6 +1202,32 @@ mod tests {
         // Gap of 0.5 s: a discontinuity.
         assert_eq!(g.offer(2.5, 2.5), Verdict::Send(2));
         assert_eq!(g.offer(2.6, 2.75), Verdict::Stale);
+    }
+
+    /// Jittered samples (±30 % of their period, as the SITL source's arrival clock and a
+    /// TMS's serial lines give) keep the configured rate: every one at the samples' own
+    /// rate, 30 Hz out of 50 Hz, never two within a quarter of the output period.
+    #[test]
+    fn gate_keeps_its_rate_with_jittered_stamps() {
+        for (rate, expect) in [(50.0, 50.0), (30.0, 30.0), (25.0, 25.0)] {
+            let mut g = OutputGate::new(rate, 0.1, 0.4);
+            let mut sent = vec![];
+            let mut x: u64 = 12345;
+            for i in 0..5000 {
+                // a fixed pseudo-random jitter in [-0.3, 0.3] periods of 50 Hz
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let j = ((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.6;
+                let t = (i as f64 + j) / 50.0;
+                if let Verdict::Send(_) = g.offer(t, t) {
+                    sent.push(t);
+                }
+            }
+            let span = sent.last().unwrap() - sent[0];
+            let hz = (sent.len() - 1) as f64 / span;
+            assert!((hz - expect).abs() < 0.02 * expect, "{rate} Hz: sent at {hz:.2} Hz");
+            let closest = sent.windows(2).map(|w| w[1] - w[0]).fold(f64::INFINITY, f64::min);
+            assert!(closest > 0.25 / rate, "{rate} Hz: two within {closest:.4} s");
+        }
     }
 
     #[test]
