@@ -42,6 +42,11 @@ enum Command {
     MergeGt(cli::merge_gt::MergeGtArgs),
     /// Simulate a tethered flight, or the paper's campaign.
     Sim(cli::sim::SimArgs),
+    /// The raw counts of the ADC and the TMS live, and a guided calibration of each
+    /// sensor, written as a configuration fragment.
+    Calibrate(cli::calibrate::CalibrateArgs),
+    /// The calibrated readings and a solved position live (a bench check).
+    Check(cli::check::CheckArgs),
     /// Time a part against a baseline measured in the same run
     /// (catenary, replay, gp, daemon, sim).
     Bench(cli::bench::BenchArgs),
@@ -81,6 +86,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(a) => cli::train::run(a, &cfg, &mut out),
         Command::MergeGt(a) => cli::merge_gt::run(a, &cfg, &mut out),
         Command::Sim(a) => cli::sim::run(a, &cfg.sim, &mut out),
+        Command::Calibrate(a) => cli::calibrate::run(a, &cfg, &mut out),
+        Command::Check(a) => cli::check::run(a, &cfg, &mut out),
         Command::Bench(a) => cli::bench::run(a, &cfg, &mut out),
     }
 }

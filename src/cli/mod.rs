@@ -2,6 +2,9 @@
 //! library. The only modules that use clap and anyhow (the binary prints the error once).
 
 pub mod bench;
+pub mod calibrate;
+pub mod check;
+pub mod devices;
 pub mod evaluate;
 pub mod merge_gt;
 pub mod replay;

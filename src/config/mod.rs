@@ -4,6 +4,7 @@
 //! key (`sensors.sigma_beta_o_rad`).
 
 pub mod daemon;
+pub mod fragment;
 pub mod gp;
 pub mod sim;
 pub mod validate;

@@ -498,8 +498,8 @@ pub fn scan_adc<W: AdcWorld>(cfg: &AdcConfig, log_interval_s: f64, w: &mut W) {
 }
 
 /// The open devices of a scan: the gimbal's ADS1115, and a second one for the base
-/// angles when they are on another address.
-struct Devices<B> {
+/// angles when they are on another address (also read by `tetherloc calibrate`/`check`).
+pub struct Devices<B> {
     /// `[adc] address`.
     main: Option<B>,
     /// `[adc] base_address`, when it differs.
@@ -521,8 +521,9 @@ fn is_base_axis(axis: &str) -> bool {
 }
 
 /// One scan of the mapped channels into `counts`, opening the device first when `dev` is
-/// `None`: its start time (s), or the error of the open or of any conversion.
-fn scan_once<W: AdcWorld>(
+/// `None`: its start time (s), or the error of the open or of any conversion (then
+/// reset `dev` to reopen).
+pub fn scan_once<W: AdcWorld>(
     cfg: &AdcConfig,
     dev: &mut Devices<W::Bus>,
     counts: &mut [i16],

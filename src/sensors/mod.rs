@@ -3,5 +3,6 @@
 
 pub mod adc;
 pub mod calib;
+pub mod fit;
 pub mod mocap;
 pub mod tms;
