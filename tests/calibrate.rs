@@ -143,6 +143,7 @@ fn options() -> Options {
         range_margin: 0.05,
         tension: false,
         only: vec![],
+        overwrite: false,
     }
 }
 

@@ -296,6 +296,8 @@ pub struct Options {
     pub tension: bool,
     /// Only these sensors (empty: all).
     pub only: Vec<String>,
+    /// Redraw the live line in place (a terminal) instead of one line per tick.
+    pub overwrite: bool,
 }
 
 /// What a session produced.
@@ -337,7 +339,12 @@ fn answer<W: Write>(
                 if let Some(r) = sensor.raw(&s) {
                     widen(seen, r);
                 }
-                writeln!(out, "  live: {}", raw_line(dev, &s))?;
+                if opts.overwrite {
+                    // Carriage return and erase line: one live line, redrawn.
+                    write!(out, "\r\x1b[2K  live: {}", raw_line(dev, &s))?;
+                } else {
+                    writeln!(out, "  live: {}", raw_line(dev, &s))?;
+                }
                 out.flush()?;
                 continue;
             }
@@ -607,6 +614,7 @@ pub fn run<W: Write>(args: &CalibrateArgs, cfg: &Config, out: &mut W) -> Result<
         range_margin: args.range_margin,
         tension: args.tension,
         only: args.only.clone(),
+        overwrite: std::io::IsTerminal::is_terminal(&std::io::stdout()),
     };
     let mut op = Operator::spawn(std::io::BufReader::new(std::io::stdin()));
     let outcome = session(cfg, &mut dev, &mut op, &opts, out)?;

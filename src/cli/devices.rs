@@ -243,8 +243,12 @@ impl Devices {
                 .iter()
                 .map(|(ch, c)| format!("{}=AIN{ch}", c.axis))
                 .collect();
+            let second = match a.base_address {
+                Some(b) if b != a.address => format!(", the base angles on 0x{b:02x}"),
+                _ => String::new(),
+            };
             parts.push(format!(
-                "ADS1115 {} 0x{:02x} ({})",
+                "ADS1115 {} 0x{:02x} ({}{second})",
                 a.device.display(),
                 a.address,
                 axes.join(" ")

@@ -53,7 +53,8 @@ fn num(x: f64) -> String {
     format!("{x:?}")
 }
 
-/// Residuals as a comment, in the unit given (`scale` converts from SI).
+/// Residuals as a comment, in the unit given (`scale` converts from SI). Written right
+/// under the section header, so a merge keeps it with the section's first key.
 fn residuals(out: &mut String, r: &[f64], scale: f64, unit: &str) {
     let list: Vec<String> = r.iter().map(|x| format!("{:+.4}", x * scale)).collect();
     let _ = writeln!(out, "# residual of each point ({unit}): {}", list.join(", "));
@@ -71,11 +72,12 @@ impl Fragment {
         if self.length.is_some() || self.tension.is_some() {
             out.push_str("[tms]\n");
             if let Some(l) = &self.length {
+                residuals(&mut out, &l.residuals_m, 1e3, "mm, length");
                 let _ = writeln!(out, "length_zero_counts = {}", num(l.length_zero_counts));
                 let _ = writeln!(out, "counts_per_m = {}", num(l.counts_per_m));
-                residuals(&mut out, &l.residuals_m, 1e3, "mm, length");
             }
             if let Some(t) = &self.tension {
+                residuals(&mut out, &t.residuals_n, 1.0, "N, tension");
                 let [c0, c1, c2] = t.coeffs;
                 let _ = writeln!(
                     out,
@@ -84,13 +86,13 @@ impl Fragment {
                     num(c1),
                     num(c2)
                 );
-                residuals(&mut out, &t.residuals_n, 1.0, "N, tension");
             }
             out.push('\n');
         }
         for a in &self.axes {
             let c = &a.fit.cal;
             let _ = writeln!(out, "[{}]", a.section);
+            residuals(&mut out, &a.fit.residuals_rad, 180.0 / std::f64::consts::PI, "deg");
             if let Some(ch) = a.channel {
                 let _ = writeln!(out, "channel = {ch}");
             }
@@ -98,7 +100,6 @@ impl Fragment {
             let _ = writeln!(out, "rad_per_count = {}", num(c.rad_per_count));
             let _ = writeln!(out, "min_counts = {}", num(c.min_counts));
             let _ = writeln!(out, "max_counts = {}", num(c.max_counts));
-            residuals(&mut out, &a.fit.residuals_rad, 180.0 / std::f64::consts::PI, "deg");
             out.push('\n');
         }
         out
@@ -118,14 +119,37 @@ pub fn merge(config: &str, fragment: &str) -> Result<String, FragmentError> {
     };
     let mut doc = parse(config, "the configuration")?;
     let frag = parse(fragment, "the fragment")?;
-    merge_table(doc.as_table_mut(), frag.as_table(), "")?;
+    // New tables go after the file's own, in the fragment's order.
+    let after = last_position(doc.as_table()).map_or(0, |p| p + 1);
+    merge_table(doc.as_table_mut(), frag.as_table(), "", after)?;
     Ok(doc.to_string())
+}
+
+/// The largest document position of `t` and its nested tables.
+fn last_position(t: &toml_edit::Table) -> Option<isize> {
+    t.iter()
+        .filter_map(|(_, i)| i.as_table().and_then(last_position))
+        .chain(t.position())
+        .max()
+}
+
+/// Moves `t` and its nested tables `by` positions on.
+fn shift_positions(t: &mut toml_edit::Table, by: isize) {
+    if let Some(p) = t.position() {
+        t.set_position(Some(p + by));
+    }
+    for (_, i) in t.iter_mut() {
+        if let Some(n) = i.as_table_mut() {
+            shift_positions(n, by);
+        }
+    }
 }
 
 fn merge_table(
     dst: &mut toml_edit::Table,
     src: &toml_edit::Table,
     prefix: &str,
+    after: isize,
 ) -> Result<(), FragmentError> {
     use toml_edit::Item;
     for (k, item) in src.iter() {
@@ -134,12 +158,13 @@ fn merge_table(
             (None, _) => {
                 let mut item = item.clone();
                 if let Item::Table(t) = &mut item {
-                    // Placed after the file's own tables.
-                    t.set_position(None);
+                    shift_positions(t, after);
                 }
                 dst.insert(k, item);
             }
-            (Some(Item::Table(d)), Item::Table(s)) => merge_table(d, s, &format!("{key}."))?,
+            (Some(Item::Table(d)), Item::Table(s)) => {
+                merge_table(d, s, &format!("{key}."), after)?
+            }
             (Some(Item::Value(d)), Item::Value(s)) => {
                 let decor = d.decor().clone();
                 *d = s.clone();
