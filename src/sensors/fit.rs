@@ -381,14 +381,14 @@ mod tests {
     }
 
     proptest! {
-        /// Points on any line (huge counts included) give that line back, and the map
-        /// reads every point's value back.
+        /// Points on any line through an angle range (counts up to 10⁹ included) give
+        /// that line back, and the map reads every point's value back.
         #[test]
         fn any_line_is_recovered(offset in -3.0f64..3.0, slope in 1e-6f64..1e-2, base in -1e9f64..1e9,
                                  step in 10.0f64..1e4, n in 2usize..5) {
-            let p: Vec<Point> = (0..n).map(|i| {
-                let raw = base + step * i as f64;
-                Point { raw, value: offset + slope * raw }
+            let p: Vec<Point> = (0..n).map(|i| Point {
+                raw: base + step * i as f64,
+                value: offset + slope * step * i as f64,
             }).collect();
             let a = angle_axis("alpha_o", &p, None, 0.0).unwrap();
             prop_assert!((a.cal.rad_per_count - slope).abs() <= 1e-9 * slope);
@@ -396,7 +396,7 @@ mod tests {
                 let got = a.cal.apply(q.raw).unwrap();
                 prop_assert!((got - q.value).abs() < 1e-6, "{got} vs {}", q.value);
             }
-            prop_assert!(a.residuals_rad.iter().all(|r| r.abs() < 1e-6));
+            prop_assert!(a.residuals_rad.iter().all(|r| r.abs() < 1e-9));
         }
     }
 }
