@@ -280,7 +280,10 @@ fn check_with_the_fragment_solves_the_true_position() {
         assert!((a - alpha.to_degrees()).abs() < 0.02, "{line}");
         let g = field(line, "gimbal_a_deg=")[0];
         assert!((g - ga.to_degrees()).abs() < 0.05, "{line}");
-        assert!((field(line, "length_m=")[0] - length).abs() < 1e-3, "{line}");
+        assert!(
+            (field(line, "length_m=")[0] - length).abs() < 1e-3,
+            "{line}"
+        );
     }
     // With the shipped maps the same sensors put the drone elsewhere.
     let uncalibrated = run(&before);
@@ -446,21 +449,64 @@ fn the_command_line_calibrates_the_rig_writes_the_config_and_checks_it() {
     };
     let c = config.to_str().unwrap();
     // The raw counts: the rig's gimbal at 0 rad reads its own (not the configured) zero.
-    let (ok, raw, err) = cmd(&["--config", c, "calibrate", "--sim", "--raw", "--count", "2", "--rate-hz", "20"], "");
+    let (ok, raw, err) = cmd(
+        &[
+            "--config",
+            c,
+            "calibrate",
+            "--sim",
+            "--raw",
+            "--count",
+            "2",
+            "--rate-hz",
+            "20",
+        ],
+        "",
+    );
     assert!(ok, "{err}");
-    assert_eq!(raw.lines().filter(|l| l.contains("gimbal_a(AIN0)=")).count(), 2, "{raw}");
+    assert_eq!(
+        raw.lines()
+            .filter(|l| l.contains("gimbal_a(AIN0)="))
+            .count(),
+        2,
+        "{raw}"
+    );
     let script = "-30\n0\n30\n-20\n20\n\n0\n90\n180\n10\n45\n80\n2\n10\n\n0.5\n2\n5\n";
     let (ok, out, err) = cmd(
-        &["--config", c, "calibrate", "--sim", "--tension", "--samples", "4", "--write", c],
+        &[
+            "--config",
+            c,
+            "calibrate",
+            "--sim",
+            "--tension",
+            "--samples",
+            "4",
+            "--write",
+            c,
+        ],
         script,
     );
     assert!(ok, "{out}\n{err}");
     assert!(out.contains("merged into"), "{out}");
     let merged = std::fs::read_to_string(&config).unwrap();
     assert!(merged.contains("# encoder counts per metre of tether"));
-    assert!(std::fs::read_to_string(dir.join("my.toml.bak")).unwrap() == include_str!("../config.toml"));
+    assert!(
+        std::fs::read_to_string(dir.join("my.toml.bak")).unwrap() == include_str!("../config.toml")
+    );
     Config::load(&config).unwrap();
-    let (ok, out, err) = cmd(&["--config", c, "check", "--sim", "--count", "2", "--rate-hz", "20"], "");
+    let (ok, out, err) = cmd(
+        &[
+            "--config",
+            c,
+            "check",
+            "--sim",
+            "--count",
+            "2",
+            "--rate-hz",
+            "20",
+        ],
+        "",
+    );
     assert!(ok, "{err}");
     let lines: Vec<&str> = out.lines().filter(|l| l.contains("err_m=")).collect();
     assert_eq!(lines.len(), 2, "{out}");

@@ -507,7 +507,11 @@ pub fn session<W: Write>(
         }
     }
     if ended && !skipped.is_empty() {
-        writeln!(out, "\nthe input ended: not calibrated: {}", skipped.join(", "))?;
+        writeln!(
+            out,
+            "\nthe input ended: not calibrated: {}",
+            skipped.join(", ")
+        )?;
     }
     Ok(Outcome {
         fragment: frag,
@@ -602,7 +606,10 @@ pub fn run<W: Write>(args: &CalibrateArgs, cfg: &Config, out: &mut W) -> Result<
         bail!("--samples must be at least 1");
     }
     if !(0.0..=1.0).contains(&args.range_margin) {
-        bail!("--range-margin must be in [0, 1], got {}", args.range_margin);
+        bail!(
+            "--range-margin must be in [0, 1], got {}",
+            args.range_margin
+        );
     }
     let mut dev = Devices::open(cfg, args.sim).context("opening the devices")?;
     if args.raw {
@@ -644,9 +651,17 @@ pub fn finish<W: Write>(
     let target = args.write.as_deref().or(cfg.source.as_deref());
     let base = base_text(target)?;
     let name = target.unwrap_or(Path::new("<defaults>"));
-    let merged = validate(&base, frag, name)
-        .with_context(|| format!("the calibration does not validate against {}", name.display()))?;
-    writeln!(out, "checked: the fragment validates with {}", name.display())?;
+    let merged = validate(&base, frag, name).with_context(|| {
+        format!(
+            "the calibration does not validate against {}",
+            name.display()
+        )
+    })?;
+    writeln!(
+        out,
+        "checked: the fragment validates with {}",
+        name.display()
+    )?;
     if let Some(p) = &args.write {
         if p.exists() {
             let bak = PathBuf::from(format!("{}.bak", p.display()));
@@ -671,7 +686,9 @@ fn raw<W: Write>(args: &CalibrateArgs, dev: &mut Devices, out: &mut W) -> Result
     let mut n = 0u64;
     loop {
         if args.count.is_some_and(|c| n >= c)
-            || args.duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
+            || args
+                .duration
+                .is_some_and(|d| start.elapsed().as_secs_f64() >= d)
         {
             return Ok(());
         }

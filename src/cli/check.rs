@@ -37,7 +37,12 @@ pub struct CheckArgs {
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
     /// Heading of the (level) drone's nose, counter-clockwise from the base x axis (deg).
-    #[arg(long, default_value_t = 0.0, value_name = "DEG", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        value_name = "DEG",
+        allow_hyphen_values = true
+    )]
     pub yaw_deg: f64,
     /// A calibration fragment (from `calibrate -o`) laid over the configuration
     /// (repeatable; without it, the configuration as it is).
@@ -54,16 +59,22 @@ pub fn config_with(cfg: &Config, fragments: &[PathBuf]) -> Result<Config> {
         return Ok(cfg.clone());
     }
     let mut text = match &cfg.source {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?
+        }
         None => String::new(),
     };
     for f in fragments {
-        let frag = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        let frag =
+            std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
         text = fragment::merge(&text, &frag).with_context(|| format!("merging {}", f.display()))?;
     }
-    let name = cfg.source.clone().unwrap_or_else(|| PathBuf::from("<defaults>"));
-    let mut merged = Config::parse(&text, &name)
-        .with_context(|| format!("with {}", fragments[0].display()))?;
+    let name = cfg
+        .source
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("<defaults>"));
+    let mut merged =
+        Config::parse(&text, &name).with_context(|| format!("with {}", fragments[0].display()))?;
     merged.source = cfg.source.clone();
     Ok(merged)
 }
@@ -107,7 +118,14 @@ impl Checker {
         let (alpha_o_rad, beta_o_rad, beta_d_rad, length_m) = SIM_POSE;
         let m = &self.cfg.pipeline.monitor;
         let weight_n = m.linear_density_kg_m * m.gravity_mps2 * length_m;
-        rig.pose(alpha_o_rad, beta_o_rad, beta_d_rad, length_m, weight_n, &self.q);
+        rig.pose(
+            alpha_o_rad,
+            beta_o_rad,
+            beta_d_rad,
+            length_m,
+            weight_n,
+            &self.q,
+        );
         self.truth_m = Some(catenary::position(&TetherMeasurement {
             alpha_o_rad,
             beta_o_rad,

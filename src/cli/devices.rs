@@ -123,7 +123,11 @@ impl TmsTap for SimTap {
 pub struct SimI2c(pub BTreeMap<u8, AdcInputs>);
 
 impl I2cOpener for SimI2c {
-    fn open(&self, _path: &std::path::Path, address: u8) -> std::io::Result<Box<dyn I2cBus + Send>> {
+    fn open(
+        &self,
+        _path: &std::path::Path,
+        address: u8,
+    ) -> std::io::Result<Box<dyn I2cBus + Send>> {
         match self.0.get(&address) {
             Some(i) => Ok(Box::new(SimAds1115::new(i.clone()))),
             None => Err(std::io::Error::from_raw_os_error(libc::ENXIO)),
@@ -283,13 +287,15 @@ impl Devices {
                 opener: self.opener.as_ref(),
                 t0: self.t0,
             };
-            out.adc = Some(match sources::scan_once(cfg, &mut self.open, &mut counts, &mut w) {
-                Ok(_) => Ok(counts),
-                Err(e) => {
-                    self.open = sources::Devices::default();
-                    Err(format!("{}: {e}", cfg.device.display()))
-                }
-            });
+            out.adc = Some(
+                match sources::scan_once(cfg, &mut self.open, &mut counts, &mut w) {
+                    Ok(_) => Ok(counts),
+                    Err(e) => {
+                        self.open = sources::Devices::default();
+                        Err(format!("{}: {e}", cfg.device.display()))
+                    }
+                },
+            );
         }
         if let Some(t) = &mut self.tms {
             if let Err(e) = t.poll(&mut self.buf) {

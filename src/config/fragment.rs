@@ -57,7 +57,11 @@ fn num(x: f64) -> String {
 /// under the section header, so a merge keeps it with the section's first key.
 fn residuals(out: &mut String, r: &[f64], scale: f64, unit: &str) {
     let list: Vec<String> = r.iter().map(|x| format!("{:+.4}", x * scale)).collect();
-    let _ = writeln!(out, "# residual of each point ({unit}): {}", list.join(", "));
+    let _ = writeln!(
+        out,
+        "# residual of each point ({unit}): {}",
+        list.join(", ")
+    );
 }
 
 impl Fragment {
@@ -92,7 +96,12 @@ impl Fragment {
         for a in &self.axes {
             let c = &a.fit.cal;
             let _ = writeln!(out, "[{}]", a.section);
-            residuals(&mut out, &a.fit.residuals_rad, 180.0 / std::f64::consts::PI, "deg");
+            residuals(
+                &mut out,
+                &a.fit.residuals_rad,
+                180.0 / std::f64::consts::PI,
+                "deg",
+            );
             if let Some(ch) = a.channel {
                 let _ = writeln!(out, "channel = {ch}");
             }
@@ -162,9 +171,7 @@ fn merge_table(
                 }
                 dst.insert(k, item);
             }
-            (Some(Item::Table(d)), Item::Table(s)) => {
-                merge_table(d, s, &format!("{key}."), after)?
-            }
+            (Some(Item::Table(d)), Item::Table(s)) => merge_table(d, s, &format!("{key}."), after)?,
             (Some(Item::Value(d)), Item::Value(s)) => {
                 let decor = d.decor().clone();
                 *d = s.clone();
@@ -248,7 +255,10 @@ mod tests {
         want.tms.tether.counts_per_m = -4096.0;
         want.tms.tether.length_zero_counts = 12.5;
         assert_eq!(cfg.daemon, want);
-        assert!(merged.contains("# encoder counts per metre of tether"), "{merged}");
+        assert!(
+            merged.contains("# encoder counts per metre of tether"),
+            "{merged}"
+        );
         assert!(merged.contains("counts_per_m = -4096.0"), "{merged}");
         assert_eq!(merged.lines().count(), shipped.lines().count());
     }
@@ -262,11 +272,17 @@ mod tests {
         assert!(cfg.daemon.adc_enabled && merged.contains("# the gimbal"));
         assert!(matches!(
             merge("[adc\n", frag),
-            Err(FragmentError::Toml { what: "the configuration", .. })
+            Err(FragmentError::Toml {
+                what: "the configuration",
+                ..
+            })
         ));
         assert!(matches!(
             merge("", "x = ["),
-            Err(FragmentError::Toml { what: "the fragment", .. })
+            Err(FragmentError::Toml {
+                what: "the fragment",
+                ..
+            })
         ));
         assert_eq!(
             merge("adc = 3\n", frag),

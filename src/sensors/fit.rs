@@ -295,7 +295,13 @@ mod tests {
 
     #[test]
     fn two_points_give_the_exact_line_and_zero_residuals() {
-        let a = angle_axis("gimbal_a", &pts(&[(1000.0, -0.5), (3000.0, 0.5)]), None, 0.0).unwrap();
+        let a = angle_axis(
+            "gimbal_a",
+            &pts(&[(1000.0, -0.5), (3000.0, 0.5)]),
+            None,
+            0.0,
+        )
+        .unwrap();
         assert!((a.cal.rad_per_count - 5e-4).abs() < 1e-15);
         assert!((a.cal.offset_rad + 1.0).abs() < 1e-12);
         assert_eq!((a.cal.min_counts, a.cal.max_counts), (1000.0, 3000.0));
@@ -324,7 +330,8 @@ mod tests {
     #[test]
     fn length_encoder_from_two_known_lengths() {
         // 4096 counts per metre, zero at 100 counts, counting down as the tether pays out.
-        let l = length_encoder(&pts(&[(100.0 - 4096.0, 1.0), (100.0 - 4096.0 * 5.0, 5.0)])).unwrap();
+        let l =
+            length_encoder(&pts(&[(100.0 - 4096.0, 1.0), (100.0 - 4096.0 * 5.0, 5.0)])).unwrap();
         assert!((l.counts_per_m + 4096.0).abs() < 1e-9, "{l:?}");
         assert!((l.length_zero_counts - 100.0).abs() < 1e-9, "{l:?}");
         let cal = l.apply_to(&TetherCal {
@@ -340,7 +347,11 @@ mod tests {
     #[test]
     fn load_cell_quadratic_through_three_weights() {
         let truth = |r: f64| 0.5 + 0.01 * r + 2e-6 * r * r;
-        let p = pts(&[(0.0, truth(0.0)), (1000.0, truth(1000.0)), (3000.0, truth(3000.0))]);
+        let p = pts(&[
+            (0.0, truth(0.0)),
+            (1000.0, truth(1000.0)),
+            (3000.0, truth(3000.0)),
+        ]);
         let t = load_cell(&p).unwrap();
         for (got, want) in t.coeffs.iter().zip([0.5, 0.01, 2e-6]) {
             assert!((got - want).abs() < 1e-9 * want.max(1.0), "{:?}", t.coeffs);
@@ -354,7 +365,11 @@ mod tests {
     fn bad_points_are_typed_errors() {
         assert_eq!(
             fit_line(&pts(&[(1.0, 0.0)])),
-            Err(FitError::TooFewPoints { got: 1, need: 2, what: "line" })
+            Err(FitError::TooFewPoints {
+                got: 1,
+                need: 2,
+                what: "line"
+            })
         );
         assert!(matches!(
             fit_quadratic(&pts(&[(1.0, 0.0), (2.0, 1.0)])),
@@ -362,7 +377,11 @@ mod tests {
         ));
         assert_eq!(
             fit_line(&pts(&[(5.0, 0.0), (7.0, 1.0), (5.0, 0.3)])),
-            Err(FitError::DuplicateRaw { first: 1, second: 3, raw: 5.0 })
+            Err(FitError::DuplicateRaw {
+                first: 1,
+                second: 3,
+                raw: 5.0
+            })
         );
         assert!(matches!(
             fit_line(&pts(&[(5.0, 0.0), (f64::NAN, 1.0)])),
@@ -376,7 +395,9 @@ mod tests {
             length_encoder(&pts(&[(5.0, 2.0), (900.0, 2.0)])),
             Err(FitError::SameValue { value: 2.0 })
         );
-        let e = fit_line(&pts(&[(5.0, 0.0), (5.0, 1.0)])).unwrap_err().to_string();
+        let e = fit_line(&pts(&[(5.0, 0.0), (5.0, 1.0)]))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("did not move"), "{e}");
     }
 

@@ -328,7 +328,9 @@ mod tests {
         assert!((truth.apply(counts).unwrap() - 0.2).abs() <= truth.rad_per_count);
         assert!(rig.hold("length", 4.284) && rig.hold("tension", 3.5) && rig.hold("beta_o", 0.8));
         let mut tms = SimTms::new(rig.tms.clone());
-        let (f, _) = crate::sensors::tms::decode(tms.line().as_bytes()).unwrap().unwrap();
+        let (f, _) = crate::sensors::tms::decode(tms.line().as_bytes())
+            .unwrap()
+            .unwrap();
         assert_eq!(f.seq, 1);
         assert_eq!(f.length_counts, (250.0 + 980.0 * 4.284f64).round() as i64);
         assert_eq!(f.tension_raw, (3.5 / 0.0105f64).round() as i32);
