@@ -414,10 +414,11 @@ pub fn session<W: Write>(
 ) -> Result<Outcome> {
     let list = sensors(cfg, dev, opts.tension, &opts.only)?;
     writeln!(out, "reading {}", dev.describe())?;
+    let names: Vec<&str> = list.iter().map(|s| s.name).collect();
     writeln!(
         out,
-        "For each sensor: {} of them, the raw counts updating below while you do; for each point, hold it there, type the value and press Enter. Two points at least, three to check the linearity (an empty line after two to finish, `skip` to leave a sensor as configured).",
-        list.len()
+        "to calibrate: {}. For each point hold the sensor at a known value, type the value and press Enter (the raw counts update meanwhile). Two points at least, a third checks the linearity; an empty line after two finishes, `skip` leaves a sensor as configured.",
+        names.join(", ")
     )?;
     let mut frag = Fragment::default();
     let mut skipped = Vec::new();
