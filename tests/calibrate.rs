@@ -155,7 +155,7 @@ fn calibrated(bench: &Bench, cfg: &Config) -> (String, calibrate::Outcome, Confi
         at("gimbal_a", 0.0),
         at("gimbal_a", 35.0),
         at("gimbal_b", -30.0),
-        at("gimbal_b", 30.0),
+        (Some(("gimbal_b", deg(30.0))), "30°".to_string()),
         say(""),
         at("alpha_o", 0.0),
         at("alpha_o", 90.0),

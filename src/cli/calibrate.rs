@@ -359,6 +359,11 @@ fn answer<W: Write>(
             return Ok(Answer::Skip);
         }
         let (unit, to_si) = sensor.unit();
+        // A unit typed after the number is the one asked for: `30°`, `30 deg`, `2 m`.
+        let t = ["°", "deg", "m", "N"]
+            .iter()
+            .fold(t, |t, u| t.strip_suffix(u).unwrap_or(t))
+            .trim_end();
         match t.parse::<f64>() {
             Ok(v) if v.is_finite() => return Ok(Answer::Value(v * to_si)),
             _ => {

@@ -73,8 +73,9 @@ pub fn config_with(cfg: &Config, fragments: &[PathBuf]) -> Result<Config> {
         .source
         .clone()
         .unwrap_or_else(|| PathBuf::from("<defaults>"));
+    let names: Vec<String> = fragments.iter().map(|f| f.display().to_string()).collect();
     let mut merged =
-        Config::parse(&text, &name).with_context(|| format!("with {}", fragments[0].display()))?;
+        Config::parse(&text, &name).with_context(|| format!("with {}", names.join(", ")))?;
     merged.source = cfg.source.clone();
     Ok(merged)
 }
