@@ -317,6 +317,8 @@ fn bad_answers_are_asked_again_and_a_sensor_that_did_not_move_is_not_calibrated(
         at("gimbal_a", 10.0),
         (None, "20".to_string()),
         say(""),
+        // Asked again from point 1: left as configured.
+        say("skip"),
         // gimbal_b: an empty line after one point is not enough; then two points.
         at("gimbal_b", -10.0),
         say(""),
@@ -341,6 +343,7 @@ fn bad_answers_are_asked_again_and_a_sensor_that_did_not_move_is_not_calibrated(
         text.contains("gimbal_a: points 1 and 2 both read"),
         "{text}"
     );
+    assert!(text.contains("once more from point 1"), "{text}");
     assert!(text.contains("1 point(s) so far: two are needed"), "{text}");
     assert_eq!(
         outcome.skipped,

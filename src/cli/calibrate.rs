@@ -409,6 +409,78 @@ fn capture(dev: &mut Devices, sensor: &Sensor, samples: usize) -> Option<(f64, f
     Some((mean, sd, v.len()))
 }
 
+/// The points of one sensor, asked for one by one: `None` when it is skipped (or the
+/// input ended before two), with the raw range seen meanwhile.
+fn points_of<W: Write>(
+    dev: &mut Devices,
+    op: &mut Operator,
+    sensor: &Sensor,
+    opts: &Options,
+    ended: &mut bool,
+    out: &mut W,
+) -> Result<(Option<Vec<Point>>, Option<(f64, f64)>)> {
+    let (unit, to_si) = sensor.unit();
+    let max_points = 3;
+    let mut points: Vec<Point> = Vec::new();
+    let mut seen = None;
+    let result = loop {
+        if points.len() == max_points {
+            break Some(points.clone());
+        }
+        writeln!(
+            out,
+            "{} point {}: {}, type it in {unit}{}:",
+            sensor.name,
+            points.len() + 1,
+            sensor.instruction(),
+            if points.len() >= 2 {
+                " (or an empty line to finish with two)"
+            } else {
+                ""
+            }
+        )?;
+        out.flush()?;
+        match answer(dev, op, sensor, opts, &mut seen, out)? {
+            Answer::End => {
+                *ended = true;
+                break (points.len() >= 2).then(|| points.clone());
+            }
+            Answer::Skip => break None,
+            Answer::Done if points.len() >= 2 => break Some(points.clone()),
+            Answer::Done => {
+                writeln!(out, "  {} point(s) so far: two are needed", points.len())?;
+            }
+            Answer::Value(v) => {
+                if let Some(rig) = &dev.rig {
+                    rig.hold(sensor.name, v);
+                }
+                match capture(dev, sensor, opts.samples) {
+                    Some((raw, sd, n)) => {
+                        widen(&mut seen, raw);
+                        points.push(Point { raw, value: v });
+                        writeln!(
+                            out,
+                            "  point {}: raw {raw:.1} (std-dev {sd:.1} over {n} scans) at {} {unit}",
+                            points.len(),
+                            short(v / to_si)
+                        )?;
+                    }
+                    None => {
+                        let s = dev.scan();
+                        writeln!(
+                            out,
+                            "  no reading of {} within 3 s ({}): point not taken",
+                            sensor.name,
+                            raw_line(dev, &s)
+                        )?
+                    }
+                }
+            }
+        }
+    };
+    Ok((result, seen))
+}
+
 /// Runs the guided calibration of every sensor the devices read.
 pub fn session<W: Write>(
     cfg: &Config,
@@ -433,8 +505,6 @@ pub fn session<W: Write>(
             skipped.push(sensor.name);
             continue;
         }
-        let (unit, to_si) = sensor.unit();
-        let max_points = 3;
         writeln!(out, "\n== {} ==", sensor.name)?;
         if sensor.src != Src::Length && sensor.src != Src::Tension {
             writeln!(
@@ -442,73 +512,29 @@ pub fn session<W: Write>(
                 "Move it through its whole travel first (the calibrated range is what is seen)."
             )?;
         }
-        let mut points: Vec<Point> = Vec::new();
-        let mut seen = None;
-        let result = loop {
-            if points.len() == max_points {
-                break Some(points.clone());
-            }
-            writeln!(
-                out,
-                "{} point {}: {}, type it in {unit}{}:",
-                sensor.name,
-                points.len() + 1,
-                sensor.instruction(),
-                if points.len() >= 2 {
-                    " (or an empty line to finish with two)"
-                } else {
-                    ""
-                }
-            )?;
-            out.flush()?;
-            match answer(dev, op, sensor, opts, &mut seen, out)? {
-                Answer::End => {
-                    ended = true;
-                    break (points.len() >= 2).then(|| points.clone());
-                }
-                Answer::Skip => break None,
-                Answer::Done if points.len() >= 2 => break Some(points.clone()),
-                Answer::Done => {
-                    writeln!(out, "  {} point(s) so far: two are needed", points.len())?;
-                }
-                Answer::Value(v) => {
-                    if let Some(rig) = &dev.rig {
-                        rig.hold(sensor.name, v);
-                    }
-                    match capture(dev, sensor, opts.samples) {
-                        Some((raw, sd, n)) => {
-                            widen(&mut seen, raw);
-                            points.push(Point { raw, value: v });
-                            writeln!(
-                                out,
-                                "  point {}: raw {raw:.1} (std-dev {sd:.1} over {n} scans) at {} {unit}",
-                                points.len(),
-                                short(v / to_si)
-                            )?;
-                        }
-                        None => {
-                            let s = dev.scan();
-                            writeln!(
-                                out,
-                                "  no reading of {} within 3 s ({}): point not taken",
-                                sensor.name,
-                                raw_line(dev, &s)
-                            )?
-                        }
-                    }
-                }
-            }
-        };
-        let Some(points) = result else {
-            writeln!(out, "  {}: left as configured", sensor.name)?;
-            skipped.push(sensor.name);
-            continue;
-        };
-        match fit_sensor(sensor, &points, seen, opts.range_margin, &mut frag) {
-            Ok(summary) => writeln!(out, "  {}: {summary}", sensor.name)?,
-            Err(e) => {
-                writeln!(out, "  {}: {e}; not calibrated", sensor.name)?;
+        // Until the points fit (or the sensor is skipped): a failed fit starts it again.
+        loop {
+            let (result, seen) = points_of(dev, op, sensor, opts, &mut ended, out)?;
+            let Some(points) = result else {
+                writeln!(out, "  {}: left as configured", sensor.name)?;
                 skipped.push(sensor.name);
+                break;
+            };
+            match fit_sensor(sensor, &points, seen, opts.range_margin, &mut frag) {
+                Ok(summary) => {
+                    writeln!(out, "  {}: {summary}", sensor.name)?;
+                    break;
+                }
+                Err(e) if ended => {
+                    writeln!(out, "  {}: {e}; not calibrated", sensor.name)?;
+                    skipped.push(sensor.name);
+                    break;
+                }
+                Err(e) => writeln!(
+                    out,
+                    "  {}: {e}; once more from point 1 (`skip` leaves it as configured)",
+                    sensor.name
+                )?,
             }
         }
     }
