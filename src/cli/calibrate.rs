@@ -409,6 +409,9 @@ fn capture(dev: &mut Devices, sensor: &Sensor, samples: usize) -> Option<(f64, f
     Some((mean, sd, v.len()))
 }
 
+/// The smallest and largest raw value seen of a sensor.
+type RawRange = (f64, f64);
+
 /// The points of one sensor, asked for one by one: `None` when it is skipped (or the
 /// input ended before two), with the raw range seen meanwhile.
 fn points_of<W: Write>(
@@ -418,7 +421,7 @@ fn points_of<W: Write>(
     opts: &Options,
     ended: &mut bool,
     out: &mut W,
-) -> Result<(Option<Vec<Point>>, Option<(f64, f64)>)> {
+) -> Result<(Option<Vec<Point>>, Option<RawRange>)> {
     let (unit, to_si) = sensor.unit();
     let max_points = 3;
     let mut points: Vec<Point> = Vec::new();
