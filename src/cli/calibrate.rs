@@ -359,8 +359,13 @@ fn answer<W: Write>(
             return Ok(Answer::Skip);
         }
         let (unit, to_si) = sensor.unit();
-        // A unit typed after the number is the one asked for: `30°`, `30 deg`, `2 m`.
-        let t = ["°", "deg", "m", "N"]
+        // The unit asked for may follow the number: `30°`, `30 deg`, `2 m`, `5 N`.
+        let units: &[&str] = match sensor.src {
+            Src::Length => &["m"],
+            Src::Tension => &["N"],
+            _ => &["°", "deg"],
+        };
+        let t = units
             .iter()
             .fold(t, |t, u| t.strip_suffix(u).unwrap_or(t))
             .trim_end();
@@ -383,6 +388,7 @@ fn short(x: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
+/// Widens the range seen to take in `r`.
 fn widen(seen: &mut Option<(f64, f64)>, r: f64) {
     *seen = Some(match *seen {
         Some((lo, hi)) => (lo.min(r), hi.max(r)),
