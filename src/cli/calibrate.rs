@@ -57,7 +57,7 @@ pub struct CalibrateArgs {
     #[arg(short = 'o', long, value_name = "FILE")]
     pub output: Option<PathBuf>,
     /// Merge the fragment into this configuration file (comments kept; the old file is
-    /// kept as FILE.bak).
+    /// kept as CONFIG.bak).
     #[arg(long, value_name = "CONFIG")]
     pub write: Option<PathBuf>,
 }
@@ -642,6 +642,9 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 pub fn run<W: Write>(args: &CalibrateArgs, cfg: &Config, out: &mut W) -> Result<()> {
     if !(args.rate_hz.is_finite() && args.rate_hz > 0.0 && args.rate_hz <= 100.0) {
         bail!("--rate-hz must be in (0, 100], got {}", args.rate_hz);
+    }
+    if args.duration.is_some_and(|d| !(d.is_finite() && d >= 0.0)) {
+        bail!("--duration must be a non-negative number of seconds");
     }
     if args.samples == 0 {
         bail!("--samples must be at least 1");
