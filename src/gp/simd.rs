@@ -572,6 +572,53 @@ pub(super) fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
     packed_quad_portable(q, k)
 }
 
+/// `v ← e^v` element-wise, four lanes at a time with [`exp_avx2`] (or [`exp4_portable`]
+/// without AVX2/FMA), within 2 ulp of the scalar `exp`; a group with a lane out of the
+/// vector range (`|x| > 700`, NaN) and the last `len % 4` elements take the scalar `exp`.
+/// The training's kernel matrices (`gp::train::bound`) are its caller.
+pub(crate) fn exp_in_place(v: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports the features the function was compiled for.
+        unsafe { exp_in_place_avx2(v) };
+        return;
+    }
+    let in_range = |x: &[f64; 4]| x.iter().all(|v| v.abs() <= EXP_SIMD_MAX_ABS);
+    let mut groups = v.chunks_exact_mut(4);
+    for g in &mut groups {
+        let x: [f64; 4] = [g[0], g[1], g[2], g[3]];
+        let y = if in_range(&x) {
+            exp4_portable(x)
+        } else {
+            x.map(f64::exp)
+        };
+        g.copy_from_slice(&y);
+    }
+    for x in groups.into_remainder() {
+        *x = x.exp();
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_in_place_avx2(v: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let mut groups = v.chunks_exact_mut(4);
+    for g in &mut groups {
+        let x = _mm256_loadu_pd(g.as_ptr());
+        if exp_avx2_in_range(x) {
+            _mm256_storeu_pd(g.as_mut_ptr(), exp_avx2(x));
+        } else {
+            for e in g.iter_mut() {
+                *e = e.exp();
+            }
+        }
+    }
+    for x in groups.into_remainder() {
+        *x = x.exp();
+    }
+}
+
 /// Dot product (short vectors: the kernel vector and `L⁻ᵀ m`), four partial sums.
 pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let mut s = [0.0; 4];
@@ -610,6 +657,29 @@ mod tests {
         let mut y = [0.0; 4];
         _mm256_storeu_pd(y.as_mut_ptr(), exp_avx2(v));
         (y, exp_avx2_in_range(v))
+    }
+
+    #[test]
+    fn simd_exp_in_place_is_within_two_ulp_and_takes_the_scalar_exp_out_of_range() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // 4001 values: groups of four and a remainder; one group has a lane beyond 700.
+        let mut x: Vec<f64> = (0..4001).map(|_| rng.random_range(-60.0..5.0)).collect();
+        x[8] = -750.0;
+        x[13] = f64::NAN;
+        let want: Vec<f64> = x.iter().map(|v| v.exp()).collect();
+        let mut got = x.clone();
+        exp_in_place(&mut got);
+        let mut worst = 0;
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            if w.is_nan() {
+                assert!(g.is_nan(), "element {i}: {g}");
+                continue;
+            }
+            worst = worst.max(ulps(*g, *w));
+        }
+        println!("exp_in_place: worst {worst} ulp");
+        assert!(worst <= 2, "worst {worst} ulp");
+        assert_eq!(got[8], 0.0f64.max((-750.0f64).exp()));
     }
 
     #[cfg(target_arch = "x86_64")]
