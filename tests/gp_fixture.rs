@@ -70,7 +70,7 @@ fn our_training_is_comparable_to_gpy() {
         learning_rate: 0.05,
         ..TrainOptions::default()
     };
-    let file = train(&data, &opts, "", vec![], &|_, _, _| {}).expect("trains");
+    let file = train(&data, &opts, "", vec![], &|_| {}).expect("trains");
     let ours_elbo = file.training.final_elbo;
     let model = GpModel::from_file(file, "ours").unwrap();
     let se: f64 = f

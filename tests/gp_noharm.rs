@@ -130,7 +130,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
         learning_rate: 0.05,
         ..TrainOptions::default()
     };
-    let file = train(&data, &opts, "", vec![], &|_, _, _| {}).expect("trains");
+    let file = train(&data, &opts, "", vec![], &|_| {}).expect("trains");
     let cal = file.calibration.clone().expect("calibrated");
     println!("calibrated shrinkage {:.3}", cal.shrinkage);
     for f in &cal.flights {

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod evaluate;
 pub mod merge_gt;
+pub mod progress;
 pub mod replay;
 pub mod run;
 pub mod sim;

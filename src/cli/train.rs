@@ -5,7 +5,9 @@ use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
-use crate::gp::train::{self as gp_train, TrainData, TrainOptions};
+use crate::cli::progress::ProgressLine;
+use crate::gp::train::progress::{fraction_done, plan, PhasePlan};
+use crate::gp::train::{self as gp_train, Event, Phase, TrainData, TrainOptions};
 use crate::gp::KernelKind;
 use anyhow::{Context, Result};
 use std::io::Write;
@@ -88,6 +90,63 @@ pub fn iso8601_utc(unix_s: u64) -> String {
     )
 }
 
+/// What the progress line of `train` knows: the plan, the phase and its units done, the
+/// latest bound per output, and when each phase began (s since the start).
+struct Progress {
+    line: ProgressLine,
+    plan: Vec<PhasePlan>,
+    flights: usize,
+    phase: Phase,
+    units: usize,
+    elbos: [f64; 3],
+    begins: Vec<(Phase, f64)>,
+}
+
+impl Progress {
+    fn event(&mut self, ev: Event) {
+        match ev {
+            Event::Begin(p) => {
+                self.begins.push((p, self.line.elapsed_s()));
+                (self.phase, self.units) = (p, 0);
+            }
+            Event::Adam {
+                output,
+                elbo_per_sample,
+            } => {
+                self.units += 1;
+                if let Some(e) = self.elbos.get_mut(output) {
+                    *e = elbo_per_sample;
+                }
+            }
+            Event::Unit(_) => self.units += 1,
+            Event::Done => {
+                let t = self.line.elapsed_s();
+                self.begins.push((Phase::Covariance, t));
+                return;
+            }
+        }
+        let detail = match self.phase {
+            Phase::Hyper => format!(
+                "ELBO/sample x {:.3} y {:.3} z {:.3}",
+                self.elbos[0], self.elbos[1], self.elbos[2]
+            ),
+            Phase::HeldOut => format!("{}/{} flights", self.units, self.flights),
+            _ => String::new(),
+        };
+        let fraction = fraction_done(&self.plan, self.phase, self.units);
+        let phase = (self.phase.name(), self.phase.index(), Phase::ALL.len());
+        self.line.update(phase, fraction, &detail);
+    }
+
+    /// Wall time of each phase that ran (s), from the begins and the end.
+    fn phase_times(&self) -> Vec<(Phase, f64)> {
+        self.begins
+            .windows(2)
+            .map(|w| (w[0].0, w[1].1 - w[0].1))
+            .collect()
+    }
+}
+
 /// Runs `train`.
 pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     // The residuals of the closed form: a model always corrects the closed form
@@ -99,6 +158,7 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let mut sources = Vec::new();
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
     check_gravity_arg(gravity_mps2)?;
+    let t_logs = Instant::now();
     // The logs are streamed; the training data (80 bytes a sample) is what is held, at
     // most --max-samples of it.
     for path in &args.logs {
@@ -132,45 +192,26 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let now = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    // Adam steps of the three outputs (fitted on three threads), then one step per
-    // calibration fold, weighted as the epochs they cost about (measured).
-    let flights = data.flights().len() as u64;
-    let fold_weight = 4u64;
-    let bar = indicatif::ProgressBar::new(3 * args.epochs as u64 + fold_weight * flights);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {percent:>3}% eta {eta}  {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let elbos = std::sync::Mutex::new([f64::NAN; 3]);
-    let folds_done = std::sync::atomic::AtomicUsize::new(0);
-    // When the last Adam step ended (ms since start): splits the time into the
-    // hyper-parameter fit and the rest (q(u), held-out flights, covariances).
-    let adam_ms = std::sync::atomic::AtomicU64::new(0);
-    let t0 = Instant::now();
-    let file = gp_train::train(&data, &opts, &iso8601_utc(now), sources, &|j, _step, f| {
-        if j >= 3 {
-            bar.inc(fold_weight);
-            let k = folds_done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            bar.set_message(format!("calibration: {k}/{flights} flights held out"));
-            return;
-        }
-        bar.inc(1);
-        adam_ms.fetch_max(
-            t0.elapsed().as_millis() as u64,
-            std::sync::atomic::Ordering::Relaxed,
-        );
-        if let Ok(mut e) = elbos.lock() {
-            e[j] = f;
-            bar.set_message(format!(
-                "ELBO/sample x {:.3} y {:.3} z {:.3}",
-                e[0], e[1], e[2]
-            ));
+    let logs_s = t_logs.elapsed().as_secs_f64();
+    let state = std::sync::Mutex::new(Progress {
+        line: ProgressLine::new(),
+        plan: plan(data.x.len(), data.flights().len(), &opts),
+        flights: data.flights().len(),
+        phase: Phase::KMeans,
+        units: 0,
+        elbos: [f64::NAN; 3],
+        begins: Vec::new(),
+    });
+    let file = gp_train::train(&data, &opts, &iso8601_utc(now), sources, &|ev| {
+        if let Ok(mut p) = state.lock() {
+            p.event(ev);
         }
     })?;
-    bar.finish_and_clear();
-    let secs = t0.elapsed().as_secs_f64();
+    let state = state
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a training thread panicked"))?;
+    state.line.finish();
+    let secs = state.line.elapsed_s();
     let text = serde_json::to_string(&file)?;
     std::fs::write(&args.output, &text)
         .with_context(|| format!("cannot write {}", args.output.display()))?;
@@ -184,12 +225,13 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         file.training.batch,
         secs
     )?;
-    let adam_s = adam_ms.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e3;
-    writeln!(
-        out,
-        "  time: {adam_s:.1} s hyper-parameters (Adam), {:.1} s q(u), held-out flights and covariances",
-        secs - adam_s
-    )?;
+    let times = state
+        .phase_times()
+        .iter()
+        .map(|(p, t)| format!("{} {t:.1} s", p.name()))
+        .collect::<Vec<_>>()
+        .join(", ");
+    writeln!(out, "  time: reading the logs {logs_s:.1} s; {times}")?;
     writeln!(
         out,
         "final ELBO (all data, sum of 3 outputs): {:.1}  data hash {}",

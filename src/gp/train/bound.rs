@@ -371,7 +371,8 @@ pub fn bound(
         - 0.5 * n * s2
         + 0.5 * sv.a.trace();
     // dF/dK_uf = 2 G_P K_uf + β² v yᵀ.
-    let mut wk = mul(&gp, &kuf_m) * 2.0;
+    let mut wk = DMatrix::zeros(m, x.len());
+    wk.gemm(2.0, &gp, &kuf_m, 0.0);
     wk.ger(beta * beta, &v, &yv, 1.0);
     let inv_ls2: [f64; D] = h.log_ls.map(|l| (-2.0 * l).exp());
     let mut g = vec![0.0; 2 + D + m * D];
@@ -379,11 +380,17 @@ pub fn bound(
     g[0] = gk.dot(&kuu_nj) + wk.dot(&kuf_m) - 0.5 * beta * n * s2;
     g[1 + D] = -beta * dbeta;
     // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
-    let e = wk.component_mul(&duf);
-    let xm = DMatrix::from_fn(x.len(), D, |i, d| x[i][d]);
-    let x2 = xm.map(|v| v * v);
-    let ex = mul(&e, &xm);
-    let ex2 = mul(&e, &x2);
+    let mut e = wk;
+    e.component_mul_assign(&duf);
+    // E·[X, X⊙X] in one product (one packing of E): columns d and D + d.
+    let xx = DMatrix::from_fn(x.len(), 2 * D, |i, c| {
+        if c < D {
+            x[i][c]
+        } else {
+            x[i][c - D] * x[i][c - D]
+        }
+    });
+    let exx = mul(&e, &xx);
     let erow = e.column_sum();
     let ek = gk.component_mul(&duu);
     let zm = DMatrix::from_fn(m, D, |j, d| h.z[j][d]);
@@ -394,11 +401,11 @@ pub fn bound(
         for j in 0..m {
             let z = h.z[j][d];
             // Through K_uf.
-            gl += -2.0 * inv_ls2[d] * (z * z * erow[j] - 2.0 * z * ex[(j, d)] + ex2[(j, d)]);
+            gl += -2.0 * inv_ls2[d] * (z * z * erow[j] - 2.0 * z * exx[(j, d)] + exx[(j, D + d)]);
             // Through K_uu: Σ_k E_K[j,k] (z_jd − z_kd)², summed over j with E_K
             // symmetric: 2 Σ_j (z_jd² ΣE_K[j,·] − z_jd (E_K z)_jd).
             gl += -4.0 * inv_ls2[d] * (z * z * ekrow[j] - z * ekz[(j, d)]);
-            g[2 + D + j * D + d] = 2.0 * inv_ls2[d] * (z * erow[j] - ex[(j, d)])
+            g[2 + D + j * D + d] = 2.0 * inv_ls2[d] * (z * erow[j] - exx[(j, d)])
                 + 4.0 * inv_ls2[d] * (z * ekrow[j] - ekz[(j, d)]);
         }
         g[1 + d] = gl;

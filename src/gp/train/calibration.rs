@@ -26,6 +26,7 @@ use crate::gp::predict::{Gate, GpModel};
 use crate::gp::train::data::{max_abs_residual, TrainData};
 use crate::gp::train::kmeans::coverage_map;
 use crate::gp::train::options::TrainError;
+use crate::gp::train::progress::{Event, Phase};
 use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -465,13 +466,14 @@ pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> 
 /// bound built without it, gated by `gate` (shrinkage 1). From the held-out samples: the
 /// shrinkage per coverage region ([`regional_shrinkage`]) and the covariance scale
 /// ([`covariance_scale`]); from all training residuals the catenary model error
-/// ([`fit_model_error`]). `progress` is called once per finished flight.
+/// ([`fit_model_error`]). `progress` gets a [`Phase::HeldOut`] unit per finished flight,
+/// then the begin of [`Phase::Covariance`].
 pub fn calibrate(
     file: &ModelFile,
     data: &TrainData,
     folds: &Folds,
     gate: &Gate,
-    progress: &(dyn Fn(usize) + Sync),
+    progress: &(dyn Fn(Event) + Sync),
 ) -> Result<CalibrationFile, TrainError> {
     let gate = Gate {
         shrinkage: 1.0,
@@ -528,7 +530,7 @@ pub fn calibrate(
         let out = held_out(&model, &gate, &data.x[r.clone()], &data.y[r], |i| {
             data.sensor_cov(start + i)
         });
-        progress(f);
+        progress(Event::Unit(Phase::HeldOut));
         Ok(out)
     };
     let held: Vec<Vec<HeldOutSample>> = std::thread::scope(|scope| {
@@ -552,6 +554,7 @@ pub fn calibrate(
             .map(|(_, s)| s)
             .collect::<Result<Vec<_>, _>>()
     })?;
+    progress(Event::Begin(Phase::Covariance));
     let sums: Vec<[CvSums; REGIONS]> = held.iter().map(|h| region_sums(h)).collect();
     let kappa = regional_shrinkage(&sums);
     let all: Vec<HeldOutSample> = held.iter().flatten().copied().collect();

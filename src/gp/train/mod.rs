@@ -31,9 +31,11 @@ pub mod calibration;
 pub mod data;
 pub mod kmeans;
 pub mod options;
+pub mod progress;
 
 pub use data::TrainData;
 pub use options::{TrainError, TrainOptions};
+pub use progress::{Event, Phase};
 
 use crate::gp::model::{
     CoverageFile, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D, INPUT_NAMES,
@@ -48,15 +50,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// Trains a model on `data`. `date` and `sources` go into the metadata; `progress` is
-/// called from worker threads with `(output, step, bound per sample)` for each Adam step
-/// and with `(OUTPUT_DIM, flight, NaN)` for each finished calibration fold. Ends with the
-/// leave-one-flight-out calibration ([`calibrate`]).
+/// called (from worker threads too) with the [`Event`]s of the phases in
+/// [`progress::plan`]'s order. Ends with the leave-one-flight-out calibration
+/// ([`calibrate`]).
 pub fn train(
     data: &TrainData,
     opts: &TrainOptions,
     date: &str,
     sources: Vec<String>,
-    progress: &(dyn Fn(usize, usize, f64) + Sync),
+    progress: &(dyn Fn(Event) + Sync),
 ) -> Result<ModelFile, TrainError> {
     let n = data.x.len();
     let needed = opts.inducing.max(1) * 2;
@@ -91,6 +93,7 @@ pub fn train(
     }
     let sub: Vec<usize> = idx[..ns].to_vec();
     let xs: Vec<[f64; D]> = sub.iter().map(|&i| xn[i]).collect();
+    progress(Event::Begin(Phase::KMeans));
     let centres = kmeans(&xs, opts.inducing, 20, &mut rng);
     let (cov_centres, radii) = coverage_map(&xs, &xn, 2 * opts.inducing, &mut rng);
     let init = Hyper {
@@ -99,21 +102,47 @@ pub fn train(
         log_noise: (0.1f64).ln(),
         z: centres.clone(),
     };
+    let kind = opts.kernel;
+    let numerical = |output, what| TrainError::Numerical { output, what };
+    // The hyper-parameters of the three outputs, each on its own thread.
+    progress(Event::Begin(Phase::Hyper));
+    let hypers: Vec<Result<Hyper, TrainError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..OUTPUT_DIM)
+            .map(|j| {
+                let (xs, init) = (&xs, init.clone());
+                let ys: Vec<f64> = sub.iter().map(|&i| yn[i][j]).collect();
+                scope.spawn(move || {
+                    let report = |_step, f| {
+                        progress(Event::Adam {
+                            output: j,
+                            elbo_per_sample: f,
+                        })
+                    };
+                    fit_output(init, kind, opts, xs, &ys, &report)
+                        .map(|(h, _)| h)
+                        .map_err(|_| numerical(j, "K_uu or B"))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("training thread panicked"))
+            .collect()
+    });
+    let hypers = hypers.into_iter().collect::<Result<Vec<_>, _>>()?;
+    // One pass over the data per output, flight by flight: the statistics without a
+    // flight are the total minus that flight's.
+    progress(Event::Begin(Phase::Posterior));
     let ranges: Vec<std::ops::Range<usize>> = flights.iter().map(|(_, r)| r.clone()).collect();
     type Fitted = (OutputFile, f64, Vec<FoldQ>);
     let results: Vec<Result<Fitted, TrainError>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..OUTPUT_DIM)
-            .map(|j| {
-                let (xs, xn, yn, init, ranges) = (&xs, &xn, &yn, init.clone(), &ranges);
-                let ys: Vec<f64> = sub.iter().map(|&i| yn[i][j]).collect();
+        let handles: Vec<_> = hypers
+            .into_iter()
+            .enumerate()
+            .map(|(j, h)| {
+                let (xn, yn, ranges) = (&xn, &yn, &ranges);
                 scope.spawn(move || -> Result<Fitted, TrainError> {
-                    let numerical = |what| TrainError::Numerical { output: j, what };
-                    let kind = opts.kernel;
-                    let (h, _) = fit_output(init, kind, opts, xs, &ys, &|s, f| progress(j, s, f))
-                        .map_err(|_| numerical("K_uu or B"))?;
                     let yall: Vec<f64> = yn.iter().map(|r| r[j]).collect();
-                    // One pass over the data, flight by flight: the statistics without a
-                    // flight are the total minus that flight's.
                     let per: Vec<DataStats> = ranges
                         .iter()
                         .map(|r| DataStats::of(&h, kind, &xn[r.clone()], &yall[r.clone()]))
@@ -126,16 +155,17 @@ pub fn train(
                             .map(|(qm, ls, elbo)| (qm.as_slice().to_vec(), chol_rows(&ls), elbo))
                     };
                     let (q_mean, q_chol, elbo) =
-                        q_of(total.clone()).ok_or(numerical("optimal q(u)"))?;
+                        q_of(total.clone()).ok_or(numerical(j, "optimal q(u)"))?;
                     let folds = per
                         .iter()
                         .map(|pf| {
                             q_of(total.add(pf, -1.0))
                                 .map(|(qm, qc, _)| (qm, qc))
-                                .ok_or(numerical("optimal q(u) without one flight"))
+                                .ok_or(numerical(j, "optimal q(u) without one flight"))
                         })
                         .collect::<Result<Vec<_>, _>>()?;
                     let max_abs = max_abs_residual(data.y.iter(), j);
+                    progress(Event::Unit(Phase::Posterior));
                     Ok((
                         OutputFile {
                             name: ["x", "y", "z"][j].into(),
@@ -207,8 +237,9 @@ pub fn train(
         coverage_k: 2 * opts.inducing,
         seed: opts.seed,
     };
-    let fold_done = |f: usize| progress(OUTPUT_DIM, f, f64::NAN);
-    file.calibration = Some(calibrate(&file, data, &folds, &opts.gate, &fold_done)?);
+    progress(Event::Begin(Phase::HeldOut));
+    file.calibration = Some(calibrate(&file, data, &folds, &opts.gate, progress)?);
+    progress(Event::Done);
     Ok(file)
 }
 
@@ -237,7 +268,7 @@ mod tests {
             inducing: 1,
             ..TrainOptions::default()
         };
-        let e = train(&one, &opts, "", vec![], &|_, _, _| {}).unwrap_err();
+        let e = train(&one, &opts, "", vec![], &|_| {}).unwrap_err();
         assert!(matches!(e, TrainError::TooFewFlights { flights: 1 }), "{e}");
     }
 
@@ -274,7 +305,7 @@ mod tests {
             &opts,
             "2026-01-01T00:00:00Z",
             vec![],
-            &|_, _, _| {},
+            &|_| {},
         )
         .unwrap();
         let f2 = train(
@@ -282,7 +313,7 @@ mod tests {
             &opts,
             "2026-01-01T00:00:00Z",
             vec![],
-            &|_, _, _| {},
+            &|_| {},
         )
         .unwrap();
         assert_eq!(f1, f2, "same seed, same model");
