@@ -126,10 +126,12 @@ impl Progress {
             }
         }
         let detail = match self.phase {
-            Phase::Hyper => format!(
-                "ELBO/sample x {:.3} y {:.3} z {:.3}",
-                self.elbos[0], self.elbos[1], self.elbos[2]
-            ),
+            Phase::Hyper => {
+                let e = self
+                    .elbos
+                    .map(|e| if e.is_nan() { "-".into() } else { format!("{e:.3}") });
+                format!("ELBO/sample x {} y {} z {}", e[0], e[1], e[2])
+            }
             Phase::HeldOut => format!("{}/{} flights", self.units, self.flights),
             _ => String::new(),
         };

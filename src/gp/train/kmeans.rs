@@ -36,8 +36,9 @@ pub fn kmeans(x: &[[f64; D]], k: usize, iters: usize, rng: &mut ChaCha8Rng) -> V
     for _ in 0..iters {
         let mut sum = vec![[0.0; D]; k];
         let mut cnt = vec![0usize; k];
+        let mut fast = Centres::new(&centres);
         for p in x {
-            let j = nearest(&centres, p).0;
+            let j = fast.nearest(p).0;
             cnt[j] += 1;
             for d in 0..D {
                 sum[j][d] += p[d];
@@ -69,8 +70,9 @@ pub fn coverage_map(
 ) -> (Vec<[f64; D]>, Vec<f64>) {
     let centres = kmeans(xs, k.min(xs.len()), 20, rng);
     let mut dist: Vec<Vec<f64>> = vec![Vec::new(); centres.len()];
+    let mut fast = Centres::new(&centres);
     for p in x {
-        let (j, d2) = nearest(&centres, p);
+        let (j, d2) = fast.nearest(p);
         dist[j].push(d2.sqrt());
     }
     let mut keep_c = Vec::new();
@@ -93,7 +95,53 @@ pub fn coverage_map(
     (keep_c, radii)
 }
 
+/// The centres transposed (column-major `D × k`) for [`Centres::nearest`]: the distances
+/// of one point to all centres are then contiguous loops the compiler vectorises.
+pub(super) struct Centres {
+    t: Vec<f64>,
+    k: usize,
+    /// Squared distances of the last query (scratch).
+    dist: Vec<f64>,
+}
+
+impl Centres {
+    pub(super) fn new(centres: &[[f64; D]]) -> Centres {
+        let k = centres.len();
+        let mut t = vec![0.0; D * k];
+        for (j, c) in centres.iter().enumerate() {
+            for d in 0..D {
+                t[d * k + j] = c[d];
+            }
+        }
+        Centres {
+            t,
+            k,
+            dist: vec![0.0; k],
+        }
+    }
+
+    /// Index and squared distance of the nearest centre (the first of equals), with the
+    /// squared distance summed over `d` in order, as [`nearest`] does.
+    pub(super) fn nearest(&mut self, p: &[f64; D]) -> (usize, f64) {
+        self.dist.fill(0.0);
+        for d in 0..D {
+            for (s, c) in self.dist.iter_mut().zip(&self.t[d * self.k..(d + 1) * self.k]) {
+                let t = p[d] - c;
+                *s += t * t;
+            }
+        }
+        let mut best = (0, f64::INFINITY);
+        for (j, s) in self.dist.iter().enumerate() {
+            if *s < best.1 {
+                best = (j, *s);
+            }
+        }
+        best
+    }
+}
+
 /// Index and squared distance of the nearest centre.
+#[cfg(test)]
 pub(super) fn nearest(centres: &[[f64; D]], p: &[f64; D]) -> (usize, f64) {
     let mut best = (0, f64::INFINITY);
     for (j, c) in centres.iter().enumerate() {
@@ -106,4 +154,24 @@ pub(super) fn nearest(centres: &[[f64; D]], p: &[f64; D]) -> (usize, f64) {
         }
     }
     best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn transposed_nearest_equals_the_plain_search() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<[f64; D]> = (0..500)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-2.0..2.0)))
+            .collect();
+        let mut centres: Vec<[f64; D]> = pts[..37].to_vec();
+        centres.push(centres[5]); // a tie: the first of equals wins in both
+        let mut fast = Centres::new(&centres);
+        for p in &pts {
+            assert_eq!(fast.nearest(p), nearest(&centres, p));
+        }
+    }
 }
