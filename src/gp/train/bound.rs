@@ -99,6 +99,21 @@ fn kernel_matrices(
     x: &[[f64; D]],
     want_d: bool,
 ) -> (DMatrix<f64>, Option<DMatrix<f64>>) {
+    let mut k = DMatrix::zeros(0, 0);
+    let mut dk = want_d.then(|| DMatrix::zeros(0, 0));
+    kernel_matrices_into(h, kind, x, &mut k, dk.as_mut());
+    (k, dk)
+}
+
+/// [`kernel_matrices`] into given matrices (resized when their shape differs), so that an
+/// Adam step reuses the previous step's memory.
+fn kernel_matrices_into(
+    h: &Hyper,
+    kind: KernelKind,
+    x: &[[f64; D]],
+    k: &mut DMatrix<f64>,
+    mut dk: Option<&mut DMatrix<f64>>,
+) {
     let s2 = h.log_var.exp();
     let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
     let m = h.z.len();
@@ -108,8 +123,11 @@ fn kernel_matrices(
             zt[d * m + j] = z[d] * inv_ls[d];
         }
     }
-    let mut k = DMatrix::zeros(m, x.len());
-    let mut dk = want_d.then(|| DMatrix::zeros(m, x.len()));
+    reshape(k, m, x.len());
+    k.fill(0.0);
+    if let Some(dk) = dk.as_deref_mut() {
+        reshape(dk, m, x.len());
+    }
     let (mut r, mut e) = (vec![0.0; m], vec![0.0; m]);
     for (i, p) in x.iter().enumerate() {
         let kc = &mut k.as_mut_slice()[i * m..(i + 1) * m];
@@ -121,7 +139,7 @@ fn kernel_matrices(
             }
         }
         let dc = dk
-            .as_mut()
+            .as_deref_mut()
             .map(|dk| &mut dk.as_mut_slice()[i * m..(i + 1) * m]);
         match kind {
             KernelKind::Se => {
@@ -155,7 +173,13 @@ fn kernel_matrices(
             }
         }
     }
-    (k, dk)
+}
+
+/// Gives `mm` the shape `r × c` (new memory only when the shape differs).
+fn reshape(mm: &mut DMatrix<f64>, r: usize, c: usize) {
+    if mm.shape() != (r, c) {
+        *mm = DMatrix::zeros(r, c);
+    }
 }
 
 /// `K_uu + jitter·I` (exactly symmetric: `(a − b)² = (b − a)²`).
@@ -334,7 +358,32 @@ pub fn bound(
     y: &[f64],
     want_grad: bool,
 ) -> Option<(f64, Option<Vec<f64>>)> {
-    let (kuf_m, duf) = kernel_matrices(h, kind, x, want_grad);
+    bound_with(&mut Workspace::default(), h, kind, jitter, x, y, want_grad)
+}
+
+/// The `m × n` matrices of [`bound`], kept from one Adam step to the next (three of
+/// 12 MB each for 300 inducing points and 5000 samples: allocating them anew every step
+/// costs page faults).
+#[derive(Default)]
+pub struct Workspace {
+    kuf: DMatrix<f64>,
+    duf: DMatrix<f64>,
+    wk: DMatrix<f64>,
+}
+
+/// [`bound`] with its large matrices in `ws`.
+pub fn bound_with(
+    ws: &mut Workspace,
+    h: &Hyper,
+    kind: KernelKind,
+    jitter: f64,
+    x: &[[f64; D]],
+    y: &[f64],
+    want_grad: bool,
+) -> Option<(f64, Option<Vec<f64>>)> {
+    let Workspace { kuf, duf, wk } = ws;
+    kernel_matrices_into(h, kind, x, kuf, want_grad.then_some(&mut *duf));
+    let kuf_m = &*kuf;
     let m = h.z.len();
     let yv = DVector::from_column_slice(y);
     let (kuu_nj, duu) = kernel_matrices(h, kind, &h.z, want_grad);
@@ -344,13 +393,13 @@ pub fn bound(
     }
     let st = Stats {
         kuu: kuu_m,
-        p: gram(&kuf_m),
-        b: &kuf_m * &yv,
+        p: gram(kuf_m),
+        b: kuf_m * &yv,
         yy: y.iter().map(|v| v * v).sum(),
         n: x.len() as f64,
     };
     let sv = solve(h, &st)?;
-    let (Some(duf), Some(duu)) = (duf, duu) else {
+    let Some(duu) = duu else {
         return Some((sv.elbo, None));
     };
     let beta = (-h.log_noise).exp();
@@ -371,17 +420,17 @@ pub fn bound(
         - 0.5 * n * s2
         + 0.5 * sv.a.trace();
     // dF/dK_uf = 2 G_P K_uf + β² v yᵀ.
-    let mut wk = DMatrix::zeros(m, x.len());
-    wk.gemm(2.0, &gp, &kuf_m, 0.0);
+    reshape(wk, m, x.len());
+    wk.gemm(2.0, &gp, kuf_m, 0.0);
     wk.ger(beta * beta, &v, &yv, 1.0);
     let inv_ls2: [f64; D] = h.log_ls.map(|l| (-2.0 * l).exp());
     let mut g = vec![0.0; 2 + D + m * D];
     // Signal variance: every kernel entry is proportional to s².
-    g[0] = gk.dot(&kuu_nj) + wk.dot(&kuf_m) - 0.5 * beta * n * s2;
+    g[0] = gk.dot(&kuu_nj) + wk.dot(kuf_m) - 0.5 * beta * n * s2;
     g[1 + D] = -beta * dbeta;
     // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
-    let mut e = wk;
-    e.component_mul_assign(&duf);
+    wk.component_mul_assign(duf);
+    let e = &*wk;
     // E·[X, X⊙X] in one product (one packing of E): columns d and D + d.
     let xx = DMatrix::from_fn(x.len(), 2 * D, |i, c| {
         if c < D {
@@ -390,7 +439,7 @@ pub fn bound(
             x[i][c - D] * x[i][c - D]
         }
     });
-    let exx = mul(&e, &xx);
+    let exx = mul(e, &xx);
     let erow = e.column_sum();
     let ek = gk.component_mul(&duu);
     let zm = DMatrix::from_fn(m, D, |j, d| h.z[j][d]);
@@ -454,9 +503,10 @@ pub fn fit_output(
     };
     let n = x.len() as f64;
     let mut best = (init.clone(), f64::NEG_INFINITY);
+    let mut ws = Workspace::default();
     for step in 0..opts.epochs {
         let h = Hyper::from_vec(&theta);
-        let Some((f, Some(g))) = bound(&h, kind, opts.jitter, x, y, true) else {
+        let Some((f, Some(g))) = bound_with(&mut ws, &h, kind, opts.jitter, x, y, true) else {
             // Numerical failure: keep the best parameters so far.
             break;
         };

@@ -3,6 +3,7 @@
 //! docs, "Coverage").
 
 use crate::gp::model::INPUT_DIM as D;
+use nalgebra::DMatrix;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -36,9 +37,7 @@ pub fn kmeans(x: &[[f64; D]], k: usize, iters: usize, rng: &mut ChaCha8Rng) -> V
     for _ in 0..iters {
         let mut sum = vec![[0.0; D]; k];
         let mut cnt = vec![0usize; k];
-        let mut fast = Centres::new(&centres);
-        for p in x {
-            let j = fast.nearest(p).0;
+        for (p, (j, _)) in x.iter().zip(nearest_all(&centres, x)) {
             cnt[j] += 1;
             for d in 0..D {
                 sum[j][d] += p[d];
@@ -70,9 +69,7 @@ pub fn coverage_map(
 ) -> (Vec<[f64; D]>, Vec<f64>) {
     let centres = kmeans(xs, k.min(xs.len()), 20, rng);
     let mut dist: Vec<Vec<f64>> = vec![Vec::new(); centres.len()];
-    let mut fast = Centres::new(&centres);
-    for p in x {
-        let (j, d2) = fast.nearest(p);
+    for (j, d2) in nearest_all(&centres, x) {
         dist[j].push(d2.sqrt());
     }
     let mut keep_c = Vec::new();
@@ -95,53 +92,65 @@ pub fn coverage_map(
     (keep_c, radii)
 }
 
-/// The centres transposed (column-major `D × k`) for [`Centres::nearest`]: the distances
-/// of one point to all centres are then contiguous loops the compiler vectorises.
-pub(super) struct Centres {
-    t: Vec<f64>,
-    k: usize,
-    /// Squared distances of the last query (scratch).
-    dist: Vec<f64>,
-}
-
-impl Centres {
-    pub(super) fn new(centres: &[[f64; D]]) -> Centres {
-        let k = centres.len();
-        let mut t = vec![0.0; D * k];
-        for (j, c) in centres.iter().enumerate() {
-            for d in 0..D {
-                t[d * k + j] = c[d];
-            }
+/// The nearest centre of each point in `pts` (index and squared distance), exactly as
+/// [`nearest`] finds it, by blocks of points: the scores `|c|² − 2 p·c` of a block against
+/// all centres are one `gemm`; the centres whose score is within a bound of the rounding
+/// error of the best one (almost always only the best) are then compared by
+/// [`nearest`]'s own formula, first of equals, so the result is the plain search's.
+pub(super) fn nearest_all(centres: &[[f64; D]], pts: &[[f64; D]]) -> Vec<(usize, f64)> {
+    const BLOCK: usize = 1024;
+    let k = centres.len();
+    if k == 0 {
+        return vec![(0, f64::INFINITY); pts.len()];
+    }
+    let c = DMatrix::from_fn(k, D, |j, d| centres[j][d]);
+    let cc: Vec<f64> = centres
+        .iter()
+        .map(|c| c.iter().map(|v| v * v).sum())
+        .collect();
+    let cmax = cc.iter().fold(0.0f64, |a, v| a.max(*v));
+    let mut out = Vec::with_capacity(pts.len());
+    let mut scores = DMatrix::zeros(k, BLOCK.min(pts.len()));
+    for block in pts.chunks(BLOCK) {
+        let pt = DMatrix::from_fn(D, block.len(), |d, i| block[i][d]);
+        if scores.ncols() != block.len() {
+            scores = DMatrix::zeros(k, block.len());
         }
-        Centres {
-            t,
-            k,
-            dist: vec![0.0; k],
+        // scores = C Pᵀ (k × block), one column per point.
+        scores.gemm(1.0, &c, &pt, 0.0);
+        for (i, p) in block.iter().enumerate() {
+            let col = &scores.as_slice()[i * k..(i + 1) * k];
+            let mut best = f64::INFINITY;
+            for (s, q) in col.iter().zip(&cc) {
+                best = best.min(q - 2.0 * s);
+            }
+            let pp: f64 = p.iter().map(|v| v * v).sum();
+            // Rounding of the 7-term dot products and squared norms, and of the plain
+            // formula itself: far below 1e-12 of the magnitudes involved.
+            let tol = 1e-12 * (pp + cmax) + 1e-300;
+            if !best.is_finite() {
+                out.push(nearest(centres, p));
+                continue;
+            }
+            let mut pick = (0, f64::INFINITY);
+            for (j, (s, q)) in col.iter().zip(&cc).enumerate() {
+                if q - 2.0 * s <= best + tol {
+                    let mut d2 = 0.0;
+                    for d in 0..D {
+                        d2 += (p[d] - centres[j][d]).powi(2);
+                    }
+                    if d2 < pick.1 {
+                        pick = (j, d2);
+                    }
+                }
+            }
+            out.push(pick);
         }
     }
-
-    /// Index and squared distance of the nearest centre (the first of equals), with the
-    /// squared distance summed over `d` in order, as [`nearest`] does.
-    pub(super) fn nearest(&mut self, p: &[f64; D]) -> (usize, f64) {
-        self.dist.fill(0.0);
-        for d in 0..D {
-            for (s, c) in self.dist.iter_mut().zip(&self.t[d * self.k..(d + 1) * self.k]) {
-                let t = p[d] - c;
-                *s += t * t;
-            }
-        }
-        let mut best = (0, f64::INFINITY);
-        for (j, s) in self.dist.iter().enumerate() {
-            if *s < best.1 {
-                best = (j, *s);
-            }
-        }
-        best
-    }
+    out
 }
 
-/// Index and squared distance of the nearest centre.
-#[cfg(test)]
+/// Index and squared distance of the nearest centre (the first of equals).
 pub(super) fn nearest(centres: &[[f64; D]], p: &[f64; D]) -> (usize, f64) {
     let mut best = (0, f64::INFINITY);
     for (j, c) in centres.iter().enumerate() {
@@ -162,16 +171,22 @@ mod tests {
     use rand::SeedableRng;
 
     #[test]
-    fn transposed_nearest_equals_the_plain_search() {
+    fn blocked_nearest_equals_the_plain_search() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let pts: Vec<[f64; D]> = (0..500)
-            .map(|_| std::array::from_fn(|_| rng.random_range(-2.0..2.0)))
+        // More points than one block; centres at a large offset (rounding of |c|²), a
+        // duplicate centre (a tie: the first wins) and points on centres (distance 0).
+        let mut pts: Vec<[f64; D]> = (0..2500)
+            .map(|_| std::array::from_fn(|_| 40.0 + rng.random_range(-2.0..2.0)))
             .collect();
         let mut centres: Vec<[f64; D]> = pts[..37].to_vec();
-        centres.push(centres[5]); // a tie: the first of equals wins in both
-        let mut fast = Centres::new(&centres);
-        for p in &pts {
-            assert_eq!(fast.nearest(p), nearest(&centres, p));
+        centres.push(centres[5]);
+        pts.push(centres[5]);
+        let fast = nearest_all(&centres, &pts);
+        assert_eq!(fast.len(), pts.len());
+        for (p, got) in pts.iter().zip(&fast) {
+            assert_eq!(*got, nearest(&centres, p));
         }
+        assert_eq!(fast[2500], (5, 0.0));
+        assert!(nearest_all(&[], &pts[..3]).iter().all(|r| r.1.is_infinite()));
     }
 }
