@@ -15,7 +15,7 @@ pub const TERMINAL_INTERVAL_S: f64 = 0.2;
 /// The time still needed when `fraction` ∈ [0, 1] of the work took `elapsed_s`, at the
 /// same rate: `elapsed · (1 − f) / f`; `None` before anything is done (no rate yet).
 pub fn eta_s(fraction: f64, elapsed_s: f64) -> Option<f64> {
-    if !(fraction > 0.0) || !elapsed_s.is_finite() {
+    if fraction.is_nan() || fraction <= 0.0 || !elapsed_s.is_finite() {
         return None;
     }
     let f = fraction.min(1.0);

@@ -1,11 +1,11 @@
 //! `tetherloc train`: logs → model file (progress bar, date stamped here, not in the pure
 //! trainer). Putting a model into the pipeline for `evaluate` / `replay` is `gp::load`'s.
 
+use crate::cli::progress::ProgressLine;
 use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
-use crate::cli::progress::ProgressLine;
 use crate::gp::train::progress::{fraction_done, plan, PhasePlan};
 use crate::gp::train::{self as gp_train, Event, Phase, TrainData, TrainOptions};
 use crate::gp::KernelKind;
@@ -127,9 +127,13 @@ impl Progress {
         }
         let detail = match self.phase {
             Phase::Hyper => {
-                let e = self
-                    .elbos
-                    .map(|e| if e.is_nan() { "-".into() } else { format!("{e:.3}") });
+                let e = self.elbos.map(|e| {
+                    if e.is_nan() {
+                        "-".into()
+                    } else {
+                        format!("{e:.3}")
+                    }
+                });
                 format!("ELBO/sample x {} y {} z {}", e[0], e[1], e[2])
             }
             Phase::HeldOut => format!("{}/{} flights", self.units, self.flights),

@@ -5,8 +5,8 @@
 //! but one are a subtraction.
 
 use crate::gp::model::{KernelKind, INPUT_DIM as D};
-use crate::gp::train::options::TrainOptions;
 use crate::gp::simd::exp_in_place;
+use crate::gp::train::options::TrainOptions;
 use nalgebra::{DMatrix, DVector, Dyn};
 
 /// Hyper-parameters of one output (normalised units).
@@ -693,7 +693,8 @@ mod reference {
         let mut g = vec![0.0; 2 + D + m * D];
         // Signal variance: every kernel entry is proportional to s².
         let kuu_nj = &st.kuu - &eye * jitter;
-        g[0] = gk.component_mul(&kuu_nj).sum() + wk.component_mul(&kuf_m).sum() - 0.5 * beta * n * s2;
+        g[0] =
+            gk.component_mul(&kuu_nj).sum() + wk.component_mul(&kuf_m).sum() - 0.5 * beta * n * s2;
         g[1 + D] = -beta * dbeta;
         // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
         let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
@@ -783,17 +784,26 @@ mod tests {
             let (f, g) = bound(&h, kind, 1e-6, &x, &y, true).unwrap();
             let (f0, g0) = reference::bound(&h, kind, 1e-6, &x, &y, true).unwrap();
             let (g, g0) = (g.unwrap(), g0.unwrap());
-            assert!((f - f0).abs() <= 1e-9 * f0.abs(), "{kind:?}: bound {f} vs {f0}");
+            assert!(
+                (f - f0).abs() <= 1e-9 * f0.abs(),
+                "{kind:?}: bound {f} vs {f0}"
+            );
             let scale = g0.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             let worst = g
                 .iter()
                 .zip(&g0)
                 .map(|(a, b)| (a - b).abs() / scale)
                 .fold(0.0, f64::max);
-            assert!(worst <= 1e-8, "{kind:?}: gradient differs by {worst:e} of its largest entry");
+            assert!(
+                worst <= 1e-8,
+                "{kind:?}: gradient differs by {worst:e} of its largest entry"
+            );
             let (fv, none) = bound(&h, kind, 1e-6, &x, &y, false).unwrap();
             assert!(none.is_none());
-            assert_eq!(fv, f, "the value does not depend on whether the gradient is asked");
+            assert_eq!(
+                fv, f,
+                "the value does not depend on whether the gradient is asked"
+            );
         }
     }
 
@@ -811,7 +821,10 @@ mod tests {
             let li = lower_inverse(&l).unwrap();
             let err = (&li * &l - DMatrix::identity(m, m)).amax();
             assert!(err <= 1e-12, "L⁻¹ L − I = {err:e} for m = {m}");
-            assert!(li.upper_triangle().sum() == li.diagonal().sum(), "lower triangular");
+            assert!(
+                li.upper_triangle().sum() == li.diagonal().sum(),
+                "lower triangular"
+            );
         }
         let mut singular = DMatrix::identity(3, 3);
         singular[(1, 1)] = 0.0;

@@ -187,6 +187,8 @@ mod tests {
             assert_eq!(*got, nearest(&centres, p));
         }
         assert_eq!(fast[2500], (5, 0.0));
-        assert!(nearest_all(&[], &pts[..3]).iter().all(|r| r.1.is_infinite()));
+        assert!(nearest_all(&[], &pts[..3])
+            .iter()
+            .all(|r| r.1.is_infinite()));
     }
 }

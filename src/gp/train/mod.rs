@@ -300,22 +300,8 @@ mod tests {
             learning_rate: 0.05,
             ..TrainOptions::default()
         };
-        let f1 = train(
-            &train_d,
-            &opts,
-            "2026-01-01T00:00:00Z",
-            vec![],
-            &|_| {},
-        )
-        .unwrap();
-        let f2 = train(
-            &train_d,
-            &opts,
-            "2026-01-01T00:00:00Z",
-            vec![],
-            &|_| {},
-        )
-        .unwrap();
+        let f1 = train(&train_d, &opts, "2026-01-01T00:00:00Z", vec![], &|_| {}).unwrap();
+        let f2 = train(&train_d, &opts, "2026-01-01T00:00:00Z", vec![], &|_| {}).unwrap();
         assert_eq!(f1, f2, "same seed, same model");
         let model = GpModel::from_file(f1, "t").unwrap();
         let (mut se0, mut se1) = (0.0, 0.0);
