@@ -554,201 +554,201 @@ pub(super) fn q_from_stats(h: &Hyper, st: &Stats) -> Option<(DVector<f64>, DMatr
     Some((q_mean, ls, sv.elbo))
 }
 
-/// The bound and its gradient as computed before the `gemm`/one-`exp` rewrite (per-entry
-/// kernel loops, triangular solves): the reference the fast code is tested against.
-#[cfg(test)]
-mod reference {
-    use super::*;
-
-    /// `K_uf` for inputs `x` (m × n).
-    fn kuf(h: &Hyper, kind: KernelKind, x: &[[f64; D]]) -> DMatrix<f64> {
-        let s2 = h.log_var.exp();
-        let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
-        let zs: Vec<[f64; D]> =
-            h.z.iter()
-                .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
-                .collect();
-        let m = zs.len();
-        let mut k = DMatrix::zeros(m, x.len());
-        for (i, p) in x.iter().enumerate() {
-            let ps: [f64; D] = std::array::from_fn(|d| p[d] * inv_ls[d]);
-            let col = k.column_mut(i);
-            for (kj, z) in col.into_iter().zip(&zs) {
-                let mut u = 0.0;
-                for d in 0..D {
-                    u += (z[d] - ps[d]).powi(2);
-                }
-                *kj = s2 * kind.f(u);
-            }
-        }
-        k
-    }
-
-    fn kuu(h: &Hyper, kind: KernelKind, jitter: f64) -> DMatrix<f64> {
-        let mut k = kuf(h, kind, &h.z);
-        for i in 0..k.nrows() {
-            k[(i, i)] += jitter;
-        }
-        // Exact symmetry (the kernel is symmetric up to rounding).
-        (&k + k.transpose()) * 0.5
-    }
-
-    /// The pieces of the bound shared by its value, its gradient and `q(u)`.
-    struct OldSolved {
-        l: DMatrix<f64>,
-        a: DMatrix<f64>,
-        b_mat: DMatrix<f64>,
-        lb: nalgebra::Cholesky<f64, nalgebra::Dyn>,
-        c: DVector<f64>,
-        w: DVector<f64>,
-        elbo: f64,
-    }
-
-    fn solve(h: &Hyper, s: &Stats) -> Option<OldSolved> {
-        let beta = (-h.log_noise).exp();
-        let s2 = h.log_var.exp();
-        let m = s.kuu.nrows();
-        let l = s.kuu.clone().cholesky()?.l();
-        let x = l.solve_lower_triangular(&s.p)?;
-        let a = l.solve_lower_triangular(&x.transpose())?;
-        let a = (&a + a.transpose()) * 0.5;
-        let b_mat = DMatrix::identity(m, m) + &a * beta;
-        let lb = b_mat.clone().cholesky()?;
-        let c = l.solve_lower_triangular(&s.b)?;
-        let w = lb.solve(&c);
-        let logdet_b: f64 = 2.0 * lb.l_dirty().diagonal().iter().map(|v| v.ln()).sum::<f64>();
-        let n = s.n;
-        let elbo = -0.5 * n * (2.0 * std::f64::consts::PI).ln() + 0.5 * n * beta.ln()
-            - 0.5 * logdet_b
-            - 0.5 * beta * s.yy
-            + 0.5 * beta * beta * c.dot(&w)
-            - 0.5 * beta * (n * s2 - a.trace());
-        Some(OldSolved {
-            l,
-            a,
-            b_mat,
-            lb,
-            c,
-            w,
-            elbo,
-        })
-    }
-
-    /// `L⁻ᵀ M L⁻¹` for symmetric `M`.
-    fn unwhiten(l: &DMatrix<f64>, mm: &DMatrix<f64>) -> DMatrix<f64> {
-        let y = l.tr_solve_lower_triangular(mm).expect("factor is regular");
-        let g = l
-            .tr_solve_lower_triangular(&y.transpose())
-            .expect("factor is regular");
-        (&g + g.transpose()) * 0.5
-    }
-
-    /// The collapsed bound of one output on `(x, y)` (normalised), and optionally its gradient
-    /// in the layout of [`Hyper`]'s parameter vector.
-    pub(super) fn bound(
-        h: &Hyper,
-        kind: KernelKind,
-        jitter: f64,
-        x: &[[f64; D]],
-        y: &[f64],
-        want_grad: bool,
-    ) -> Option<(f64, Option<Vec<f64>>)> {
-        let kuf_m = kuf(h, kind, x);
-        let m = h.z.len();
-        let p = &kuf_m * kuf_m.transpose();
-        let st = Stats {
-            kuu: kuu(h, kind, jitter),
-            p: (&p + p.transpose()) * 0.5,
-            b: &kuf_m * DVector::from_column_slice(y),
-            yy: y.iter().map(|v| v * v).sum(),
-            n: x.len() as f64,
-        };
-        let sv = solve(h, &st)?;
-        if !want_grad {
-            return Some((sv.elbo, None));
-        }
-        let beta = (-h.log_noise).exp();
-        let s2 = h.log_var.exp();
-        let n = st.n;
-        let eye = DMatrix::<f64>::identity(m, m);
-        let binv = sv.lb.inverse();
-        let wwt = &sv.w * sv.w.transpose();
-        let mk = (&eye * 2.0 - &binv - &sv.b_mat) * 0.5 - &wwt * (0.5 * beta * beta);
-        let mp = (&eye - &binv) * (0.5 * beta) - &wwt * (0.5 * beta * beta * beta);
-        let gk = unwhiten(&sv.l, &mk);
-        let gp = unwhiten(&sv.l, &mp);
-        let v = sv.l.tr_solve_lower_triangular(&sv.w)?;
-        let dbeta = n / (2.0 * beta) - 0.5 * (&binv * &sv.a).trace() - 0.5 * st.yy
-            + beta * sv.c.dot(&sv.w)
-            - 0.5 * beta * beta * sv.w.dot(&(&sv.a * &sv.w))
-            - 0.5 * n * s2
-            + 0.5 * sv.a.trace();
-        // dF/dK_uf = 2 G_P K_uf + β² v yᵀ.
-        let mut wk = (&gp * &kuf_m) * 2.0;
-        for (i, yi) in y.iter().enumerate() {
-            let mut col = wk.column_mut(i);
-            col.axpy(beta * beta * yi, &v, 1.0);
-        }
-        let inv_ls2: [f64; D] = h.log_ls.map(|l| (-2.0 * l).exp());
-        let mut g = vec![0.0; 2 + D + m * D];
-        // Signal variance: every kernel entry is proportional to s².
-        let kuu_nj = &st.kuu - &eye * jitter;
-        g[0] =
-            gk.component_mul(&kuu_nj).sum() + wk.component_mul(&kuf_m).sum() - 0.5 * beta * n * s2;
-        g[1 + D] = -beta * dbeta;
-        // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
-        let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
-        let zs: Vec<[f64; D]> =
-            h.z.iter()
-                .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
-                .collect();
-        let mut e = wk;
-        for (i, p) in x.iter().enumerate() {
-            let ps: [f64; D] = std::array::from_fn(|d| p[d] * inv_ls[d]);
-            for (j, z) in zs.iter().enumerate() {
-                let u: f64 = (0..D).map(|d| (z[d] - ps[d]).powi(2)).sum();
-                e[(j, i)] *= s2 * kind.df(u);
-            }
-        }
-        let xm = DMatrix::from_fn(x.len(), D, |i, d| x[i][d]);
-        let x2 = xm.map(|v| v * v);
-        let ex = &e * &xm;
-        let ex2 = &e * &x2;
-        let erow: Vec<f64> = (0..m).map(|j| e.row(j).sum()).collect();
-        let mut ek = gk;
-        for j in 0..m {
-            for k in 0..m {
-                let u: f64 = (0..D).map(|d| (zs[j][d] - zs[k][d]).powi(2)).sum();
-                ek[(j, k)] *= s2 * kind.df(u);
-            }
-        }
-        let zm = DMatrix::from_fn(m, D, |j, d| h.z[j][d]);
-        let ekz = &ek * &zm;
-        let ekrow: Vec<f64> = (0..m).map(|j| ek.row(j).sum()).collect();
-        for d in 0..D {
-            let mut gl = 0.0;
-            for j in 0..m {
-                let z = h.z[j][d];
-                // Through K_uf.
-                gl += -2.0 * inv_ls2[d] * (z * z * erow[j] - 2.0 * z * ex[(j, d)] + ex2[(j, d)]);
-                g[2 + D + j * D + d] = 2.0 * inv_ls2[d] * (z * erow[j] - ex[(j, d)])
-                    + 4.0 * inv_ls2[d] * (z * ekrow[j] - ekz[(j, d)]);
-                // Through K_uu: Σ_k E_K[j,k] (z_jd − z_kd)².
-                for k in 0..m {
-                    gl += -2.0 * inv_ls2[d] * ek[(j, k)] * (z - h.z[k][d]).powi(2);
-                }
-            }
-            g[1 + d] = gl;
-        }
-        Some((sv.elbo, Some(g)))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// The bound and its gradient as computed before the `gemm`/one-`exp` rewrite (per-entry
+    /// kernel loops, triangular solves): the reference the fast code is tested against.
+    mod reference {
+        use super::super::*;
+
+        /// `K_uf` for inputs `x` (m × n).
+        fn kuf(h: &Hyper, kind: KernelKind, x: &[[f64; D]]) -> DMatrix<f64> {
+            let s2 = h.log_var.exp();
+            let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
+            let zs: Vec<[f64; D]> =
+                h.z.iter()
+                    .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
+                    .collect();
+            let m = zs.len();
+            let mut k = DMatrix::zeros(m, x.len());
+            for (i, p) in x.iter().enumerate() {
+                let ps: [f64; D] = std::array::from_fn(|d| p[d] * inv_ls[d]);
+                let col = k.column_mut(i);
+                for (kj, z) in col.into_iter().zip(&zs) {
+                    let mut u = 0.0;
+                    for d in 0..D {
+                        u += (z[d] - ps[d]).powi(2);
+                    }
+                    *kj = s2 * kind.f(u);
+                }
+            }
+            k
+        }
+
+        fn kuu(h: &Hyper, kind: KernelKind, jitter: f64) -> DMatrix<f64> {
+            let mut k = kuf(h, kind, &h.z);
+            for i in 0..k.nrows() {
+                k[(i, i)] += jitter;
+            }
+            // Exact symmetry (the kernel is symmetric up to rounding).
+            (&k + k.transpose()) * 0.5
+        }
+
+        /// The pieces of the bound shared by its value, its gradient and `q(u)`.
+        struct OldSolved {
+            l: DMatrix<f64>,
+            a: DMatrix<f64>,
+            b_mat: DMatrix<f64>,
+            lb: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+            c: DVector<f64>,
+            w: DVector<f64>,
+            elbo: f64,
+        }
+
+        fn solve(h: &Hyper, s: &Stats) -> Option<OldSolved> {
+            let beta = (-h.log_noise).exp();
+            let s2 = h.log_var.exp();
+            let m = s.kuu.nrows();
+            let l = s.kuu.clone().cholesky()?.l();
+            let x = l.solve_lower_triangular(&s.p)?;
+            let a = l.solve_lower_triangular(&x.transpose())?;
+            let a = (&a + a.transpose()) * 0.5;
+            let b_mat = DMatrix::identity(m, m) + &a * beta;
+            let lb = b_mat.clone().cholesky()?;
+            let c = l.solve_lower_triangular(&s.b)?;
+            let w = lb.solve(&c);
+            let logdet_b: f64 = 2.0 * lb.l_dirty().diagonal().iter().map(|v| v.ln()).sum::<f64>();
+            let n = s.n;
+            let elbo = -0.5 * n * (2.0 * std::f64::consts::PI).ln() + 0.5 * n * beta.ln()
+                - 0.5 * logdet_b
+                - 0.5 * beta * s.yy
+                + 0.5 * beta * beta * c.dot(&w)
+                - 0.5 * beta * (n * s2 - a.trace());
+            Some(OldSolved {
+                l,
+                a,
+                b_mat,
+                lb,
+                c,
+                w,
+                elbo,
+            })
+        }
+
+        /// `L⁻ᵀ M L⁻¹` for symmetric `M`.
+        fn unwhiten(l: &DMatrix<f64>, mm: &DMatrix<f64>) -> DMatrix<f64> {
+            let y = l.tr_solve_lower_triangular(mm).expect("factor is regular");
+            let g = l
+                .tr_solve_lower_triangular(&y.transpose())
+                .expect("factor is regular");
+            (&g + g.transpose()) * 0.5
+        }
+
+        /// The collapsed bound of one output on `(x, y)` (normalised), and optionally its gradient
+        /// in the layout of [`Hyper`]'s parameter vector.
+        pub(super) fn bound(
+            h: &Hyper,
+            kind: KernelKind,
+            jitter: f64,
+            x: &[[f64; D]],
+            y: &[f64],
+            want_grad: bool,
+        ) -> Option<(f64, Option<Vec<f64>>)> {
+            let kuf_m = kuf(h, kind, x);
+            let m = h.z.len();
+            let p = &kuf_m * kuf_m.transpose();
+            let st = Stats {
+                kuu: kuu(h, kind, jitter),
+                p: (&p + p.transpose()) * 0.5,
+                b: &kuf_m * DVector::from_column_slice(y),
+                yy: y.iter().map(|v| v * v).sum(),
+                n: x.len() as f64,
+            };
+            let sv = solve(h, &st)?;
+            if !want_grad {
+                return Some((sv.elbo, None));
+            }
+            let beta = (-h.log_noise).exp();
+            let s2 = h.log_var.exp();
+            let n = st.n;
+            let eye = DMatrix::<f64>::identity(m, m);
+            let binv = sv.lb.inverse();
+            let wwt = &sv.w * sv.w.transpose();
+            let mk = (&eye * 2.0 - &binv - &sv.b_mat) * 0.5 - &wwt * (0.5 * beta * beta);
+            let mp = (&eye - &binv) * (0.5 * beta) - &wwt * (0.5 * beta * beta * beta);
+            let gk = unwhiten(&sv.l, &mk);
+            let gp = unwhiten(&sv.l, &mp);
+            let v = sv.l.tr_solve_lower_triangular(&sv.w)?;
+            let dbeta = n / (2.0 * beta) - 0.5 * (&binv * &sv.a).trace() - 0.5 * st.yy
+                + beta * sv.c.dot(&sv.w)
+                - 0.5 * beta * beta * sv.w.dot(&(&sv.a * &sv.w))
+                - 0.5 * n * s2
+                + 0.5 * sv.a.trace();
+            // dF/dK_uf = 2 G_P K_uf + β² v yᵀ.
+            let mut wk = (&gp * &kuf_m) * 2.0;
+            for (i, yi) in y.iter().enumerate() {
+                let mut col = wk.column_mut(i);
+                col.axpy(beta * beta * yi, &v, 1.0);
+            }
+            let inv_ls2: [f64; D] = h.log_ls.map(|l| (-2.0 * l).exp());
+            let mut g = vec![0.0; 2 + D + m * D];
+            // Signal variance: every kernel entry is proportional to s².
+            let kuu_nj = &st.kuu - &eye * jitter;
+            g[0] = gk.component_mul(&kuu_nj).sum() + wk.component_mul(&kuf_m).sum()
+                - 0.5 * beta * n * s2;
+            g[1 + D] = -beta * dbeta;
+            // E = dF/dK ⊙ s² f'(u), for K_uf and K_uu.
+            let inv_ls: [f64; D] = h.log_ls.map(|l| (-l).exp());
+            let zs: Vec<[f64; D]> =
+                h.z.iter()
+                    .map(|r| std::array::from_fn(|d| r[d] * inv_ls[d]))
+                    .collect();
+            let mut e = wk;
+            for (i, p) in x.iter().enumerate() {
+                let ps: [f64; D] = std::array::from_fn(|d| p[d] * inv_ls[d]);
+                for (j, z) in zs.iter().enumerate() {
+                    let u: f64 = (0..D).map(|d| (z[d] - ps[d]).powi(2)).sum();
+                    e[(j, i)] *= s2 * kind.df(u);
+                }
+            }
+            let xm = DMatrix::from_fn(x.len(), D, |i, d| x[i][d]);
+            let x2 = xm.map(|v| v * v);
+            let ex = &e * &xm;
+            let ex2 = &e * &x2;
+            let erow: Vec<f64> = (0..m).map(|j| e.row(j).sum()).collect();
+            let mut ek = gk;
+            for j in 0..m {
+                for k in 0..m {
+                    let u: f64 = (0..D).map(|d| (zs[j][d] - zs[k][d]).powi(2)).sum();
+                    ek[(j, k)] *= s2 * kind.df(u);
+                }
+            }
+            let zm = DMatrix::from_fn(m, D, |j, d| h.z[j][d]);
+            let ekz = &ek * &zm;
+            let ekrow: Vec<f64> = (0..m).map(|j| ek.row(j).sum()).collect();
+            for d in 0..D {
+                let mut gl = 0.0;
+                for j in 0..m {
+                    let z = h.z[j][d];
+                    // Through K_uf.
+                    gl +=
+                        -2.0 * inv_ls2[d] * (z * z * erow[j] - 2.0 * z * ex[(j, d)] + ex2[(j, d)]);
+                    g[2 + D + j * D + d] = 2.0 * inv_ls2[d] * (z * erow[j] - ex[(j, d)])
+                        + 4.0 * inv_ls2[d] * (z * ekrow[j] - ekz[(j, d)]);
+                    // Through K_uu: Σ_k E_K[j,k] (z_jd − z_kd)².
+                    for k in 0..m {
+                        gl += -2.0 * inv_ls2[d] * ek[(j, k)] * (z - h.z[k][d]).powi(2);
+                    }
+                }
+                g[1 + d] = gl;
+            }
+            Some((sv.elbo, Some(g)))
+        }
+    }
 
     fn toy(n: usize, seed: u64) -> (Vec<[f64; D]>, Vec<f64>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
