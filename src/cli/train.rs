@@ -339,6 +339,42 @@ mod tests {
     use super::*;
 
     #[test]
+    fn progress_counts_units_per_phase_and_times_every_phase() {
+        let opts = TrainOptions::default();
+        let mut p = Progress {
+            line: ProgressLine::new(),
+            plan: plan(10_000, 2, &opts),
+            flights: 2,
+            phase: Phase::KMeans,
+            units: 0,
+            elbos: [f64::NAN; 3],
+            begins: Vec::new(),
+        };
+        p.event(Event::Begin(Phase::KMeans));
+        p.event(Event::Begin(Phase::Hyper));
+        for output in [0, 1, 2, 0] {
+            p.event(Event::Adam {
+                output,
+                elbo_per_sample: -0.5 - output as f64,
+            });
+        }
+        assert_eq!((p.phase, p.units), (Phase::Hyper, 4));
+        assert_eq!(p.elbos, [-0.5, -1.5, -2.5]);
+        p.event(Event::Begin(Phase::Posterior));
+        assert_eq!(p.units, 0, "a phase starts at zero");
+        p.event(Event::Unit(Phase::Posterior));
+        p.event(Event::Begin(Phase::HeldOut));
+        p.event(Event::Unit(Phase::HeldOut));
+        p.event(Event::Unit(Phase::HeldOut));
+        p.event(Event::Begin(Phase::Covariance));
+        p.event(Event::Done);
+        let times = p.phase_times();
+        let phases: Vec<Phase> = times.iter().map(|(ph, _)| *ph).collect();
+        assert_eq!(phases, Phase::ALL.to_vec());
+        assert!(times.iter().all(|(_, t)| *t >= 0.0));
+    }
+
+    #[test]
     fn iso_dates() {
         assert_eq!(iso8601_utc(0), "1970-01-01T00:00:00Z");
         assert_eq!(iso8601_utc(951_782_400), "2000-02-29T00:00:00Z");
