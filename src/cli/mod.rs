@@ -7,6 +7,7 @@ pub mod check;
 pub mod devices;
 pub mod evaluate;
 pub mod merge_gt;
+pub mod progress;
 pub mod replay;
 pub mod run;
 pub mod sim;
