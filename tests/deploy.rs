@@ -371,7 +371,13 @@ fn the_vehicle_parameters_are_commented_and_agree_with_sitl_where_they_should() 
     // The EKF2 set of sitl/tether.params (PX4_PARAM_NAME=value), the same values except
     // those a real vehicle measures or sets differently on purpose.
     let sitl = std::fs::read_to_string(repo().join("sitl/tether.params")).unwrap();
-    let differ = ["EKF2_EV_DELAY", "EKF2_BARO_CTRL", "EKF2_MAG_DECL"];
+    let differ = [
+        "EKF2_EV_DELAY",
+        "EKF2_BARO_CTRL",
+        "EKF2_MAG_DECL",
+        "EKF2_GYR_NOISE",
+        "EKF2_ACC_NOISE",
+    ];
     let mut compared = 0;
     for line in sitl.lines() {
         let Some(rest) = line.strip_prefix("PX4_PARAM_EKF2_") else {

@@ -67,19 +67,99 @@ fn outrun_sitl(out_speed_mps: f64) -> (Vec<LogRow>, usize) {
         }
         far + (top - far) * seg(t, t0, legs[4])
     };
+    scripted_sitl(&mut sim, path, dt, end)
+}
+
+/// Drives the SITL coupling along `path` (attachment point in the base frame at `t` s)
+/// every `dt_s` until `end_s`: the rows and how many samples were overpulled.
+fn scripted_sitl(
+    sim: &mut FlightSim,
+    path: impl Fn(f64) -> Vector3<f64>,
+    dt_s: f64,
+    end_s: f64,
+) -> (Vec<LogRow>, usize) {
     let (mut rows, mut over) = (Vec::new(), 0);
     let t_start = sim.time_s();
     let mut k = 0;
     loop {
         k += 1;
-        let t = k as f64 * dt;
-        if t > end {
+        let t = k as f64 * dt_s;
+        if t > end_s {
             break;
         }
         rows.push(sim.step_to(t_start + t, path(t), UnitQuaternion::identity()));
         over += usize::from(sim.overpull().is_some());
     }
     (rows, over)
+}
+
+/// The long-tether flights that left the path on PX4 SIH (docs/results/sitl-campaign.md):
+/// a vehicle that does not feel the tether on a 2.5 m circle at 3.5 m (4.3 m of tether),
+/// wandering towards and away from the base by ±0.06 m at 0.25 Hz (0.1 m/s, as SIH's
+/// vehicle did), entering the circle with a radial step of `kick_m` (a jolt as SIH's
+/// vehicle gives). The rows and how many samples were overpulled.
+fn wandering_long_tether(kick_m: f64) -> (Vec<LogRow>, usize) {
+    let cfg = SimConfig::default();
+    let mut sim = FlightSim::new(&FlightSpec::default(), &cfg);
+    let pad = Vector3::from(cfg.pad_m);
+    let (radius, height, speed) = (2.5, 3.5, 0.2);
+    let climb = (height - pad.z) / 0.3;
+    let out = radius / 0.2;
+    let lap = std::f64::consts::TAU * radius / speed;
+    let end = climb + out + 2.0 * lap;
+    let path = move |t: f64| -> Vector3<f64> {
+        if t < climb {
+            return pad + Vector3::new(0.0, 0.0, (height - pad.z) * t / climb);
+        }
+        let top = Vector3::new(pad.x, pad.y, height);
+        if t < climb + out {
+            return top + Vector3::new((radius - pad.x) * (t - climb) / out, 0.0, 0.0);
+        }
+        let tc = t - climb - out;
+        let th = speed * tc / radius;
+        let r = radius + kick_m + 0.06 * (std::f64::consts::TAU * 0.25 * tc).sin();
+        Vector3::new(r * th.cos(), r * th.sin(), height)
+    };
+    scripted_sitl(&mut sim, path, 0.02, end)
+}
+
+/// Without the jolt the winch follows the wander: every estimate is sent and covered.
+/// With a 5 cm jolt the simulated TMS (its exit-roller friction, spring arm and tension
+/// controller together: without the friction, or with the tether's axial damping ratio
+/// at 1 instead of 0.5, it settles) falls into an oscillation that does not decay: the
+/// tension swings between slack and 6 N, the base elevation by ±0.5 rad. Most estimates
+/// are then refused or held back, and what is sent must still be covered (before the
+/// monitor held estimates on which the tension and the plane checks fire together, 6.7 %
+/// of them were beyond 3σ and their RMSE was 0.76 m; with it 0.5 % and 0.16 m).
+#[test]
+fn a_wandering_vehicle_on_a_long_tether_stays_covered() {
+    let pipe = Pipeline::new(Config::default().pipeline);
+    for kick_m in [0.0, 0.05] {
+        let (rows, over) = wandering_long_tether(kick_m);
+        let r = run(&pipe, &rows);
+        eprintln!(
+            "jolt {kick_m} m on 4.3 m: {} rows, {over} overpulled, sent {}, RMSE {:.3} m, \
+             in95 {:.3}, beyond 3 sigma {:.4}, held {}, grown {}, rejected {}",
+            rows.len(),
+            r.sent,
+            r.rmse_m,
+            r.in95,
+            r.beyond3s,
+            r.held,
+            r.grown,
+            r.rejected
+        );
+        assert!(r.beyond3s <= 0.01, "{:.4} beyond 3 sigma", r.beyond3s);
+        if kick_m > 0.0 {
+            // The case is exercised: the tether is driven out of what the model assumes.
+            assert!(over > 500, "{over} overpulled");
+            assert!(r.held > 500, "{} held", r.held);
+        } else {
+            assert!(over < 10, "{over} overpulled");
+            assert_eq!(r.sent, rows.len(), "{} of {} sent", r.sent, rows.len());
+            assert!(r.rmse_m < 0.08, "RMSE {}", r.rmse_m);
+        }
+    }
 }
 
 /// The default circle flight with `fault` injected (or the configuration changed).

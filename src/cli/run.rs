@@ -140,7 +140,8 @@ impl RunArgs {
             Source::Sim { spec, .. } => Some(spec.gravity_mps2),
             Source::Replay { .. } | Source::Hardware { .. } => None,
         };
-        let link = LinkParams::new(d, mav.clone(), cfg.pipeline.frame).with_rover(cfg.rover.as_ref());
+        let link =
+            LinkParams::new(d, mav.clone(), cfg.pipeline.frame).with_rover(cfg.rover.as_ref());
         let mut sink = if self.dry_run {
             let hardware = matches!(source, Source::Hardware { .. });
             Sink::DryRun {

@@ -1215,7 +1215,9 @@ mod tests {
             let mut x: u64 = 12345;
             for i in 0..5000 {
                 // a fixed pseudo-random jitter in [-0.3, 0.3] periods of 50 Hz
-                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 let j = ((x >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.6;
                 let t = (i as f64 + j) / 50.0;
                 if let Verdict::Send(_) = g.offer(t, t) {
@@ -1224,9 +1226,18 @@ mod tests {
             }
             let span = sent.last().unwrap() - sent[0];
             let hz = (sent.len() - 1) as f64 / span;
-            assert!((hz - expect).abs() < 0.02 * expect, "{rate} Hz: sent at {hz:.2} Hz");
-            let closest = sent.windows(2).map(|w| w[1] - w[0]).fold(f64::INFINITY, f64::min);
-            assert!(closest > 0.25 / rate, "{rate} Hz: two within {closest:.4} s");
+            assert!(
+                (hz - expect).abs() < 0.02 * expect,
+                "{rate} Hz: sent at {hz:.2} Hz"
+            );
+            let closest = sent
+                .windows(2)
+                .map(|w| w[1] - w[0])
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                closest > 0.25 / rate,
+                "{rate} Hz: two within {closest:.4} s"
+            );
         }
     }
 

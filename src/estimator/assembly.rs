@@ -308,7 +308,8 @@ counters! {
     NonPlanar = "non_planar",
     /// Consistency monitor: held back, the tension above the winch's normal range.
     HeldOverTension = "held_over_tension",
-    /// Consistency monitor: held back by the tension check (not used by the default checks).
+    /// Consistency monitor: held back, the tension and the plane checks fired together
+    /// (the tether is not a hanging chain).
     HeldTension = "held_tension",
     /// Consistency monitor: held back by the plane check (not used by the default checks).
     HeldPlane = "held_plane",

@@ -195,6 +195,18 @@ impl Monitor {
                 v.inflate_m2 += l.inflate_m2;
             }
         }
+        // The tension and the plane checks at once: the tether is neither the catenary
+        // its tension predicts nor in its vertical plane, i.e. not a hanging chain at all
+        // (whipping after slack, a snag). Measured on the SITL coupling with a vehicle
+        // that jolts the simulated TMS into an oscillation on 4.3 m of tether
+        // (tests/estimate_honesty.rs): most estimates beyond 3σ had both, with errors of
+        // 1–2.7 m that no inflation of either check covered (6.7 % beyond 3σ; held: 0.5 %).
+        if v.hold.is_none()
+            && v.reasons.contains(Check::Tension)
+            && v.reasons.contains(Check::Plane)
+        {
+            v.hold = Some(Check::Tension);
+        }
         if v.hold.is_none() {
             self.prev = Some((e.t_s, e.position_m, e.sensor_cov_m2));
         }
