@@ -15,37 +15,20 @@ mod common;
 
 use common::{encode, px4_heartbeat};
 use mavlink::dialects::common::*;
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tetherloc::cli::devices::SimI2c;
 use tetherloc::cli::run::{FormatArg, RunArgs};
 use tetherloc::config::Config;
 use tetherloc::daemon;
-use tetherloc::daemon::sources::I2cOpener;
 use tetherloc::estimator::assembly::Counter;
 use tetherloc::estimator::frames::{gimbal_from_tangent, tangent_from_angles, Gimbal};
 use tetherloc::estimator::pipeline::{DroneSide, Pipeline, Sample};
-use tetherloc::sensors::adc::I2cBus;
 use tetherloc::sensors::tms::{encode as tms_line, TmsFrame};
-use tetherloc::sim::devices::{counts_for, AdcInputs, SimAds1115};
+use tetherloc::sim::devices::{counts_for, AdcInputs};
 use tokio::net::UdpSocket;
-
-/// Simulated ADS1115s by I²C address.
-struct SimBus(HashMap<u8, AdcInputs>);
-
-impl I2cOpener for SimBus {
-    fn open(
-        &self,
-        _path: &std::path::Path,
-        address: u8,
-    ) -> std::io::Result<Box<dyn I2cBus + Send>> {
-        match self.0.get(&address) {
-            Some(i) => Ok(Box::new(SimAds1115::new(i.clone()))),
-            None => Err(std::io::Error::from_raw_os_error(libc::ENXIO)),
-        }
-    }
-}
 
 /// What the daemon prints, collected.
 #[derive(Clone, Default)]
@@ -145,7 +128,7 @@ async fn run_layout(layout: Layout) {
             None,
         ),
     };
-    let bus = SimBus(HashMap::from([(0x48, main), (0x49, second)]));
+    let bus = SimI2c(BTreeMap::from([(0x48, main), (0x49, second)]));
     let t = &cfg.daemon.tms.tether;
     let expected = Pipeline::new(cfg.pipeline)
         .estimate(&Sample {
