@@ -97,12 +97,16 @@ def parse_args():
                    help="extra argument for oracle_ev.py (repeatable, e.g. --oracle-arg=--sigma=0.05)")
     p.add_argument("--note", default="", help="one line for the table's note")
     p.add_argument("--list", action="store_true", help="list the flights and exit")
+    p.add_argument("--retable", metavar="OUT",
+                   help="fly nothing: read the flights of an earlier campaign's --out folder "
+                        "again (its campaign.json, the ULogs, the traces) and print its table "
+                        "with this version's columns")
     a = p.parse_args()
     if a.list:
         for f in FLIGHTS:
             print(f"{f[0]:20s} {f[1]:9s} size {f[2]:g} m, height {f[3]:g} m")
         sys.exit(0)
-    if not a.px4_build:
+    if not a.px4_build and not a.retable:
         p.error("give PX4's build folder: --px4-build DIR or PX4_BUILD_DIR")
     return a
 
@@ -248,7 +252,8 @@ def ulog_stats(rootfs):
     try:
         u = ULog(logs[-1], ["vehicle_land_detected", "estimator_aid_src_ev_pos",
                             "estimator_status_flags", "vehicle_visual_odometry",
-                            "estimator_aid_src_ev_hgt", "estimator_aid_src_rng_hgt"])
+                            "estimator_aid_src_ev_hgt", "estimator_aid_src_rng_hgt",
+                            "ekf2_timestamps"])
     except Exception as e:  # noqa: BLE001 - a broken log is reported, not fatal
         return {"error": str(e)}
     d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
@@ -284,19 +289,36 @@ def ulog_stats(rootfs):
         idx = [i for i, t in enumerate(x["timestamp"]) if in_air(t)]
         if idx:
             out["cs_ev_pos"] = sum(bool(x["cs_ev_pos"][i]) for i in idx) / len(idx)
+    # EV samples EKF2 took in: ekf2_timestamps is logged at EKF2's full rate and carries,
+    # on the update that consumed a new vehicle_visual_odometry sample, that sample's time
+    # relative to its own (0.1 ms units; 32767 = none). vehicle_visual_odometry itself is
+    # logged at most every 30 ms in SITL (SDLOG_PROFILE 131 includes the vision and avoidance
+    # set, which logs it with a 30 ms interval): its count in the log stops at 33.3 Hz.
+    ev_ts = []
+    if "ekf2_timestamps" in d:
+        x = d["ekf2_timestamps"]
+        ev_ts = sorted({int(t) + 100 * int(r) for t, r in
+                        zip(x["timestamp"], x["visual_odometry_timestamp_rel"]) if r != 32767})
     if "vehicle_visual_odometry" in d:
         ts = d["vehicle_visual_odometry"]["timestamp"]
         if len(ts) > 1:
-            out["vio_hz"] = (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e6)
-            gaps = [(b - a) / 1e6 for a, b in zip(ts[:-1], ts[1:])]
-            out["vio_max_gap_s"] = max(gaps)
-            if air:
-                # estimates PX4 received in each second from 5 s before to 20 s after
-                # the take-off (issue 16: at least 25 Hz throughout the take-off)
-                up = air[0][0]
-                counts = [sum(1 for t in ts if up + k * 1e6 <= t < up + (k + 1) * 1e6)
-                          for k in range(-5, 20)]
-                out["vio_takeoff_min_per_s"] = min(counts)
+            out["vio_logged_hz"] = (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e6)
+    if len(ev_ts) > 1:
+        ts = ev_ts
+        out["ev_source"] = "ekf2_timestamps"
+        out["vio_hz"] = (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e6)
+        gaps = [(b - a) / 1e6 for a, b in zip(ts[:-1], ts[1:])]
+        out["vio_max_gap_s"] = max(gaps)
+        if air:
+            # estimates EKF2 took in each second from 5 s before to 20 s after the
+            # take-off (issue 16: at least 25 Hz throughout the take-off)
+            up = air[0][0]
+            counts = [sum(1 for t in ts if up + k * 1e6 <= t < up + (k + 1) * 1e6)
+                      for k in range(-5, 20)]
+            out["vio_takeoff_min_per_s"] = min(counts)
+            inair = [b - a for a, b in zip(ts[:-1], ts[1:]) if in_air(a)]
+            if inair:
+                out["ev_max_gap_air_s"] = max(inair) / 1e6
     return out
 
 
@@ -481,12 +503,14 @@ def git_state():
     return commit, bool(dirty)
 
 
-def table(args, recs, t0, state):
-    commit, dirty = state
-    lines = [f"Measured {t0:%Y-%m-%d} · commit `{commit}` (at the start){' with uncommitted changes' if dirty else ''}"
+def table(args, recs, t0, state, head=None):
+    if head is None:
+        commit, dirty = state
+        head = (f"Measured {t0:%Y-%m-%d} · commit `{commit}` (at the start){' with uncommitted changes' if dirty else ''}"
              f" · {machine()} · PX4 SIH in lockstep, fresh parameters per flight"
              f" (`{os.path.relpath(os.path.abspath(args.params), REPO)}`) · "
-             f"command: `{command_line()}`", ""]
+             f"command: `{command_line()}`")
+    lines = [head, ""]
     if args.note:
         lines += [args.note, ""]
     lines += ["| # | flight | laps | load avg (1 min) | result | landed | EKF2 vs truth | "
@@ -516,7 +540,8 @@ def table(args, recs, t0, state):
             f"{cm(sh.get('ekf_vs_truth_m'))} | {cm(sh.get('truth_vs_setpoint_m'))} | "
             f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))} / {pct(tr.get('in_95'))} | "
             f"{ev} | {pct(ul.get('rng_hgt_fused', 0.0 if ul.get('ev_pos_samples') else None))} | "
-            f"{'–' if rate is None else f'{rate:.1f} Hz'} | "
+            f"{'–' if rate is None else f'{rate:.1f} Hz'}"
+            f"{'' if ul.get('ev_max_gap_air_s') is None else ', gap %.2f s' % ul['ev_max_gap_air_s']} | "
             f"{'–' if tko is None else f'≥ {tko} / s'} | "
             f"{'–' if clock is None or clock != clock else f'{clock:.2f}'} | "
             f"{'–' if fl.get('held_s') is None else '%.0f s' % fl['held_s']} |")
@@ -527,15 +552,42 @@ def table(args, recs, t0, state):
               "airborne (its trace), beyond 3σ = Mahalanobis distance with its covariance > 3 "
               "(2.9 % expected for a Gaussian), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "
-              "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: vehicle_visual_odometry in PX4's ULog; EV in take-off: the fewest of them "
+              "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: the EV samples EKF2 took in (ekf2_timestamps in PX4's ULog; the logged "
+              "vehicle_visual_odometry topic stops at 33.3 Hz, the SITL logger's 30 ms interval); EV in take-off: the fewest of them "
               "in any second from 5 s before to 20 s after the take-off. PX4 clock: "
               "PX4 time / wall time. Path held: time fly.py held the setpoint while EKF2 lagged "
               "more than 0.3 m."]
     return "\n".join(lines) + "\n"
 
 
+def retable(args):
+    """The table of an earlier campaign, its logs read again by this version."""
+    out = os.path.abspath(args.retable)
+    try:
+        with open(os.path.join(out, "campaign.json")) as f:
+            recs = json.load(f)
+        with open(os.path.join(out, "campaign.md")) as f:
+            head = f.readline().rstrip("\n")
+    except (OSError, ValueError) as e:
+        sys.exit(f"--retable {out}: not a campaign's output folder ({e})")
+    for r in recs:
+        r["trace"] = trace_stats(os.path.join(r["dir"], "trace.jsonl"))
+        r["ulog"] = ulog_stats(os.path.join(r["dir"], "rootfs"))
+    commit, dirty = git_state()
+    md = table(args, recs, None, None, head=head + f" · logs read again with `campaign.py "
+               f"--retable` at commit `{commit}`{' with uncommitted changes' if dirty else ''}")
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(md)
+    else:
+        sys.stdout.write(md)
+
+
 def main():
     args = parse_args()
+    if args.retable:
+        retable(args)
+        return
     flights = select(args)
     for p, what in ((os.path.join(args.px4_build, "bin", "px4"), "PX4 binary"),
                     (args.tetherloc, "tetherloc binary"), (args.params, "parameter file")):

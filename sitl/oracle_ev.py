@@ -55,6 +55,10 @@ def parse_args():
                    metavar=("N", "E", "D"), help="local NED of the first true state, m")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise (0)")
     p.add_argument("--trace", help="write every estimate as one JSON line to FILE")
+    p.add_argument("--velocity-sigma", type=float, default=0.0,
+                   help="also send the true velocity plus white noise of this std-dev per "
+                        "axis (m/s), as ODOMETRY instead of VISION_POSITION_ESTIMATE; EKF2 "
+                        "fuses it with EKF2_EV_CTRL bit 2 (default 0: position only)")
     return p.parse_args()
 
 
@@ -69,8 +73,8 @@ def rotate(q, v):
 
 def main():
     args = parse_args()
-    if not (args.rate > 0 and args.sigma > 0 and args.delay >= 0):
-        sys.exit("--rate and --sigma must be > 0, --delay >= 0")
+    if not (args.rate > 0 and args.sigma > 0 and args.delay >= 0 and args.velocity_sigma >= 0):
+        sys.exit("--rate and --sigma must be > 0, --delay and --velocity-sigma >= 0")
     rng = random.Random(args.seed)
     mav = mavutil.mavlink_connection(args.px4, source_system=1,
                                      source_component=m.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
@@ -98,9 +102,18 @@ def main():
                                    0, 0, m.MAV_STATE_ACTIVE)
             last_hb = now
         while pending and pending[0][0] <= now:
-            _, (n, e, dn), line = pending.popleft()
-            mav.mav.vision_position_estimate_send(0, n, e, dn, float("nan"), float("nan"),
-                                                  float("nan"), cov, 0)
+            _, (n, e, dn, vel), line = pending.popleft()
+            if args.velocity_sigma > 0:
+                vcov = [float("nan")] * 21
+                vcov[0] = vcov[6] = vcov[11] = args.velocity_sigma ** 2
+                for k in (1, 2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 14):
+                    vcov[k] = 0.0
+                mav.mav.odometry_send(0, m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_LOCAL_NED, n, e, dn,
+                                      [float("nan")] * 4, *vel, float("nan"), float("nan"),
+                                      float("nan"), cov, vcov, 0, m.MAV_ESTIMATOR_TYPE_VISION, 0)
+            else:
+                mav.mav.vision_position_estimate_send(0, n, e, dn, float("nan"), float("nan"),
+                                                      float("nan"), cov, 0)
             sent += 1
             if trace:
                 trace.write(line + "\n")
@@ -129,10 +142,13 @@ def main():
                 continue
             next_due = max(next_due + 1.0 / args.rate, now - 0.5 / args.rate)
             est = tuple(truth[k] + rng.gauss(0.0, args.sigma) for k in range(3))
+            # HIL_STATE_QUATERNION's ground speed (cm/s, NED) of the centre of gravity
+            vel = tuple(v / 100.0 + rng.gauss(0.0, args.velocity_sigma)
+                        for v in (msg.vx, msg.vy, msg.vz))
             line = json.dumps({"t_s": now, "ned_m": est, "truth_ned_m": truth,
                                "cov_ned_m2": [[var if r == c else 0.0 for c in range(3)]
                                               for r in range(3)], "status": "oracle"})
-            pending.append((now + args.delay, est, line))
+            pending.append((now + args.delay, (*est, vel), line))
     if trace:
         trace.close()
     print(f"oracle EV: {sent} estimates sent", flush=True)

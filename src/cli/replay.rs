@@ -133,6 +133,7 @@ fn daemon_line(row: &LogRow, e: &Estimate, frame: &BaseFrame, gp: GpUse, json: b
         estimate: *e,
         truth_ned_m: row.gt_m.map(|g| frame.point_to_ned(&Vector3::from(g))),
         gp,
+        velocity: None,
     };
     if json {
         format_json(&o)

@@ -95,6 +95,9 @@ pub struct RawMavlink {
     pub component_id: u8,
     /// `vision_position_estimate` or `odometry`.
     pub message: String,
+    /// Send the tether's velocity too (ODOMETRY only; PX4 fuses it with `EKF2_EV_CTRL`
+    /// bit 2).
+    pub velocity: bool,
     /// ATTITUDE_QUATERNION rate requested from PX4 (Hz); 0 = do not request.
     pub attitude_rate_hz: f64,
     /// File holding the 32-byte MAVLink 2 signing key (64 hex digits); empty = no signing.
@@ -117,6 +120,7 @@ impl Default for RawMavlink {
             system_id: 1,
             component_id: 197,
             message: "vision_position_estimate".into(),
+            velocity: false,
             attitude_rate_hz: 50.0,
             signing_key_file: String::new(),
             signing_link_id: 0,
@@ -312,6 +316,8 @@ pub struct MavlinkConfig {
     pub component_id: u8,
     /// Message kind.
     pub message: OutputMessage,
+    /// Whether ODOMETRY carries the tether's velocity (`estimator::velocity`).
+    pub velocity: bool,
     /// Requested ATTITUDE_QUATERNION rate (Hz), 0 = none.
     pub attitude_rate_hz: f64,
     /// Signing key and link id.
@@ -579,6 +585,12 @@ impl DaemonConfig {
                 ))
             }
         };
+        if m.velocity && message != OutputMessage::Odometry {
+            return Err(v.invalid(
+                "mavlink.velocity",
+                "needs message = \"odometry\": VISION_POSITION_ESTIMATE has no velocity",
+            ));
+        }
         let signing = if m.signing_key_file.is_empty() {
             None
         } else {
@@ -798,6 +810,7 @@ impl DaemonConfig {
                 system_id: m.system_id,
                 component_id: m.component_id,
                 message,
+                velocity: m.velocity,
                 attitude_rate_hz: v.range(
                     "mavlink.attitude_rate_hz",
                     m.attitude_rate_hz,
@@ -880,6 +893,22 @@ mod tests {
         let cfg =
             Config::parse(include_str!("../../config.toml"), Path::new("config.toml")).unwrap();
         assert_eq!(cfg.daemon, Config::default().daemon);
+    }
+
+    #[test]
+    fn the_velocity_goes_only_with_odometry() {
+        let e = err("[mavlink]\nvelocity = true\n");
+        assert!(
+            e.contains("key `mavlink.velocity`") && e.contains("odometry"),
+            "{e}"
+        );
+        let c = Config::parse(
+            "[mavlink]\nmessage = \"odometry\"\nvelocity = true\n",
+            Path::new("v.toml"),
+        )
+        .unwrap();
+        assert!(c.daemon.mavlink.velocity);
+        assert!(!Config::default().daemon.mavlink.velocity);
     }
 
     #[test]

@@ -20,6 +20,7 @@ use crate::estimator::checks::{MonitorParams, PlausibilityParams};
 use crate::estimator::frames::{BaseAttitude, BaseFrame};
 use crate::estimator::fused::{Fusion, Solver};
 use crate::estimator::pipeline::{HealthLimits, PipelineParams};
+use crate::estimator::velocity::VelocityParams;
 use nalgebra::Vector3;
 use serde::Deserialize;
 use std::f64::consts::FRAC_PI_2;
@@ -94,6 +95,10 @@ pub struct RawEstimator {
     pub max_speed_mps: f64,
     /// How long a fired check keeps its effect (s).
     pub monitor_latch_s: f64,
+    /// Longest tension-and-plane hold before estimates go out with the whip envelope (s).
+    pub monitor_max_hold_s: f64,
+    /// Std-dev of the whip envelope per metre of free tether (m/m).
+    pub monitor_whip_sigma_per_m: f64,
     /// Weight of the drone-side azimuth's fast offset in the chord azimuth (0..1).
     pub azimuth_blend: f64,
     /// High-pass time constant of that offset (s).
@@ -113,6 +118,8 @@ pub struct RawEstimator {
     pub max_sigma_m: f64,
     /// Largest drone acceleration (m/s²), jump gate.
     pub max_accel_mps2: f64,
+    /// Std-dev of the drone's acceleration in the velocity filter (m/s², white noise).
+    pub velocity_accel_sigma_mps2: f64,
 }
 
 impl Default for RawEstimator {
@@ -134,6 +141,8 @@ impl Default for RawEstimator {
             plane_gate: m.plane_gate,
             max_speed_mps: m.max_speed_mps,
             monitor_latch_s: m.latch_s,
+            monitor_max_hold_s: m.max_hold_s,
+            monitor_whip_sigma_per_m: m.whip_sigma_per_m,
             azimuth_blend: AzimuthParams::default().weight,
             azimuth_blend_tau_s: AzimuthParams::default().tau_s,
             solver: Fusion::default().solver.as_str().to_string(),
@@ -143,6 +152,7 @@ impl Default for RawEstimator {
             beta_o_range_rad: [g.beta_o_range_rad.0, g.beta_o_range_rad.1],
             max_sigma_m: g.max_sigma_m,
             max_accel_mps2: g.max_accel_mps2,
+            velocity_accel_sigma_mps2: VelocityParams::default().accel_sigma_mps2,
         }
     }
 }
@@ -326,6 +336,17 @@ impl Config {
             plane_gate: v.positive_max("estimator.plane_gate", e.plane_gate, 1.0)?,
             max_speed_mps: v.positive_max("estimator.max_speed_mps", e.max_speed_mps, 100.0)?,
             latch_s: v.range("estimator.monitor_latch_s", e.monitor_latch_s, 0.0, 60.0)?,
+            max_hold_s: v.range(
+                "estimator.monitor_max_hold_s",
+                e.monitor_max_hold_s,
+                0.0,
+                60.0,
+            )?,
+            whip_sigma_per_m: v.positive_max(
+                "estimator.monitor_whip_sigma_per_m",
+                e.monitor_whip_sigma_per_m,
+                10.0,
+            )?,
         };
         let azimuth = AzimuthParams {
             weight: v.range("estimator.azimuth_blend", e.azimuth_blend, 0.0, 1.0)?,
@@ -431,6 +452,14 @@ impl Config {
                     5.0,
                 )?,
                 plausibility,
+                velocity: VelocityParams {
+                    accel_sigma_mps2: v.positive_max(
+                        "estimator.velocity_accel_sigma_mps2",
+                        e.velocity_accel_sigma_mps2,
+                        100.0,
+                    )?,
+                    ..VelocityParams::default()
+                },
             },
             daemon,
             sim,

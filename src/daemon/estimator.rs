@@ -11,6 +11,7 @@ use crate::estimator::assembly::{Assembled, Assembler, Counter, Counters, RateLi
 use crate::estimator::consistency::Monitor;
 use crate::estimator::fused::Outcome;
 use crate::estimator::pipeline::Pipeline;
+use crate::estimator::velocity::VelocityFilter;
 use crate::flightlog::LogRow;
 use crate::gp::load::GpUse;
 use crate::sensors::mocap::LiveTruth;
@@ -46,6 +47,9 @@ pub struct EstimatorParams {
     /// `[mocap] source`: the newest mocap pose is the truth of each sample (recorded in
     /// the `gt_*` columns, compared in the output) instead of the source's.
     pub mocap: Option<LiveTruth>,
+    /// `[mavlink] velocity`: the velocity filter every estimate goes through, in sample
+    /// order (its velocity rides with the estimate to the sinks).
+    pub velocity: Option<VelocityFilter>,
 }
 
 /// What the log says when a reading made no estimate (and the reason is passed on).
@@ -70,6 +74,7 @@ pub async fn estimator(
         rejections,
         mut record,
         mut mocap,
+        mut velocity,
     } = p;
     let mut monitor = Monitor::new(pipe.params.monitor);
     let mut counters = Counters::default();
@@ -206,10 +211,21 @@ pub async fn estimator(
                     );
                 }
                 let truth_ned_m = truth.map(|g| pipe.params.frame.point_to_ned(&Vector3::from(g)));
+                let velocity = velocity.as_mut().and_then(|f| {
+                    let sensor = pipe.params.frame.covariance_to_ned(&estimate.sensor_cov_m2);
+                    f.update(
+                        estimate.t_s,
+                        &estimate.position_ned_m,
+                        &estimate.covariance_ned_m2,
+                        &sensor,
+                        !estimate.checks.is_empty(),
+                    )
+                });
                 let o = Output {
                     estimate,
                     truth_ned_m,
                     gp,
+                    velocity,
                 };
                 if !delivery.deliver(&out, o).await {
                     counters.bump(Counter::OutputQueueFull);

@@ -165,25 +165,40 @@ pub fn quality(out: &Output) -> i8 {
     q.round() as i8
 }
 
-/// ODOMETRY (LOCAL_NED, estimator type VISION, no orientation or velocity).
+/// ODOMETRY (LOCAL_NED, estimator type VISION, no orientation): with the tether's
+/// velocity in local NED (`child_frame_id` LOCAL_NED, as PX4's receiver reads it) when the
+/// estimate carries one, otherwise none (NaN, `child_frame_id` BODY_FRD).
 pub fn odometry(out: &Output, reset_counter: u8) -> MavMessage {
     let p = out.estimate.position_ned_m;
+    let (v, velocity_covariance, child_frame_id) = match out.velocity {
+        // The velocity block of the 6×6 (vx, vy, vz, rates) has the pose block's layout.
+        Some(v) => (
+            v.ned_mps.map(|x| x as f32),
+            covariance_upper_triangle(&v.cov_ned_m2s2),
+            MavFrame::MAV_FRAME_LOCAL_NED,
+        ),
+        None => (
+            nalgebra::Vector3::repeat(f32::NAN),
+            [f32::NAN; 21],
+            MavFrame::MAV_FRAME_BODY_FRD,
+        ),
+    };
     MavMessage::ODOMETRY(ODOMETRY_DATA {
         time_usec: usec(out.estimate.t_s),
         x: p.x as f32,
         y: p.y as f32,
         z: p.z as f32,
         q: [f32::NAN; 4],
-        vx: f32::NAN,
-        vy: f32::NAN,
-        vz: f32::NAN,
+        vx: v.x,
+        vy: v.y,
+        vz: v.z,
         rollspeed: f32::NAN,
         pitchspeed: f32::NAN,
         yawspeed: f32::NAN,
         pose_covariance: covariance_upper_triangle(&out.estimate.covariance_ned_m2),
-        velocity_covariance: [f32::NAN; 21],
+        velocity_covariance,
         frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
-        child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+        child_frame_id,
         reset_counter,
         estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
         quality: quality(out),
@@ -1271,6 +1286,7 @@ mod tests {
             estimate,
             truth_ned_m: None,
             gp: crate::gp::load::GpUse::Off,
+            velocity: None,
         }
     }
 
@@ -1299,7 +1315,35 @@ mod tests {
         );
         assert_eq!((m.x, m.pose_covariance[11]), (v.x, v.covariance[11]));
         assert!(m.q[0].is_nan() && m.vx.is_nan() && m.velocity_covariance[0].is_nan());
+        assert_eq!(m.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);
         assert!(quality(&o) == 100 || quality(&o) == 50);
+        // With the tether's velocity: in local NED, its covariance in the 6×6's layout.
+        let mut cov = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(0.01, 0.04, 0.09));
+        cov[(0, 1)] = 0.002;
+        cov[(1, 0)] = 0.002;
+        let with = Output {
+            velocity: Some(crate::estimator::velocity::Velocity {
+                ned_mps: nalgebra::Vector3::new(0.2, -0.1, 0.05),
+                cov_ned_m2s2: cov,
+            }),
+            ..o
+        };
+        let MavMessage::ODOMETRY(m) = odometry(&with, 4) else {
+            panic!()
+        };
+        assert_eq!((m.vx, m.vy, m.vz), (0.2, -0.1, 0.05));
+        assert_eq!(m.child_frame_id, MavFrame::MAV_FRAME_LOCAL_NED);
+        assert_eq!(
+            (
+                m.velocity_covariance[0],
+                m.velocity_covariance[1],
+                m.velocity_covariance[6]
+            ),
+            (0.01, 0.002, 0.04)
+        );
+        assert_eq!(m.velocity_covariance[11], 0.09);
+        assert!(m.velocity_covariance[3].is_nan() && m.velocity_covariance[20].is_nan());
+        assert_eq!((m.x, m.pose_covariance[11]), (v.x, v.covariance[11]));
     }
 
     #[test]

@@ -330,6 +330,7 @@ pub async fn start_with(
     let tee_task = tokio::spawn(sinks::tee(tee_rx, tee_tx, trace));
     let source = spawn_source(opened, i2c, clock, &in_tx, &sd_rx);
     let (rej_tx, rej_rx) = tokio::sync::watch::channel(None);
+    let pipe_velocity = pipe.params.velocity;
     let est = tokio::spawn(estimator::estimator(
         EstimatorParams {
             pipe,
@@ -355,6 +356,10 @@ pub async fn start_with(
             mocap: mocap_plan
                 .as_ref()
                 .map(|m| crate::sensors::mocap::LiveTruth::new(m.max_age_s)),
+            velocity: d
+                .mavlink
+                .velocity
+                .then(|| crate::estimator::velocity::VelocityFilter::new(pipe_velocity)),
         },
         in_rx,
         out_tx,

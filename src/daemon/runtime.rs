@@ -165,6 +165,9 @@ pub struct Output {
     pub truth_ned_m: Option<Vector3<f64>>,
     /// Whether the GP correction is part of this estimate.
     pub gp: GpUse,
+    /// The drone's velocity from the tether (`estimator::velocity`), when `[mavlink]
+    /// velocity` is on and the filter knows it well enough.
+    pub velocity: Option<crate::estimator::velocity::Velocity>,
 }
 
 /// Why the daemon could not start.

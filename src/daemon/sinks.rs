@@ -81,6 +81,11 @@ pub fn format_json(o: &Output) -> String {
         v["truth_ned_m"] = serde_json::json!([t.x, t.y, t.z]);
         v["err_m"] = serde_json::json!((p - t).norm());
     }
+    if let Some(vel) = o.velocity {
+        let (u, c) = (vel.ned_mps, vel.cov_ned_m2s2);
+        v["vel_ned_mps"] = serde_json::json!([u.x, u.y, u.z]);
+        v["vel_sd_mps"] = serde_json::json!([c[(0, 0)].sqrt(), c[(1, 1)].sqrt(), c[(2, 2)].sqrt()]);
+    }
     v.to_string()
 }
 
@@ -155,6 +160,7 @@ mod tests {
             estimate: Pipeline::new(params).estimate(&s).unwrap(),
             truth_ned_m: None,
             gp: GpUse::Off,
+            velocity: None,
         }
     }
 

@@ -111,6 +111,14 @@ pub struct MonitorParams {
     pub max_speed_mps: f64,
     /// How long a check's inflation (or hold) is kept after it last fired (s).
     pub latch_s: f64,
+    /// Longest the tension-and-plane hold lasts without a break (s): after it, the
+    /// estimates go out again with the whip envelope added instead of being held (an
+    /// autopilot without its position source for seconds leaves the flight: PX4 did).
+    pub max_hold_s: f64,
+    /// Std-dev of the whip envelope per metre of free tether (m/m): the isotropic
+    /// variance `(whip_sigma_per_m · L)²` an estimate carries once a hold has lasted
+    /// `max_hold_s`.
+    pub whip_sigma_per_m: f64,
 }
 
 impl Default for MonitorParams {
@@ -125,6 +133,8 @@ impl Default for MonitorParams {
             plane_gate: 0.1,
             max_speed_mps: 3.0,
             latch_s: 0.5,
+            max_hold_s: 0.5,
+            whip_sigma_per_m: 0.25,
         }
     }
 }

@@ -71,6 +71,9 @@ pub struct Monitor {
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
     latched: [Option<Latched>; 4],
+    /// Since when (s) the tension and the plane checks have held estimates back without
+    /// a break.
+    hold_since_s: Option<f64>,
     /// The chord azimuth's filter (`azimuth.rs`), run before the pipeline.
     blend: AzimuthBlend,
     /// The plausibility jump gate's track (`plausibility.rs`), run before the checks.
@@ -93,6 +96,7 @@ impl Monitor {
             params,
             prev: None,
             latched: [None; 4],
+            hold_since_s: None,
             blend: AzimuthBlend::default(),
             track: Track::new(),
         }
@@ -201,11 +205,28 @@ impl Monitor {
         // that jolts the simulated TMS into an oscillation on 4.3 m of tether
         // (tests/estimate_honesty.rs): most estimates beyond 3σ had both, with errors of
         // 1–2.7 m that no inflation of either check covered (6.7 % beyond 3σ; held: 0.5 %).
+        // Held for at most `max_hold_s` at a time: PX4 dead-reckoned through longer holds
+        // and left the flight (an 11–21 s hold in the SITL campaign's long-tether flights,
+        // sitl/README.md). After that the estimates go out again, each with the whip
+        // envelope, an isotropic std-dev of `whip_sigma_per_m` per metre of free tether
+        // that covers the 1–2.7 m errors on 4.3 m of tether the hold was made for.
         if v.hold.is_none()
             && v.reasons.contains(Check::Tension)
             && v.reasons.contains(Check::Plane)
         {
-            v.hold = Some(Check::Tension);
+            let since = match self.hold_since_s {
+                Some(t0) if t0 <= e.t_s => t0,
+                _ => e.t_s,
+            };
+            self.hold_since_s = Some(since);
+            if e.t_s - since < self.params.max_hold_s {
+                v.hold = Some(Check::Tension);
+            } else {
+                let sd = self.params.whip_sigma_per_m * s.length_m;
+                v.inflate_m2 += Matrix3::identity() * (sd * sd);
+            }
+        } else {
+            self.hold_since_s = None;
         }
         if v.hold.is_none() {
             self.prev = Some((e.t_s, e.position_m, e.sensor_cov_m2));
@@ -347,6 +368,60 @@ mod tests {
         assert!(est.estimate(&s).unwrap().checks.contains(Check::Tension));
         s.t_s = 1.1;
         assert!(est.estimate(&s).unwrap().checks.is_empty());
+    }
+
+    #[test]
+    fn a_tether_that_is_no_chain_is_held_for_at_most_max_hold_s_then_sent_wide() {
+        let pipe = Pipeline::new(PipelineParams::default());
+        let pp = pipe.params;
+        let mut mon = Monitor::new(pp.monitor);
+        let good = consistent(0.0, 0.7, 3.0, 3.5);
+        let DroneSide::Elevation { beta_d_rad } = good.drone else {
+            unreachable!()
+        };
+        // βd 0.2 rad off the tension's angle and the tangent 0.3 out of the plane: both
+        // checks fire on every sample, 50 per second for 1.5 s.
+        let mut verdicts = Vec::new();
+        for k in 0..75 {
+            let mut s = good;
+            s.t_s = k as f64 * 0.02;
+            s.drone = DroneSide::Elevation {
+                beta_d_rad: beta_d_rad + 0.2,
+            };
+            let mut e = pipe.estimate(&s).unwrap();
+            e.out_of_plane = Some(0.3);
+            verdicts.push((s.t_s, mon.check(&s, &e, &pp)));
+        }
+        let sd = pp.monitor.whip_sigma_per_m * 3.0;
+        for (t, v) in &verdicts {
+            assert!(v.reasons.contains(Check::Tension) && v.reasons.contains(Check::Plane));
+            if *t < pp.monitor.max_hold_s - 1e-9 {
+                assert_eq!(v.hold, Some(Check::Tension), "t {t}");
+            } else {
+                assert_eq!(v.hold, None, "t {t}");
+                // The whip envelope on every axis, on top of the checks' own inflation.
+                for i in 0..3 {
+                    assert!(
+                        v.inflate_m2[(i, i)] >= sd * sd - 1e-12,
+                        "t {t}: {}",
+                        v.inflate_m2
+                    );
+                }
+            }
+        }
+        // A break (a sample on which they do not both fire, after the latches expired)
+        // gives the hold back its full length.
+        let mut s = good;
+        s.t_s = 2.5;
+        let e = pipe.estimate(&s).unwrap();
+        assert_eq!(mon.check(&s, &e, &pp).hold, None);
+        s.t_s = 2.52;
+        s.drone = DroneSide::Elevation {
+            beta_d_rad: beta_d_rad + 0.2,
+        };
+        let mut e = pipe.estimate(&s).unwrap();
+        e.out_of_plane = Some(0.3);
+        assert_eq!(mon.check(&s, &e, &pp).hold, Some(Check::Tension));
     }
 
     #[test]

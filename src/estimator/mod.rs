@@ -6,7 +6,8 @@
 //! [`consistency::Monitor`] that follows the pipeline in sample order and
 //! grows the covariance or holds an estimate back when the measurements say the model
 //! is failing ([`checks`] names its checks); before the pipeline it takes the chord's
-//! azimuth from both tether ends ([`azimuth`]).
+//! azimuth from both tether ends ([`azimuth`]); after it, the drone's velocity from the
+//! estimates' positions ([`velocity`]).
 
 pub mod assembly;
 pub mod azimuth;
@@ -17,3 +18,4 @@ pub mod frames;
 pub mod fused;
 pub mod pipeline;
 pub mod plausibility;
+pub mod velocity;

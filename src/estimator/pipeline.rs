@@ -227,6 +227,9 @@ pub struct PipelineParams {
     pub base_exit_height_m: f64,
     /// Physical plausibility limits (run by `consistency::Monitor` too).
     pub plausibility: PlausibilityParams,
+    /// The velocity filter's settings (`velocity.rs`; run by the daemon when it sends the
+    /// velocity, not here).
+    pub velocity: crate::estimator::velocity::VelocityParams,
 }
 
 impl PipelineParams {
