@@ -549,15 +549,34 @@ fn evaluate_compares_the_solvers_and_refuses_what_it_cannot_do() {
         (rc - 0.01).abs() < 1e-9 && (rf - rc).abs() < 1e-12,
         "{rc} {rf}"
     );
-    // A GP model corrects the closed form: the fused solver with a model is refused.
+    // A GP model corrects the estimator it was trained on: this one (written before
+    // models recorded theirs) the closed form's, so the fused solver refuses it, named
+    // (`--solver fused`) or by default, and `both` refuses any model.
     let model = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/gp16.model.json");
-    let o = run(&["evaluate", l, "--solver", "fused", "--model", model]);
+    for args in [
+        &["evaluate", l, "--solver", "fused", "--model", model][..],
+        &["evaluate", l, "--model", model][..],
+    ] {
+        let o = run(args);
+        assert!(!o.status.success(), "{args:?}");
+        assert!(
+            stderr(&o).contains(
+                "model trained on the residuals of the closed_form estimate, this run's estimator is fused"
+            ),
+            "{}",
+            stderr(&o)
+        );
+    }
+    let o = run(&["evaluate", l, "--solver", "both", "--model", model]);
     assert!(!o.status.success());
     assert!(
-        stderr(&o).contains("corrects the closed form"),
+        stderr(&o).contains("--solver both compares the estimators without a GP"),
         "{}",
         stderr(&o)
     );
+    let o = run(&["evaluate", l, "--solver", "closed_form", "--model", model]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("rmse_gp_m"), "{}", stdout(&o));
     // Figures per solver only; nothing is written when refused.
     let plots = dir.join("plots");
     let o = run(&[
@@ -662,4 +681,124 @@ fn bench_gp_portable_times_the_portable_path_and_names_it() {
     let out = stdout(&native);
     assert!(!out.contains("forced by --portable"), "{out}");
     assert!(out.contains("--portable times it alone"), "{out}");
+}
+
+/// `train` learns the residuals of the configured estimator (or `--solver`'s) and records
+/// it; a model is refused by a run of the other estimator: an error when named on the
+/// command line or with `fallback = "fail"`, a warning and catenary-only with `fallback =
+/// "catenary_only"`.
+#[test]
+fn train_records_its_base_estimator_and_a_run_of_another_refuses_it() {
+    let dir = scratch("base-estimator");
+    let p = |name: &str| dir.join(name).to_str().unwrap().to_string();
+    for (log, seed) in [("a.csv", "1"), ("b.csv", "2")] {
+        let o = run(&["sim", "--laps", "0.3", "--seed", seed, "-o", &p(log)]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let small = ["--inducing", "20", "--epochs", "5", "--batch", "300"];
+    let cf_cfg = p("cf.toml");
+    std::fs::write(&cf_cfg, "[estimator]\nsolver = \"closed_form\"\n").unwrap();
+    // By the configuration (default: fused), and by --solver over it.
+    for (pre, extra, model, base) in [
+        (&[][..], &[][..], "fused.json", "fused"),
+        (
+            &["--config", cf_cfg.as_str()][..],
+            &[][..],
+            "cf.json",
+            "closed_form",
+        ),
+        (
+            &["--config", cf_cfg.as_str()][..],
+            &["--solver", "fused"][..],
+            "f2.json",
+            "fused",
+        ),
+    ] {
+        let mut args: Vec<&str> = pre.to_vec();
+        let (a, b, m) = (p("a.csv"), p("b.csv"), p(model));
+        args.extend(["train", a.as_str(), b.as_str(), "-o", m.as_str()]);
+        args.extend(small);
+        args.extend(extra);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(
+            stdout(&o).contains(&format!("of the {base} estimate's residuals")),
+            "{}",
+            stdout(&o)
+        );
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(model)).unwrap()).unwrap();
+        assert_eq!(v["base_estimator"], base, "{model}");
+        assert_eq!(v["version"], 4);
+    }
+    let (a, fused, cf) = (p("a.csv"), p("fused.json"), p("cf.json"));
+    // Each model with its own estimator: corrected columns.
+    for args in [
+        &["evaluate", a.as_str(), "--model", fused.as_str()][..],
+        &[
+            "evaluate",
+            a.as_str(),
+            "--solver",
+            "closed_form",
+            "--model",
+            cf.as_str(),
+        ][..],
+    ] {
+        let o = run(args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        assert!(stdout(&o).contains("rmse_gp_m"), "{}", stdout(&o));
+    }
+    // Named on the command line for the other estimator: an error, for replay too.
+    let mismatch =
+        "model trained on the residuals of the closed_form estimate, this run's estimator is fused";
+    let out = p("r.csv");
+    for args in [
+        &["evaluate", a.as_str(), "--model", cf.as_str()][..],
+        &[
+            "replay",
+            a.as_str(),
+            "--model",
+            cf.as_str(),
+            "-o",
+            out.as_str(),
+        ][..],
+        &[
+            "evaluate",
+            a.as_str(),
+            "--solver",
+            "closed_form",
+            "--model",
+            fused.as_str(),
+        ][..],
+    ] {
+        let o = run(args);
+        assert!(!o.status.success(), "{args:?}");
+        let e = stderr(&o);
+        assert!(
+            e.contains(mismatch)
+                || e.contains("of the fused estimate, this run's estimator is closed_form"),
+            "{args:?}: {e}"
+        );
+        assert_eq!(e.lines().count(), 1, "{e}");
+    }
+    // Named in [gp] model: as `fallback` says.
+    let lazy = p("lazy.toml");
+    std::fs::write(&lazy, format!("[gp]\nmodel = {cf:?}\n")).unwrap();
+    let o = run(&["--config", lazy.as_str(), "evaluate", a.as_str()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("rmse_gp_m"), "{}", stdout(&o));
+    assert!(
+        stderr(&o).contains("GP model refused") && stderr(&o).contains(mismatch),
+        "{}",
+        stderr(&o)
+    );
+    let strict = p("strict.toml");
+    std::fs::write(
+        &strict,
+        format!("[gp]\nmodel = {cf:?}\nfallback = \"fail\"\n"),
+    )
+    .unwrap();
+    let o = run(&["--config", strict.as_str(), "evaluate", a.as_str()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains(mismatch), "{}", stderr(&o));
 }

@@ -76,8 +76,10 @@ fn replay(case: &str, log: &Path, model: Option<&Path>) -> String {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("golden-{case}.csv"));
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_tetherloc"));
     cmd.arg("replay").arg(log).arg("-o").arg(&out);
-    // The closed-form cases name their solver; `fused` is the built-in default.
-    if case != "fused" && model.is_none() {
+    // The closed-form cases name their solver (the GP case too: its model was trained on
+    // the closed form's residuals, and a run of another estimator refuses it); `fused` is
+    // the built-in default.
+    if case != "fused" {
         cmd.arg("--solver").arg("closed_form");
     }
     if let Some(m) = model {

@@ -124,6 +124,65 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
 }
 
 #[test]
+fn model_of_another_base_estimator_is_refused_with_a_typed_error() {
+    use tetherloc::estimator::fused::Solver;
+    use tetherloc::gp::load::{pipeline_and_use, GpLoadError, GpUse};
+    // A model of the closed form's residuals: as written before version 4 (no
+    // `base_estimator`), and one that records it.
+    let mut f = gp::synthetic_model(3, 1, KernelKind::Se);
+    f.base_estimator = None;
+    let old = tmp("old-closed-form.json");
+    std::fs::write(&old, serde_json::to_string(&f).unwrap()).unwrap();
+    f.base_estimator = Some(Solver::ClosedForm);
+    let cf = tmp("closed-form.json");
+    std::fs::write(&cf, serde_json::to_string(&f).unwrap()).unwrap();
+    let cfg = |text: &str| Config::parse(text, Path::new("cfg.toml")).unwrap();
+    let closed = "[estimator]\nsolver = \"closed_form\"\n";
+    for path in [&old, &cf] {
+        // Its own estimator: used, and the pipeline keeps the configured estimator.
+        let (pipe, used) = pipeline_and_use(&cfg(closed), Some(path), None).unwrap();
+        assert_eq!(used, GpUse::On);
+        assert_eq!(pipe.params.fusion.solver, Solver::ClosedForm);
+        // The fused estimator (the default) named on the command line: a typed error.
+        match pipeline_and_use(&Config::default(), Some(path), None) {
+            Err(GpLoadError::Model(gp::GpError::BaseEstimator { model, run, .. })) => {
+                assert_eq!((model, run), (Solver::ClosedForm, Solver::Fused));
+            }
+            Err(e) => panic!("{e}"),
+            Ok((_, used)) => panic!("not refused: {used:?}"),
+        }
+        // Named in [gp] model: as `fallback` says.
+        let named = format!("[gp]\nmodel = {:?}\n", path.display().to_string());
+        let (pipe, used) = pipeline_and_use(&cfg(&named), None, None).unwrap();
+        assert_eq!(used, GpUse::Refused);
+        assert!(pipe.corrector.is_none());
+        assert_eq!(pipe.params.fusion.solver, Solver::Fused);
+        let e = pipeline_error(&cfg(&format!("{named}fallback = \"fail\"\n")), None, None);
+        assert!(
+            e.contains("model trained on the residuals of the closed_form estimate, this run's estimator is fused"),
+            "{e}"
+        );
+    }
+    // A fused model on the fused estimator: used, estimator unchanged.
+    f.base_estimator = Some(Solver::Fused);
+    let fused = tmp("fused.json");
+    std::fs::write(&fused, serde_json::to_string(&f).unwrap()).unwrap();
+    let (pipe, used) = pipeline_and_use(&Config::default(), Some(&fused), None).unwrap();
+    assert_eq!(
+        (used, pipe.params.fusion.solver),
+        (GpUse::On, Solver::Fused)
+    );
+    assert!(matches!(
+        pipeline_and_use(&cfg(closed), Some(&fused), None),
+        Err(GpLoadError::Model(gp::GpError::BaseEstimator {
+            model: Solver::Fused,
+            run: Solver::ClosedForm,
+            ..
+        }))
+    ));
+}
+
+#[test]
 fn model_of_another_gravity_is_refused_with_the_configured_fallback() {
     let path = tmp("earth.json");
     std::fs::write(

@@ -41,7 +41,8 @@ pub struct EvaluateArgs {
     #[arg(long, value_name = "FILE")]
     pub markdown: Option<PathBuf>,
     /// Estimator (overrides `[estimator] solver`): `closed_form`, `fused`, or `both`
-    /// (each in turn over the same logs, then the pooled RMSE and coverage side by side).
+    /// (each in turn over the same logs, then the pooled RMSE and coverage side by side;
+    /// not with a GP model, which corrects the one estimator it was trained on).
     #[arg(long, value_parser = ["closed_form", "fused", "both"])]
     pub solver: Option<String>,
 }
@@ -158,23 +159,27 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
     if args.json && args.markdown.as_ref().is_some_and(|p| p.as_os_str() == "-") {
         anyhow::bail!("--json and --markdown - both want standard output: give --markdown a file");
     }
-    let mut pipe = pipeline_with_model(cfg, args.model.as_deref(), args.gravity)?;
     let solvers = match args.solver.as_deref() {
         None => vec![],
         Some("both") => vec![Solver::ClosedForm, Solver::Fused],
         Some(name) => vec![Solver::parse(name).context("unknown --solver")?],
     };
-    if pipe.corrector.is_some() && solvers.contains(&Solver::Fused) {
-        anyhow::bail!(
-            "a GP model corrects the closed form it was trained on: --solver fused needs no model"
-        );
+    let both = "--solver both compares the estimators without a GP: a model corrects the one estimator it was trained on (give --solver closed_form or fused with --model)";
+    if solvers.len() > 1 && args.model.is_some() {
+        anyhow::bail!("{both}");
     }
-    if args.solver.is_none() {
+    // `--solver` is the configured estimator of this run: the model must have been
+    // trained on it (`gp::load` refuses it otherwise).
+    let mut run_cfg = cfg.clone();
+    if let [solver] = solvers[..] {
+        run_cfg.pipeline.fusion.solver = solver;
+    }
+    let mut pipe = pipeline_with_model(&run_cfg, args.model.as_deref(), args.gravity)?;
+    if solvers.len() <= 1 {
         return evaluate(args, &pipe, out).map(|_| ());
     }
-    if solvers.len() == 1 {
-        pipe.params.fusion.solver = solvers[0];
-        return evaluate(args, &pipe, out).map(|_| ());
+    if pipe.corrector.is_some() {
+        anyhow::bail!("{both}");
     }
     if args.markdown.is_some() || args.plot.is_some() {
         anyhow::bail!("--solver both compares in text or JSON: run --markdown/--plot per solver");

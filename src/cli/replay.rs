@@ -33,8 +33,8 @@ pub struct ReplayArgs {
     /// trained at another gravity is refused (catenary-only).
     #[arg(long)]
     pub gravity: Option<f64>,
-    /// Estimator (overrides `[estimator] solver`); a GP model always corrects the closed
-    /// form.
+    /// Estimator (overrides `[estimator] solver`); a GP model must have been trained on
+    /// it (`base_estimator` in the model file).
     #[arg(long, value_parser = ["closed_form", "fused"])]
     pub solver: Option<String>,
     /// `csv`: one base-frame row per sample; `text`, `json`: the daemon's dry-run line
@@ -180,16 +180,13 @@ fn stream_replay(
 
 /// Runs `tetherloc replay`: the pipeline with the model of `--model` or `[gp] model`.
 pub fn run(args: &ReplayArgs, cfg: &Config, stdout: &mut dyn Write) -> Result<()> {
-    let (mut pipe, gp) = pipeline_and_use(cfg, args.model.as_deref(), args.gravity)?;
+    // `--solver` is the configured estimator of this run: a model must have been trained
+    // on it (`gp::load` refuses it otherwise).
+    let mut run_cfg = cfg.clone();
     if let Some(name) = &args.solver {
-        let solver = Solver::parse(name).context("unknown --solver")?;
-        if pipe.corrector.is_some() && solver == Solver::Fused {
-            anyhow::bail!(
-                "a GP model corrects the closed form it was trained on: --solver fused needs no model"
-            );
-        }
-        pipe.params.fusion.solver = solver;
+        run_cfg.pipeline.fusion.solver = Solver::parse(name).context("unknown --solver")?;
     }
+    let (pipe, gp) = pipeline_and_use(&run_cfg, args.model.as_deref(), args.gravity)?;
     replay(args, &pipe, gp, stdout)
 }
 

@@ -3,6 +3,7 @@
 
 use crate::cli::progress::ProgressLine;
 use crate::config::Config;
+use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
@@ -67,6 +68,10 @@ pub struct TrainArgs {
     /// more is refused before training, naming the log where the cap was passed.
     #[arg(long, default_value_t = 2_000_000)]
     pub max_samples: usize,
+    /// Base estimator whose residuals the model learns (overrides `[estimator] solver`;
+    /// recorded in the model, which then corrects that estimator only).
+    #[arg(long, value_parser = ["closed_form", "fused"])]
+    pub solver: Option<String>,
 }
 
 /// UTC `YYYY-MM-DDTHH:MM:SSZ` of a Unix time (civil-from-days, no time-zone database).
@@ -155,10 +160,12 @@ impl Progress {
 
 /// Runs `train`.
 pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
-    // The residuals of the closed form: a model always corrects the closed form
-    // (`gp::load`), whatever `[estimator] solver` says.
+    // The residuals of the configured estimator (or `--solver`'s): the model records it
+    // and corrects that estimate only (`gp::load` refuses it for another).
     let mut params = cfg.pipeline;
-    params.fusion.solver = crate::estimator::fused::Solver::ClosedForm;
+    if let Some(name) = &args.solver {
+        params.fusion.solver = Solver::parse(name).context("unknown --solver")?;
+    }
     let pipe = Pipeline::new(params);
     let mut data = TrainData::default();
     let mut sources = Vec::new();
@@ -223,9 +230,10 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         .with_context(|| format!("cannot write {}", args.output.display()))?;
     writeln!(
         out,
-        "trained on {} samples ({} logs), {} inducing points, {} epochs on a {}-sample subsample in {:.1} s",
+        "trained on {} samples ({} logs) of the {} estimate's residuals, {} inducing points, {} epochs on a {}-sample subsample in {:.1} s",
         file.training.samples,
         args.logs.len(),
+        params.fusion.solver.as_str(),
         file.training.inducing,
         file.training.epochs,
         file.training.batch,

@@ -58,8 +58,11 @@ use crate::estimator::catenary::{
 };
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
 
-/// Which estimator turns a measurement into a position (`[estimator] solver`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which estimator turns a measurement into a position (`[estimator] solver`). A GP model
+/// records the one whose residuals it learnt (`base_estimator` in the model file, the
+/// same names).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Solver {
     /// The paper's closed form from `(βo, βd, L)` ([`catenary::solve`]).
     ClosedForm,

@@ -285,7 +285,8 @@ pub struct Pipeline {
     pub params: PipelineParams,
     /// Residual corrector (GP), if configured. It corrects whatever `params.fusion.solver`
     /// gives, so it must have been trained on that solver's residuals: `tetherloc train`
-    /// and `gp::load` use the closed form.
+    /// records the configured solver in the model, and `gp::load` refuses a model of
+    /// another one.
     pub corrector: Option<Box<dyn ResidualCorrector>>,
 }
 

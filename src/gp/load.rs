@@ -1,13 +1,13 @@
 //! Where a model comes from a file and goes into the pipeline: [`load_model`] (the one
 //! read of a model file in `gp`), [`GpCorrector::load`], and the pipeline set-up that
 //! `evaluate`, `replay` and the daemon share ([`pipeline_and_use`]): the model named on
-//! the command line or in `[gp] model`, refused by gravity or on error as `[gp] fallback`
-//! says, with a warning when its no-harm calibration does not hold. Errors are typed
+//! the command line or in `[gp] model`, refused by gravity, by its base estimator or on
+//! error as `[gp] fallback` says, with a warning when its no-harm calibration does not
+//! hold. Errors are typed
 //! ([`GpLoadError`]); the callers add the key or the context.
 
 use crate::config::gp::Fallback;
 use crate::config::Config;
-use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::Pipeline;
 use crate::gp::corrector::GpCorrector;
 use crate::gp::model::{is_valid_gravity, GpError};
@@ -121,6 +121,11 @@ pub fn pipeline_with_model(
 ///
 /// A model trained at another gravity than `gravity_mps2` (`--gravity`, else `[gp]
 /// gravity_mps2`) is not broken but does not apply: it follows `fallback` in both cases.
+/// A model trained on the residuals of another estimator than `[estimator] solver`
+/// ([`GpError::BaseEstimator`]) does not apply either: named on the command line, or
+/// with `fallback = "fail"`, it is an error; named in `[gp] model` with `fallback =
+/// "catenary_only"`, the run goes on without it, with a warning. The pipeline's estimator
+/// is always the configured one: a model never switches it.
 /// A model without calibration (version 1), or calibrated with other gate thresholds
 /// than the configured ones, is used with a warning. A model with a learnt catenary
 /// model-error term replaces the configured one (`[estimator] model_error_m`,
@@ -156,6 +161,16 @@ pub fn pipeline_and_use(
         tracing::warn!("GP model refused, running catenary-only: {e}");
         return Ok((pipe, GpUse::Refused));
     }
+    // The correction is of the error of the estimate it was trained on.
+    if let Err(e) =
+        loaded.check_base_estimator(pipe.params.fusion.solver, &path.display().to_string())
+    {
+        if explicit || cfg.gp.fallback == Fallback::Fail {
+            return Err(e.into());
+        }
+        tracing::warn!("GP model refused, running catenary-only: {e}");
+        return Ok((pipe, GpUse::Refused));
+    }
     // The catenary-only covariance uses the model-error term learnt with the model (the
     // configured `[estimator]` values otherwise).
     if let Some(me) = loaded.model_error() {
@@ -182,9 +197,6 @@ pub fn pipeline_and_use(
         Some(_) => {}
     }
     pipe.corrector = Some(Box::new(GpCorrector::new(loaded, gate)));
-    // Models are trained on the closed form's residuals (`tetherloc train`), so the GP
-    // corrects the closed form, whatever `[estimator] solver` says (docs/estimator.md).
-    pipe.params.fusion.solver = Solver::ClosedForm;
     Ok((pipe, GpUse::On))
 }
 

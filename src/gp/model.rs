@@ -5,6 +5,7 @@
 //! The layout of a model and how it is used are in the `gp` module docs.
 
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::fused::Solver;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -20,9 +21,11 @@ pub const FORMAT: &str = "tetherloc-gp";
 /// The model-file version this build writes. Version 2 added the training gravity and
 /// the leave-one-flight-out calibration ([`CalibrationFile`]); version 3 the shrinkage per
 /// coverage region, the GP covariance scale and the learnt catenary model error (all
-/// optional, so version 2 files read as one region, scale 1, configured model error).
-/// Version 1 files still load (gravity taken as Earth's, no calibration: shrinkage 1).
-pub const VERSION: u32 = 3;
+/// optional, so version 2 files read as one region, scale 1, configured model error);
+/// version 4 the base estimator whose residuals the model learnt ([`ModelFile::base_estimator`];
+/// older files read as the closed form, the only one `train` used before). Version 1
+/// files still load (gravity taken as Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 4;
 /// The oldest model-file version this build reads.
 pub const MIN_VERSION: u32 = 1;
 /// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
@@ -97,6 +100,18 @@ pub enum GpError {
         model_mps2: f64,
         /// Gravity of this run (m/s²).
         run_mps2: f64,
+    },
+    /// The model was trained on the residuals of another estimator than the one this run
+    /// uses (`[estimator] solver`, `--solver`): its correction is of another estimate's
+    /// error, so it does not apply.
+    #[error("{name}: model trained on the residuals of the {model} estimate, this run's estimator is {run}; set [estimator] solver = \"{model}\" (or --solver {model}), or retrain with this estimator (`tetherloc train --solver {run}`)", model = model.as_str(), run = run.as_str())]
+    BaseEstimator {
+        /// File name.
+        name: String,
+        /// The estimator the model was trained on.
+        model: Solver,
+        /// The estimator of this run.
+        run: Solver,
     },
     /// The model's input dimension does not match the pipeline's.
     #[error("{name}: model has {found} inputs, tetherloc needs {expected} ({names})", names = INPUT_NAMES.join(", "))]
@@ -356,6 +371,11 @@ pub struct ModelFile {
     /// model ([`GpError::Gravity`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gravity_mps2: Option<f64>,
+    /// The estimator whose residuals the model learnt (`"closed_form"`, `"fused"`); it
+    /// corrects that estimate only (a run with another refuses it,
+    /// [`GpError::BaseEstimator`]). Written from version 4 on; absent: the closed form.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_estimator: Option<Solver>,
     /// Leave-one-flight-out calibration; required from version 2 on (version 1: absent,
     /// shrinkage 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -576,6 +596,8 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
             radii: vec![3.0],
         }),
         gravity_mps2: Some(EARTH_GRAVITY_MPS2),
+        // The default estimator, so a synthetic model applies with the default config.
+        base_estimator: Some(Solver::default()),
         calibration: Some(CalibrationFile {
             method: "none (synthetic model)".into(),
             gate: GateFile {

@@ -6,6 +6,7 @@
 //! [`Prediction`] into the applied fraction `λ = κ·λ_σ·λ_cov` and the correction (`gp`
 //! module docs). Pure: no clock, no files.
 
+use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::{Correction, ModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
@@ -333,6 +334,27 @@ impl GpModel {
         }
     }
 
+    /// The estimator whose residuals the model learnt (the closed form for a file before
+    /// version 4, which has none recorded).
+    pub fn base_estimator(&self) -> Solver {
+        self.file.base_estimator.unwrap_or(Solver::ClosedForm)
+    }
+
+    /// Refuses the model for a run whose estimator is not the one it was trained on: its
+    /// correction is of that estimate's error.
+    pub fn check_base_estimator(&self, run: Solver, name: &str) -> Result<(), GpError> {
+        let model = self.base_estimator();
+        if model == run {
+            Ok(())
+        } else {
+            Err(GpError::BaseEstimator {
+                name: name.to_string(),
+                model,
+                run,
+            })
+        }
+    }
+
     /// The calibrated shrinkage `κ` (`gp` module docs); 1 for an uncalibrated model.
     pub fn shrinkage(&self) -> f64 {
         self.shrinkage
@@ -619,6 +641,51 @@ mod tests {
     }
 
     #[test]
+    fn a_model_applies_to_the_estimator_it_was_trained_on_only() {
+        let f = random_model(3, 4, KernelKind::Se);
+        let json = serde_json::to_string(&f).unwrap();
+        assert!(json.contains(r#""base_estimator":"fused""#), "{json}");
+        let m = GpModel::from_json(&json, "m.json").unwrap();
+        assert_eq!(m.base_estimator(), Solver::Fused);
+        assert!(m.check_base_estimator(Solver::Fused, "m.json").is_ok());
+        let e = m
+            .check_base_estimator(Solver::ClosedForm, "m.json")
+            .unwrap_err();
+        assert!(matches!(
+            e,
+            GpError::BaseEstimator {
+                model: Solver::Fused,
+                run: Solver::ClosedForm,
+                ..
+            }
+        ));
+        let e = e.to_string();
+        assert!(
+            e.starts_with("m.json: model trained on the residuals of the fused estimate, this run's estimator is closed_form")
+                && e.contains("solver = \"fused\"")
+                && e.contains("--solver closed_form"),
+            "{e}"
+        );
+        // A file without the field (written before version 4) learnt the closed form's.
+        let old = json.replace(r#""base_estimator":"fused","#, "");
+        assert!(!old.contains("base_estimator"));
+        let m = GpModel::from_json(&old, "old.json").unwrap();
+        assert_eq!(m.base_estimator(), Solver::ClosedForm);
+        assert!(m
+            .check_base_estimator(Solver::ClosedForm, "old.json")
+            .is_ok());
+        assert!(m.check_base_estimator(Solver::Fused, "old.json").is_err());
+        // An estimator this build does not know is a parse error naming the field.
+        let bad = json.replace(
+            r#""base_estimator":"fused""#,
+            r#""base_estimator":"kalman""#,
+        );
+        let e = GpModel::from_json(&bad, "bad.json").unwrap_err();
+        assert!(matches!(e, GpError::Parse { .. }), "{e}");
+        assert!(e.to_string().contains("kalman"), "{e}");
+    }
+
+    #[test]
     fn fast_prediction_equals_naive() {
         // Sizes around the 4-lane packing and the 64-wide factorisation tiles.
         for m in [1, 2, 3, 4, 5, 17, 40, 63, 64, 65, 130] {
@@ -715,12 +782,12 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 4.into();
+        v["version"] = 5.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("version 4 is not supported") && e.contains("versions 1 to 3"),
+            e.contains("version 5 is not supported") && e.contains("versions 1 to 4"),
             "{e}"
         );
 

@@ -1,9 +1,11 @@
 //! The training data: the residuals `gt − catenary` of every log row with ground truth
 //! whose catenary estimate succeeded, with the GP inputs, flight by flight
 //! ([`TrainData`]), and the column statistics the normalisation and the residual bound
-//! use.
+//! use. "Catenary" is the pipeline's base estimate, the closed form or the fused one
+//! (`[estimator] solver`); the data records which ([`TrainData::base_estimator`]).
 
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::fused::Solver;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::LogRow;
 use crate::gp::model::{input_vector, INPUT_DIM as D, OUTPUT_DIM};
@@ -24,6 +26,13 @@ pub struct TrainData {
     /// frame; upper triangle `xx, xy, xz, yy, yz, zz`), for the covariance calibration.
     /// May be empty (then taken as zero).
     pub sensor_cov_m2: Vec<[f64; 6]>,
+    /// The estimator whose residuals these are: that of the pipeline of the first pushed
+    /// row (`None` before any). Training writes it into the model, which then corrects
+    /// that estimate only.
+    pub base_estimator: Option<Solver>,
+    /// Whether rows were pushed through pipelines of different estimators (training
+    /// refuses such data: one model learns one estimate's error).
+    pub mixed_base_estimators: bool,
 }
 
 impl TrainData {
@@ -40,6 +49,12 @@ impl TrainData {
     /// truth and a catenary estimate (rows streamed from a log; see
     /// [`TrainData::extend_from_log`]).
     pub fn push_row(&mut self, row: &LogRow, pipe: &Pipeline) {
+        let solver = pipe.params.fusion.solver;
+        match self.base_estimator {
+            None => self.base_estimator = Some(solver),
+            Some(b) if b != solver => self.mixed_base_estimators = true,
+            Some(_) => {}
+        }
         {
             let (Some(gt), Some(s)) = (row.gt_m, row.sample()) else {
                 return;

@@ -37,6 +37,7 @@ pub use data::TrainData;
 pub use options::{TrainError, TrainOptions};
 pub use progress::{Event, Phase};
 
+use crate::estimator::fused::Solver;
 use crate::gp::model::{
     CoverageFile, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D, INPUT_NAMES,
     OUTPUT_DIM, VERSION,
@@ -60,6 +61,9 @@ pub fn train(
     sources: Vec<String>,
     progress: &(dyn Fn(Event) + Sync),
 ) -> Result<ModelFile, TrainError> {
+    if data.mixed_base_estimators {
+        return Err(TrainError::MixedBaseEstimators);
+    }
     let n = data.x.len();
     let needed = opts.inducing.max(1) * 2;
     if n < needed {
@@ -215,6 +219,8 @@ pub fn train(
             radii,
         }),
         gravity_mps2: Some(opts.gravity_mps2),
+        // Data assembled without a pipeline (tests) is taken as the closed form's.
+        base_estimator: Some(data.base_estimator.unwrap_or(Solver::ClosedForm)),
         calibration: None,
         training: TrainingMeta {
             data_hash: data.hash(),
@@ -263,6 +269,7 @@ mod tests {
             flight_starts: vec![0],
             flight_names: vec!["only".into()],
             sensor_cov_m2: Vec::new(),
+            ..TrainData::default()
         };
         let opts = TrainOptions {
             inducing: 1,
@@ -270,6 +277,65 @@ mod tests {
         };
         let e = train(&one, &opts, "", vec![], &|_| {}).unwrap_err();
         assert!(matches!(e, TrainError::TooFewFlights { flights: 1 }), "{e}");
+    }
+
+    #[test]
+    fn the_data_records_its_base_estimator_and_mixed_data_is_refused() {
+        use crate::estimator::pipeline::{Pipeline, PipelineParams};
+        use crate::flightlog::LogRow;
+        let pipe = |solver| {
+            let mut p = PipelineParams::default();
+            p.fusion.solver = solver;
+            Pipeline::new(p)
+        };
+        let (closed, fused) = (pipe(Solver::ClosedForm), pipe(Solver::Fused));
+        // βo 0.5, βd 0.9 on 3 m of the default 22 g/m tether hold 1.03 N; 1.05 N is a
+        // slightly inconsistent tension, which the fused estimate weighs in.
+        let row = |i: usize| LogRow {
+            t_s: 0.02 * i as f64,
+            alpha_o_rad: 0.01 * i as f64,
+            beta_o_rad: 0.5,
+            beta_d_rad: Some(0.9),
+            gimbal: None,
+            q_wxyz: None,
+            length_m: 3.0,
+            tension_n: Some(1.05),
+            gt_m: Some([1.0, 0.0, 2.0]),
+            base_attitude: None,
+        };
+        let mut d = TrainData::default();
+        assert_eq!(d.base_estimator, None);
+        d.start_flight("a");
+        d.push_row(&row(0), &fused);
+        assert_eq!(d.base_estimator, Some(Solver::Fused));
+        assert!(!d.mixed_base_estimators);
+        // The residual is the fused estimate's, not the closed form's.
+        let s = row(0).sample().unwrap();
+        let pf = fused.estimate(&s).unwrap().catenary_m;
+        let pc = closed.estimate(&s).unwrap().catenary_m;
+        assert!((pf - pc).norm() > 1e-4, "{pf} {pc}");
+        assert_eq!(d.y[0], [1.0 - pf.x, 0.0 - pf.y, 2.0 - pf.z]);
+        for i in 1..40 {
+            d.push_row(&row(i), &fused);
+        }
+        d.start_flight("b");
+        for i in 40..80 {
+            d.push_row(&row(i), &fused);
+        }
+        let opts = TrainOptions {
+            inducing: 5,
+            epochs: 2,
+            batch: 80,
+            ..TrainOptions::default()
+        };
+        let f = train(&d, &opts, "", vec![], &|_| {}).unwrap();
+        assert_eq!(f.base_estimator, Some(Solver::Fused));
+        // One flight through the closed form among fused ones: refused.
+        d.start_flight("c");
+        d.push_row(&row(80), &closed);
+        assert!(d.mixed_base_estimators);
+        let e = train(&d, &opts, "", vec![], &|_| {}).unwrap_err();
+        assert!(matches!(e, TrainError::MixedBaseEstimators), "{e}");
     }
 
     #[test]

@@ -28,6 +28,10 @@ pub enum TrainError {
         /// Samples needed.
         needed: usize,
     },
+    /// The samples came from pipelines of different base estimators
+    /// ([`crate::gp::train::TrainData::mixed_base_estimators`]).
+    #[error("the training samples mix the residuals of two estimators (closed_form and fused): train on one")]
+    MixedBaseEstimators,
     /// A factorisation failed even after raising the jitter.
     #[error("output {output}: {what} lost positive definiteness during training")]
     Numerical {
