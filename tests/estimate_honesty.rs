@@ -361,3 +361,52 @@ fn fused_estimate_honesty_table() {
         println!("{name}: {inconsistent} of {n} estimates inconsistent (|residual| > gate)");
     }
 }
+
+#[test]
+#[ignore = "simulates the 32 training flights of campaign seed 1 and the ~11 flights above (several minutes); prints the learnt-model-error table of docs/results/fused-estimator.md"]
+fn fused_estimate_with_a_learnt_model_error_table() {
+    // The fused estimate with the configured model-error term ("before") and with the
+    // term `tetherloc train` learns from the fused estimate's residuals on the training
+    // flights of campaign seed 1 (`calibration::fit_model_error`, mean NEES 3; "after").
+    // None of the flights of the table is a training flight.
+    use tetherloc::gp::train::{calibration::fit_model_error, TrainData};
+    let mut fused = Config::default().pipeline;
+    fused.fusion.solver = Solver::Fused;
+    let configured = Pipeline::new(fused);
+    let cfg = SimConfig::default();
+    let specs: Vec<_> = campaign_flights(1)
+        .into_iter()
+        .filter(|f| f.name.starts_with("train/"))
+        .collect();
+    // Two halves on two threads (the simulator is single-threaded).
+    let (a, b) = specs.split_at(specs.len() / 2);
+    let sim = |fl: &[tetherloc::cli::sim::CampaignFlight]| {
+        fl.iter()
+            .map(|f| simulate(&f.spec, &cfg, &mut |_| {}))
+            .collect::<Vec<_>>()
+    };
+    let logs: Vec<Vec<LogRow>> = std::thread::scope(|s| {
+        let h = s.spawn(|| sim(a));
+        let mut second = sim(b);
+        let mut first = h.join().expect("simulation thread");
+        first.append(&mut second);
+        first
+    });
+    let mut data = TrainData::default();
+    for (f, rows) in specs.iter().zip(&logs) {
+        data.extend_from_log(&f.name, rows, &configured);
+    }
+    let me = fit_model_error(&data).expect("training residuals");
+    println!(
+        "{} training flights, {} samples of the fused estimate's residuals: learnt model error {:.4} m + {:.4} m/m per axis (configured {} m + {} m/m)",
+        specs.len(),
+        data.x.len(),
+        me.floor_m,
+        me.per_length,
+        fused.model_error.floor_m,
+        fused.model_error.per_length
+    );
+    let mut learnt = fused;
+    learnt.model_error = me;
+    table(&configured, &Pipeline::new(learnt), &flights());
+}

@@ -61,6 +61,7 @@ fn our_training_is_comparable_to_gpy() {
         flight_starts: vec![0, half],
         flight_names: vec!["first half".into(), "second half".into()],
         sensor_cov_m2: Vec::new(),
+        ..TrainData::default()
     };
     let opts = TrainOptions {
         inducing: 20,
