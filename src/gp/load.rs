@@ -50,7 +50,8 @@ pub fn load_model(path: &Path, max_bytes: u64) -> Result<GpModel, GpError> {
 impl GpCorrector {
     /// Loads `path` (at most the default `[gp] max_model_bytes`), refuses it when it was
     /// trained at another gravity than `gravity_mps2`, and wraps it as
-    /// [`GpCorrector::new`] does.
+    /// [`GpCorrector::new`] does. Its base estimator is checked where it meets a pipeline
+    /// ([`pipeline_and_use`]; [`GpModel::check_base_estimator`]).
     pub fn load(path: &Path, gate: Gate, gravity_mps2: f64) -> Result<GpCorrector, GpError> {
         let model = load_model(path, crate::config::gp::DEFAULT_MAX_MODEL_BYTES)?;
         model.check_gravity(gravity_mps2, &path.display().to_string())?;
