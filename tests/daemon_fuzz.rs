@@ -106,6 +106,7 @@ fn model_predicts_sanely(model: tetherloc::gp::predict::GpModel) -> Result<(), T
         position_m: position(&m),
         measurement: m,
         sensor_cov_m2: nalgebra::Matrix3::identity() * 1e-4,
+        rates: Default::default(),
     };
     if let Some(k) = c.correct(&input) {
         prop_assert!(k.delta_m.iter().all(|x| x.is_finite()), "{:?}", k.delta_m);

@@ -5,7 +5,13 @@
 //! a held-out RMSE comparable to GPy's.
 
 use tetherloc::gp::train::{train, TrainData, TrainOptions};
-use tetherloc::gp::{GpModel, ModelFile};
+use tetherloc::gp::{GpModel, ModelFile, INPUT_DIM};
+
+/// A paper input (the fixture's seven) in tetherloc's input vector: the rates, which a
+/// paper model ignores, set to values that would matter if it did not.
+fn full(x: &[f64; 7]) -> [f64; INPUT_DIM] {
+    std::array::from_fn(|d| if d < 7 { x[d] } else { 0.3 * d as f64 })
+}
 
 #[derive(serde::Deserialize)]
 struct Fixture {
@@ -31,6 +37,7 @@ fn predictions_match_gpy_to_1e6_relative() {
     let model = GpModel::from_file(f.model, "gpy_fixture.json").expect("GPy model loads");
     let (mut worst_mean, mut worst_var) = (0.0f64, 0.0f64);
     for ((x, want_m), want_v) in f.test_x.iter().zip(&f.gpy_mean_m).zip(&f.gpy_var_m2) {
+        let x = &full(x);
         for p in [model.predict(x), model.predict_naive(x)] {
             for j in 0..3 {
                 worst_mean = worst_mean.max((p.mean_m[j] - want_m[j]).abs() / want_m[j].abs());
@@ -56,11 +63,12 @@ fn our_training_is_comparable_to_gpy() {
     // it does not change the fitted model compared here).
     let half = f.train_x.len() / 2;
     let data = TrainData {
-        x: f.train_x.clone(),
+        x: f.train_x.iter().map(full).collect(),
         y: f.train_y.clone(),
         flight_starts: vec![0, half],
         flight_names: vec!["first half".into(), "second half".into()],
         sensor_cov_m2: Vec::new(),
+        ..TrainData::default()
     };
     let opts = TrainOptions {
         inducing: 20,
@@ -68,6 +76,8 @@ fn our_training_is_comparable_to_gpy() {
         batch: data.x.len(),
         seed: 1,
         learning_rate: 0.05,
+        // GPy's model is of the paper's seven inputs.
+        inputs: tetherloc::gp::model::InputKind::Paper,
         ..TrainOptions::default()
     };
     let file = train(&data, &opts, "", vec![], &|_| {}).expect("trains");
@@ -78,7 +88,7 @@ fn our_training_is_comparable_to_gpy() {
         .iter()
         .zip(&f.test_y)
         .map(|(x, y)| {
-            let p = model.predict(x);
+            let p = model.predict(&full(x));
             (0..3).map(|j| (p.mean_m[j] - y[j]).powi(2)).sum::<f64>()
         })
         .sum();

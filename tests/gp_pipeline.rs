@@ -71,6 +71,10 @@ fn corrector_moves_the_estimate_and_owns_the_covariance() {
         0.841,
         1.117,
         4.284,
+        0.0, // one sample, no history: the rates are 0
+        0.0,
+        0.0,
+        0.0,
     ];
     let p = model.predict(&x);
     let mu = p

@@ -6,6 +6,7 @@ use crate::config::Config;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
+use crate::gp::model::InputKind;
 use crate::gp::train::progress::{fraction_done, plan, PhasePlan};
 use crate::gp::train::{self as gp_train, Event, Phase, TrainData, TrainOptions};
 use crate::gp::KernelKind;
@@ -63,7 +64,11 @@ pub struct TrainArgs {
     /// `[gp] gravity_mps2` (9.81).
     #[arg(long)]
     pub gravity: Option<f64>,
-    /// Most training samples held in memory (80 bytes each; the default is about 160 MB):
+    /// The GP's inputs: `paper` (the paper's seven) or `motion` (with the tether's rates);
+    /// default `[gp] inputs`, else `motion`. Recorded in the model file.
+    #[arg(long, value_parser = ["paper", "motion"])]
+    pub inputs: Option<String>,
+    /// Most training samples held in memory (160 bytes each; the default is about 320 MB):
     /// more is refused before training, naming the log where the cap was passed.
     #[arg(long, default_value_t = 2_000_000)]
     pub max_samples: usize,
@@ -165,7 +170,7 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
     check_gravity_arg(gravity_mps2)?;
     let t_logs = Instant::now();
-    // The logs are streamed; the training data (80 bytes a sample) is what is held, at
+    // The logs are streamed; the training data (160 bytes a sample) is what is held, at
     // most --max-samples of it.
     for path in &args.logs {
         let name = path
@@ -193,6 +198,10 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         learning_rate: args.lr,
         gate: cfg.gp.gate,
         gravity_mps2,
+        inputs: match args.inputs.as_deref() {
+            Some(s) => InputKind::parse(s).context("--inputs must be paper or motion")?,
+            None => cfg.gp.inputs.unwrap_or_default(),
+        },
         ..TrainOptions::default()
     };
     let now = SystemTime::now()
@@ -238,6 +247,12 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         .collect::<Vec<_>>()
         .join(", ");
     writeln!(out, "  time: reading the logs {logs_s:.1} s; {times}")?;
+    writeln!(
+        out,
+        "  inputs: {} ({})",
+        opts.inputs.as_str(),
+        opts.inputs.names().join(", ")
+    )?;
     writeln!(
         out,
         "final ELBO (all data, sum of 3 outputs): {:.1}  data hash {}",

@@ -5,7 +5,7 @@
 //! (`gp::load::pipeline_and_use`).
 
 use crate::config::validate::{ConfigError, Validator};
-use crate::gp::model::{is_valid_gravity, EARTH_GRAVITY_MPS2};
+use crate::gp::model::{is_valid_gravity, InputKind, EARTH_GRAVITY_MPS2};
 use crate::gp::predict::Gate;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -38,6 +38,9 @@ pub struct RawGp {
     pub gravity_mps2: f64,
     /// Largest model file read (bytes); a larger one is refused before it is parsed.
     pub max_model_bytes: u64,
+    /// `"paper"` or `"motion"`: the inputs `train` gives a model, and the ones a loaded
+    /// model must take. Absent: `train` uses `"motion"`, any model loads.
+    pub inputs: Option<InputKind>,
 }
 
 /// Default `[gp] max_model_bytes`: 8 MiB, about ten times a model of 500 inducing points.
@@ -56,6 +59,7 @@ impl Default for RawGp {
             fallback: Fallback::CatenaryOnly,
             gravity_mps2: EARTH_GRAVITY_MPS2,
             max_model_bytes: DEFAULT_MAX_MODEL_BYTES,
+            inputs: None,
         }
     }
 }
@@ -73,6 +77,8 @@ pub struct GpConfig {
     pub gravity_mps2: f64,
     /// Largest model file read (bytes).
     pub max_model_bytes: u64,
+    /// The inputs asked for (`None`: any model; `train` uses the motion inputs).
+    pub inputs: Option<InputKind>,
 }
 
 impl Default for GpConfig {
@@ -130,6 +136,7 @@ impl GpConfig {
             fallback: raw.fallback,
             gravity_mps2: raw.gravity_mps2,
             max_model_bytes: raw.max_model_bytes,
+            inputs: raw.inputs,
         })
     }
 }

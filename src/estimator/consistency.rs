@@ -35,6 +35,7 @@ use crate::estimator::azimuth::{wrap_pi, AzimuthBlend};
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::fused::tension_angle;
+use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use crate::estimator::plausibility::{self, Track};
 use nalgebra::{Matrix3, Vector3};
@@ -75,6 +76,8 @@ pub struct Monitor {
     blend: AzimuthBlend,
     /// The plausibility jump gate's track (`plausibility.rs`), run before the checks.
     track: Track,
+    /// The tether's motion history (`motion.rs`), fed by the pipeline.
+    motion: MotionTracker,
 }
 
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
@@ -95,6 +98,7 @@ impl Monitor {
             latched: [None; 4],
             blend: AzimuthBlend::default(),
             track: Track::new(),
+            motion: MotionTracker::new(),
         }
     }
 
@@ -227,7 +231,7 @@ impl Monitor {
             alpha_o_rad,
             ..level
         };
-        let mut e = pipe.estimate_levelled(s)?;
+        let mut e = pipe.estimate_tracked(s, &mut self.motion)?;
         if var_alpha > 0.0 {
             // The blended azimuth's noise, across the vertical plane at the drone's range.
             let r = e.position_m.xy().norm();

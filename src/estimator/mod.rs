@@ -6,7 +6,8 @@
 //! [`consistency::Monitor`] that follows the pipeline in sample order and
 //! grows the covariance or holds an estimate back when the measurements say the model
 //! is failing ([`checks`] names its checks); before the pipeline it takes the chord's
-//! azimuth from both tether ends ([`azimuth`]).
+//! azimuth from both tether ends ([`azimuth`]), and keeps the tether's rates
+//! ([`motion`]) for a motion-aware GP.
 
 pub mod assembly;
 pub mod azimuth;
@@ -15,5 +16,6 @@ pub mod checks;
 pub mod consistency;
 pub mod frames;
 pub mod fused;
+pub mod motion;
 pub mod pipeline;
 pub mod plausibility;

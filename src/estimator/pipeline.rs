@@ -12,6 +12,7 @@ use crate::estimator::checks::{
 };
 use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
 use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
+use crate::estimator::motion::{MotionRates, MotionTracker};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -129,6 +130,8 @@ pub struct CorrectionInput {
     /// Sensor-noise covariance of the catenary position (`J Σ Jᵀ`, base frame, m²): the
     /// part of the residual's scatter the pipeline already accounts for.
     pub sensor_cov_m2: Matrix3<f64>,
+    /// The tether's rates at this sample (`motion.rs`; all 0 without a history).
+    pub rates: MotionRates,
 }
 
 /// A residual correction in the base frame.
@@ -319,8 +322,21 @@ impl Pipeline {
     }
 
     /// [`Self::estimate`] for a sample whose base angles are already levelled
-    /// ([`Self::level`]).
+    /// ([`Self::level`]), without a motion history (the rates of a first sample: 0).
     pub fn estimate_levelled(&self, s: &Sample) -> Result<Estimate, Rejection> {
+        self.estimate_tracked(s, &mut MotionTracker::new())
+    }
+
+    /// [`Self::estimate_levelled`] with the stream's motion history: `motion` is fed the
+    /// measurement of every sample that gets as far as one (past the tension and attitude
+    /// checks), in sample order, and gives the corrector the rates. `consistency::Monitor`
+    /// owns the history for `evaluate`, `replay` and the daemon, `gp::train::TrainData`
+    /// for `train`.
+    pub fn estimate_tracked(
+        &self,
+        s: &Sample,
+        motion: &mut MotionTracker,
+    ) -> Result<Estimate, Rejection> {
         let p = &self.params;
         if let Some(tension_n) = s.tension_n {
             if !tension_n.is_finite() {
@@ -370,6 +386,7 @@ impl Pipeline {
             beta_d_rad,
             length_m: s.length_m,
         };
+        let rates = motion.update(s.t_s, &m);
         let (sol, fusion) = match p.fusion.solver {
             Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None),
             Solver::Fused => {
@@ -387,6 +404,7 @@ impl Pipeline {
                 position_m: sol.position_m,
                 measurement: m,
                 sensor_cov_m2: sol.covariance_m2,
+                rates,
             }) {
                 Some(c) => {
                     position_m += c.delta_m;

@@ -9,9 +9,10 @@ use crate::gp::model::{input_vector, INPUT_DIM};
 use crate::gp::predict::{Gate, GpModel};
 use nalgebra::Vector3;
 
-/// The GP input vector of a catenary estimate.
+/// The GP input vector of a catenary estimate: the paper's seven and the tether's rates
+/// at the sample (a paper model ignores the rates).
 pub fn gp_input(input: &CorrectionInput) -> [f64; INPUT_DIM] {
-    input_vector(&input.position_m, &input.measurement)
+    input_vector(&input.position_m, &input.measurement, &input.rates)
 }
 
 /// The GP as the pipeline's [`ResidualCorrector`].

@@ -42,14 +42,21 @@ const FACTOR_BLOCK: usize = 64;
 impl OutputModel {
     /// Checks output `at` (`outputs[1]`) of a file and computes its factors; `c` names the
     /// file in messages.
-    pub(super) fn new(o: &OutputFile, at: &str, c: &Check) -> Result<OutputModel, GpError> {
+    /// One output of a model taking its first `dim` inputs (its inducing inputs padded
+    /// with zeros and unit length-scales to [`INPUT_DIM`]: those terms are exact zeros).
+    pub(super) fn new(
+        o: &OutputFile,
+        dim: usize,
+        at: &str,
+        c: &Check,
+    ) -> Result<OutputModel, GpError> {
         let f = |s: &str| format!("{at}.{s}");
         c.finite(&f("output_mean"), o.output_mean)?;
         c.positive(&f("output_scale"), o.output_scale)?;
         c.positive(&f("variance"), o.variance)?;
-        c.vector(&f("lengthscales"), &o.lengthscales, INPUT_DIM)?;
-        let mut inv_ls = [0.0; INPUT_DIM];
-        for d in 0..INPUT_DIM {
+        c.vector(&f("lengthscales"), &o.lengthscales, dim)?;
+        let mut inv_ls = [1.0; INPUT_DIM];
+        for d in 0..dim {
             inv_ls[d] = 1.0 / c.positive(&f(&format!("lengthscales[{d}]")), o.lengthscales[d])?;
         }
         c.finite(&f("mean_constant"), o.mean_constant)?;
@@ -63,7 +70,7 @@ impl OutputModel {
         if m == 0 {
             return Err(c.invalid(f("inducing"), "no inducing points"));
         }
-        let z = c.rows(&f("inducing"), &o.inducing, INPUT_DIM)?;
+        let z = c.rows_padded(&f("inducing"), &o.inducing, dim, INPUT_DIM)?;
         c.vector(&f("q_mean"), &o.q_mean, m)?;
         if o.q_chol.len() != m {
             return Err(c.invalid(
@@ -362,7 +369,8 @@ mod tests {
     fn blocked_variance_form_matches_the_dense_products() {
         for m in [1, 2, 3, 5, 17, 63, 64, 65, 130, 200] {
             let file = synthetic_model(m, 21 + m as u64, KernelKind::Matern52);
-            let o = OutputModel::new(&file.outputs[0], "outputs[0]", &Check { name: "t" }).unwrap();
+            let o =
+                OutputModel::new(&file.outputs[0], 7, "outputs[0]", &Check { name: "t" }).unwrap();
             let linv = o
                 .chol_kuu
                 .solve_lower_triangular(&DMatrix::identity(m, m))

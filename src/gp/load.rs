@@ -149,7 +149,15 @@ pub fn pipeline_and_use(
         }
         Err(e) => return Err(e.into()),
     };
-    if let Err(e) = loaded.check_gravity(gravity, &path.display().to_string()) {
+    // A model of other inputs than `[gp] inputs` asks for is refused like one of another
+    // gravity: valid, but not the one configured.
+    let checked = loaded
+        .check_gravity(gravity, &path.display().to_string())
+        .and_then(|()| match cfg.gp.inputs {
+            Some(k) => loaded.check_inputs(k, &path.display().to_string()),
+            None => Ok(()),
+        });
+    if let Err(e) = checked {
         if cfg.gp.fallback == Fallback::Fail {
             return Err(e.into());
         }

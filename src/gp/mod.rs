@@ -14,7 +14,10 @@
 //! * [`train`]: logs' residuals → a model file, with its calibration.
 //!
 //! A model predicts the catenary's residual `gt − catenary` (base frame, m) from the
-//! input `[x, y, z, alpha_o, beta_o, beta_d, L]` with three independent sparse
+//! input `[x, y, z, alpha_o, beta_o, beta_d, L]` (the paper's, [`model::InputKind::Paper`])
+//! or those and the tether's smoothed rates of `alpha_o`, `beta_o`, `beta_d`, `L`
+//! ([`model::InputKind::Motion`], `estimator::motion`; the file's `input_names` say which)
+//! with three independent sparse
 //! variational GPs (one per axis), each with its own ARD kernel (squared exponential or
 //! Matérn 5/2), constant mean, inducing points and whitened variational distribution
 //! `q(v) = N(m, S)`, `S = L_S L_Sᵀ`, `u = L v`, `L = chol(K_uu + jitter·I)` (GPyTorch's

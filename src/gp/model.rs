@@ -5,14 +5,24 @@
 //! The layout of a model and how it is used are in the `gp` module docs.
 
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::motion::MotionRates;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
-/// Number of GP inputs: `[x, y, z, alpha_o, beta_o, beta_d, L]`.
-pub const INPUT_DIM: usize = 7;
+/// Width of the GP input vectors inside tetherloc: the motion-aware set
+/// `[x, y, z, alpha_o, beta_o, beta_d, L, dalpha_o/dt, dbeta_o/dt, dbeta_d/dt, dL/dt]`.
+/// A model of the paper's seven inputs ([`InputKind::Paper`]) is padded at load with
+/// inputs that are always 0 (zero inducing coordinates and coverage centres, unit
+/// length-scale, the input itself zeroed by the normalisation), so every kernel and
+/// distance term of theirs is an exact 0 and its predictions are those of the seven.
+pub const INPUT_DIM: usize = 11;
+/// Index of the tether length `L` in the inputs.
+pub const LENGTH_INPUT: usize = 6;
+/// Number of the paper's inputs `[x, y, z, alpha_o, beta_o, beta_d, L]`.
+pub const PAPER_INPUT_DIM: usize = 7;
 /// Number of outputs (residual along base x, y, z).
 pub const OUTPUT_DIM: usize = 3;
 /// The `format` string of a model file.
@@ -36,7 +46,8 @@ pub const GRAVITY_REL_TOL: f64 = 0.01;
 pub fn is_valid_gravity(g_mps2: f64) -> bool {
     g_mps2.is_finite() && g_mps2 > 0.0 && g_mps2 <= 100.0
 }
-/// Names of the inputs, in order (stored in the file and checked at load).
+/// Names of the inputs, in order (stored in the file and checked at load): the paper's
+/// seven, then the four rates of the motion-aware set.
 pub const INPUT_NAMES: [&str; INPUT_DIM] = [
     "x_m",
     "y_m",
@@ -45,7 +56,62 @@ pub const INPUT_NAMES: [&str; INPUT_DIM] = [
     "beta_o_rad",
     "beta_d_rad",
     "length_m",
+    "alpha_o_rate_rad_s",
+    "beta_o_rate_rad_s",
+    "beta_d_rate_rad_s",
+    "length_rate_m_s",
 ];
+
+/// Which inputs a model takes (`[gp] inputs`, `tetherloc train --inputs`); recorded in
+/// the file as its `input_names`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputKind {
+    /// The paper's seven: `[x, y, z, alpha_o, beta_o, beta_d, L]` (every file before
+    /// this option).
+    Paper,
+    /// The seven and the rates of `alpha_o`, `beta_o`, `beta_d` and `L`
+    /// (`estimator::motion`): the direction of motion and the tether's recent history.
+    /// The default: on held-out, test and shifted-physics flights it beats the paper's
+    /// seven (`docs/results/gp-shifted.md`, "Motion-aware inputs").
+    #[default]
+    Motion,
+}
+
+impl InputKind {
+    /// How many inputs a model of this kind has.
+    pub fn dim(self) -> usize {
+        match self {
+            InputKind::Paper => PAPER_INPUT_DIM,
+            InputKind::Motion => INPUT_DIM,
+        }
+    }
+    /// The names of its inputs (a prefix of [`INPUT_NAMES`]).
+    pub fn names(self) -> &'static [&'static str] {
+        &INPUT_NAMES[..self.dim()]
+    }
+    /// Name in the configuration and messages: `paper`, `motion`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            InputKind::Paper => "paper",
+            InputKind::Motion => "motion",
+        }
+    }
+    /// The kind named `s` (`paper`, `motion`).
+    pub fn parse(s: &str) -> Option<InputKind> {
+        match s {
+            "paper" => Some(InputKind::Paper),
+            "motion" => Some(InputKind::Motion),
+            _ => None,
+        }
+    }
+    /// The kind whose [`InputKind::names`] have this length, if any.
+    pub fn of_dim(dim: usize) -> Option<InputKind> {
+        [InputKind::Paper, InputKind::Motion]
+            .into_iter()
+            .find(|k| k.dim() == dim)
+    }
+}
 
 /// Why a model could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -98,15 +164,23 @@ pub enum GpError {
         /// Gravity of this run (m/s²).
         run_mps2: f64,
     },
-    /// The model's input dimension does not match the pipeline's.
-    #[error("{name}: model has {found} inputs, tetherloc needs {expected} ({names})", names = INPUT_NAMES.join(", "))]
+    /// The model's input dimension is none tetherloc knows.
+    #[error("{name}: model has {found} inputs, tetherloc reads {paper} (the paper's: {paper_names}) or {motion} (with the rates: {motion_names})", paper = PAPER_INPUT_DIM, paper_names = InputKind::Paper.names().join(", "), motion = INPUT_DIM, motion_names = InputKind::Motion.names().join(", "))]
     InputDim {
         /// File name.
         name: String,
         /// Input dimension in the file.
         found: usize,
-        /// Required input dimension.
-        expected: usize,
+    },
+    /// The model takes other inputs than the configuration asks for (`[gp] inputs`).
+    #[error("{name}: model takes the {found} inputs ({found_n} of them), [gp] inputs asks for \"{requested}\"; retrain with `tetherloc train --inputs {requested}` or set [gp] inputs = \"{found}\"", found = found.as_str(), found_n = found.dim(), requested = requested.as_str())]
+    InputKind {
+        /// File name.
+        name: String,
+        /// The kind of the model.
+        found: InputKind,
+        /// The kind asked for.
+        requested: InputKind,
     },
     /// A field has the wrong size, a non-finite or out-of-range value.
     #[error("{name}: field `{field}`: {message}")]
@@ -178,7 +252,7 @@ pub struct OutputFile {
     pub kernel: KernelKind,
     /// Kernel signal variance `s²` (normalised units², > 0).
     pub variance: f64,
-    /// ARD length-scales over the normalised inputs (7, > 0).
+    /// ARD length-scales over the normalised inputs (one per input, > 0).
     pub lengthscales: Vec<f64>,
     /// Constant prior mean `c` (normalised units).
     pub mean_constant: f64,
@@ -190,7 +264,7 @@ pub struct OutputFile {
     /// Jitter added to the prior variance `k(x, x)` at prediction (GPyTorch adds its
     /// jitter there too; GPy and our trainer use 0).
     pub predictive_jitter: f64,
-    /// Inducing inputs `Z`, `m` rows of 7 normalised inputs.
+    /// Inducing inputs `Z`, `m` rows of the normalised inputs.
     pub inducing: Vec<Vec<f64>>,
     /// Whitened variational mean `m` (length `m`).
     pub q_mean: Vec<f64>,
@@ -206,7 +280,7 @@ pub struct OutputFile {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CoverageFile {
-    /// k-means centres in normalised input space (rows of 7).
+    /// k-means centres in normalised input space (one entry per input).
     pub centres: Vec<Vec<f64>>,
     /// Radius of each centre's cluster (normalised units, > 0).
     pub radii: Vec<f64>,
@@ -341,9 +415,10 @@ pub struct ModelFile {
     pub format: String,
     /// Always [`VERSION`] for files this build writes.
     pub version: u32,
-    /// Input names, must equal [`INPUT_NAMES`].
+    /// Input names: those of an [`InputKind`] (the paper's seven, or all of
+    /// [`INPUT_NAMES`]); they say which inputs the model takes.
     pub input_names: Vec<String>,
-    /// Input normalisation: `x_n = (x − input_mean) / input_scale` (7 each).
+    /// Input normalisation: `x_n = (x − input_mean) / input_scale` (one per input).
     pub input_mean: Vec<f64>,
     /// See `input_mean` (> 0).
     pub input_scale: Vec<f64>,
@@ -373,6 +448,12 @@ struct Header {
 }
 
 impl ModelFile {
+    /// The inputs the file's `input_names` say it takes (by their number; the names are
+    /// checked at load), `None` for a count tetherloc does not read.
+    pub fn input_kind(&self) -> Option<InputKind> {
+        InputKind::of_dim(self.input_names.len())
+    }
+
     /// Parses JSON text and checks its header (format, version, input count); `name` is
     /// used in messages. The values are checked when the model is built from it
     /// (`GpModel::from_file`).
@@ -433,20 +514,20 @@ fn check_header(
         }
     }
     if let Some(names) = input_names {
-        if names.len() != INPUT_DIM {
+        if InputKind::of_dim(names.len()).is_none() {
             return Err(GpError::InputDim {
                 name: name.to_string(),
                 found: names.len(),
-                expected: INPUT_DIM,
             });
         }
     }
     Ok(())
 }
 
-/// `[x, y, z, alpha_o, beta_o, beta_d, L]` from a catenary position and its measurement:
-/// the one definition training and prediction share.
-pub fn input_vector(p: &Vector3<f64>, m: &TetherMeasurement) -> [f64; INPUT_DIM] {
+/// The full input vector ([`INPUT_NAMES`]) from a catenary position, its measurement and
+/// the tether's rates at that sample: the one definition training and prediction share.
+/// A paper model ignores the rates ([`INPUT_DIM`]).
+pub fn input_vector(p: &Vector3<f64>, m: &TetherMeasurement, r: &MotionRates) -> [f64; INPUT_DIM] {
     [
         p.x,
         p.y,
@@ -455,6 +536,10 @@ pub fn input_vector(p: &Vector3<f64>, m: &TetherMeasurement) -> [f64; INPUT_DIM]
         m.beta_o_rad,
         m.beta_d_rad,
         m.length_m,
+        r.alpha_o_rad_s,
+        r.beta_o_rad_s,
+        r.beta_d_rad_s,
+        r.length_m_s,
     ]
 }
 
@@ -507,6 +592,26 @@ impl Check<'_> {
         }
         Ok(())
     }
+    /// [`Check::rows`] with each row padded with zeros to `padded` entries (a model's
+    /// `width` inputs in the [`INPUT_DIM`]-wide vectors).
+    pub(super) fn rows_padded(
+        &self,
+        field: &str,
+        rows: &[Vec<f64>],
+        width: usize,
+        padded: usize,
+    ) -> Result<Vec<f64>, GpError> {
+        let flat = self.rows(field, rows, width)?;
+        if width == padded {
+            return Ok(flat);
+        }
+        let mut out = Vec::with_capacity(rows.len() * padded);
+        for r in flat.chunks_exact(width.max(1)) {
+            out.extend_from_slice(r);
+            out.resize(out.len() + padded - width, 0.0);
+        }
+        Ok(out)
+    }
     pub(super) fn rows(
         &self,
         field: &str,
@@ -524,8 +629,15 @@ impl Check<'_> {
     }
 }
 
-/// A random but valid model with `m` inducing points per output (benchmarks and tests).
+/// A random but valid model of the paper's inputs with `m` inducing points per output
+/// (benchmarks and tests).
 pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
+    synthetic_model_with(m, seed, kind, InputKind::Paper)
+}
+
+/// [`synthetic_model`] taking the `inputs`.
+pub fn synthetic_model_with(m: usize, seed: u64, kind: KernelKind, inputs: InputKind) -> ModelFile {
+    let dim = inputs.dim();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let outputs = ["x", "y", "z"]
         .iter()
@@ -535,17 +647,13 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
             output_scale: rng.random_range(0.01..0.1),
             kernel: kind,
             variance: rng.random_range(0.5..2.0),
-            lengthscales: (0..INPUT_DIM).map(|_| rng.random_range(0.5..3.0)).collect(),
+            lengthscales: (0..dim).map(|_| rng.random_range(0.5..3.0)).collect(),
             mean_constant: rng.random_range(-0.1..0.1),
             noise_variance: 0.01,
             jitter: 1e-6,
             predictive_jitter: 0.0,
             inducing: (0..m)
-                .map(|_| {
-                    (0..INPUT_DIM)
-                        .map(|_| rng.random_range(-2.0..2.0))
-                        .collect()
-                })
+                .map(|_| (0..dim).map(|_| rng.random_range(-2.0..2.0)).collect())
                 .collect(),
             q_mean: (0..m).map(|_| rng.random_range(-1.0..1.0)).collect(),
             q_chol: (0..m)
@@ -567,12 +675,12 @@ pub fn synthetic_model(m: usize, seed: u64, kind: KernelKind) -> ModelFile {
     ModelFile {
         format: FORMAT.into(),
         version: VERSION,
-        input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
-        input_mean: vec![0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0],
-        input_scale: vec![2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0],
+        input_names: inputs.names().iter().map(|s| s.to_string()).collect(),
+        input_mean: [0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0, 0.0, 0.0, 0.0, 0.0][..dim].to_vec(),
+        input_scale: [2.0, 2.0, 1.0, 1.5, 0.2, 0.2, 1.0, 0.1, 0.02, 0.05, 0.1][..dim].to_vec(),
         outputs,
         coverage: Some(CoverageFile {
-            centres: vec![vec![0.0; INPUT_DIM]],
+            centres: vec![vec![0.0; dim]],
             radii: vec![3.0],
         }),
         gravity_mps2: Some(EARTH_GRAVITY_MPS2),

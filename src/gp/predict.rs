@@ -9,8 +9,8 @@
 use crate::estimator::pipeline::{Correction, ModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
-    Check, GpError, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL, INPUT_DIM,
-    INPUT_NAMES, MIN_VERSION, OUTPUT_DIM, VERSION,
+    Check, GpError, InputKind, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL,
+    INPUT_DIM, MIN_VERSION, OUTPUT_DIM, VERSION,
 };
 pub use crate::gp::simd::PredictPath;
 use crate::gp::simd::{dot, AlignedF64};
@@ -19,6 +19,8 @@ use nalgebra::{DVector, Matrix3, Vector3};
 /// A loaded, validated model with its factorisations.
 #[derive(Debug, Clone)]
 pub struct GpModel {
+    /// The inputs the model takes (the others are zeroed by the normalisation).
+    inputs: InputKind,
     input_mean: [f64; INPUT_DIM],
     input_inv_scale: [f64; INPUT_DIM],
     outputs: Vec<OutputModel>,
@@ -110,25 +112,20 @@ impl GpModel {
                 supported: VERSION,
             });
         }
-        if file.input_names.len() != INPUT_DIM
-            || file.input_mean.len() != INPUT_DIM
-            || file.input_scale.len() != INPUT_DIM
-        {
-            let found = [
-                file.input_names.len(),
-                file.input_mean.len(),
-                file.input_scale.len(),
-            ]
-            .into_iter()
-            .find(|n| *n != INPUT_DIM)
-            .unwrap_or(INPUT_DIM);
-            return Err(GpError::InputDim {
-                name: name.to_string(),
-                found,
-                expected: INPUT_DIM,
-            });
+        let inputs = file.input_kind().ok_or(GpError::InputDim {
+            name: name.to_string(),
+            found: file.input_names.len(),
+        })?;
+        let dim = inputs.dim();
+        for (field, len) in [
+            ("input_mean", file.input_mean.len()),
+            ("input_scale", file.input_scale.len()),
+        ] {
+            if len != dim {
+                return Err(c.invalid(field, format!("has {len} entries for {dim} input_names")));
+            }
         }
-        for (i, (got, want)) in file.input_names.iter().zip(INPUT_NAMES).enumerate() {
+        for (i, (got, want)) in file.input_names.iter().zip(inputs.names()).enumerate() {
             if got != want {
                 return Err(c.invalid(
                     format!("input_names[{i}]"),
@@ -136,9 +133,11 @@ impl GpModel {
                 ));
             }
         }
+        // Inputs the model does not take are zeroed by the normalisation (mean 0, inverse
+        // scale 0), whatever the pipeline feeds there (`INPUT_DIM`).
         let mut input_mean = [0.0; INPUT_DIM];
         let mut input_inv_scale = [0.0; INPUT_DIM];
-        for d in 0..INPUT_DIM {
+        for d in 0..dim {
             input_mean[d] = c.finite(&format!("input_mean[{d}]"), file.input_mean[d])?;
             input_inv_scale[d] =
                 1.0 / c.positive(&format!("input_scale[{d}]"), file.input_scale[d])?;
@@ -160,7 +159,7 @@ impl GpModel {
                 .enumerate()
                 .map(|(j, o)| {
                     let c = &c;
-                    scope.spawn(move || OutputModel::new(o, &format!("outputs[{j}]"), c))
+                    scope.spawn(move || OutputModel::new(o, dim, &format!("outputs[{j}]"), c))
                 })
                 .collect();
             handles
@@ -171,7 +170,7 @@ impl GpModel {
         let coverage = match &file.coverage {
             None => None,
             Some(cov) => {
-                let centres = c.rows("coverage.centres", &cov.centres, INPUT_DIM)?;
+                let centres = c.rows_padded("coverage.centres", &cov.centres, dim, INPUT_DIM)?;
                 if cov.radii.len() != cov.centres.len() || cov.radii.is_empty() {
                     return Err(c.invalid(
                         "coverage.radii",
@@ -276,6 +275,7 @@ impl GpModel {
             }
         };
         Ok(GpModel {
+            inputs,
             input_mean,
             input_inv_scale,
             outputs,
@@ -313,6 +313,24 @@ impl GpModel {
     /// if the model has one (it replaces the GP noise in the added covariance).
     pub fn gp_error(&self) -> Option<ModelError> {
         self.gp_error
+    }
+
+    /// The inputs the model takes.
+    pub fn inputs(&self) -> InputKind {
+        self.inputs
+    }
+
+    /// Refuses the model when it takes other inputs than `requested` (`[gp] inputs`).
+    pub fn check_inputs(&self, requested: InputKind, name: &str) -> Result<(), GpError> {
+        if self.inputs == requested {
+            Ok(())
+        } else {
+            Err(GpError::InputKind {
+                name: name.to_string(),
+                found: self.inputs,
+                requested,
+            })
+        }
     }
 
     /// Gravity the model was trained at (m/s²; Earth's for a version-1 file).
@@ -579,7 +597,7 @@ impl Gate {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gp::model::{synthetic_model, KernelKind};
+    use crate::gp::model::{synthetic_model, synthetic_model_with, KernelKind};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -622,15 +640,27 @@ mod tests {
     fn fast_prediction_equals_naive() {
         // Sizes around the 4-lane packing and the 64-wide factorisation tiles.
         for m in [1, 2, 3, 4, 5, 17, 40, 63, 64, 65, 130] {
-            for kind in [KernelKind::Se, KernelKind::Matern52] {
-                let model = GpModel::from_file(random_model(m, 1 + m as u64, kind), "t").unwrap();
+            for (kind, inputs) in [
+                (KernelKind::Se, InputKind::Paper),
+                (KernelKind::Matern52, InputKind::Paper),
+                (KernelKind::Matern52, InputKind::Motion),
+            ] {
+                let file = synthetic_model_with(m, 1 + m as u64, kind, inputs);
+                let model = GpModel::from_file(file, "t").unwrap();
                 assert_eq!(model.path(), PredictPath::Native);
                 let mut forced = model.clone();
                 forced.set_path(PredictPath::Portable);
                 let mut rng = ChaCha8Rng::seed_from_u64(9);
                 for _ in 0..50 {
-                    let x: [f64; 7] = std::array::from_fn(|d| {
-                        model.input_mean[d] + rng.random_range(-3.0..3.0) / model.input_inv_scale[d]
+                    // Inputs a paper model does not take get values too (it ignores them).
+                    let x: [f64; INPUT_DIM] = std::array::from_fn(|d| {
+                        let u = rng.random_range(-3.0..3.0);
+                        let inv = model.input_inv_scale[d];
+                        if inv == 0.0 {
+                            u
+                        } else {
+                            model.input_mean[d] + u / inv
+                        }
                     });
                     let a = model.predict(&x);
                     let b = model.predict_naive(&x);
@@ -674,7 +704,7 @@ mod tests {
     #[test]
     fn far_from_data_reverts_to_prior() {
         let model = GpModel::from_file(random_model(20, 2, KernelKind::Se), "t").unwrap();
-        let p = model.predict(&[1e3; 7]);
+        let p = model.predict(&[1e3; INPUT_DIM]);
         for (j, o) in model.outputs.iter().enumerate() {
             let mean = o.output_mean + o.output_scale * o.mean_constant;
             assert!((p.mean_m[j] - mean).abs() < 1e-12);
@@ -771,7 +801,10 @@ mod tests {
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("model has 6 inputs, tetherloc needs 7"), "{e}");
+        assert!(
+            e.contains("model has 6 inputs, tetherloc reads 7") && e.contains("or 11"),
+            "{e}"
+        );
 
         let mut bad = good.clone();
         bad.outputs[1].lengthscales[3] = f64::NAN;
@@ -847,5 +880,112 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("unknown field `gravity`"), "{e}");
+    }
+
+    /// A model of the motion inputs survives JSON; it predicts from the rates, a paper
+    /// model does not look at them; a file of neither count, or other names, is refused.
+    #[test]
+    fn input_kinds_round_trip_and_are_told_apart() {
+        let f = synthetic_model_with(30, 4, KernelKind::Matern52, InputKind::Motion);
+        let text = serde_json::to_string(&f).unwrap();
+        assert!(
+            text.contains("\"length_rate_m_s\""),
+            "the file names its inputs"
+        );
+        let back = ModelFile::from_json(&text, "m.json").unwrap();
+        assert_eq!(back.input_names, f.input_names);
+        assert_eq!(back.input_kind(), Some(InputKind::Motion));
+        assert!(back
+            .outputs
+            .iter()
+            .all(|o| o.lengthscales.len() == 11 && o.inducing.iter().all(|z| z.len() == 11)));
+        let motion = GpModel::from_json(&text, "m.json").unwrap();
+        assert_eq!(motion.inputs(), InputKind::Motion);
+        // The same predictions as the model never written (JSON keeps a float to 1 ulp).
+        let direct = GpModel::from_file(f.clone(), "m.json").unwrap();
+        let x = [0.5, -0.3, 2.8, 0.2, 0.9, 1.1, 4.5, -0.1, 0.01, -0.02, 0.05];
+        let (a, b) = (motion.predict(&x), direct.predict(&x));
+        assert!((a.mean_m - b.mean_m).norm() <= 1e-12 && (a.var_m2 - b.var_m2).norm() <= 1e-12);
+        let paper =
+            GpModel::from_file(synthetic_model(30, 4, KernelKind::Matern52), "p.json").unwrap();
+        assert_eq!(paper.inputs(), InputKind::Paper);
+        let mut x = [0.0, 0.0, 3.0, 0.0, 0.8, 1.0, 5.0, 0.0, 0.0, 0.0, 0.0];
+        let (m0, p0) = (motion.predict(&x), paper.predict(&x));
+        x[7] = 0.15; // the azimuth turning
+        x[10] = -0.1; // reeling in
+        let (m1, p1) = (motion.predict(&x), paper.predict(&x));
+        assert!((m1.mean_m - m0.mean_m).norm() > 1e-6, "{m0:?} {m1:?}");
+        assert_eq!(p1, p0, "a paper model ignores the rates");
+        // The requested kind must match.
+        assert!(motion.check_inputs(InputKind::Motion, "m.json").is_ok());
+        let e = motion.check_inputs(InputKind::Paper, "m.json").unwrap_err();
+        assert!(matches!(e, GpError::InputKind { .. }));
+        let e = e.to_string();
+        assert!(
+            e.contains("m.json")
+                && e.contains("takes the motion inputs (11 of them)")
+                && e.contains("[gp] inputs asks for \"paper\"")
+                && e.contains("--inputs paper"),
+            "{e}"
+        );
+        let e = paper
+            .check_inputs(InputKind::Motion, "p.json")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("paper inputs (7 of them)") && e.contains("\"motion\""),
+            "{e}"
+        );
+        // Nine inputs: neither kind.
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["input_names"].as_array_mut().unwrap().truncate(9);
+        let e = GpModel::from_json(&v.to_string(), "m.json").unwrap_err();
+        assert!(matches!(e, GpError::InputDim { found: 9, .. }), "{e}");
+        // Eleven names in another order, and a motion file with seven length-scales.
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["input_names"].as_array_mut().unwrap().swap(7, 8);
+        let e = GpModel::from_json(&v.to_string(), "m.json")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("input_names[7]") && e.contains("alpha_o_rate_rad_s"),
+            "{e}"
+        );
+        let mut bad = f.clone();
+        bad.outputs[2].lengthscales.truncate(7);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("outputs[2].lengthscales") && e.contains("expected 11"),
+            "{e}"
+        );
+        let mut bad = f.clone();
+        bad.input_scale.truncate(7);
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("input_scale") && e.contains("7 entries for 11"),
+            "{e}"
+        );
+    }
+
+    /// A model file of the paper's seven inputs as written before the motion inputs
+    /// existed (the committed GPy fixture is one; here the same layout from text) loads as
+    /// a paper model, and its coverage centres keep seven entries.
+    #[test]
+    fn a_seven_input_file_loads_as_the_paper_inputs() {
+        let f = synthetic_model(12, 8, KernelKind::Se);
+        let text = serde_json::to_string(&f).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["input_names"].as_array().unwrap().len(), 7);
+        assert_eq!(v["outputs"][0]["inducing"][0].as_array().unwrap().len(), 7);
+        let m = GpModel::from_json(&text, "old.json").unwrap();
+        assert_eq!(m.inputs(), InputKind::Paper);
+        assert_eq!(m.file.input_names.len(), 7, "kept as read");
+        let mut bad = f.clone();
+        bad.coverage.as_mut().unwrap().centres[0].push(0.0);
+        let e = GpModel::from_file(bad, "old.json").unwrap_err().to_string();
+        assert!(
+            e.contains("coverage.centres[0]") && e.contains("expected 7"),
+            "{e}"
+        );
     }
 }

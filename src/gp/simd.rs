@@ -718,7 +718,7 @@ pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gp::model::synthetic_model;
+    use crate::gp::model::{synthetic_model_with, InputKind};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -821,14 +821,15 @@ mod tests {
         for m in [1, 2, 3, 4, 5, 17, 300] {
             for kind in [KernelKind::Se, KernelKind::Matern52] {
                 // The outputs' kernels as loading the file builds them.
-                let points: Vec<KernelPoints> = synthetic_model(m, 11 + m as u64, kind)
-                    .outputs
-                    .iter()
-                    .map(|o| {
-                        let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
-                        KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
-                    })
-                    .collect();
+                let points: Vec<KernelPoints> =
+                    synthetic_model_with(m, 11 + m as u64, kind, InputKind::Motion)
+                        .outputs
+                        .iter()
+                        .map(|o| {
+                            let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
+                            KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
+                        })
+                        .collect();
                 let mut rng = ChaCha8Rng::seed_from_u64(m as u64);
                 for trial in 0..40 {
                     // Far inputs take the scalar fallback for some or all groups.
@@ -901,14 +902,15 @@ mod tests {
         let mut worst = 0;
         for kind in [KernelKind::Se, KernelKind::Matern52] {
             for m in [1, 3, 4, 5, 17, 64] {
-                let points: Vec<KernelPoints> = synthetic_model(m, 21 + m as u64, kind)
-                    .outputs
-                    .iter()
-                    .map(|o| {
-                        let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
-                        KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
-                    })
-                    .collect();
+                let points: Vec<KernelPoints> =
+                    synthetic_model_with(m, 21 + m as u64, kind, InputKind::Motion)
+                        .outputs
+                        .iter()
+                        .map(|o| {
+                            let inv_ls = std::array::from_fn(|d| 1.0 / o.lengthscales[d]);
+                            KernelPoints::new(o.kernel, o.variance, inv_ls, &o.inducing.concat())
+                        })
+                        .collect();
                 let mut rng = ChaCha8Rng::seed_from_u64(m as u64 + 100);
                 for trial in 0..40 {
                     // Far inputs take the scalar fallback for some or all groups.

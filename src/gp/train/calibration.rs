@@ -20,7 +20,7 @@
 use crate::estimator::pipeline::ModelError;
 use crate::gp::model::{
     CalibrationFile, CoverageFile, CvFlight, GateFile, ModelErrorFile, ModelFile, INPUT_DIM as D,
-    OUTPUT_DIM,
+    LENGTH_INPUT, OUTPUT_DIM,
 };
 use crate::gp::predict::{Gate, GpModel};
 use crate::gp::train::data::{max_abs_residual, TrainData};
@@ -214,7 +214,7 @@ pub fn held_out(
                 latent_var_m2: if finite { p.var_m2 } else { Vector3::zeros() },
                 excess_var_m2: excess,
                 sensor_m2: sensor,
-                length_m: xi[D - 1],
+                length_m: xi[LENGTH_INPUT],
             }
         })
         .collect()
@@ -389,7 +389,7 @@ pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
             (
                 Vector3::from(data.y[i]),
                 data.sensor_cov(i),
-                data.x[i][D - 1],
+                data.x[i][LENGTH_INPUT],
             )
         })
         .collect();
@@ -480,6 +480,8 @@ pub fn calibrate(
         ..*gate
     };
     let nf = folds.flights.len();
+    // The inputs the file stores (the rest are zero in `folds.xn`).
+    let dim = file.input_kind().map_or(D, |k| k.dim());
     let workers = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .clamp(1, nf);
@@ -513,7 +515,7 @@ pub fn calibrate(
             flights: Vec::new(),
         });
         ff.coverage = Some(CoverageFile {
-            centres: centres.iter().map(|c| c.to_vec()).collect(),
+            centres: centres.iter().map(|c| c[..dim].to_vec()).collect(),
             radii,
         });
         for (j, o) in ff.outputs.iter_mut().enumerate() {
@@ -737,7 +739,7 @@ mod tests {
             let l: f64 = rng.random_range(1.5..5.0);
             let s = 0.004 + 0.008 * l;
             let mut x = [0.0; D];
-            x[D - 1] = l;
+            x[LENGTH_INPUT] = l;
             d.x.push(x);
             d.y.push(std::array::from_fn(|_| {
                 s * rng.sample::<f64, _>(StandardNormal)

@@ -4,6 +4,7 @@
 //! use.
 
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::LogRow;
 use crate::gp::model::{input_vector, INPUT_DIM as D, OUTPUT_DIM};
@@ -11,7 +12,8 @@ use crate::gp::model::{input_vector, INPUT_DIM as D, OUTPUT_DIM};
 /// Training inputs and targets (raw units).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TrainData {
-    /// Inputs `[x, y, z, alpha_o, beta_o, beta_d, L]`.
+    /// Inputs, all of `INPUT_NAMES` (the paper's seven and the rates; a paper model's
+    /// training ignores the rates).
     pub x: Vec<[f64; D]>,
     /// Residuals `gt − catenary` (m).
     pub y: Vec<[f64; OUTPUT_DIM]>,
@@ -24,6 +26,9 @@ pub struct TrainData {
     /// frame; upper triangle `xx, xy, xz, yy, yz, zz`), for the covariance calibration.
     /// May be empty (then taken as zero).
     pub sensor_cov_m2: Vec<[f64; 6]>,
+    /// The current flight's motion history (`estimator::motion`): fed every row with a
+    /// sample, with ground truth or not, as `consistency::Monitor` is in `evaluate`.
+    pub motion: MotionTracker,
 }
 
 impl TrainData {
@@ -41,10 +46,11 @@ impl TrainData {
     /// [`TrainData::extend_from_log`]).
     pub fn push_row(&mut self, row: &LogRow, pipe: &Pipeline) {
         {
-            let (Some(gt), Some(s)) = (row.gt_m, row.sample()) else {
+            let Some(s) = row.sample() else { return };
+            let e = pipe.estimate_tracked(&pipe.level(&s), &mut self.motion);
+            let (Some(gt), Ok(e)) = (row.gt_m, e) else {
                 return;
             };
-            let Ok(e) = pipe.estimate(&s) else { return };
             let m = TetherMeasurement {
                 alpha_o_rad: s.alpha_o_rad,
                 beta_o_rad: s.beta_o_rad,
@@ -52,7 +58,7 @@ impl TrainData {
                 length_m: s.length_m,
             };
             let p = e.catenary_m;
-            let x = input_vector(&p, &m);
+            let x = input_vector(&p, &m, &self.motion.rates());
             let y = [gt[0] - p.x, gt[1] - p.y, gt[2] - p.z];
             let c = &e.sensor_cov_m2;
             let cov = [
@@ -73,6 +79,7 @@ impl TrainData {
 
     /// Marks the start of a new flight: the samples pushed from now on belong to it.
     pub fn start_flight(&mut self, name: &str) {
+        self.motion = MotionTracker::new();
         self.flight_starts.push(self.x.len());
         self.flight_names.push(name.to_string());
     }

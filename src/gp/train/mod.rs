@@ -38,8 +38,7 @@ pub use options::{TrainError, TrainOptions};
 pub use progress::{Event, Phase};
 
 use crate::gp::model::{
-    CoverageFile, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D, INPUT_NAMES,
-    OUTPUT_DIM, VERSION,
+    CoverageFile, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D, OUTPUT_DIM, VERSION,
 };
 use bound::{fit_output, q_from_stats, DataStats, Hyper};
 use calibration::{calibrate, FoldQ, Folds};
@@ -71,12 +70,27 @@ pub fn train(
             flights: flights.len(),
         });
     }
-    let (in_mean, in_sd) = moments(&data.x, 1e-9);
+    let (mut in_mean, mut in_sd) = moments(&data.x, 1e-9);
+    // The inputs the model does not take are 0 throughout (normalised and raw), so they
+    // add exact zeros to every kernel, distance and gradient and the fit is that of the
+    // model's own inputs (`INPUT_DIM`); the file stores only those.
+    let dim = opts.inputs.dim();
+    for d in dim..D {
+        (in_mean[d], in_sd[d]) = (0.0, 1.0);
+    }
     let (out_mean, out_sd) = moments(&data.y, 1e-6);
     let xn: Vec<[f64; D]> = data
         .x
         .iter()
-        .map(|r| std::array::from_fn(|d| (r[d] - in_mean[d]) / in_sd[d]))
+        .map(|r| {
+            std::array::from_fn(|d| {
+                if d < dim {
+                    (r[d] - in_mean[d]) / in_sd[d]
+                } else {
+                    0.0
+                }
+            })
+        })
         .collect();
     let yn: Vec<[f64; OUTPUT_DIM]> = data
         .y
@@ -173,12 +187,12 @@ pub fn train(
                             output_scale: out_sd[j],
                             kernel: kind,
                             variance: h.log_var.exp(),
-                            lengthscales: h.log_ls.iter().map(|l| l.exp()).collect(),
+                            lengthscales: h.log_ls[..dim].iter().map(|l| l.exp()).collect(),
                             mean_constant: 0.0,
                             noise_variance: h.log_noise.exp(),
                             jitter: opts.jitter,
                             predictive_jitter: 0.0,
-                            inducing: h.z.iter().map(|r| r.to_vec()).collect(),
+                            inducing: h.z.iter().map(|r| r[..dim].to_vec()).collect(),
                             q_mean,
                             q_chol,
                             max_abs_residual_m: Some(max_abs),
@@ -206,12 +220,12 @@ pub fn train(
     let mut file = ModelFile {
         format: FORMAT.into(),
         version: VERSION,
-        input_names: INPUT_NAMES.iter().map(|s| s.to_string()).collect(),
-        input_mean: in_mean.to_vec(),
-        input_scale: in_sd.to_vec(),
+        input_names: opts.inputs.names().iter().map(|s| s.to_string()).collect(),
+        input_mean: in_mean[..dim].to_vec(),
+        input_scale: in_sd[..dim].to_vec(),
         outputs,
         coverage: Some(CoverageFile {
-            centres: cov_centres.iter().map(|c| c.to_vec()).collect(),
+            centres: cov_centres.iter().map(|c| c[..dim].to_vec()).collect(),
             radii,
         }),
         gravity_mps2: Some(opts.gravity_mps2),
@@ -263,6 +277,7 @@ mod tests {
             flight_starts: vec![0],
             flight_names: vec!["only".into()],
             sensor_cov_m2: Vec::new(),
+            ..TrainData::default()
         };
         let opts = TrainOptions {
             inducing: 1,
@@ -316,5 +331,63 @@ mod tests {
             se1 < 0.1 * se0,
             "GP explains < 90 % of the residual: {se1} vs {se0}"
         );
+    }
+
+    /// A residual that flips with the direction of motion (the sign of the azimuth rate,
+    /// as gimbal friction does): the motion inputs learn it, the paper's seven cannot see
+    /// it (and their model ignores the rates it was given). Each file stores its inputs.
+    #[test]
+    fn motion_inputs_learn_a_direction_dependent_residual() {
+        use crate::gp::model::{InputKind, INPUT_NAMES};
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mk = |rng: &mut ChaCha8Rng, n: usize| {
+            let mut d = TrainData::default();
+            for _ in 0..n {
+                let mut x: [f64; D] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                x[7] = if rng.random_bool(0.5) { 0.12 } else { -0.12 } + 0.01 * x[8];
+                let dir = x[7].signum();
+                let f = [0.03 * dir + 0.02 * x[0], -0.02 * dir, 0.01 * x[1]];
+                d.x.push(x);
+                d.y.push(std::array::from_fn(|j| {
+                    f[j] + 0.002 * rng.random_range(-1.0..1.0)
+                }));
+            }
+            d
+        };
+        let mut train_d = mk(&mut rng, 600);
+        train_d.flight_starts = vec![0, 300];
+        train_d.flight_names = vec!["a".into(), "b".into()];
+        let test_d = mk(&mut rng, 300);
+        let rmse = |inputs: InputKind| {
+            let opts = TrainOptions {
+                inducing: 30,
+                epochs: 80,
+                batch: 600,
+                seed: 2,
+                learning_rate: 0.05,
+                inputs,
+                ..TrainOptions::default()
+            };
+            let f = train(&train_d, &opts, "", vec![], &|_| {}).unwrap();
+            assert_eq!(f.input_names, INPUT_NAMES[..inputs.dim()]);
+            assert_eq!(f.outputs[0].inducing[0].len(), inputs.dim());
+            assert_eq!(f.coverage.as_ref().unwrap().centres[0].len(), inputs.dim());
+            let model = GpModel::from_file(f, "t").unwrap();
+            assert_eq!(model.inputs(), inputs);
+            let se: f64 = test_d
+                .x
+                .iter()
+                .zip(&test_d.y)
+                .map(|(x, y)| {
+                    let p = model.predict(x);
+                    (0..3).map(|j| (y[j] - p.mean_m[j]).powi(2)).sum::<f64>()
+                })
+                .sum();
+            (se / test_d.x.len() as f64).sqrt()
+        };
+        let (paper, motion) = (rmse(InputKind::Paper), rmse(InputKind::Motion));
+        // The direction term alone is sqrt(0.03² + 0.02²) = 0.036 m.
+        assert!(paper > 0.03, "paper inputs: {paper}");
+        assert!(motion < 0.3 * paper, "motion {motion} vs paper {paper}");
     }
 }

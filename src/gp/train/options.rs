@@ -1,6 +1,6 @@
 //! What training takes ([`TrainOptions`]) and how it fails ([`TrainError`]).
 
-use crate::gp::model::{GpError, KernelKind, EARTH_GRAVITY_MPS2};
+use crate::gp::model::{GpError, InputKind, KernelKind, EARTH_GRAVITY_MPS2};
 use crate::gp::predict::Gate;
 
 /// Training failures.
@@ -60,6 +60,8 @@ pub struct TrainOptions {
     pub gate: Gate,
     /// Gravity of the training flights (m/s²), stored in the model.
     pub gravity_mps2: f64,
+    /// The inputs the model takes (recorded in the file as its `input_names`).
+    pub inputs: InputKind,
 }
 
 impl Default for TrainOptions {
@@ -74,6 +76,7 @@ impl Default for TrainOptions {
             jitter: 1e-6,
             gate: Gate::default(),
             gravity_mps2: EARTH_GRAVITY_MPS2,
+            inputs: InputKind::default(),
         }
     }
 }
