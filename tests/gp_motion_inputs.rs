@@ -16,8 +16,11 @@ use tetherloc::gp::train::TrainData;
 use tetherloc::gp::KernelKind;
 use tetherloc::sim::{simulate, FlightSpec, SimConfig};
 
+/// What the corrector was given: `[beta_o, beta_d, L]` and the rates.
+type Seen = Vec<([f64; 3], MotionRates)>;
+
 /// Records what the pipeline gives a corrector, and declines.
-struct Recorder(Arc<Mutex<Vec<([f64; 3], MotionRates)>>>);
+struct Recorder(Arc<Mutex<Seen>>);
 
 impl ResidualCorrector for Recorder {
     fn correct(&self, input: &CorrectionInput) -> Option<Correction> {

@@ -25,6 +25,7 @@
 
 pub use crate::estimator::checks::AzimuthParams;
 use crate::estimator::frames;
+pub use crate::estimator::frames::wrap_pi;
 use crate::estimator::pipeline::{DroneSide, Sample};
 
 /// Smallest horizontal part of the drone-side unit tangent with a usable azimuth (a
@@ -94,17 +95,6 @@ struct State {
 pub struct AzimuthBlend {
     /// `None` before the first usable sample and after a gap.
     state: Option<State>,
-}
-
-/// Wraps an angle difference to `(−π, π]`.
-pub fn wrap_pi(d: f64) -> f64 {
-    use std::f64::consts::{PI, TAU};
-    let w = (d + PI).rem_euclid(TAU) - PI;
-    if w == -PI {
-        PI
-    } else {
-        w
-    }
 }
 
 impl AzimuthBlend {

@@ -220,6 +220,17 @@ pub fn tangent_from_angles(alpha_rad: f64, beta_rad: f64) -> Vector3<f64> {
     Vector3::new(cb * ca, cb * sa, sb)
 }
 
+/// Wraps an angle difference to `(−π, π]`.
+pub fn wrap_pi(d: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let w = (d + PI).rem_euclid(TAU) - PI;
+    if w == -PI {
+        PI
+    } else {
+        w
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -25,8 +25,8 @@
 //!
 //! Pure: no clock, no I/O.
 
-use crate::estimator::azimuth::wrap_pi;
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::frames::wrap_pi;
 
 /// Time constant of the rates' moving average (s).
 pub const RATE_TIME_CONSTANT_S: f64 = 0.5;

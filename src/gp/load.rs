@@ -164,6 +164,12 @@ pub fn pipeline_and_use(
         tracing::warn!("GP model refused, running catenary-only: {e}");
         return Ok((pipe, GpUse::Refused));
     }
+    tracing::info!(
+        "{}: GP inputs \"{}\" ({})",
+        path.display(),
+        loaded.inputs().as_str(),
+        loaded.inputs().names().join(", ")
+    );
     // The catenary-only covariance uses the model-error term learnt with the model (the
     // configured `[estimator]` values otherwise).
     if let Some(me) = loaded.model_error() {

@@ -383,7 +383,8 @@ pub struct CalibrationFile {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainingMeta {
-    /// Hex FNV-1a 64 hash of the training inputs and targets (as f64 bit patterns).
+    /// Hex FNV-1a 64 hash of the training inputs and targets (as f64 bit patterns; all of
+    /// [`INPUT_NAMES`], whichever inputs the model takes).
     pub data_hash: String,
     /// Training samples used.
     pub samples: usize,

@@ -64,12 +64,17 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     let mut native = model.clone();
     native.set_path(gp::PredictPath::Native);
     let f = &model.file;
-    // Inputs spread around the normalisation centre (±2 sd).
+    // Inputs spread around the normalisation centre (±2 sd); the rates a paper model does
+    // not take spread over ±0.2 (it ignores them).
     let xs: Vec<[f64; INPUT_DIM]> = (0..args.samples.max(1))
         .map(|i| {
             std::array::from_fn(|d| {
                 let t = ((i * 7919 + d * 104_729) % 1000) as f64 / 1000.0;
-                f.input_mean[d] + (4.0 * t - 2.0) * f.input_scale[d]
+                let (mean, scale) = match (f.input_mean.get(d), f.input_scale.get(d)) {
+                    (Some(m), Some(s)) => (*m, *s),
+                    _ => (0.0, 0.1),
+                };
+                mean + (4.0 * t - 2.0) * scale
             })
         })
         .collect();
@@ -115,9 +120,10 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
     }
     writeln!(
         out,
-        "model: {} inducing points x 3 outputs, {} inputs, {} KiB JSON",
+        "model: {} inducing points x 3 outputs, {} inputs (\"{}\"), {} KiB JSON",
         model.inducing(0),
-        INPUT_DIM,
+        model.inputs().dim(),
+        model.inputs().as_str(),
         text.len() / 1024
     )?;
     writeln!(
