@@ -6,8 +6,9 @@
 //! [`consistency::Monitor`] that follows the pipeline in sample order and
 //! grows the covariance or holds an estimate back when the measurements say the model
 //! is failing ([`checks`] names its checks); before the pipeline it takes the chord's
-//! azimuth from both tether ends ([`azimuth`]); after it, the drone's velocity from the
-//! estimates' positions ([`velocity`]).
+//! azimuth from both tether ends ([`azimuth`]) and keeps the tether's rates ([`motion`])
+//! for a motion-aware GP; after it, the drone's velocity from the estimates' positions
+//! ([`velocity`]).
 
 pub mod assembly;
 pub mod azimuth;
@@ -16,6 +17,7 @@ pub mod checks;
 pub mod consistency;
 pub mod frames;
 pub mod fused;
+pub mod motion;
 pub mod pipeline;
 pub mod plausibility;
 pub mod velocity;
