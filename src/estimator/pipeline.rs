@@ -123,7 +123,8 @@ impl Rejection {
 /// What a residual corrector is given for one sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CorrectionInput {
-    /// The catenary position in the base frame (m).
+    /// The catenary position in the base frame (m), with a tilted base's exit
+    /// displacement ([`Estimate::catenary_m`], what training takes).
     pub position_m: Vector3<f64>,
     /// The measurement it came from (after attitude compensation / clamping as used).
     pub measurement: TetherMeasurement,
@@ -402,10 +403,16 @@ impl Pipeline {
             sol.covariance_m2 + Matrix3::identity() * p.model_error.variance_m2(m.length_m);
         let (mut position_m, mut covariance_m2, mut lambda) =
             (sol.position_m, catenary_cov_m2, None);
+        // The catenary starts at the exit, which a tilted base has moved (a rover rocking
+        // about an axis below it).
+        let exit_m = s.base_attitude.map_or(Vector3::zeros(), |a| {
+            a.exit_displacement_m(p.base_exit_height_m)
+        });
         if let Some(corrector) = &self.corrector {
-            // The corrector's added covariance stands in for the model-error term.
+            // The corrector's added covariance stands in for the model-error term. Its
+            // input is the position from the exit, as in training (`Estimate::catenary_m`).
             match corrector.correct(&CorrectionInput {
-                position_m: sol.position_m,
+                position_m: sol.position_m + exit_m,
                 measurement: m,
                 sensor_cov_m2: sol.covariance_m2,
                 rates,
@@ -418,11 +425,6 @@ impl Pipeline {
                 None => lambda = Some(0.0),
             }
         }
-        // The catenary starts at the exit, which a tilted base has moved (a rover rocking
-        // about an axis below it).
-        let exit_m = s.base_attitude.map_or(Vector3::zeros(), |a| {
-            a.exit_displacement_m(p.base_exit_height_m)
-        });
         position_m += exit_m;
         Ok(Estimate {
             t_s: s.t_s,
@@ -587,6 +589,31 @@ mod tests {
         assert!(
             (pipe.level(&seen).base_attitude.unwrap() == params.base_attitude)
                 && (fallback.position_m - level.position_m - static_exit).norm() > 0.05
+        );
+        // A corrector is given the position from the exit, as training computes its
+        // inputs (`Estimate::catenary_m`).
+        type Log = std::sync::Arc<std::sync::Mutex<Vec<Vector3<f64>>>>;
+        struct Seen(Log);
+        impl ResidualCorrector for Seen {
+            fn correct(&self, input: &CorrectionInput) -> Option<Correction> {
+                self.0.lock().unwrap().push(input.position_m);
+                None
+            }
+        }
+        let log = Log::default();
+        let mut with = Pipeline::new(params);
+        with.corrector = Some(Box::new(Seen(log.clone())));
+        let e = with
+            .estimate(&Sample {
+                base_attitude: Some(att),
+                ..seen
+            })
+            .unwrap();
+        let got = log.lock().unwrap()[0];
+        assert!(
+            (got - e.catenary_m).norm() < 1e-12,
+            "{got} vs {}",
+            e.catenary_m
         );
     }
 
