@@ -169,11 +169,38 @@ impl OutputModel {
     /// The portable path before it was vectorised (scalar `exp`, one add chain per row of
     /// the quadratic form): `bench gp`'s baseline for the portable path.
     pub(super) fn predict_scalar(&self, xn: &[f64; INPUT_DIM], k: &mut AlignedF64) -> (f64, f64) {
+        self.predict_with(xn, k, simd::kernel_vector_generic, simd::packed_quad_scalar)
+    }
+
+    /// The portable path's previous version (the kernel vector four inducing points at a
+    /// time, the same quadratic form): `bench gp`'s baseline for the portable path.
+    pub(super) fn predict_portable_by4(
+        &self,
+        xn: &[f64; INPUT_DIM],
+        k: &mut AlignedF64,
+    ) -> (f64, f64) {
+        self.predict_with(
+            xn,
+            k,
+            simd::kernel_vector_portable_by4,
+            simd::packed_quad_portable,
+        )
+    }
+
+    /// Normalised mean and latent variance with the given kernel vector and quadratic
+    /// form (the baselines above).
+    fn predict_with(
+        &self,
+        xn: &[f64; INPUT_DIM],
+        k: &mut AlignedF64,
+        kernel_vector: fn(&KernelPoints, &[f64; INPUT_DIM], &mut [f64]),
+        quad_form: fn(&[f64], &[f64]) -> f64,
+    ) -> (f64, f64) {
         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * self.points.inv_ls[d]);
         k.reset(self.alpha.len());
-        simd::kernel_vector_generic(&self.points, &xs, k);
+        kernel_vector(&self.points, &xs, k);
         let mean = self.mean_constant + dot(k, &self.alpha);
-        let quad = simd::packed_quad_scalar(&self.q_packed, k);
+        let quad = quad_form(&self.q_packed, k);
         (mean, (self.prior_var - quad).max(0.0))
     }
 

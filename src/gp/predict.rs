@@ -441,6 +441,13 @@ impl GpModel {
         self.predict_on(x, OutputModel::predict_scalar)
     }
 
+    /// The portable path's previous version (the kernel vector four inducing points at a
+    /// time instead of eight; the same values): `tetherloc bench gp`'s baseline for
+    /// [`GpModel::predict_portable`].
+    pub fn predict_portable_by4(&self, x: &[f64; INPUT_DIM]) -> Prediction {
+        self.predict_on(x, OutputModel::predict_portable_by4)
+    }
+
     /// Predictive mean only (m) on the model's [`PredictPath`]: the kernel vectors and one dot
     /// product per axis, no variance (the benchmark uses it to split the cost).
     pub fn predict_mean(&self, x: &[f64; INPUT_DIM]) -> Vector3<f64> {
@@ -649,8 +656,10 @@ mod tests {
                         );
                     }
                     assert_eq!(a.coverage, b.coverage);
-                    // Forcing the portable path runs exactly the portable code.
+                    // Forcing the portable path runs exactly the portable code, and its
+                    // previous version (four kernel lanes instead of eight) gave the same.
                     assert_eq!(forced.predict(&x), model.predict_portable(&x));
+                    assert_eq!(forced.predict(&x), model.predict_portable_by4(&x));
                     let mean = forced.predict_mean(&x);
                     let fast_mean = model.predict_mean(&x);
                     assert!((mean - fast_mean).abs().max() <= 1e-12 * (1.0 + mean.abs().max()));

@@ -181,20 +181,21 @@ fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// `e^x` on four lanes in plain `f64` arithmetic (no intrinsics: the compiler turns the
+/// `e^x` on `N` lanes in plain `f64` arithmetic (no intrinsics: the compiler turns the
 /// lane loops into SSE2 or NEON), for lanes with `|x| ≤ EXP_SIMD_MAX_ABS`: the algorithm
 /// of [`exp_avx2`] without fused multiply-adds, so the reduction `r = x − n ln2` takes
 /// fdlibm's split of `ln2` whose high part has 21 trailing zero bits (`n·LN2_HI` is exact
 /// for `|n| < 2^21`), and the same degree-13 Taylor polynomial evaluated in Estrin's
-/// form. The tests find it within 2 ulp of the scalar `exp`.
+/// form. Each lane's operations are the same whatever `N`. The tests find it within 2 ulp
+/// of the scalar `exp` (`N` = 4 and 8).
 #[inline(always)]
-fn exp4_portable(x: [f64; 4]) -> [f64; 4] {
+fn exp_portable<const N: usize>(x: [f64; N]) -> [f64; N] {
     // fdlibm's ln2_hi and ln2_lo, by their bits.
     const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
     const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const ROUND: f64 = 6755399441055744.0;
-    let mut y = [0.0; 4];
-    for l in 0..4 {
+    let mut y = [0.0; N];
+    for l in 0..N {
         let shifted = x[l] * std::f64::consts::LOG2_E + ROUND;
         let n = shifted - ROUND;
         let r = (x[l] - n * LN2_HI) - n * LN2_LO;
@@ -216,51 +217,84 @@ fn exp4_portable(x: [f64; 4]) -> [f64; 4] {
     y
 }
 
-/// The kernel vector without intrinsics, four inducing points at a time from the
-/// column-major `z_t` (the layout of [`kernel_vector_avx2`]), with [`exp4_portable`]: the
-/// portable path, what an aarch64 companion computer runs. Lane loops over fixed-size
-/// arrays, which the compiler vectorises for SSE2 and NEON alike. A group with an
-/// argument out of the vector `exp`'s range is done by the scalar code.
-pub(super) fn kernel_vector_portable(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
-    let m_pad = k.len();
-    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
-    for (c, out) in (0..m_pad).step_by(4).zip(k.chunks_exact_mut(4)) {
-        let mut u = [0.0f64; 4];
+/// The kernel values of the inducing points `first .. first + k.len()` into `k`
+/// (`k.len()` a multiple of `N`), `N` at a time from the column-major `z_t` (`m_pad`
+/// columns; the layout of [`kernel_vector_avx2`]) with [`exp_portable`]: lane loops over
+/// fixed-size arrays, which the compiler vectorises for SSE2 and NEON alike. A group with
+/// an argument out of the vector `exp`'s range is done by the scalar code. Lanes past `m`
+/// are not zeroed.
+#[inline(always)]
+fn kernel_groups_portable<const N: usize>(
+    o: &KernelPoints,
+    xs: &[f64; INPUT_DIM],
+    m_pad: usize,
+    first: usize,
+    k: &mut [f64],
+) {
+    for (c, out) in (first..).step_by(N).zip(k.chunks_exact_mut(N)) {
+        let mut u = [0.0f64; N];
         for d in 0..INPUT_DIM {
-            let z = &o.z_t[d * m_pad + c..d * m_pad + c + 4];
-            for l in 0..4 {
+            let z = &o.z_t[d * m_pad + c..d * m_pad + c + N];
+            for l in 0..N {
                 let t = z[l] - xs[d];
                 u[l] += t * t;
             }
         }
-        let in_range = |x: &[f64; 4]| x.iter().all(|v| v.abs() <= EXP_SIMD_MAX_ABS);
+        let in_range = |x: &[f64; N]| x.iter().all(|v| v.abs() <= EXP_SIMD_MAX_ABS);
         let f = match o.kind {
             KernelKind::Se => {
                 let x = u.map(|v| -0.5 * v);
-                in_range(&x).then(|| exp4_portable(x))
+                in_range(&x).then(|| exp_portable(x))
             }
             KernelKind::Matern52 => {
                 let r = u.map(|v| (5.0 * v).sqrt());
                 let x = r.map(|v| -v);
                 in_range(&x).then(|| {
-                    let e = exp4_portable(x);
+                    let e = exp_portable(x);
                     std::array::from_fn(|l| (1.0 + r[l] + r[l] * r[l] / 3.0) * e[l])
                 })
             }
         };
         match f {
             Some(f) => {
-                for l in 0..4 {
+                for l in 0..N {
                     out[l] = o.variance * f[l];
                 }
             }
             None => {
-                for l in 0..4 {
+                for l in 0..N {
                     out[l] = o.variance * o.kind.f(u[l]);
                 }
             }
         }
     }
+}
+
+/// The kernel vector without intrinsics: the portable path, what an aarch64 companion
+/// computer runs. Eight inducing points per group ([`kernel_groups_portable`]; the last
+/// four, when `m_pad` is not a multiple of 8, as a group of four): eight lanes are four
+/// independent two-lane chains through the `sqrt` and the `exp`, where four lanes left
+/// the two-lane units waiting on the chains' latency (`tetherloc bench gp --portable`
+/// times both). The same operations per lane as [`kernel_vector_portable_by4`], so the
+/// same values, bit for bit (tested).
+pub(super) fn kernel_vector_portable(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    let m8 = m_pad / 8 * 8;
+    let (by8, rest) = k.split_at_mut(m8);
+    kernel_groups_portable::<8>(o, xs, m_pad, 0, by8);
+    kernel_groups_portable::<4>(o, xs, m_pad, m8, rest);
+    for kv in &mut k[o.m..] {
+        *kv = 0.0;
+    }
+}
+
+/// The portable kernel vector four inducing points at a time: the portable path's
+/// previous version, kept as `bench gp`'s baseline for [`kernel_vector_portable`].
+pub(super) fn kernel_vector_portable_by4(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
+    let m_pad = k.len();
+    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    kernel_groups_portable::<4>(o, xs, m_pad, 0, k);
     for kv in &mut k[o.m..] {
         *kv = 0.0;
     }
@@ -650,7 +684,7 @@ pub(super) fn packed_quad(q: &[f64], k: &[f64]) -> f64 {
     packed_quad_portable(q, k)
 }
 
-/// `v ← e^v` element-wise, four lanes at a time with [`exp_avx2`] (or [`exp4_portable`]
+/// `v ← e^v` element-wise, four lanes at a time with [`exp_avx2`] (or [`exp_portable`]
 /// without AVX2/FMA), within 2 ulp of the scalar `exp`; a group with a lane out of the
 /// vector range (`|x| > 700`, NaN) and the last `len % 4` elements take the scalar `exp`.
 /// The training's kernel matrices (`gp::train::bound`) are its caller.
@@ -666,7 +700,7 @@ pub(crate) fn exp_in_place(v: &mut [f64]) {
     for g in &mut groups {
         let x: [f64; 4] = [g[0], g[1], g[2], g[3]];
         let y = if in_range(&x) {
-            exp4_portable(x)
+            exp_portable(x)
         } else {
             x.map(f64::exp)
         };
@@ -881,11 +915,20 @@ mod tests {
         xs.extend((0..20_000).map(|_| rng.random_range(-lim..lim)));
         xs.extend((0..20_000).map(|_| rng.random_range(-30.0..0.0)));
         let mut worst = 0;
-        for c in xs.chunks(4) {
-            let mut x = [0.0; 4];
+        for c in xs.chunks(8) {
+            let mut x = [0.0; 8];
             x[..c.len()].copy_from_slice(c);
-            let y = exp4_portable(x);
-            for l in 0..4 {
+            let y = exp_portable(x);
+            // Four lanes (the last kernel group, `exp_in_place`) give the same values.
+            let (lo, hi) = x.split_at(4);
+            for (part, at) in [(lo, 0), (hi, 4)] {
+                let y4 = exp_portable::<4>(part.try_into().unwrap());
+                assert_eq!(
+                    y4.map(f64::to_bits),
+                    y[at..at + 4].to_vec().try_into().unwrap()
+                );
+            }
+            for l in 0..8 {
                 worst = worst.max(ulps(y[l], x[l].exp()));
             }
         }
@@ -900,7 +943,7 @@ mod tests {
     fn portable_kernel_vector_is_within_four_ulp_of_the_scalar_one() {
         let mut worst = 0;
         for kind in [KernelKind::Se, KernelKind::Matern52] {
-            for m in [1, 3, 4, 5, 17, 64] {
+            for m in [1, 3, 4, 5, 9, 17, 64, 300] {
                 let points: Vec<KernelPoints> = synthetic_model(m, 21 + m as u64, kind)
                     .outputs
                     .iter()
@@ -922,8 +965,18 @@ mod tests {
                         let xs: [f64; INPUT_DIM] = std::array::from_fn(|d| xn[d] * o.inv_ls[d]);
                         let mut a = vec![1.0; o.m_pad()];
                         let mut b = vec![0.0; o.m_pad()];
+                        let mut by4 = vec![1.0; o.m_pad()];
                         kernel_vector_portable(o, &xs, &mut a);
                         kernel_vector_generic(o, &xs, &mut b);
+                        // Eight lanes per group (and four for the last group when
+                        // m_pad is not a multiple of 8) give the four-lane version's
+                        // values, bit for bit.
+                        kernel_vector_portable_by4(o, &xs, &mut by4);
+                        assert_eq!(
+                            a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                            by4.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                            "m = {m}, {kind:?}, trial {trial}"
+                        );
                         for i in 0..o.m {
                             if b[i].is_nan() {
                                 assert!(a[i].is_nan());

@@ -1,6 +1,6 @@
 //! `tetherloc bench gp`: GP prediction (the CPU's fastest path, or with `--portable` the
-//! portable one, against the naive per-sample triangular solve and the other path,
-//! measured in the same run) and model loading.
+//! portable one, against the naive per-sample triangular solve, the other path and the
+//! portable path's earlier versions, measured in the same run) and model loading.
 
 use crate::gp::{self, GpModel, KernelKind, INPUT_DIM};
 use anyhow::{Context, Result};
@@ -99,6 +99,7 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
         time(&|x| model.predict_portable(x))
     };
     let portable_us = if args.portable { fast_us } else { other_us };
+    let (by4_us, _) = time(&|x| model.predict_portable_by4(x));
     let (scalar_us, _) = time(&|x| model.predict_portable_scalar(x));
     let (mean_us, _) = time(&|x| gp::Prediction {
         mean_m: model.predict_mean(x),
@@ -150,6 +151,11 @@ pub fn run(args: &BenchGpArgs, out: &mut dyn Write) -> Result<()> {
             naive_us / other_us
         )?;
     }
+    writeln!(
+        out,
+        "  portable path, previous version (kernel vector 4 inducing points at a time, not 8): {by4_us:.2} us/sample, the portable path is x{:.2} faster",
+        by4_us / portable_us
+    )?;
     writeln!(
         out,
         "  portable path before vectorising (scalar exp, one add chain per row): {scalar_us:.2} us/sample, the portable path is x{:.2} faster",
