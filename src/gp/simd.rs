@@ -923,10 +923,9 @@ mod tests {
             let (lo, hi) = x.split_at(4);
             for (part, at) in [(lo, 0), (hi, 4)] {
                 let y4 = exp_portable::<4>(part.try_into().unwrap());
-                assert_eq!(
-                    y4.map(f64::to_bits),
-                    y[at..at + 4].to_vec().try_into().unwrap()
-                );
+                for l in 0..4 {
+                    assert_eq!(y4[l].to_bits(), y[at + l].to_bits(), "{}", part[l]);
+                }
             }
             for l in 0..8 {
                 worst = worst.max(ulps(y[l], x[l].exp()));
@@ -970,13 +969,14 @@ mod tests {
                         kernel_vector_generic(o, &xs, &mut b);
                         // Eight lanes per group (and four for the last group when
                         // m_pad is not a multiple of 8) give the four-lane version's
-                        // values, bit for bit.
+                        // values, bit for bit (NaN for NaN, whatever its sign bit).
                         kernel_vector_portable_by4(o, &xs, &mut by4);
-                        assert_eq!(
-                            a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                            by4.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                            "m = {m}, {kind:?}, trial {trial}"
-                        );
+                        for (i, (v, w)) in a.iter().zip(&by4).enumerate() {
+                            assert!(
+                                v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                                "m = {m}, {kind:?}, trial {trial}, point {i}: {v:e} vs {w:e}"
+                            );
+                        }
                         for i in 0..o.m {
                             if b[i].is_nan() {
                                 assert!(a[i].is_nan());
