@@ -116,7 +116,7 @@ fn the_velocity_from_the_tether_is_accurate_and_honest() {
 /// The table: every test flight of seeds 3, 11 and 12, for the default settings and two
 /// process-noise levels beside it.
 #[test]
-#[ignore = "prints the table of docs/results/velocity.md (about 1 min in release)"]
+#[ignore = "prints the table of docs/results/velocity.md (about 3 min in release on 2 cores)"]
 fn velocity_table() {
     let pipe = Pipeline::new(Config::default().pipeline);
     let settings = [0.5, 1.0, 2.0].map(|a| VelocityParams {
