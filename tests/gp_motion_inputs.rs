@@ -16,8 +16,9 @@ use tetherloc::gp::train::TrainData;
 use tetherloc::gp::KernelKind;
 use tetherloc::sim::{simulate, FlightSpec, SimConfig};
 
-/// What the corrector was given: `[beta_o, beta_d, L]` and the rates.
-type Seen = Vec<([f64; 3], MotionRates)>;
+/// What the corrector was given: `[beta_o, beta_d, L]`, the rates and `[x, y, z,
+/// alpha_o]` (the position and the azimuth it was solved with).
+type Seen = Vec<([f64; 3], MotionRates, [f64; 4])>;
 
 /// Records what the pipeline gives a corrector, and declines.
 struct Recorder(Arc<Mutex<Seen>>);
@@ -26,7 +27,12 @@ impl ResidualCorrector for Recorder {
     fn correct(&self, input: &CorrectionInput) -> Option<Correction> {
         let mut v = self.0.lock().unwrap();
         let m = &input.measurement;
-        v.push(([m.beta_o_rad, m.beta_d_rad, m.length_m], input.rates));
+        let p = input.position_m;
+        v.push((
+            [m.beta_o_rad, m.beta_d_rad, m.length_m],
+            input.rates,
+            [p.x, p.y, p.z, m.alpha_o_rad],
+        ));
         None
     }
 }
@@ -54,10 +60,9 @@ fn rows() -> Vec<LogRow> {
 #[test]
 fn train_and_evaluate_give_the_gp_the_same_rates() {
     let rows = rows();
-    // The chord-azimuth blend runs in front of the pipeline in `evaluate` only (training
-    // uses the base's azimuth); off here, so both see the same measurements.
-    let mut params = Config::default().pipeline;
-    params.azimuth.weight = 0.0;
+    // The default pipeline, chord-azimuth blend included: training runs it as `evaluate`
+    // does (`consistency::base_estimate`).
+    let params = Config::default().pipeline;
     let seen = Arc::new(Mutex::new(Vec::new()));
     let mut pipe = Pipeline::new(params);
     pipe.corrector = Some(Box::new(Recorder(seen.clone())));
@@ -76,15 +81,17 @@ fn train_and_evaluate_give_the_gp_the_same_rates() {
     // (matched by the elevations and the length, which together are distinct row to row).
     let mut matched = 0;
     for x in &data.x {
-        let r: Vec<&MotionRates> = seen
+        let r: Vec<(&MotionRates, &[f64; 4])> = seen
             .iter()
-            .filter(|(k, _)| k[..] == x[4..7])
-            .map(|(_, r)| r)
+            .filter(|(k, _, _)| k[..] == x[4..7])
+            .map(|(_, r, p)| (r, p))
             .collect();
         if r.len() != 1 {
             continue;
         }
-        assert_eq!(x[7..11], r[0].as_array(), "at L = {}", x[6]);
+        assert_eq!(x[7..11], r[0].0.as_array(), "at L = {}", x[6]);
+        // The same position and azimuth (the blended one) as the corrector was given.
+        assert_eq!(x[0..4], r[0].1[..], "at L = {}", x[6]);
         matched += 1;
     }
     assert!(
@@ -99,8 +106,8 @@ fn train_and_evaluate_give_the_gp_the_same_rates() {
     let rate_at = |i: usize| {
         let (bo, l) = (rows[i].beta_o_rad, rows[i].length_m);
         seen.iter()
-            .find(|(k, _)| k[0] == bo && k[2] == l)
-            .map(|(_, r)| *r)
+            .find(|(k, _, _)| k[0] == bo && k[2] == l)
+            .map(|(_, r, _)| *r)
             .unwrap()
     };
     assert_eq!(rate_at(after_hole), MotionRates::default());
@@ -108,7 +115,7 @@ fn train_and_evaluate_give_the_gp_the_same_rates() {
     // (Mostly: the climb to the shape and its corners turn the other way at times.)
     let turning = |sign: f64| {
         seen.iter()
-            .filter(|(_, r)| sign * r.alpha_o_rad_s > 0.03)
+            .filter(|(_, r, _)| sign * r.alpha_o_rad_s > 0.03)
             .count()
     };
     let (cw, ccw) = (turning(-1.0), turning(1.0));

@@ -51,7 +51,7 @@ const MAX_GAP_S: f64 = 1.0;
 
 /// A band-pass: the difference of a fast ([`FAST_TAU_S`]) and a slow (`tau_s`) first-order
 /// low-pass.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct BandPass {
     /// Slow low-pass (rad).
     slow: f64,
@@ -74,7 +74,7 @@ impl BandPass {
 }
 
 /// The filter's state.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct State {
     /// Time of the last sample (s).
     t_s: f64,
@@ -91,7 +91,7 @@ struct State {
 }
 
 /// The chord azimuth's filter, one per sample stream.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct AzimuthBlend {
     /// `None` before the first usable sample and after a gap.
     state: Option<State>,

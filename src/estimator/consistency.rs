@@ -83,6 +83,39 @@ pub struct Monitor {
     motion: MotionTracker,
 }
 
+/// The pipeline's estimate of `s` as every estimate of tetherloc starts, before the checks:
+/// the base angles levelled (the drone side's tangent is against gravity), then the chord
+/// azimuth from both tether ends (`blend`, its noise added across the vertical plane), then
+/// the pipeline with the tether's rates (`motion`). Returns the sample as the pipeline used
+/// it. [`Monitor::estimate`] and the GP's training data (`gp::train::TrainData`) both call
+/// it, so a model learns the residual of the estimate it corrects.
+pub fn base_estimate(
+    pipe: &Pipeline,
+    blend: &mut AzimuthBlend,
+    motion: &mut MotionTracker,
+    s: &Sample,
+) -> Result<(Sample, Estimate), Rejection> {
+    let pp = &pipe.params;
+    let level = pipe.level(s);
+    let (alpha_o_rad, var_alpha) = blend.blend(&pp.azimuth, &level, pp.sigmas.beta_d_rad);
+    let s = Sample {
+        alpha_o_rad,
+        ..level
+    };
+    let mut e = pipe.estimate_tracked(&s, motion)?;
+    if var_alpha > 0.0 {
+        // The blended azimuth's noise, across the vertical plane at the drone's range.
+        let r = e.position_m.xy().norm();
+        let n = Vector3::new(-alpha_o_rad.sin(), alpha_o_rad.cos(), 0.0);
+        let add = n * n.transpose() * (var_alpha * r * r);
+        e.catenary_cov_m2 += add;
+        e.covariance_m2 += add;
+        e.sensor_cov_m2 += add;
+        e.covariance_ned_m2 = pp.frame.covariance_to_ned(&e.covariance_m2);
+    }
+    Ok((s, e))
+}
+
 /// The drone-side elevation a tension `tension_n` at the base (elevation `beta_o_rad`)
 /// predicts for a free tether of weight `weight_n`, with its derivatives by the tension
 /// and by `beta_o`: the tension at the drone is the base's tension vector plus the
@@ -243,26 +276,8 @@ impl Monitor {
     /// gives none. The one function every estimate that leaves tetherloc goes through:
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
-        let pp = &pipe.params;
-        // The base angles levelled first (the drone side's tangent is against gravity),
-        // then the chord azimuth; the checks read the angles as the pipeline used them.
-        let level = pipe.level(s);
-        let (alpha_o_rad, var_alpha) = self.blend.blend(&pp.azimuth, &level, pp.sigmas.beta_d_rad);
-        let s = &Sample {
-            alpha_o_rad,
-            ..level
-        };
-        let mut e = pipe.estimate_tracked(s, &mut self.motion)?;
-        if var_alpha > 0.0 {
-            // The blended azimuth's noise, across the vertical plane at the drone's range.
-            let r = e.position_m.xy().norm();
-            let n = Vector3::new(-alpha_o_rad.sin(), alpha_o_rad.cos(), 0.0);
-            let add = n * n.transpose() * (var_alpha * r * r);
-            e.catenary_cov_m2 += add;
-            e.covariance_m2 += add;
-            e.sensor_cov_m2 += add;
-            e.covariance_ned_m2 = pp.frame.covariance_to_ned(&e.covariance_m2);
-        }
+        let (s, mut e) = base_estimate(pipe, &mut self.blend, &mut self.motion, s)?;
+        let s = &s;
         // Physically impossible estimates and jumps off the track never reach the checks.
         let limits = &pipe.params.plausibility;
         plausibility::check_static(s, &e, limits)?;

@@ -4,7 +4,9 @@
 //! use. "Catenary" is the pipeline's base estimate, the closed form or the fused one
 //! (`[estimator] solver`); the data records which ([`TrainData::base_estimator`]).
 
+use crate::estimator::azimuth::AzimuthBlend;
 use crate::estimator::catenary::TetherMeasurement;
+use crate::estimator::consistency::base_estimate;
 use crate::estimator::fused::Solver;
 use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::Pipeline;
@@ -38,6 +40,9 @@ pub struct TrainData {
     /// The current flight's motion history (`estimator::motion`): fed every row with a
     /// sample, with ground truth or not, as `consistency::Monitor` is in `evaluate`.
     pub motion: MotionTracker,
+    /// The current flight's chord-azimuth filter (`estimator::azimuth`), as
+    /// `consistency::Monitor` runs it in `evaluate` and the daemon.
+    pub blend: AzimuthBlend,
 }
 
 impl TrainData {
@@ -62,8 +67,10 @@ impl TrainData {
         }
         {
             let Some(s) = row.sample() else { return };
-            let e = pipe.estimate_tracked(&pipe.level(&s), &mut self.motion);
-            let (Some(gt), Ok(e)) = (row.gt_m, e) else {
+            // The estimate as evaluate and the daemon make it (levelled, chord azimuth,
+            // rates): the residual learnt is that of the estimate corrected.
+            let e = base_estimate(pipe, &mut self.blend, &mut self.motion, &s);
+            let (Some(gt), Ok((s, e))) = (row.gt_m, e) else {
                 return;
             };
             let m = TetherMeasurement {
@@ -95,6 +102,7 @@ impl TrainData {
     /// Marks the start of a new flight: the samples pushed from now on belong to it.
     pub fn start_flight(&mut self, name: &str) {
         self.motion = MotionTracker::new();
+        self.blend = AzimuthBlend::default();
         self.flight_starts.push(self.x.len());
         self.flight_names.push(name.to_string());
     }
