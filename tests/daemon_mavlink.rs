@@ -742,3 +742,59 @@ async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
     assert!(after <= 0.01, "{after} of the sent estimates beyond 3σ");
     assert!(c.get(Counter::HeldOverTension) > 100, "{}", c.summary());
 }
+
+/// `[mavlink] velocity`: ODOMETRY carries the tether's velocity in local NED, close to the
+/// simulator's and covered by its covariance; where the filter has none, NaN (and the
+/// frame of a pose-only message).
+#[tokio::test(start_paused = true)]
+async fn odometry_carries_an_honest_velocity_when_asked() {
+    let text = "[frame]\nbase_bearing_deg = 30.0\nbase_offset_ned_m = [1.0, -2.0, 0.5]\n\
+                [mavlink]\nmessage = \"odometry\"\nvelocity = true\n";
+    let cfg = Config::parse(text, std::path::Path::new("v.toml")).unwrap();
+    let (log, rows, _) = fly_against_mock(&cfg, 20.0, vec![]).await;
+    let odo: Vec<ODOMETRY_DATA> = log
+        .rx
+        .iter()
+        .filter_map(|r| match &r.msg {
+            MavMessage::ODOMETRY(o) => Some(o.clone()),
+            _ => None,
+        })
+        .collect();
+    assert!(odo.len() > 400, "{} ODOMETRY", odo.len());
+    let r = bearing30_to_ned();
+    let (mut n, mut sq, mut beyond) = (0usize, 0.0, 0usize);
+    for o in &odo {
+        if !o.vx.is_finite() {
+            assert_eq!(o.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);
+            assert!(o.vy.is_nan() && o.vz.is_nan() && o.velocity_covariance[0].is_nan());
+            continue;
+        }
+        assert_eq!(o.child_frame_id, MavFrame::MAV_FRAME_LOCAL_NED);
+        // The truth's velocity: the central difference of its 50 Hz positions.
+        let k = (o.time_usec as f64 / 1e6 * 50.0).round() as usize;
+        let (Some(a), Some(b)) = (
+            rows.get(k.wrapping_sub(1)).and_then(|r| r.gt_m),
+            rows.get(k + 1).and_then(|r| r.gt_m),
+        ) else {
+            continue;
+        };
+        let truth = r * (Vector3::from(b) - Vector3::from(a)) * 25.0;
+        let e = Vector3::new(o.vx as f64, o.vy as f64, o.vz as f64) - truth;
+        let c = &o.velocity_covariance;
+        let nees = e.x * e.x / c[0] as f64 + e.y * e.y / c[6] as f64 + e.z * e.z / c[11] as f64;
+        n += 1;
+        sq += e.norm_squared();
+        beyond += usize::from(nees > 14.16);
+    }
+    assert!(
+        n > odo.len() * 8 / 10,
+        "{n} of {} with a velocity",
+        odo.len()
+    );
+    let rms = (sq / n as f64).sqrt();
+    assert!(rms < 0.1, "velocity RMS error {rms} m/s");
+    assert!(
+        (beyond as f64) < 0.01 * n as f64,
+        "{beyond} of {n} beyond 3 sigma"
+    );
+}
