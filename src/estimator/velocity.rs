@@ -16,8 +16,9 @@
 //! consistency monitor grew (the tether is not behaving as a hanging chain: its position
 //! jumps are transients, not a slow bias) counts with its whole covariance and gives no
 //! velocity; so does a position farther from the prediction than the 99.9 % bound of its
-//! innovation, which restarts the filter (PX4 in SITL followed a tether-swing velocity
-//! that was 0.3–0.5 m/s off with a std-dev of 0.08 m/s until the filter did this). The
+//! innovation, which restarts the filter (without these two rules a first version sent,
+//! on a swinging 4.3 m tether in SITL, 0.4–0.6 m/s where the vehicle flew 0.2 m/s, with a
+//! std-dev of 0.07–0.08 m/s). The
 //! velocity goes out only once its std-dev is below `max_sigma_mps`; a gap longer than
 //! `max_gap_s` (or time going backwards) starts the filter again, since nothing says how
 //! the drone moved meanwhile.
