@@ -710,10 +710,11 @@ fn share_beyond_3sigma(vpe: &[VISION_POSITION_ESTIMATE_DATA], rows: &[LogRow]) -
 /// while the drone climbs at 0.3 m/s: the tether holds it back and its length and shape
 /// are not what the catenary assumes). Without the consistency monitor (the old
 /// behaviour, `[estimator] monitor = false`) 4.4 % of what PX4 receives in the first 25 s is
-/// confidently wrong (error beyond 3σ of the sent covariance); with it, at most 1 %, the
-/// over-tension estimates are held back and counted.
+/// confidently wrong (error beyond 3σ of the sent covariance); with it, at most 1 %: the
+/// over-tension estimates are held back for at most `monitor_max_hold_s`, then sent with
+/// the whip envelope, and counted either way.
 #[tokio::test(start_paused = true)]
-async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
+async fn an_estimate_gone_wrong_is_held_back_briefly_then_sent_wide_not_confidently() {
     let mut cfg = bearing30_config();
     cfg.sim.controller.max_speed_rad_s = 5.0;
     let mut old = cfg.clone();
@@ -740,7 +741,13 @@ async fn an_estimate_gone_wrong_is_held_back_not_sent_confidently() {
     );
     assert!(!vpe.is_empty());
     assert!(after <= 0.01, "{after} of the sent estimates beyond 3σ");
-    assert!(c.get(Counter::HeldOverTension) > 100, "{}", c.summary());
+    // Held for at most `monitor_max_hold_s` (0.5 s at 25 Hz: ≤ 13 per episode), then sent
+    // with the whip envelope rather than starving PX4: the fault is covered either way.
+    let (held, wide) = (
+        c.get(Counter::HeldOverTension),
+        c.get(Counter::InflatedOverTension),
+    );
+    assert!(held > 0 && wide > 100 && held < wide, "{}", c.summary());
 }
 
 /// `[mavlink] velocity`: ODOMETRY carries the tether's velocity in local NED, close to the

@@ -128,9 +128,12 @@ fn wandering_long_tether(kick_m: f64) -> (Vec<LogRow>, usize) {
 /// controller together: without the friction, or with the tether's axial damping ratio
 /// at 1 instead of 0.5, it settles) falls into an oscillation that does not decay: the
 /// tension swings between slack and 6 N, the base elevation by ±0.5 rad. Most estimates
-/// are then refused or held back, and what is sent must still be covered (before the
-/// monitor held estimates on which the tension and the plane checks fire together, 6.7 %
-/// of them were beyond 3σ and their RMSE was 0.76 m; with it 0.5 % and 0.16 m).
+/// are then refused, held back or sent wide, and what is sent must still be covered (before
+/// the monitor held estimates on which the tension and the plane checks fire together,
+/// 6.7 % of them were beyond 3σ and their RMSE was 0.76 m; with it 0.5 % and 0.16 m; since
+/// the over-tension hold and the planarity refusal are bounded to `monitor_max_hold_s`
+/// and then sent with the whip envelope, 3963 of 9012 go out, RMSE 1.19 m, 0.05 % beyond
+/// 3σ: wide, honest, and PX4 is not left without any position).
 #[test]
 fn a_wandering_vehicle_on_a_long_tether_stays_covered() {
     let pipe = Pipeline::new(Config::default().pipeline);
@@ -153,7 +156,7 @@ fn a_wandering_vehicle_on_a_long_tether_stays_covered() {
         if kick_m > 0.0 {
             // The case is exercised: the tether is driven out of what the model assumes.
             assert!(over > 500, "{over} overpulled");
-            assert!(r.held > 500, "{} held", r.held);
+            assert!(r.held + r.grown > 500, "{} held, {} grown", r.held, r.grown);
         } else {
             assert!(over < 10, "{over} overpulled");
             assert_eq!(r.sent, rows.len(), "{} of {} sent", r.sent, rows.len());

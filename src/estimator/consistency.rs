@@ -72,9 +72,14 @@ pub struct Monitor {
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
     latched: [Option<Latched>; 4],
-    /// Since when (s) the tension and the plane checks have held estimates back without
-    /// a break.
+    /// Since when (s) the monitor has held estimates back without a break (over_tension,
+    /// or the tension and the plane checks at once).
     hold_since_s: Option<f64>,
+    /// Time (s) of the last estimate passed on.
+    last_sent_s: Option<f64>,
+    /// No estimate left for `max_hold_s`: until one within `max_out_of_plane` goes out
+    /// again, a tether beyond it is estimated anyway, with the whip envelope.
+    starving: bool,
     /// The chord azimuth's filter (`azimuth.rs`), run before the pipeline.
     blend: AzimuthBlend,
     /// The plausibility jump gate's track (`plausibility.rs`), run before the checks.
@@ -95,6 +100,18 @@ pub fn base_estimate(
     motion: &mut MotionTracker,
     s: &Sample,
 ) -> Result<(Sample, Estimate), Rejection> {
+    base_estimate_within(pipe, blend, motion, s, pipe.params.health.max_out_of_plane)
+}
+
+/// [`base_estimate`] with the planarity limit `max_out_of_plane` in place of the
+/// configured one ([`Pipeline::estimate_tracked_within`]).
+fn base_estimate_within(
+    pipe: &Pipeline,
+    blend: &mut AzimuthBlend,
+    motion: &mut MotionTracker,
+    s: &Sample,
+    max_out_of_plane: f64,
+) -> Result<(Sample, Estimate), Rejection> {
     let pp = &pipe.params;
     let level = pipe.level(s);
     let (alpha_o_rad, var_alpha) = blend.blend(&pp.azimuth, &level, pp.sigmas.beta_d_rad);
@@ -102,7 +119,7 @@ pub fn base_estimate(
         alpha_o_rad,
         ..level
     };
-    let mut e = pipe.estimate_tracked(&s, motion)?;
+    let mut e = pipe.estimate_tracked_within(&s, motion, max_out_of_plane)?;
     if var_alpha > 0.0 {
         // The blended azimuth's noise, across the vertical plane at the drone's range.
         let r = e.position_m.xy().norm();
@@ -133,6 +150,8 @@ impl Monitor {
             prev: None,
             latched: [None; 4],
             hold_since_s: None,
+            last_sent_s: None,
+            starving: false,
             blend: AzimuthBlend::default(),
             track: Track::new(),
             motion: MotionTracker::new(),
@@ -230,11 +249,7 @@ impl Monitor {
                 continue;
             }
             v.reasons.insert(check);
-            if check == Check::OverTension {
-                v.hold = Some(check);
-            } else {
-                v.inflate_m2 += l.inflate_m2;
-            }
+            v.inflate_m2 += l.inflate_m2;
         }
         // The tension and the plane checks at once: the tether is neither the catenary
         // its tension predicts nor in its vertical plane, i.e. not a hanging chain at all
@@ -247,17 +262,31 @@ impl Monitor {
         // sitl/README.md). After that the estimates go out again, each with the whip
         // envelope, an isotropic std-dev of `whip_sigma_per_m` per metre of free tether
         // that covers the 1–2.7 m errors on 4.3 m of tether the hold was made for.
-        if v.hold.is_none()
-            && v.reasons.contains(Check::Tension)
-            && v.reasons.contains(Check::Plane)
-        {
+        //
+        // A tension above `max_tension_n` (the drone outruns the winch) is held the same
+        // way and for the same reason: in the SITL campaign an unbounded over-tension hold
+        // left EKF2 dead-reckoning until the vehicle was metres off (sitl/README.md); after
+        // `max_hold_s` the estimate goes out with the whip envelope, which covers the
+        // tether stretched up to a quarter of its length beyond the paid-out one.
+        let over_tension = v.reasons.contains(Check::OverTension);
+        let no_chain = v.reasons.contains(Check::Tension) && v.reasons.contains(Check::Plane);
+        if over_tension || no_chain {
+            // Bounded by the last estimate sent as well: a hold that starts after other
+            // rejections (non_planar) does not lengthen the gap; it counts as spent.
+            let max = self.params.max_hold_s;
+            let spent = self.last_sent_s.is_some_and(|t| e.t_s - t >= max);
             let since = match self.hold_since_s {
+                _ if spent => e.t_s - max,
                 Some(t0) if t0 <= e.t_s => t0,
                 _ => e.t_s,
             };
-            self.hold_since_s = Some(since);
-            if e.t_s - since < self.params.max_hold_s {
-                v.hold = Some(Check::Tension);
+            self.hold_since_s = Some(since.min(e.t_s));
+            if e.t_s - since < max {
+                v.hold = Some(if over_tension {
+                    Check::OverTension
+                } else {
+                    Check::Tension
+                });
             } else {
                 let sd = self.params.whip_sigma_per_m * s.length_m;
                 v.inflate_m2 += Matrix3::identity() * (sd * sd);
@@ -276,15 +305,40 @@ impl Monitor {
     /// gives none. The one function every estimate that leaves tetherloc goes through:
     /// the daemon's estimator task and `replay`/`evaluate` call it in sample order.
     pub fn estimate(&mut self, pipe: &Pipeline, s: &Sample) -> Result<Estimate, Rejection> {
-        let (s, mut e) = base_estimate(pipe, &mut self.blend, &mut self.motion, s)?;
+        let max_oop = pipe.params.health.max_out_of_plane;
+        if self.last_sent_s.is_some_and(|t| s.t_s < t) {
+            // Time went backwards: a new flight.
+            self.last_sent_s = None;
+            self.starving = false;
+        }
+        // No estimate for `max_hold_s`: a tether bent out of its plane beyond the limit
+        // is estimated anyway and sent with the whip envelope, until an estimate within
+        // the limit goes out again. Rejecting every such sample starved EKF2 for 7–13 s
+        // in the SITL campaign's long-tether flights (sitl/README.md).
+        if self
+            .last_sent_s
+            .is_some_and(|t| s.t_s - t >= self.params.max_hold_s)
+        {
+            self.starving = true;
+        }
+        let relaxed = self.params.enabled && self.starving;
+        let limit = if relaxed { f64::INFINITY } else { max_oop };
+        let (s, mut e) = base_estimate_within(pipe, &mut self.blend, &mut self.motion, s, limit)?;
         let s = &s;
         // Physically impossible estimates and jumps off the track never reach the checks.
         let limits = &pipe.params.plausibility;
         plausibility::check_static(s, &e, limits)?;
         self.track.gate(&e, limits)?;
-        let v = self.check(s, &e, &pipe.params);
+        let mut v = self.check(s, &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });
+        }
+        let beyond = e.out_of_plane.is_some_and(|o| o.abs() > max_oop);
+        if beyond {
+            // Only when starving (above): the plane check's inflation plus the envelope.
+            let sd = self.params.whip_sigma_per_m * s.length_m;
+            v.inflate_m2 += Matrix3::identity() * (sd * sd);
+            v.reasons.insert(Check::Plane);
         }
         if !v.reasons.is_empty() {
             e.catenary_cov_m2 += v.inflate_m2;
@@ -294,6 +348,8 @@ impl Monitor {
             plausibility::check_estimate(&e, limits)?;
         }
         self.track.accept(&e);
+        self.last_sent_s = Some(e.t_s);
+        self.starving &= beyond;
         Ok(e)
     }
 }
@@ -441,6 +497,90 @@ mod tests {
         let mut e = pipe.estimate(&s).unwrap();
         e.out_of_plane = Some(0.3);
         assert_eq!(mon.check(&s, &e, &pp).hold, Some(Check::Tension));
+    }
+
+    #[test]
+    fn over_tension_is_held_for_at_most_max_hold_s_then_sent_with_the_whip_envelope() {
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let p = est.pipe.params.monitor;
+        // The drone pulls 6 N (max_tension_n 5) for 1.5 s, 50 samples a second.
+        let mut sent = Vec::new();
+        for k in 0..75 {
+            let s = consistent(k as f64 * 0.02, 0.7, 3.0, 6.0);
+            match est.estimate(&s) {
+                Err(r) => {
+                    assert_eq!(r.reason(), "held_over_tension");
+                    assert!(s.t_s < p.max_hold_s - 1e-9, "held at t {}", s.t_s);
+                }
+                Ok(e) => sent.push((s.t_s, e)),
+            }
+        }
+        // Everything after the bounded hold goes out, with the envelope on every axis.
+        assert_eq!(sent.len(), 50);
+        let sd = p.whip_sigma_per_m * 3.0;
+        for (t, e) in &sent {
+            assert!(e.checks.contains(Check::OverTension), "t {t}");
+            for i in 0..3 {
+                assert!(e.covariance_m2[(i, i)] >= sd * sd, "t {t}: {}", e.covariance_m2);
+            }
+        }
+    }
+
+    #[test]
+    fn a_tether_out_of_its_plane_is_estimated_anyway_with_the_whip_envelope_once_starving() {
+        use crate::estimator::frames::{gimbal_from_tangent, tangent_from_angles, Gimbal};
+        use nalgebra::UnitQuaternion;
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let p = est.pipe.params.monitor;
+        let (alpha, beta_d, length) = (0.3, 1.117, 3.0);
+        let at = |t_s: f64, off_rad: f64| {
+            let q = UnitQuaternion::identity();
+            let (a, b) = gimbal_from_tangent(&tangent_from_angles(alpha + off_rad, beta_d), &q);
+            Sample {
+                t_s,
+                alpha_o_rad: alpha,
+                beta_o_rad: 0.7,
+                drone: DroneSide::Gimbal {
+                    gimbal: Gimbal { a_rad: a, b_rad: b },
+                    q_wxyz: [1.0, 0.0, 0.0, 0.0],
+                },
+                length_m: length,
+                tension_n: None,
+                base_attitude: None,
+            }
+        };
+        // In the plane: estimates go out as usual.
+        assert!(est.estimate(&at(0.0, 0.0)).is_ok());
+        // Then 0.6 rad out of it (beyond max_out_of_plane) for 1.5 s.
+        let sd = p.whip_sigma_per_m * length;
+        let mut first_sent = None;
+        for k in 1..=75 {
+            let t = k as f64 * 0.02;
+            match est.estimate(&at(t, 0.6)) {
+                Err(r) => {
+                    assert!(first_sent.is_none(), "t {t}: {r} after estimates went out");
+                    assert_eq!(r.reason(), "non_planar", "t {t}");
+                }
+                Ok(e) => {
+                    first_sent.get_or_insert(t);
+                    assert!(e.checks.contains(Check::Plane), "t {t}");
+                    for i in 0..3 {
+                        assert!(e.covariance_m2[(i, i)] >= sd * sd, "t {t}");
+                    }
+                }
+            }
+        }
+        // The first one once no estimate had gone out for max_hold_s, not later.
+        let first = first_sent.expect("estimates again after the bounded gap");
+        assert!(
+            first >= p.max_hold_s - 1e-9 && first <= p.max_hold_s + 0.02 + 1e-9,
+            "{first}"
+        );
+        // Back in the plane: an ordinary estimate, without the envelope.
+        let e = est.estimate(&at(1.6, 0.0)).unwrap();
+        assert!(e.covariance_m2[(0, 0)] < sd * sd, "{}", e.covariance_m2);
+        // A fresh gap is rejected again until it has lasted max_hold_s.
+        assert_eq!(est.estimate(&at(1.62, 0.6)).unwrap_err().reason(), "non_planar");
     }
 
     #[test]

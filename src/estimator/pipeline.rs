@@ -342,6 +342,19 @@ impl Pipeline {
         s: &Sample,
         motion: &mut MotionTracker,
     ) -> Result<Estimate, Rejection> {
+        self.estimate_tracked_within(s, motion, self.params.health.max_out_of_plane)
+    }
+
+    /// [`Self::estimate_tracked`] with the planarity limit `max_out_of_plane` in place of
+    /// the configured one: `consistency::Monitor` relaxes it (to infinity) once the
+    /// estimates have stopped for `monitor_max_hold_s`, and sends what it gives with the
+    /// whip envelope instead of starving the autopilot.
+    pub fn estimate_tracked_within(
+        &self,
+        s: &Sample,
+        motion: &mut MotionTracker,
+        max_out_of_plane: f64,
+    ) -> Result<Estimate, Rejection> {
         let p = &self.params;
         if let Some(tension_n) = s.tension_n {
             if !tension_n.is_finite() {
@@ -372,10 +385,10 @@ impl Pipeline {
                     }
                 }
                 let ang = frames::drone_tether_angle(gimbal.a_rad, gimbal.b_rad, &q, s.alpha_o_rad);
-                if ang.out_of_plane.abs() > p.health.max_out_of_plane {
+                if ang.out_of_plane.abs() > max_out_of_plane {
                     return Err(Rejection::NonPlanar {
                         out_of_plane: ang.out_of_plane,
-                        max: p.health.max_out_of_plane,
+                        max: max_out_of_plane,
                     });
                 }
                 out_of_plane = Some(ang.out_of_plane);
