@@ -95,7 +95,8 @@ pub struct RawEstimator {
     pub max_speed_mps: f64,
     /// How long a fired check keeps its effect (s).
     pub monitor_latch_s: f64,
-    /// Longest tension-and-plane hold before estimates go out with the whip envelope (s).
+    /// Longest hold (over-tension, tension-and-plane) or planarity refusal before estimates
+    /// go out with the whip envelope (s).
     pub monitor_max_hold_s: f64,
     /// Std-dev of the whip envelope per metre of free tether (m/m).
     pub monitor_whip_sigma_per_m: f64,

@@ -111,9 +111,10 @@ pub struct MonitorParams {
     pub max_speed_mps: f64,
     /// How long a check's inflation (or hold) is kept after it last fired (s).
     pub latch_s: f64,
-    /// Longest the tension-and-plane hold lasts without a break (s): after it, the
-    /// estimates go out again with the whip envelope added instead of being held (an
-    /// autopilot without its position source for seconds leaves the flight: PX4 did).
+    /// Longest a hold (over-tension, or tension and plane together) or the planarity
+    /// refusal lasts without an estimate going out (s): after it, the estimates go out
+    /// again with the whip envelope added (an autopilot without its position source for
+    /// seconds leaves the flight: PX4 did).
     pub max_hold_s: f64,
     /// Std-dev of the whip envelope per metre of free tether (m/m): the isotropic
     /// variance `(whip_sigma_per_m · L)²` an estimate carries once a hold has lasted
