@@ -120,21 +120,35 @@ fn is_broken_pipe(e: &anyhow::Error) -> bool {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
+    // Into the journal: plain, priority-prefixed, no timestamp (cli::logging).
+    let journal = cli::logging::stderr_is_journal();
+    let builder = tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         // Colour only on a terminal: the journal (and any log file) gets plain text.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_ansi(!journal && std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
+        );
+    if journal {
+        builder
+            .event_format(cli::logging::JournalFormat(
+                tracing_subscriber::fmt::format().without_time(),
+            ))
+            .init();
+    } else {
+        builder.init();
+    }
     let cli = Cli::parse();
     let is_run = matches!(cli.command, Command::Run(_) | Command::Sitl(_));
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("tetherloc: error: {}", one_line(&e));
+            eprintln!(
+                "{}tetherloc: error: {}",
+                cli::logging::line_prefix(journal, &tracing::Level::ERROR),
+                one_line(&e)
+            );
             if is_run && is_config_error(&e) {
                 ExitCode::from(EX_CONFIG)
             } else {

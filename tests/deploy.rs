@@ -322,6 +322,56 @@ fn the_packaged_unit_verifies_and_is_no_more_exposed_than_1_6() {
     assert!(level <= 1.6, "exposure {level} > 1.6:\n{t}");
 }
 
+/// `tetherloc --config config.toml run` (the shipped configuration: no source, exit 78)
+/// with stderr a pipe and `$JOURNAL_STREAM` naming that pipe (`matching`) or not; stderr.
+fn run_with_journal_stream(matching: bool) -> (Option<i32>, String) {
+    let stream = if matching {
+        "$(stat -L -c %d:%i /dev/stderr)"
+    } else {
+        "1:1"
+    };
+    let o = Command::new("sh")
+        .args([
+            "-c",
+            &format!("JOURNAL_STREAM={stream} exec \"$0\" --config \"$1\" run"),
+            env!("CARGO_BIN_EXE_tetherloc"),
+        ])
+        .arg(repo().join("config.toml"))
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// journald reads a `<N>` prefix as the line's priority (the unit leaves SyslogLevelPrefix
+/// at its default, yes): seen in the booted image (docs/results/deploy-image.md), where
+/// `journalctl -p warning` had nothing before.
+#[test]
+fn into_the_journal_the_error_line_carries_priority_3_and_elsewhere_nothing() {
+    let unit = std::fs::read_to_string(repo().join("deploy/tetherloc.service")).unwrap();
+    assert!(
+        !unit.contains("SyslogLevelPrefix"),
+        "the unit must keep the default"
+    );
+    let (code, err) = run_with_journal_stream(true);
+    assert_eq!(code, Some(78), "{err}");
+    assert!(
+        err.starts_with("<3>tetherloc: error: no sensor source"),
+        "{err}"
+    );
+    assert!(!err.contains('\x1b'), "{err:?}");
+    // A stale variable (inherited, stderr redirected elsewhere): plain lines.
+    let (code, err) = run_with_journal_stream(false);
+    assert_eq!(code, Some(78), "{err}");
+    assert!(
+        err.starts_with("tetherloc: error: no sensor source"),
+        "{err}"
+    );
+}
+
 /// `NAME → value` of `deploy/px4-tether.params` (`param set NAME VALUE`), checking that
 /// every such line follows a comment line and that nothing else is in the file.
 fn vehicle_params() -> BTreeMap<String, String> {

@@ -6,6 +6,7 @@ pub mod calibrate;
 pub mod check;
 pub mod devices;
 pub mod evaluate;
+pub mod logging;
 pub mod merge_gt;
 pub mod progress;
 pub mod replay;
