@@ -195,15 +195,15 @@ struct Row {
     beyond3s: f64,
     held: usize,
     grown: usize,
-    /// Estimates each check grew (tension, over_tension, plane, motion).
-    by_check: [usize; 4],
+    /// Estimates each check grew (tension, over_tension, plane, motion, under_tension).
+    by_check: [usize; Check::ALL.len()],
     /// Rows the pipeline itself rejected (no estimate either way).
     rejected: usize,
 }
 
 fn run(pipe: &Pipeline, rows: &[LogRow]) -> Row {
     let mut acc = ErrorAccumulator::default();
-    let (mut held, mut grown, mut by_check, mut rejected) = (0, 0, [0; 4], 0);
+    let (mut held, mut grown, mut by_check, mut rejected) = (0, 0, [0; Check::ALL.len()], 0);
     for (row, e) in rows.iter().zip(estimate_rows(pipe, rows)) {
         let Some(gt) = row.gt_m else { continue };
         match e {

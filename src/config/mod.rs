@@ -89,6 +89,8 @@ pub struct RawEstimator {
     pub tension_gate_sigma: f64,
     /// Tension above which estimates are held back (N).
     pub max_tension_n: f64,
+    /// Tension below which estimates are held back (N): the winch has lost the tether.
+    pub low_tension_n: f64,
     /// Out-of-plane component beyond which the covariance grows across the plane.
     pub plane_gate: f64,
     /// Fastest plausible drone speed (m/s), motion check.
@@ -108,6 +110,9 @@ pub struct RawEstimator {
     pub solver: String,
     /// Relative std-dev of the tension in the fused estimate.
     pub fused_tension_sigma_rel: f64,
+    /// Relative std-dev of the tether's mass per length, added to the fused estimate's
+    /// covariance (a consider parameter).
+    pub tether_linear_density_rel_sigma: f64,
     /// Height of the ground in the base frame (m, z up): no estimate below it.
     pub ground_z_m: f64,
     /// How many of its vertical σ an estimate may lie below the ground.
@@ -138,6 +143,7 @@ impl Default for RawEstimator {
             tension_sigma_rel: m.tension_sigma_rel,
             tension_gate_sigma: m.tension_gate_sigma,
             max_tension_n: m.max_tension_n,
+            low_tension_n: m.low_tension_n,
             plane_gate: m.plane_gate,
             max_speed_mps: m.max_speed_mps,
             monitor_latch_s: m.latch_s,
@@ -147,6 +153,7 @@ impl Default for RawEstimator {
             azimuth_blend_tau_s: AzimuthParams::default().tau_s,
             solver: Fusion::default().solver.as_str().to_string(),
             fused_tension_sigma_rel: Fusion::default().tension_sigma_rel,
+            tether_linear_density_rel_sigma: Fusion::default().linear_density_rel_sigma,
             ground_z_m: g.ground_z_m,
             below_ground_sigma: g.below_ground_sigma,
             beta_o_range_rad: [g.beta_o_range_rad.0, g.beta_o_range_rad.1],
@@ -333,6 +340,7 @@ impl Config {
                 100.0,
             )?,
             max_tension_n: v.positive_max("estimator.max_tension_n", e.max_tension_n, 1e3)?,
+            low_tension_n: v.range("estimator.low_tension_n", e.low_tension_n, 0.0, 1e3)?,
             plane_gate: v.positive_max("estimator.plane_gate", e.plane_gate, 1.0)?,
             max_speed_mps: v.positive_max("estimator.max_speed_mps", e.max_speed_mps, 100.0)?,
             latch_s: v.range("estimator.monitor_latch_s", e.monitor_latch_s, 0.0, 60.0)?,
@@ -361,6 +369,15 @@ impl Config {
                 ),
             ));
         }
+        if !(health.min_tension_n..monitor.max_tension_n).contains(&monitor.low_tension_n) {
+            return Err(v.invalid(
+                "estimator.low_tension_n",
+                format!(
+                    "must be within [estimator.min_tension_n, estimator.max_tension_n) = [{}, {}), got {}",
+                    health.min_tension_n, monitor.max_tension_n, monitor.low_tension_n
+                ),
+            ));
+        }
         let fusion = Fusion {
             solver: Solver::parse(&e.solver).ok_or_else(|| {
                 v.invalid(
@@ -372,6 +389,12 @@ impl Config {
                 "estimator.fused_tension_sigma_rel",
                 e.fused_tension_sigma_rel,
                 10.0,
+            )?,
+            linear_density_rel_sigma: v.range(
+                "estimator.tether_linear_density_rel_sigma",
+                e.tether_linear_density_rel_sigma,
+                0.0,
+                1.0,
             )?,
         };
         let br = e.beta_o_range_rad;
@@ -517,6 +540,33 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("estimator.fused_tension_sigma_rel"), "{e}");
+    }
+
+    #[test]
+    fn weight_uncertainty_and_low_tension_keys_are_parsed_and_bounded() {
+        let c = parse("[estimator]\ntether_linear_density_rel_sigma = 0.0\nlow_tension_n = 1.0\n")
+            .unwrap();
+        assert_eq!(c.pipeline.fusion.linear_density_rel_sigma, 0.0);
+        assert_eq!(c.pipeline.monitor.low_tension_n, 1.0);
+        for (text, key) in [
+            (
+                "tether_linear_density_rel_sigma = -0.1",
+                "estimator.tether_linear_density_rel_sigma",
+            ),
+            (
+                "tether_linear_density_rel_sigma = 1.5",
+                "estimator.tether_linear_density_rel_sigma",
+            ),
+            // Not above the slack limit (0.5 N), nor at or above max_tension_n (5 N).
+            ("low_tension_n = 0.4", "estimator.low_tension_n"),
+            ("low_tension_n = 5.0", "estimator.low_tension_n"),
+            ("low_tension_n = nan", "estimator.low_tension_n"),
+        ] {
+            let e = parse(&format!("[estimator]\n{text}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{text}: {e}");
+        }
     }
 
     #[test]

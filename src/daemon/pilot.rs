@@ -69,7 +69,9 @@ impl Reason {
                 Slack => "slack tether".into(),
                 Impossible => "impossible angles".into(),
                 NonPlanar => "tether not planar".into(),
-                HeldOverTension | HeldTension | HeldPlane | HeldMotion => format!("held ({c})"),
+                HeldOverTension | HeldTension | HeldPlane | HeldMotion | HeldUnderTension => {
+                    format!("held ({c})")
+                }
                 _ => c.as_str().into(),
             },
         }

@@ -315,6 +315,9 @@ counters! {
     HeldPlane = "held_plane",
     /// Consistency monitor: held back by the motion check (not used by the default checks).
     HeldMotion = "held_motion",
+    /// Consistency monitor: held back, the tension below the winch's regulated range (the
+    /// winch has lost the tether).
+    HeldUnderTension = "held_under_tension",
     /// Consistency monitor: covariance grown, drone-side angle against the tension.
     InflatedTension = "inflated_tension",
     /// Consistency monitor: covariance grown while the tension is too high (not used by
@@ -324,6 +327,9 @@ counters! {
     InflatedPlane = "inflated_plane",
     /// Consistency monitor: covariance grown, a jump no drone can make.
     InflatedMotion = "inflated_motion",
+    /// Consistency monitor: covariance grown while the tension is too low (not used by the
+    /// default checks, which hold back).
+    InflatedUnderTension = "inflated_under_tension",
     /// Fused estimate: the tension and the angles disagreed beyond `tension_gate_sigma`,
     /// the closed form was used instead (`estimator::fused`).
     FusedInconsistent = "fused_inconsistent",
@@ -471,6 +477,7 @@ impl Counter {
             Check::OverTension => Counter::InflatedOverTension,
             Check::Plane => Counter::InflatedPlane,
             Check::Motion => Counter::InflatedMotion,
+            Check::UnderTension => Counter::InflatedUnderTension,
         }
     }
 }
@@ -498,6 +505,7 @@ impl From<&Rejection> for Counter {
                 Check::OverTension => Counter::HeldOverTension,
                 Check::Plane => Counter::HeldPlane,
                 Check::Motion => Counter::HeldMotion,
+                Check::UnderTension => Counter::HeldUnderTension,
             },
         }
     }

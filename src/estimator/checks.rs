@@ -20,15 +20,20 @@ pub enum Check {
     /// The estimate moved faster than `max_speed_mps` from the previous one: the
     /// covariance grows to cover the jump.
     Motion,
+    /// The tension is below the winch's regulated range: the winch, reeling in at its
+    /// speed limit, loses the tether to a drone closing in faster; the tether sags and
+    /// moves, and its length reading (calibrated at the regulated tension) is off. Held back.
+    UnderTension,
 }
 
 impl Check {
     /// Every check, in order.
-    pub const ALL: [Check; 4] = [
+    pub const ALL: [Check; 5] = [
         Check::Tension,
         Check::OverTension,
         Check::Plane,
         Check::Motion,
+        Check::UnderTension,
     ];
 
     /// Its snake_case name, as in the dry-run line, JSON and the counters.
@@ -38,6 +43,7 @@ impl Check {
             Check::OverTension => "over_tension",
             Check::Plane => "plane",
             Check::Motion => "motion",
+            Check::UnderTension => "under_tension",
         }
     }
 
@@ -104,6 +110,9 @@ pub struct MonitorParams {
     pub tension_gate_sigma: f64,
     /// Tension above which the drone is pulling against the winch (N): held back.
     pub max_tension_n: f64,
+    /// Tension below which the winch has lost the tether (N): held back. Between
+    /// `min_tension_n` (slack, rejected) and `max_tension_n`.
+    pub low_tension_n: f64,
     /// Out-of-plane component of the drone-side tangent beyond which the covariance
     /// grows across the base's vertical plane (the hard limit is `max_out_of_plane`).
     pub plane_gate: f64,
@@ -130,6 +139,7 @@ impl Default for MonitorParams {
             tension_sigma_rel: 0.1,
             tension_gate_sigma: 4.0,
             max_tension_n: 5.0,
+            low_tension_n: 2.0,
             plane_gate: 0.1,
             max_speed_mps: 3.0,
             latch_s: 0.5,

@@ -17,6 +17,14 @@
 //! * **over_tension**: a tension above `max_tension_n` means the drone pulls harder than
 //!   the winch pays out (it outruns the winch): the length and the shape are not what the
 //!   model assumes, by an amount the saturating tension reading cannot tell. Held back.
+//! * **under_tension**: a tension below `low_tension_n`, under the band the winch holds in
+//!   flight, means the winch has lost the tether: a drone closing in (descending, flying
+//!   inwards) faster than the winch can reel in at its speed limit. The free tether sags
+//!   and moves, the tension sensor's compliance (calibrated at the regulated tension) has
+//!   taken up part of the length the encoder counts, and the static catenary of the
+//!   readings is not where the drone is, by an amount the readings cannot tell (they
+//!   agree with each other: the fit's residual stays small). Held back, the mirror image
+//!   of `over_tension`.
 //! * **plane**: a drone-side tangent `o` (sine) out of the base's vertical plane, beyond
 //!   `plane_gate`, means a tether bent sideways; a bend growing along the tether puts the
 //!   drone about `o·L/2` off the plane, added as a variance across the plane.
@@ -71,7 +79,7 @@ pub struct Monitor {
     /// Previous estimate passed on: time (s), position (m, base), sensor covariance (m²).
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
-    latched: [Option<Latched>; 4],
+    latched: [Option<Latched>; 5],
     /// Since when (s) the tension and the plane checks have held estimates back without
     /// a break.
     hold_since_s: Option<f64>,
@@ -131,7 +139,7 @@ impl Monitor {
         Self {
             params,
             prev: None,
-            latched: [None; 4],
+            latched: [None; 5],
             hold_since_s: None,
             blend: AzimuthBlend::default(),
             track: Track::new(),
@@ -208,13 +216,16 @@ impl Monitor {
         if !self.params.enabled {
             return v;
         }
-        let fired: [Option<Matrix3<f64>>; 4] = [
+        let fired: [Option<Matrix3<f64>>; 5] = [
             self.tension(s, e, pipeline).map(|d| d * d.transpose()),
             s.tension_n
                 .filter(|t| *t > self.params.max_tension_n)
                 .map(|_| Matrix3::zeros()),
             self.plane(s, e),
             self.motion(e).map(|d| d * d.transpose()),
+            s.tension_n
+                .filter(|t| *t < self.params.low_tension_n)
+                .map(|_| Matrix3::zeros()),
         ];
         for (k, (check, now)) in Check::ALL.into_iter().zip(fired).enumerate() {
             if let Some(m) = now {
@@ -230,7 +241,7 @@ impl Monitor {
                 continue;
             }
             v.reasons.insert(check);
-            if check == Check::OverTension {
+            if matches!(check, Check::OverTension | Check::UnderTension) {
                 v.hold = Some(check);
             } else {
                 v.inflate_m2 += l.inflate_m2;
@@ -441,6 +452,47 @@ mod tests {
         let mut e = pipe.estimate(&s).unwrap();
         e.out_of_plane = Some(0.3);
         assert_eq!(mon.check(&s, &e, &pp).hold, Some(Check::Tension));
+    }
+
+    #[test]
+    fn a_tension_below_the_winchs_range_holds_back_until_the_latch_expires() {
+        // The slow_winch fault's failure (docs/results/fused-estimator.md): the drone
+        // closes in faster than the winch reels in, the tension falls to 0.5–2 N while the
+        // readings agree with each other (a catenary, only the wrong one). Physical rule:
+        // below `low_tension_n` (2 N) the winch has lost the tether; held back.
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let low = est.pipe.params.monitor.low_tension_n;
+        assert_eq!(low, 2.0);
+        // A regulated tether (3.5 N) and one just above the limit pass untouched.
+        for (k, t) in [3.5, low + 0.01].into_iter().enumerate() {
+            let e = est
+                .estimate(&consistent(k as f64 * 0.02, 0.7, 3.0, t))
+                .unwrap();
+            assert!(e.checks.is_empty(), "{t} N: {:?}", e.checks);
+        }
+        // 1 N: a consistent catenary (no other check fires), held back as under_tension.
+        let s = consistent(0.1, 0.7, 3.0, 1.0);
+        assert!(est.pipe.estimate(&s).is_ok());
+        let held = Rejection::Held {
+            check: Check::UnderTension,
+        };
+        assert_eq!(est.estimate(&s).unwrap_err(), held);
+        assert_eq!(held.reason(), "held_under_tension");
+        // Back in the regulated range: still held for latch_s (the tether settles), then sent.
+        let latch = est.pipe.params.monitor.latch_s;
+        let s = consistent(0.1 + latch - 0.01, 0.7, 3.0, 3.5);
+        assert_eq!(est.estimate(&s).unwrap_err(), held);
+        let s = consistent(0.1 + latch + 0.05, 0.7, 3.0, 3.5);
+        assert!(est.estimate(&s).unwrap().checks.is_empty());
+        // Below min_tension_n the pipeline's own slack rejection comes first.
+        let s = consistent(2.0, 0.7, 3.0, 0.3);
+        assert_eq!(est.estimate(&s).unwrap_err().reason(), "slack");
+        // The monitor off: sent as the pipeline makes it.
+        let mut params = PipelineParams::default();
+        params.monitor.enabled = false;
+        let mut off = Estimator::new(Pipeline::new(params));
+        let s = consistent(0.0, 0.7, 3.0, 1.0);
+        assert_eq!(off.estimate(&s).unwrap(), off.pipe.estimate(&s).unwrap());
     }
 
     #[test]

@@ -33,6 +33,24 @@
 //! term and its cap at `L²`. The position itself is the closed form
 //! ([`catenary::position`]) at the fused `(βo, βd, L)`: one formula for both estimators.
 //!
+//! # Uncertain tether weight (a consider parameter)
+//!
+//! The constraint holds `μ g` fixed at the configured value, but a user rarely knows the
+//! tether's weight exactly (the paper's 22 g/m is a nominal value; water, tape and
+//! connectors add to it). With a relative std-dev `σμ` of `μ` the fused point moves, to
+//! first order, by what the constraint's shift `c_μ δμ` moves it (the same Kalman update
+//! with the constraint offset): `δx = −Σ Gᵀ c_μ δμ / s`, and `∂c/∂μ · μ = −(∂βd_T/∂w) w`
+//! with `w = μ g L`. Its outer product is added to `P` (a "consider" column of the
+//! linearisation: the estimate and `χ` are unchanged):
+//!
+//! ```text
+//! P += k² (Σ Gᵀ)(Σ Gᵀ)ᵀ,   k = (∂βd_T/∂w) · w · σμ / s
+//! ```
+//!
+//! It is large exactly where the position depends on the weight: long, shallow tethers
+//! whose sag the tension path fixes; near vertical, or where the tension carries little
+//! weight in the fit, it vanishes.
+//!
 //! # The health signal
 //!
 //! `χ = c(y)/√s` is the normalised residual of the over-determined fit, distributed like a
@@ -100,13 +118,18 @@ pub struct Fusion {
     pub solver: Solver,
     /// Relative std-dev of the tension in the fusion ([`FusedParams::tension_sigma_rel`]).
     pub tension_sigma_rel: f64,
+    /// Relative std-dev of the tether's mass per length, a consider parameter of the
+    /// fused estimate's covariance ([`FusedParams::linear_density_rel_sigma`]).
+    pub linear_density_rel_sigma: f64,
 }
 
 impl Default for Fusion {
     fn default() -> Self {
+        let p = FusedParams::default();
         Self {
             solver: Solver::default(),
-            tension_sigma_rel: FusedParams::default().tension_sigma_rel,
+            tension_sigma_rel: p.tension_sigma_rel,
+            linear_density_rel_sigma: p.linear_density_rel_sigma,
         }
     }
 }
@@ -125,6 +148,12 @@ pub struct FusedParams {
     /// Normalised residual `|χ|` beyond which the measurements disagree and the closed
     /// form is used (`[estimator] tension_gate_sigma`).
     pub gate_sigma: f64,
+    /// Relative std-dev of `μ` (`[estimator] tether_linear_density_rel_sigma`): how well
+    /// the configured mass per length is known (a wet tether, connectors, a nominal value
+    /// never weighed). A consider parameter: it does not change the estimate or its
+    /// residual, it adds what an error of `μ` of this size moves the fused estimate by to
+    /// its covariance (module docs, "Uncertain tether weight"). 0: `μ` exact.
+    pub linear_density_rel_sigma: f64,
 }
 
 impl Default for FusedParams {
@@ -134,6 +163,7 @@ impl Default for FusedParams {
             gravity_mps2: 9.81,
             tension_sigma_rel: 0.05,
             gate_sigma: 4.0,
+            linear_density_rel_sigma: 0.2,
         }
     }
 }
@@ -446,6 +476,16 @@ pub fn solve(
         for j in 0..3 {
             let d = if i == j { var[i] } else { 0.0 };
             pin[(i + 1, j + 1)] = d - sg[i] * sg[j] / s;
+        }
+    }
+    if p.linear_density_rel_sigma > 0.0 {
+        // The consider column of μ (module docs): `k Σ Gᵀ`, `k = ∂βd_T/∂w · w · σμ / s`,
+        // `∂βd_T/∂w` at the fused point (the gradient's L entry is `−∂βd_T/∂w · μ g`).
+        let k = -g[2] * x[2] * p.linear_density_rel_sigma / s;
+        for i in 0..3 {
+            for j in 0..3 {
+                pin[(i + 1, j + 1)] += k * k * sg[i] * sg[j];
+            }
         }
     }
     let (position_m, jacobian) = catenary::position_and_jacobian(&fused);
@@ -770,6 +810,134 @@ mod tests {
         );
     }
 
+    fn with_weight_sigma(rel: f64) -> FusedParams {
+        FusedParams {
+            linear_density_rel_sigma: rel,
+            ..fused_params()
+        }
+    }
+
+    fn solve_with(m: &TetherMeasurement, t: f64, p: &FusedParams) -> FusedSolution {
+        solve(
+            m,
+            Some(t),
+            &SensorSigmas::TABLE_II,
+            &SolveOptions::default(),
+            p,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn an_exact_weight_adds_nothing_and_the_weight_term_never_moves_the_estimate() {
+        let sig = SensorSigmas::TABLE_II;
+        let mut m = consistent(0.5, 4.0, 3.5);
+        m.beta_d_rad += 0.02;
+        let t = 3.5;
+        let exact = solve_with(&m, t, &with_weight_sigma(0.0));
+        assert!(matches!(exact.outcome, Outcome::Fused { .. }));
+        // σμ = 0 is the fusion's covariance without a consider column: rebuilt here from
+        // the reference iterates, P = Σ − ΣGᵀGΣ/s through J, with the across-track term.
+        let (x, g) = reference_iterates(&m, t);
+        let sd = Vector4::new(
+            sig.beta_o_rad,
+            sig.beta_d_rad,
+            sig.length_m,
+            fused_params().tension_sigma_rel * x[3],
+        );
+        // (Σ of the tension is at the measured T in the solve; x[3] differs by < 1 %.)
+        let var = sd.component_mul(&sd);
+        let var = Vector4::new(
+            var[0],
+            var[1],
+            var[2],
+            (fused_params().tension_sigma_rel * t).powi(2),
+        );
+        let sg = var.component_mul(&g);
+        let s = g.dot(&sg);
+        let mut pin = Matrix4::zeros();
+        pin[(0, 0)] = sig.alpha_o_rad.powi(2);
+        for i in 0..3 {
+            for j in 0..3 {
+                pin[(i + 1, j + 1)] = if i == j { var[i] } else { 0.0 } - sg[i] * sg[j] / s;
+            }
+        }
+        let fused = TetherMeasurement {
+            alpha_o_rad: m.alpha_o_rad,
+            beta_o_rad: x[0],
+            beta_d_rad: x[1],
+            length_m: x[2],
+        };
+        let (_, jac) = catenary::position_and_jacobian(&fused);
+        let mut cov = jac * pin * jac.transpose();
+        let (sa, ca) = m.alpha_o_rad.sin_cos();
+        let (radial, across) = (Vector3::new(ca, sa, 0.0), Vector3::new(-sa, ca, 0.0));
+        let var_r = (radial.transpose() * cov * radial)[0];
+        cov += across * across.transpose() * (pin[(0, 0)] * var_r);
+        let d = (exact.solution.covariance_m2 - cov).amax();
+        assert!(d <= 1e-10 * cov.amax(), "{d:e} of {:e}", cov.amax());
+        // Any σμ: the same estimate, residual and fused measurement, bit for bit; the
+        // covariance no smaller in any direction.
+        for rel in [0.05, 0.2, 0.5] {
+            let f = solve_with(&m, t, &with_weight_sigma(rel));
+            assert_eq!(f.outcome, exact.outcome);
+            assert_eq!(f.solution.position_m, exact.solution.position_m);
+            assert_eq!(f.solution.used, exact.solution.used);
+            let eig = (f.solution.covariance_m2 - exact.solution.covariance_m2)
+                .symmetric_eigen()
+                .eigenvalues;
+            assert!(eig.min() > -1e-15, "{rel}: {eig:?}");
+        }
+        // The closed-form fallback does not depend on μ: nothing added there.
+        let mut bad = m;
+        bad.beta_d_rad += 0.3;
+        let a = solve_with(&bad, t, &with_weight_sigma(0.0));
+        assert!(matches!(a.outcome, Outcome::Inconsistent { .. }));
+        assert_eq!(a, solve_with(&bad, t, &with_weight_sigma(0.3)));
+    }
+
+    #[test]
+    fn the_weight_term_is_what_an_error_of_the_weight_moves_the_estimate_by() {
+        // The consider column against the estimate re-solved with μ (1 ± h): the added
+        // covariance is σμ² d dᵀ, d = ∂p/∂ln μ. Exact to first order on the constraint
+        // (the Lagrange multiplier 0); with the drone angle 1σ off it the change of the
+        // gradient with μ adds a little (second order), within 3 %.
+        let rel = 0.2;
+        let mut grown = Vec::new();
+        for (bo, l, off) in [
+            (0.35, 5.0, 0.0),
+            (0.35, 5.0, 0.026),
+            (1.2, 1.5, 0.0),
+            (0.8, 3.0, -0.026),
+        ] {
+            let mut m = consistent(bo, l, 3.5);
+            m.beta_d_rad += off;
+            let p0 = solve_with(&m, 3.5, &with_weight_sigma(0.0));
+            let p1 = solve_with(&m, 3.5, &with_weight_sigma(rel));
+            let h = 1e-6;
+            let at = |scale: f64| {
+                let p = FusedParams {
+                    linear_density_kg_m: fused_params().linear_density_kg_m * scale,
+                    ..with_weight_sigma(0.0)
+                };
+                solve_with(&m, 3.5, &p).solution.position_m
+            };
+            let d = (at(1.0 + h) - at(1.0 - h)) / (2.0 * h);
+            let expected = d * d.transpose() * (rel * rel);
+            let added = p1.solution.covariance_m2 - p0.solution.covariance_m2;
+            let err = (added - expected).amax() / expected.amax();
+            println!(
+                "βo {bo}, L {l}, βd off {off}: σ from the weight {:.2} cm, against the derivative {err:.1e}",
+                100.0 * added.trace().sqrt()
+            );
+            let tol = if off == 0.0 { 1e-4 } else { 0.03 };
+            assert!(err <= tol, "βo {bo} L {l} off {off}: {err:e}");
+            grown.push(added.trace().sqrt());
+        }
+        // Long and shallow (5 m at 20°) against short and steep (1.5 m at 69°).
+        assert!(grown[0] > 5.0 * grown[2], "{grown:?}");
+    }
+
     #[test]
     fn solver_names_round_trip() {
         for s in [Solver::ClosedForm, Solver::Fused] {
@@ -781,18 +949,22 @@ mod tests {
     proptest! {
         /// Monte-Carlo check of the linearised covariance: over noisy draws of a cruise
         /// measurement, the fused estimate's error is covered by its covariance (mean NEES
-        /// near 3) and it is smaller than the closed form's.
+        /// near 3) and, with the weight exactly known, it is smaller than the closed
+        /// form's. With `weight_error` each draw's tether is `μ (1 + 0.2 ε)` heavy (ε a
+        /// unit Gaussian) while the fusion assumes `μ`, and its covariance has the consider
+        /// term of σμ = 0.2; without, the weight is exact and σμ = 0.
         #[test]
         fn covariance_matches_monte_carlo(
             beta_o in 0.3f64..1.4,
             length_m in 1.0f64..5.0,
             tension_n in 2.5f64..4.5,
             seed in 0u64..1000,
+            weight_error in proptest::bool::ANY,
         ) {
             use rand::{Rng, SeedableRng};
             use rand_distr::StandardNormal;
-            let truth = consistent(beta_o, length_m, tension_n);
-            let p_true = catenary::position(&truth);
+            let rel = if weight_error { 0.2 } else { 0.0 };
+            let params = with_weight_sigma(rel);
             let sig = SensorSigmas::TABLE_II;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let n = 400;
@@ -800,6 +972,10 @@ mod tests {
             let mut used = 0;
             for _ in 0..n {
                 let mut g = || rng.sample::<f64, _>(StandardNormal);
+                let mut truth = consistent(beta_o, length_m, tension_n);
+                let mu_g_true = MU_G * (1.0 + rel * g());
+                truth.beta_d_rad = tension_angle(beta_o, tension_n, mu_g_true * length_m).beta_d_rad;
+                let p_true = catenary::position(&truth);
                 let m = TetherMeasurement {
                     alpha_o_rad: truth.alpha_o_rad + sig.alpha_o_rad * g(),
                     beta_o_rad: truth.beta_o_rad + sig.beta_o_rad * g(),
@@ -807,7 +983,7 @@ mod tests {
                     length_m: truth.length_m + sig.length_m * g(),
                 };
                 let t = tension_n * (1.0 + fused_params().tension_sigma_rel * g());
-                let f = run(&m, Some(t));
+                let f = solve_with(&m, t, &params);
                 if !matches!(f.outcome, Outcome::Fused { .. }) {
                     continue;
                 }
@@ -821,8 +997,10 @@ mod tests {
             }
             prop_assume!(used > n / 2);
             let nees = nees / used as f64;
-            prop_assert!(nees > 2.4 && nees < 3.8, "mean NEES {nees}");
-            prop_assert!(se_f < se_c, "fused {se_f} closed {se_c}");
+            prop_assert!(nees > 2.4 && nees < 3.8, "mean NEES {nees} (weight error {weight_error})");
+            if !weight_error {
+                prop_assert!(se_f < se_c, "fused {se_f} closed {se_c}");
+            }
         }
     }
 }

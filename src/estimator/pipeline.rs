@@ -115,6 +115,7 @@ impl Rejection {
                 Check::OverTension => "held_over_tension",
                 Check::Plane => "held_plane",
                 Check::Motion => "held_motion",
+                Check::UnderTension => "held_under_tension",
             },
         }
     }
@@ -245,6 +246,7 @@ impl PipelineParams {
             gravity_mps2: self.monitor.gravity_mps2,
             tension_sigma_rel: self.fusion.tension_sigma_rel,
             gate_sigma: self.monitor.tension_gate_sigma,
+            linear_density_rel_sigma: self.fusion.linear_density_rel_sigma,
         }
     }
 }
