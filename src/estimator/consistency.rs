@@ -17,6 +17,14 @@
 //! * **over_tension**: a tension above `max_tension_n` means the drone pulls harder than
 //!   the winch pays out (it outruns the winch): the length and the shape are not what the
 //!   model assumes, by an amount the saturating tension reading cannot tell. Held back.
+//! * **under_tension**: a tension below `low_tension_n`, under the band the winch holds in
+//!   flight, means the winch has lost the tether: a drone closing in (descending, flying
+//!   inwards) faster than the winch can reel in at its speed limit. The free tether sags
+//!   and moves, the tension sensor's compliance (calibrated at the regulated tension) has
+//!   taken up part of the length the encoder counts, and the static catenary of the
+//!   readings is not where the drone is, by an amount the readings cannot tell (they
+//!   agree with each other: the fit's residual stays small). Held back, the mirror image
+//!   of `over_tension`.
 //! * **plane**: a drone-side tangent `o` (sine) out of the base's vertical plane, beyond
 //!   `plane_gate`, means a tether bent sideways; a bend growing along the tether puts the
 //!   drone about `o·L/2` off the plane, added as a variance across the plane.
@@ -71,9 +79,9 @@ pub struct Monitor {
     /// Previous estimate passed on: time (s), position (m, base), sensor covariance (m²).
     prev: Option<(f64, Vector3<f64>, Matrix3<f64>)>,
     /// Per check (in [`Check::ALL`] order), its latched effect.
-    latched: [Option<Latched>; 4],
+    latched: [Option<Latched>; 5],
     /// Since when (s) the monitor has held estimates back without a break (over_tension,
-    /// or the tension and the plane checks at once).
+    /// under_tension, or the tension and the plane checks at once).
     hold_since_s: Option<f64>,
     /// Time (s) of the last estimate passed on.
     last_sent_s: Option<f64>,
@@ -148,7 +156,7 @@ impl Monitor {
         Self {
             params,
             prev: None,
-            latched: [None; 4],
+            latched: [None; 5],
             hold_since_s: None,
             last_sent_s: None,
             starving: false,
@@ -227,13 +235,16 @@ impl Monitor {
         if !self.params.enabled {
             return v;
         }
-        let fired: [Option<Matrix3<f64>>; 4] = [
+        let fired: [Option<Matrix3<f64>>; 5] = [
             self.tension(s, e, pipeline).map(|d| d * d.transpose()),
             s.tension_n
                 .filter(|t| *t > self.params.max_tension_n)
                 .map(|_| Matrix3::zeros()),
             self.plane(s, e),
             self.motion(e).map(|d| d * d.transpose()),
+            s.tension_n
+                .filter(|t| *t < self.params.low_tension_n)
+                .map(|_| Matrix3::zeros()),
         ];
         for (k, (check, now)) in Check::ALL.into_iter().zip(fired).enumerate() {
             if let Some(m) = now {
@@ -268,9 +279,12 @@ impl Monitor {
         // left EKF2 dead-reckoning until the vehicle was metres off (sitl/README.md); after
         // `max_hold_s` the estimate goes out with the whip envelope, which covers the
         // tether stretched up to a quarter of its length beyond the paid-out one.
+        //
+        // A tension below `low_tension_n` (the winch has lost the tether) likewise.
         let over_tension = v.reasons.contains(Check::OverTension);
+        let under_tension = v.reasons.contains(Check::UnderTension);
         let no_chain = v.reasons.contains(Check::Tension) && v.reasons.contains(Check::Plane);
-        if over_tension || no_chain {
+        if over_tension || under_tension || no_chain {
             // Bounded by the last estimate sent as well: a hold that starts after other
             // rejections (non_planar) does not lengthen the gap; it counts as spent.
             let max = self.params.max_hold_s;
@@ -284,6 +298,8 @@ impl Monitor {
             if e.t_s - since < max {
                 v.hold = Some(if over_tension {
                     Check::OverTension
+                } else if under_tension {
+                    Check::UnderTension
                 } else {
                     Check::Tension
                 });
@@ -500,28 +516,34 @@ mod tests {
     }
 
     #[test]
-    fn over_tension_is_held_for_at_most_max_hold_s_then_sent_with_the_whip_envelope() {
-        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
-        let p = est.pipe.params.monitor;
-        // The drone pulls 6 N (max_tension_n 5) for 1.5 s, 50 samples a second.
-        let mut sent = Vec::new();
-        for k in 0..75 {
-            let s = consistent(k as f64 * 0.02, 0.7, 3.0, 6.0);
-            match est.estimate(&s) {
-                Err(r) => {
-                    assert_eq!(r.reason(), "held_over_tension");
-                    assert!(s.t_s < p.max_hold_s - 1e-9, "held at t {}", s.t_s);
+    fn a_tension_out_of_the_winchs_range_is_held_for_at_most_max_hold_s_then_sent_wide() {
+        // The drone pulls 6 N (max_tension_n 5), or the winch has lost the tether at 1 N
+        // (low_tension_n 2), for 1.5 s, 50 samples a second.
+        for (tension, reason, check) in [
+            (6.0, "held_over_tension", Check::OverTension),
+            (1.0, "held_under_tension", Check::UnderTension),
+        ] {
+            let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+            let p = est.pipe.params.monitor;
+            let mut sent = Vec::new();
+            for k in 0..75 {
+                let s = consistent(k as f64 * 0.02, 0.7, 3.0, tension);
+                match est.estimate(&s) {
+                    Err(r) => {
+                        assert_eq!(r.reason(), reason);
+                        assert!(s.t_s < p.max_hold_s - 1e-9, "{reason} at t {}", s.t_s);
+                    }
+                    Ok(e) => sent.push((s.t_s, e)),
                 }
-                Ok(e) => sent.push((s.t_s, e)),
             }
-        }
-        // Everything after the bounded hold goes out, with the envelope on every axis.
-        assert_eq!(sent.len(), 50);
-        let sd = p.whip_sigma_per_m * 3.0;
-        for (t, e) in &sent {
-            assert!(e.checks.contains(Check::OverTension), "t {t}");
-            for i in 0..3 {
-                assert!(e.covariance_m2[(i, i)] >= sd * sd, "t {t}: {}", e.covariance_m2);
+            // Everything after the bounded hold goes out, with the envelope on every axis.
+            assert_eq!(sent.len(), 50, "{reason}");
+            let sd = p.whip_sigma_per_m * 3.0;
+            for (t, e) in &sent {
+                assert!(e.checks.contains(check), "{reason} t {t}");
+                for i in 0..3 {
+                    assert!(e.covariance_m2[(i, i)] >= sd * sd, "t {t}: {}", e.covariance_m2);
+                }
             }
         }
     }
@@ -581,6 +603,55 @@ mod tests {
         assert!(e.covariance_m2[(0, 0)] < sd * sd, "{}", e.covariance_m2);
         // A fresh gap is rejected again until it has lasted max_hold_s.
         assert_eq!(est.estimate(&at(1.62, 0.6)).unwrap_err().reason(), "non_planar");
+    }
+
+    #[test]
+    fn a_tension_below_the_winchs_range_holds_back_until_the_latch_expires() {
+        // The slow_winch fault's failure (docs/results/fused-estimator.md): the drone
+        // closes in faster than the winch reels in, the tension falls to 0.5–2 N while the
+        // readings agree with each other (a catenary, only the wrong one). Physical rule:
+        // below `low_tension_n` (2 N) the winch has lost the tether; held back.
+        let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+        let low = est.pipe.params.monitor.low_tension_n;
+        assert_eq!(low, 2.0);
+        // A regulated tether (3.5 N) and one just above the limit pass untouched.
+        for (k, t) in [3.5, low + 0.01].into_iter().enumerate() {
+            let e = est
+                .estimate(&consistent(k as f64 * 0.02, 0.7, 3.0, t))
+                .unwrap();
+            assert!(e.checks.is_empty(), "{t} N: {:?}", e.checks);
+        }
+        // 1 N: a consistent catenary (no other check fires), held back as under_tension.
+        let s = consistent(0.1, 0.7, 3.0, 1.0);
+        assert!(est.pipe.estimate(&s).is_ok());
+        let held = Rejection::Held {
+            check: Check::UnderTension,
+        };
+        assert_eq!(est.estimate(&s).unwrap_err(), held);
+        assert_eq!(held.reason(), "held_under_tension");
+        // Back in the regulated range: the check stays on for latch_s (the tether
+        // settles). Held while the last estimate sent (t 0.02) is less than max_hold_s
+        // old, then sent with the whip envelope; after the latch, sent as made.
+        let p = est.pipe.params.monitor;
+        let latch = p.latch_s;
+        let s = consistent(0.02 + p.max_hold_s - 0.01, 0.7, 3.0, 3.5);
+        assert_eq!(est.estimate(&s).unwrap_err(), held);
+        let s = consistent(0.1 + latch - 0.01, 0.7, 3.0, 3.5);
+        let e = est.estimate(&s).unwrap();
+        assert!(e.checks.contains(Check::UnderTension));
+        let sd = p.whip_sigma_per_m * 3.0;
+        assert!(e.covariance_m2[(2, 2)] >= sd * sd, "{}", e.covariance_m2);
+        let s = consistent(0.1 + latch + 0.05, 0.7, 3.0, 3.5);
+        assert!(est.estimate(&s).unwrap().checks.is_empty());
+        // Below min_tension_n the pipeline's own slack rejection comes first.
+        let s = consistent(2.0, 0.7, 3.0, 0.3);
+        assert_eq!(est.estimate(&s).unwrap_err().reason(), "slack");
+        // The monitor off: sent as the pipeline makes it.
+        let mut params = PipelineParams::default();
+        params.monitor.enabled = false;
+        let mut off = Estimator::new(Pipeline::new(params));
+        let s = consistent(0.0, 0.7, 3.0, 1.0);
+        assert_eq!(off.estimate(&s).unwrap(), off.pipe.estimate(&s).unwrap());
     }
 
     #[test]
