@@ -42,7 +42,7 @@ pub struct SitlArgs {
           default_values_t = [0.0, 0.0, 0.10])]
     pub attach: Vec<f64>,
     /// Time constant smoothing PX4's 1.1 cm position quantisation (s).
-    #[arg(long, default_value_t = 0.2, value_name = "S")]
+    #[arg(long, default_value_t = crate::sim::sitl::DEFAULT_SMOOTHING_S, value_name = "S")]
     pub smoothing: f64,
     /// Stop after this many seconds of PX4 time from its first true state (of arrival
     /// time when PX4 does not stamp its states, as v1.16 does not).
