@@ -294,8 +294,9 @@ pub struct SitlTether {
 /// Default time constant of the truth smoothing (s). PX4 v1.16 sends the vehicle's
 /// position quantised to 1e-7° (1.1 cm north, 0.75 cm east at SIH's home) and 1 mm: fed
 /// through at 0.2 s the quantisation steps set the simulated TMS on a 4 m tether into its
-/// slack-to-6 N whip (a recorded PX4 flight, quantised as sent: 349 steps of over-pull in
-/// 100 s at 0.2 s, none at 0.5 or 1.0, none unquantised; tests/sitl_quantised.rs). With
+/// slack-to-6 N whip (the first 100 s of a recorded PX4 flight, quantised as sent: 969
+/// steps of over-pull unsmoothed, 500 at 0.2 s, none at 0.5 s, none on the ULog's
+/// unquantised truth; tests/sitl_quantised.rs). With
 /// the velocity fed forward the smoothed path is 1.3 mm RMS from PX4's unquantised truth
 /// at 0.5 s (1.0 mm at 0.2 s).
 pub const DEFAULT_SMOOTHING_S: f64 = 0.5;

@@ -1,0 +1,84 @@
+//! The SITL coupling on PX4's truth as PX4 sends it. PX4 v1.16's HIL_STATE_QUATERNION
+//! carries the vehicle's position in 1e-7° (1.1 cm north, 0.75 cm east at SIH's home) and
+//! millimetres; the coupling smooths it with the velocity fed forward before it moves the
+//! simulated tether's end (`tetherloc sitl --smoothing`). Fed through unsmoothed, or at the
+//! old 0.2 s, the centimetre steps jolted the simulated TMS on a 4 m tether into a whip
+//! between slack and its 6 N arm stop, which PX4's vehicle (it does not feel the tether)
+//! flew on into and the flight left its path (sitl/README.md). The fixture is the first
+//! 100 s of a recorded PX4 v1.16.0 SIH flight of sitl/campaign.py's circle-2.5-h3.5,
+//! quantised as sent (tests/fixtures/make_px4_quantised_truth.py).
+
+use mavlink::dialects::common::HIL_STATE_QUATERNION_DATA;
+use tetherloc::estimator::frames::BaseFrame;
+use tetherloc::sim::sitl::{GroundTruth, SitlOptions, SitlTether, DEFAULT_SMOOTHING_S};
+use tetherloc::sim::{FlightSpec, SimConfig};
+
+/// The recorded states: (arrival time s, the message PX4 sent).
+fn recorded() -> Vec<(f64, HIL_STATE_QUATERNION_DATA)> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/px4_circle_truth_hil.csv"
+    );
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<i64> = l.split(',').map(|c| c.parse().unwrap()).collect();
+            let q = |k: usize| v[k] as f32 * 1e-4;
+            let m = HIL_STATE_QUATERNION_DATA {
+                time_usec: 0, // as PX4 v1.16 sends it
+                attitude_quaternion: [q(7), q(8), q(9), q(10)],
+                lat: v[1] as i32,
+                lon: v[2] as i32,
+                alt: v[3] as i32,
+                vx: v[4] as i16,
+                vy: v[5] as i16,
+                vz: v[6] as i16,
+                ..Default::default()
+            };
+            (v[0] as f64 * 1e-3, m)
+        })
+        .collect()
+}
+
+/// Steps of the flight with the tether pulling harder than the vehicle could resist, and
+/// the largest tension at the drone in them (N), through the coupling at `smoothing_s`.
+fn overpull(states: &[(f64, HIL_STATE_QUATERNION_DATA)], smoothing_s: f64) -> (usize, f64) {
+    let opts = SitlOptions {
+        spec: FlightSpec::default(),
+        attach_frd_m: nalgebra::Vector3::new(0.0, 0.0, 0.10),
+        smoothing_s,
+    };
+    let mut tether = SitlTether::new(&opts, &SimConfig::default(), BaseFrame::default(), None);
+    let (mut steps, mut worst, mut rows) = (0, 0.0f64, 0);
+    for (t, m) in states {
+        let g = GroundTruth::from_mavlink(m, *t).expect("a valid recorded state");
+        if tether.step(&g).is_ok() {
+            rows += 1;
+            if let Some(o) = tether.overpull() {
+                steps += 1;
+                worst = worst.max(o.tension_n);
+            }
+        }
+    }
+    assert!(rows > 4900, "{rows} states stepped");
+    (steps, worst)
+}
+
+#[test]
+fn px4s_quantised_truth_does_not_set_the_simulated_tether_whipping_at_the_default_smoothing() {
+    let states = recorded();
+    let (raw, raw_worst) = overpull(&states, 0.0);
+    let (old, _) = overpull(&states, 0.2);
+    let (smoothed, worst) = overpull(&states, DEFAULT_SMOOTHING_S);
+    println!(
+        "over-pull steps: unsmoothed {raw} (up to {raw_worst:.1} N), at 0.2 s (the old default) {old}, at {DEFAULT_SMOOTHING_S} s {smoothed} (up to {worst:.1} N)"
+    );
+    // The quantisation alone, fed through, jolts the tether: the case this guards against.
+    assert!(raw > 100, "unsmoothed: {raw} steps");
+    // At the default, the recorded flight's tether never pulls beyond what a vehicle holds.
+    assert_eq!(
+        smoothed, 0,
+        "at {DEFAULT_SMOOTHING_S} s: {smoothed} steps up to {worst:.1} N"
+    );
+}
