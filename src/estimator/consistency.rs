@@ -542,7 +542,11 @@ mod tests {
             for (t, e) in &sent {
                 assert!(e.checks.contains(check), "{reason} t {t}");
                 for i in 0..3 {
-                    assert!(e.covariance_m2[(i, i)] >= sd * sd, "t {t}: {}", e.covariance_m2);
+                    assert!(
+                        e.covariance_m2[(i, i)] >= sd * sd,
+                        "t {t}: {}",
+                        e.covariance_m2
+                    );
                 }
             }
         }
@@ -602,7 +606,10 @@ mod tests {
         let e = est.estimate(&at(1.6, 0.0)).unwrap();
         assert!(e.covariance_m2[(0, 0)] < sd * sd, "{}", e.covariance_m2);
         // A fresh gap is rejected again until it has lasted max_hold_s.
-        assert_eq!(est.estimate(&at(1.62, 0.6)).unwrap_err().reason(), "non_planar");
+        assert_eq!(
+            est.estimate(&at(1.62, 0.6)).unwrap_err().reason(),
+            "non_planar"
+        );
     }
 
     #[test]
