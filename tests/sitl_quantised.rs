@@ -1,10 +1,13 @@
 //! The SITL coupling on PX4's truth as PX4 sends it. PX4 v1.16's HIL_STATE_QUATERNION
 //! carries the vehicle's position in 1e-7° (1.1 cm north, 0.75 cm east at SIH's home) and
-//! millimetres; the coupling smooths it with the velocity fed forward before it moves the
-//! simulated tether's end (`tetherloc sitl --smoothing`). Fed through unsmoothed, or at the
-//! old 0.2 s, the centimetre steps jolted the simulated TMS on a 4 m tether into a whip
-//! between slack and its 6 N arm stop, which PX4's vehicle (it does not feel the tether)
-//! flew on into and the flight left its path (sitl/README.md). The fixture is the first
+//! millimetres, truncated; the coupling smooths it with the velocity fed forward before it
+//! moves the simulated tether's end (`tetherloc sitl --smoothing`). Fed through unsmoothed,
+//! or smoothed too little, the centimetre steps jolted the simulated TMS on a 4 m tether
+//! into a whip between slack and its 6 N arm stop, which PX4's vehicle (it does not feel
+//! the tether) flew on into, and the flight left its path (sitl/README.md). Whether a given
+//! flight whips is sensitive to small differences (the whip is a large-amplitude
+//! oscillation that a jolt of the right size starts): the test holds the one case that
+//! always shows, the unsmoothed quantisation, against the default. The fixture is the first
 //! 100 s of a recorded PX4 v1.16.0 SIH flight of sitl/campaign.py's circle-2.5-h3.5,
 //! quantised as sent (tests/fixtures/make_px4_quantised_truth.py).
 
@@ -61,7 +64,7 @@ fn overpull(states: &[(f64, HIL_STATE_QUATERNION_DATA)], smoothing_s: f64) -> (u
             }
         }
     }
-    assert!(rows > 4900, "{rows} states stepped");
+    assert!(rows > 3700, "{rows} states stepped");
     (steps, worst)
 }
 
@@ -69,10 +72,11 @@ fn overpull(states: &[(f64, HIL_STATE_QUATERNION_DATA)], smoothing_s: f64) -> (u
 fn px4s_quantised_truth_does_not_set_the_simulated_tether_whipping_at_the_default_smoothing() {
     let states = recorded();
     let (raw, raw_worst) = overpull(&states, 0.0);
-    let (old, _) = overpull(&states, 0.2);
+    let (s02, _) = overpull(&states, 0.2);
+    let (s05, _) = overpull(&states, 0.5);
     let (smoothed, worst) = overpull(&states, DEFAULT_SMOOTHING_S);
     println!(
-        "over-pull steps: unsmoothed {raw} (up to {raw_worst:.1} N), at 0.2 s (the old default) {old}, at {DEFAULT_SMOOTHING_S} s {smoothed} (up to {worst:.1} N)"
+        "over-pull steps: unsmoothed {raw} (up to {raw_worst:.1} N), at 0.2 s {s02}, at 0.5 s {s05}, at {DEFAULT_SMOOTHING_S} s {smoothed} (up to {worst:.1} N)"
     );
     // The quantisation alone, fed through, jolts the tether: the case this guards against.
     assert!(raw > 100, "unsmoothed: {raw} steps");

@@ -292,14 +292,15 @@ pub struct SitlTether {
 }
 
 /// Default time constant of the truth smoothing (s). PX4 v1.16 sends the vehicle's
-/// position quantised to 1e-7° (1.1 cm north, 0.75 cm east at SIH's home) and 1 mm: fed
-/// through at 0.2 s the quantisation steps set the simulated TMS on a 4 m tether into its
-/// slack-to-6 N whip (the first 100 s of a recorded PX4 flight, quantised as sent: 969
-/// steps of over-pull unsmoothed, 500 at 0.2 s, none at 0.5 s, none on the ULog's
-/// unquantised truth; tests/sitl_quantised.rs). With
-/// the velocity fed forward the smoothed path is 1.3 mm RMS from PX4's unquantised truth
-/// at 0.5 s (1.0 mm at 0.2 s).
-pub const DEFAULT_SMOOTHING_S: f64 = 0.5;
+/// position truncated to 1e-7° (1.1 cm north, 0.75 cm east at SIH's home) and 1 mm, its
+/// velocity to 1 cm/s: fed through unsmoothed, or at 0.2 s, the steps set the simulated
+/// TMS on a 4 m tether into its slack-to-6 N whip, which the unquantised truth of the same
+/// flights does not (three recorded flights of the 2.5 m circle, quantised as sent; one of
+/// them is tests/sitl_quantised.rs). At 0.5 s one of the three still whipped, at 1.0 s
+/// none. With the velocity fed forward the smoothed path lags PX4's unquantised truth by
+/// the velocity's truncation (at most 1 cm/s · τ): 8.8 mm RMS at 1.0 s against 7.4 mm at
+/// 0.5 s and 6.7 mm at 0.2 s, most of it the first state's own quantisation.
+pub const DEFAULT_SMOOTHING_S: f64 = 1.0;
 
 /// What `tetherloc sitl` simulates around PX4's vehicle.
 #[derive(Debug, Clone, PartialEq)]
