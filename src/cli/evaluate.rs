@@ -111,6 +111,18 @@ pub fn evaluate_log(
             fc.record(e.fusion);
         }
     }
+    if let (Solver::Fused, true, Some(w)) = (
+        pipe.params.fusion.solver,
+        pipe.params.fusion.learn_weight,
+        monitor.weight(),
+    ) {
+        tracing::info!(
+            "{}: tether weight learnt: {:.3} × the configured (±{:.3})",
+            path.display(),
+            w.scale(),
+            w.rel_sigma()
+        );
+    }
     if !with_gt {
         anyhow::bail!(
             "{}: no ground truth (gt_x_m, gt_y_m, gt_z_m) in any of its {rows} rows: nothing to evaluate against (`tetherloc replay` gives the estimates; `tetherloc merge-gt` adds motion-capture truth)",

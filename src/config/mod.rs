@@ -114,6 +114,10 @@ pub struct RawEstimator {
     /// Relative std-dev of the tether's mass per length, added to the fused estimate's
     /// covariance (a consider parameter).
     pub tether_linear_density_rel_sigma: f64,
+    /// Learn the tether's weight in flight from the fused fit's residuals
+    /// (`estimator::weight`), starting from `tether_linear_density_kg_m` known to
+    /// `tether_linear_density_rel_sigma`.
+    pub learn_tether_weight: bool,
     /// Height of the ground in the base frame (m, z up): no estimate below it.
     pub ground_z_m: f64,
     /// How many of its vertical σ an estimate may lie below the ground.
@@ -155,6 +159,7 @@ impl Default for RawEstimator {
             solver: Fusion::default().solver.as_str().to_string(),
             fused_tension_sigma_rel: Fusion::default().tension_sigma_rel,
             tether_linear_density_rel_sigma: Fusion::default().linear_density_rel_sigma,
+            learn_tether_weight: Fusion::default().learn_weight,
             ground_z_m: g.ground_z_m,
             below_ground_sigma: g.below_ground_sigma,
             beta_o_range_rad: [g.beta_o_range_rad.0, g.beta_o_range_rad.1],
@@ -397,6 +402,7 @@ impl Config {
                 0.0,
                 1.0,
             )?,
+            learn_weight: e.learn_tether_weight,
         };
         let br = e.beta_o_range_rad;
         let guide = (

@@ -46,6 +46,7 @@ use crate::estimator::fused::tension_angle;
 use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use crate::estimator::plausibility::{self, Track};
+use crate::estimator::weight::TetherWeight;
 use nalgebra::{Matrix3, Vector3};
 
 /// Shortest interval between estimates the motion check compares (s).
@@ -94,21 +95,33 @@ pub struct Monitor {
     track: Track,
     /// The tether's motion history (`motion.rs`), fed by the pipeline.
     motion: MotionTracker,
+    /// The tether's weight learnt so far (`weight.rs`); set up from the pipeline's
+    /// parameters at the first sample.
+    weight: Option<TetherWeight>,
 }
 
 /// The pipeline's estimate of `s` as every estimate of tetherloc starts, before the checks:
 /// the base angles levelled (the drone side's tangent is against gravity), then the chord
 /// azimuth from both tether ends (`blend`, its noise added across the vertical plane), then
 /// the pipeline with the tether's rates (`motion`). Returns the sample as the pipeline used
-/// it. [`Monitor::estimate`] and the GP's training data (`gp::train::TrainData`) both call
-/// it, so a model learns the residual of the estimate it corrects.
+/// it, so a model learns the residual of the estimate it corrects. The fused solve uses
+/// the tether's weight learnt so far (`weight`, [`new_weight`] for a flight's start), and
+/// a fused estimate with the tension in the winch's band teaches it.
 pub fn base_estimate(
     pipe: &Pipeline,
     blend: &mut AzimuthBlend,
     motion: &mut MotionTracker,
+    weight: &mut TetherWeight,
     s: &Sample,
 ) -> Result<(Sample, Estimate), Rejection> {
-    base_estimate_within(pipe, blend, motion, s, pipe.params.health.max_out_of_plane)
+    let max = pipe.params.health.max_out_of_plane;
+    base_estimate_within(pipe, blend, motion, weight, s, max)
+}
+
+/// The weight filter at a flight's start for `pipe`'s configuration.
+pub fn new_weight(pipe: &Pipeline) -> TetherWeight {
+    let f = &pipe.params.fusion;
+    TetherWeight::new(f.learn_weight, f.linear_density_rel_sigma)
 }
 
 /// [`base_estimate`] with the planarity limit `max_out_of_plane` in place of the
@@ -117,6 +130,7 @@ fn base_estimate_within(
     pipe: &Pipeline,
     blend: &mut AzimuthBlend,
     motion: &mut MotionTracker,
+    weight: &mut TetherWeight,
     s: &Sample,
     max_out_of_plane: f64,
 ) -> Result<(Sample, Estimate), Rejection> {
@@ -127,7 +141,16 @@ fn base_estimate_within(
         alpha_o_rad,
         ..level
     };
-    let mut e = pipe.estimate_tracked_within(&s, motion, max_out_of_plane)?;
+    let dt = weight.advance(s.t_s);
+    let fused = weight.fused_params(&pp.fused_params());
+    let mut e = pipe.estimate_with(&s, motion, max_out_of_plane, &fused)?;
+    let m = &pp.monitor;
+    let in_band = s
+        .tension_n
+        .is_some_and(|t| (m.low_tension_n..=m.max_tension_n).contains(&t));
+    if let (Some(o), true) = (e.weight_observation, in_band) {
+        weight.observe(dt, &o);
+    }
     if var_alpha > 0.0 {
         // The blended azimuth's noise, across the vertical plane at the drone's range.
         let r = e.position_m.xy().norm();
@@ -163,6 +186,7 @@ impl Monitor {
             blend: AzimuthBlend::default(),
             track: Track::new(),
             motion: MotionTracker::new(),
+            weight: None,
         }
     }
 
@@ -171,12 +195,18 @@ impl Monitor {
         &self.params
     }
 
+    /// The tether's weight learnt so far (`weight.rs`); `None` before the first sample.
+    pub fn weight(&self) -> Option<&TetherWeight> {
+        self.weight.as_ref()
+    }
+
     /// The tension check: `Some(δ)` when it fires, `δ` the catenary position at the
     /// measured drone-side angle minus the one at the angle the tension predicts.
     fn tension(&self, s: &Sample, e: &Estimate, pp: &PipelineParams) -> Option<Vector3<f64>> {
         let p = &self.params;
         let t = s.tension_n.filter(|t| *t > 0.0)?;
-        let weight_n = p.linear_density_kg_m * p.gravity_mps2 * s.length_m;
+        let scale = self.weight.map_or(1.0, |w| w.scale());
+        let weight_n = p.linear_density_kg_m * scale * p.gravity_mps2 * s.length_m;
         let (beta_t, d_t, d_bo) = predicted_beta_d(s.beta_o_rad, t, weight_n);
         let sig = &pp.sigmas;
         let var = sig.beta_d_rad.powi(2)
@@ -339,7 +369,9 @@ impl Monitor {
         }
         let relaxed = self.params.enabled && self.starving;
         let limit = if relaxed { f64::INFINITY } else { max_oop };
-        let (s, mut e) = base_estimate_within(pipe, &mut self.blend, &mut self.motion, s, limit)?;
+        let weight = self.weight.get_or_insert_with(|| new_weight(pipe));
+        let (s, mut e) =
+            base_estimate_within(pipe, &mut self.blend, &mut self.motion, weight, s, limit)?;
         let s = &s;
         // Physically impossible estimates and jumps off the track never reach the checks.
         let limits = &pipe.params.plausibility;
@@ -712,7 +744,11 @@ mod tests {
             dbeta in -0.5f64..0.5,
             n in 2usize..20,
         ) {
-            let mut est = Estimator::new(Pipeline::new(PipelineParams::default()));
+            // The monitor's own effect: the weight as configured (`weight.rs` learns it,
+            // which changes the pipeline's covariance by design).
+            let mut params = PipelineParams::default();
+            params.fusion.learn_weight = false;
+            let mut est = Estimator::new(Pipeline::new(params));
             // A clean stream: consistent samples of a drone climbing slowly.
             for k in 0..n {
                 let t = k as f64 * 0.02;

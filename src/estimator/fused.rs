@@ -119,8 +119,12 @@ pub struct Fusion {
     /// Relative std-dev of the tension in the fusion ([`FusedParams::tension_sigma_rel`]).
     pub tension_sigma_rel: f64,
     /// Relative std-dev of the tether's mass per length, a consider parameter of the
-    /// fused estimate's covariance ([`FusedParams::linear_density_rel_sigma`]).
+    /// fused estimate's covariance ([`FusedParams::linear_density_rel_sigma`]), and the
+    /// prior of the learnt weight.
     pub linear_density_rel_sigma: f64,
+    /// Whether the tether's weight is learnt in flight from the fit's residuals
+    /// (`[estimator] learn_tether_weight`, `estimator::weight`).
+    pub learn_weight: bool,
 }
 
 impl Default for Fusion {
@@ -130,6 +134,7 @@ impl Default for Fusion {
             solver: Solver::default(),
             tension_sigma_rel: p.tension_sigma_rel,
             linear_density_rel_sigma: p.linear_density_rel_sigma,
+            learn_weight: true,
         }
     }
 }
@@ -228,6 +233,20 @@ pub struct FusedSolution {
     pub solution: Solution,
     /// How it was made.
     pub outcome: Outcome,
+    /// What the sample says of the tether's weight, when fused: the normalised residual
+    /// `χ` at the measurement and its sensitivity `h = ∂χ/∂ln μ` (a tether heavier than
+    /// configured by a factor `e^δ` shifts `χ` by about `h δ`). `estimator::weight` learns
+    /// the weight from them.
+    pub weight_observation: Option<WeightObservation>,
+}
+
+/// One fused sample's evidence on the tether's mass per length ([`FusedSolution`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WeightObservation {
+    /// Normalised residual `χ = c(y)/√s` at the measurement, with the `μ` used.
+    pub residual_sigma: f64,
+    /// `h = ∂χ/∂ln μ = −(∂c/∂L) L / √s`: `χ`'s change per unit relative error of `μ`.
+    pub sensitivity: f64,
 }
 
 /// The drone-side elevation the tension predicts and its derivatives.
@@ -405,7 +424,11 @@ pub fn solve(
     p: &FusedParams,
 ) -> Result<FusedSolution, CatenaryError> {
     let closed = |outcome| {
-        catenary::solve(m, sigmas, opts).map(|solution| FusedSolution { solution, outcome })
+        catenary::solve(m, sigmas, opts).map(|solution| FusedSolution {
+            solution,
+            outcome,
+            weight_observation: None,
+        })
     };
     let Some(t) = tension_n.filter(|t| t.is_finite() && *t > 0.0) else {
         return closed(Outcome::NoTension);
@@ -440,6 +463,12 @@ pub fn solve(
     if residual_sigma.abs() > p.gate_sigma {
         return closed(Outcome::Inconsistent { residual_sigma });
     }
+    // c ≈ βd − βd_T: a tether heavier by e^δ raises βd by ∂βd_T/∂w · w · δ, and
+    // g0[2] = −∂βd_T/∂w · μ g, so ∂c/∂ln μ = −g0[2] L.
+    let weight_observation = WeightObservation {
+        residual_sigma,
+        sensitivity: -g0[2] * y[2] / s0.sqrt(),
+    };
     let (mut x, mut g, mut s) = (y, g0, s0);
     let mut c = c0;
     for _ in 0..ITERATIONS {
@@ -506,6 +535,7 @@ pub fn solve(
             status: SolveStatus::Ok,
         },
         outcome: Outcome::Fused { residual_sigma },
+        weight_observation: Some(weight_observation),
     })
 }
 

@@ -21,3 +21,4 @@ pub mod motion;
 pub mod pipeline;
 pub mod plausibility;
 pub mod velocity;
+pub mod weight;

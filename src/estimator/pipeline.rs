@@ -11,7 +11,7 @@ use crate::estimator::checks::{
     AzimuthParams, Check, Checks, Implausible, MonitorParams, PlausibilityParams,
 };
 use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
-use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver};
+use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver, WeightObservation};
 use crate::estimator::motion::{MotionRates, MotionTracker};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -286,6 +286,8 @@ pub struct Estimate {
     /// With `solver = "fused"`: how the fused solve went (fused with its normalised
     /// residual, or why the closed form was used); `None` with the closed form.
     pub fusion: Option<Outcome>,
+    /// With a fused estimate: what it says of the tether's weight (`estimator::weight`).
+    pub weight_observation: Option<WeightObservation>,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
@@ -357,6 +359,19 @@ impl Pipeline {
         motion: &mut MotionTracker,
         max_out_of_plane: f64,
     ) -> Result<Estimate, Rejection> {
+        self.estimate_with(s, motion, max_out_of_plane, &self.params.fused_params())
+    }
+
+    /// [`Self::estimate_tracked_within`] with the fused solve's parameters `fused_params`
+    /// in place of the configured ones: `consistency::base_estimate` passes the tether's
+    /// weight learnt so far (`estimator::weight`).
+    pub fn estimate_with(
+        &self,
+        s: &Sample,
+        motion: &mut MotionTracker,
+        max_out_of_plane: f64,
+        fused_params: &FusedParams,
+    ) -> Result<Estimate, Rejection> {
         let p = &self.params;
         if let Some(tension_n) = s.tension_n {
             if !tension_n.is_finite() {
@@ -407,11 +422,11 @@ impl Pipeline {
             length_m: s.length_m,
         };
         let rates = motion.update(s.t_s, &m);
-        let (sol, fusion) = match p.fusion.solver {
-            Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None),
+        let (sol, fusion, weight_observation) = match p.fusion.solver {
+            Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None, None),
             Solver::Fused => {
-                let f = fused::solve(&m, s.tension_n, &p.sigmas, &p.solve, &p.fused_params())?;
-                (f.solution, Some(f.outcome))
+                let f = fused::solve(&m, s.tension_n, &p.sigmas, &p.solve, fused_params)?;
+                (f.solution, Some(f.outcome), f.weight_observation)
             }
         };
         let catenary_cov_m2 =
@@ -456,6 +471,7 @@ impl Pipeline {
             out_of_plane,
             checks: Checks::NONE,
             fusion,
+            weight_observation,
         })
     }
 }

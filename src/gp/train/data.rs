@@ -6,10 +6,11 @@
 
 use crate::estimator::azimuth::AzimuthBlend;
 use crate::estimator::catenary::TetherMeasurement;
-use crate::estimator::consistency::base_estimate;
+use crate::estimator::consistency::{base_estimate, new_weight};
 use crate::estimator::fused::Solver;
 use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::Pipeline;
+use crate::estimator::weight::TetherWeight;
 use crate::flightlog::LogRow;
 use crate::gp::model::{input_vector, INPUT_DIM as D, OUTPUT_DIM};
 
@@ -43,6 +44,9 @@ pub struct TrainData {
     /// The current flight's chord-azimuth filter (`estimator::azimuth`), as
     /// `consistency::Monitor` runs it in `evaluate` and the daemon.
     pub blend: AzimuthBlend,
+    /// The current flight's learnt tether weight (`estimator::weight`), as
+    /// `consistency::Monitor` learns it; set up at the flight's first row.
+    pub weight: Option<TetherWeight>,
 }
 
 impl TrainData {
@@ -69,7 +73,8 @@ impl TrainData {
             let Some(s) = row.sample() else { return };
             // The estimate as evaluate and the daemon make it (levelled, chord azimuth,
             // rates): the residual learnt is that of the estimate corrected.
-            let e = base_estimate(pipe, &mut self.blend, &mut self.motion, &s);
+            let weight = self.weight.get_or_insert_with(|| new_weight(pipe));
+            let e = base_estimate(pipe, &mut self.blend, &mut self.motion, weight, &s);
             let (Some(gt), Ok((s, e))) = (row.gt_m, e) else {
                 return;
             };
@@ -103,6 +108,7 @@ impl TrainData {
     pub fn start_flight(&mut self, name: &str) {
         self.motion = MotionTracker::new();
         self.blend = AzimuthBlend::default();
+        self.weight = None;
         self.flight_starts.push(self.x.len());
         self.flight_names.push(name.to_string());
     }
