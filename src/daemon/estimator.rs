@@ -102,7 +102,14 @@ pub async fn estimator(
                 let now = clock.now_s();
                 if now >= next_status_s {
                     next_status_s = now + status_interval_s;
-                    let status = format!("t={now:.0} s {}", counters.summary());
+                    let mut status = format!("t={now:.0} s {}", counters.summary());
+                    let f = &pipe.params.fusion;
+                    if f.learn_weight && f.solver == crate::estimator::fused::Solver::Fused {
+                        if let Some(w) = monitor.weight() {
+                            // The tether's weight learnt so far (estimator::weight).
+                            status.push_str(&format!(" tether_weight={:.3}", w.scale()));
+                        }
+                    }
                     tracing::info!("status: {status}");
                     if let Some(n) = &notifier {
                         n.notify(&format!("STATUS={status}"));
