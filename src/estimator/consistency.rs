@@ -104,6 +104,7 @@ pub struct Monitor {
 /// the base angles levelled (the drone side's tangent is against gravity), then the chord
 /// azimuth from both tether ends (`blend`, its noise added across the vertical plane), then
 /// the pipeline with the tether's rates (`motion`). Returns the sample as the pipeline used
+/// it. [`Monitor::estimate`] and the GP's training data (`gp::train::TrainData`) both call
 /// it, so a model learns the residual of the estimate it corrects. The fused solve uses
 /// the tether's weight learnt so far (`weight`, [`new_weight`] for a flight's start), and
 /// a fused estimate with the tension in the winch's band teaches it.
