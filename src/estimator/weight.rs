@@ -37,8 +37,8 @@ pub const CORRELATION_S: f64 = 5.0;
 pub const DRIFT_PER_SQRT_S: f64 = 0.005;
 /// Bound of `|ln(μ / μ_configured)|`: a factor of two.
 pub const MAX_LOG_SCALE: f64 = std::f64::consts::LN_2;
-/// Longest gap between samples treated as one flight (s); a longer one restarts the drift
-/// from there without counting the gap's time twice.
+/// Longest interval between samples counted (s): a longer gap (no samples for a while)
+/// adds this much drift and gives the next sample this much weight, no more.
 const MAX_GAP_S: f64 = 1.0;
 
 /// The filter's state.
