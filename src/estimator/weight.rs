@@ -57,11 +57,12 @@ pub struct TetherWeight {
 }
 
 impl TetherWeight {
-    /// The prior: the configured `μ`, known to `prior_rel_sigma`.
+    /// The prior: the configured `μ`, known to `prior_rel_sigma`. A prior of 0 (the
+    /// weight declared exact) is not learnt.
     pub fn new(enabled: bool, prior_rel_sigma: f64) -> Self {
         let prior_rel_sigma = prior_rel_sigma.max(0.0);
         Self {
-            enabled,
+            enabled: enabled && prior_rel_sigma > 0.0,
             prior_rel_sigma,
             log_scale: 0.0,
             var: prior_rel_sigma * prior_rel_sigma,
@@ -184,6 +185,13 @@ mod tests {
             off.observe(dt, &obs(3.0, 2.0));
         }
         assert_eq!(off.fused_params(&base), base);
+        // A weight declared exact (σμ = 0) is not learnt either.
+        let mut exact = TetherWeight::new(true, 0.0);
+        for k in 0..100 {
+            let dt = exact.advance(k as f64 * 0.02);
+            exact.observe(dt, &obs(3.0, 2.0));
+        }
+        assert_eq!(exact.fused_params(&base), base);
         let mut on = TetherWeight::new(true, 0.2);
         for k in 0..3000 {
             let dt = on.advance(k as f64 * 0.02);
