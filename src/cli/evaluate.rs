@@ -111,11 +111,7 @@ pub fn evaluate_log(
             fc.record(e.fusion);
         }
     }
-    if let (Solver::Fused, true, Some(w)) = (
-        pipe.params.fusion.solver,
-        pipe.params.fusion.learn_weight,
-        monitor.weight(),
-    ) {
+    if let Some(w) = monitor.weight().filter(|w| w.learns()) {
         tracing::info!(
             "{}: tether weight learnt: {:.3} × the configured (±{:.3})",
             path.display(),

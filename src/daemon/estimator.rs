@@ -103,12 +103,9 @@ pub async fn estimator(
                 if now >= next_status_s {
                     next_status_s = now + status_interval_s;
                     let mut status = format!("t={now:.0} s {}", counters.summary());
-                    let f = &pipe.params.fusion;
-                    if f.learn_weight && f.solver == crate::estimator::fused::Solver::Fused {
-                        if let Some(w) = monitor.weight() {
-                            // The tether's weight learnt so far (estimator::weight).
-                            status.push_str(&format!(" tether_weight={:.3}", w.scale()));
-                        }
+                    if let Some(w) = monitor.weight().filter(|w| w.learns()) {
+                        // The tether's weight learnt so far (estimator::weight).
+                        status.push_str(&format!(" tether_weight={:.3}", w.scale()));
                     }
                     tracing::info!("status: {status}");
                     if let Some(n) = &notifier {

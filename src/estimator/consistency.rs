@@ -119,14 +119,16 @@ pub fn base_estimate(
     base_estimate_within(pipe, blend, motion, weight, s, max)
 }
 
-/// The weight filter at a flight's start for `pipe`'s configuration.
+/// The weight filter at a flight's start for `pipe`'s configuration: it learns with the
+/// fused estimate and `learn_tether_weight` on.
 pub fn new_weight(pipe: &Pipeline) -> TetherWeight {
     let f = &pipe.params.fusion;
-    TetherWeight::new(f.learn_weight, f.linear_density_rel_sigma)
+    let learns = f.learn_weight && f.solver == crate::estimator::fused::Solver::Fused;
+    TetherWeight::new(learns, f.linear_density_rel_sigma)
 }
 
 /// [`base_estimate`] with the planarity limit `max_out_of_plane` in place of the
-/// configured one ([`Pipeline::estimate_tracked_within`]).
+/// configured one ([`Pipeline::estimate_with`]).
 fn base_estimate_within(
     pipe: &Pipeline,
     blend: &mut AzimuthBlend,

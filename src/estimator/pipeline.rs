@@ -346,25 +346,16 @@ impl Pipeline {
         s: &Sample,
         motion: &mut MotionTracker,
     ) -> Result<Estimate, Rejection> {
-        self.estimate_tracked_within(s, motion, self.params.health.max_out_of_plane)
+        let max = self.params.health.max_out_of_plane;
+        self.estimate_with(s, motion, max, &self.params.fused_params())
     }
 
-    /// [`Self::estimate_tracked`] with the planarity limit `max_out_of_plane` in place of
-    /// the configured one: `consistency::Monitor` relaxes it (to infinity) once the
-    /// estimates have stopped for `monitor_max_hold_s`, and sends what it gives with the
-    /// whip envelope instead of starving the autopilot.
-    pub fn estimate_tracked_within(
-        &self,
-        s: &Sample,
-        motion: &mut MotionTracker,
-        max_out_of_plane: f64,
-    ) -> Result<Estimate, Rejection> {
-        self.estimate_with(s, motion, max_out_of_plane, &self.params.fused_params())
-    }
-
-    /// [`Self::estimate_tracked_within`] with the fused solve's parameters `fused_params`
-    /// in place of the configured ones: `consistency::base_estimate` passes the tether's
-    /// weight learnt so far (`estimator::weight`).
+    /// [`Self::estimate_tracked`] with the planarity limit `max_out_of_plane` and the
+    /// fused solve's parameters `fused_params` in place of the configured ones:
+    /// `consistency::base_estimate` passes the tether's weight learnt so far
+    /// (`estimator::weight`), and `consistency::Monitor` relaxes the limit (to infinity)
+    /// once the estimates have stopped for `monitor_max_hold_s`, sending what it gives
+    /// with the whip envelope instead of starving the autopilot.
     pub fn estimate_with(
         &self,
         s: &Sample,

@@ -70,6 +70,11 @@ impl TetherWeight {
         }
     }
 
+    /// Whether it learns (on, with a prior above 0).
+    pub fn learns(&self) -> bool {
+        self.enabled
+    }
+
     /// `μ_estimated / μ_configured`.
     pub fn scale(&self) -> f64 {
         self.log_scale.exp()
