@@ -729,7 +729,13 @@ fn train_records_its_base_estimator_and_a_run_of_another_refuses_it() {
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join(model)).unwrap()).unwrap();
         assert_eq!(v["base_estimator"], base, "{model}");
-        assert_eq!(v["version"], 4);
+        assert_eq!(v["version"], 5);
+        // The catenary model error per axis of the tether's plane, and the isotropic fit.
+        let me = &v["calibration"]["model_error"];
+        for axis in ["lateral", "radial", "vertical"] {
+            assert!(me["plane"][axis]["per_length"].is_number(), "{model}: {me}");
+        }
+        assert!(me["floor_m"].is_number(), "{model}: {me}");
     }
     let (a, fused, cf) = (p("a.csv"), p("fused.json"), p("cf.json"));
     // Each model with its own estimator: corrected columns.

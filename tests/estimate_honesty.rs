@@ -401,13 +401,10 @@ fn fused_estimate_with_a_learnt_model_error_table() {
     }
     let me = fit_model_error(&data).expect("training residuals");
     println!(
-        "{} training flights, {} samples of the fused estimate's residuals: learnt model error {:.4} m + {:.4} m/m per axis (configured {} m + {} m/m)",
+        "{} training flights, {} samples of the fused estimate's residuals: learnt model error {me} (configured {})",
         specs.len(),
         data.x.len(),
-        me.floor_m,
-        me.per_length,
-        fused.model_error.floor_m,
-        fused.model_error.per_length
+        fused.model_error
     );
     let mut learnt = fused;
     learnt.model_error = me;

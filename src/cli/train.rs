@@ -308,10 +308,24 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
             writeln!(out, "  GP covariance scale (held-out mean NEES 3): {g:.3}")?;
         }
         if let Some(m) = cal.model_error {
+            if let Some(p) = m.plane {
+                let line = |e: crate::gp::model::LengthErrorFile| {
+                    format!("{:.4} m + {:.4} m/m", e.floor_m, e.per_length)
+                };
+                writeln!(
+                    out,
+                    "  catenary model error (training residuals, per axis of the tether's plane, 95 % of each axis inside ±1.96σ): lateral {}, radial {}, vertical {}",
+                    line(p.lateral),
+                    line(p.radial),
+                    line(p.vertical)
+                )?;
+            }
             writeln!(
                 out,
-                "  catenary model error (training residuals, mean NEES 3): {:.4} m + {:.4} m/m per axis",
-                m.floor_m, m.per_length
+                "  catenary model error, isotropic (training residuals, mean NEES 3{}): {:.4} m + {:.4} m/m per axis",
+                if m.plane.is_some() { ", not used" } else { "" },
+                m.floor_m,
+                m.per_length
             )?;
         }
         writeln!(

@@ -312,10 +312,17 @@ impl Config {
                 MAX_IMPOSSIBLE_SIGMA,
             )?,
         };
-        let model_error = crate::estimator::pipeline::ModelError {
-            floor_m: v.range("estimator.model_error_m", e.model_error_m, 0.0, 10.0)?,
-            per_length: v.range("estimator.model_error_per_m", e.model_error_per_m, 0.0, 1.0)?,
-        };
+        let model_error = crate::estimator::pipeline::PlaneModelError::isotropic(
+            crate::estimator::pipeline::ModelError {
+                floor_m: v.range("estimator.model_error_m", e.model_error_m, 0.0, 10.0)?,
+                per_length: v.range(
+                    "estimator.model_error_per_m",
+                    e.model_error_per_m,
+                    0.0,
+                    1.0,
+                )?,
+            },
+        );
         let health = HealthLimits {
             min_tension_n: v.range("estimator.min_tension_n", e.min_tension_n, 0.0, 1e3)?,
             max_out_of_plane: v.range(

@@ -203,6 +203,94 @@ impl ModelError {
     }
 }
 
+/// The catenary's model-error term per axis of the tether's plane
+/// ([`plane_axes`]): across the base's vertical plane through the drone, along it
+/// horizontally, and vertically. The configured term is the same on all three
+/// ([`PlaneModelError::isotropic`], then the covariance is `s²I` whatever the
+/// direction); a model learns the three from its training residuals, which are not
+/// isotropic (across the plane only the azimuths and the model see the drone, along it
+/// the sensor part already covers much of the error).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlaneModelError {
+    /// Across the plane (horizontal).
+    pub lateral: ModelError,
+    /// Along the plane, horizontal (towards the drone).
+    pub radial: ModelError,
+    /// Vertical.
+    pub vertical: ModelError,
+}
+
+impl Default for PlaneModelError {
+    fn default() -> Self {
+        Self::isotropic(ModelError::default())
+    }
+}
+
+impl PlaneModelError {
+    /// The same term on every axis.
+    pub fn isotropic(e: ModelError) -> Self {
+        Self {
+            lateral: e,
+            radial: e,
+            vertical: e,
+        }
+    }
+
+    /// The three terms in the order of [`plane_axes`]' rows.
+    pub fn axes(&self) -> [ModelError; 3] {
+        [self.lateral, self.radial, self.vertical]
+    }
+
+    /// Whether all three are the same.
+    pub fn is_isotropic(&self) -> bool {
+        self.lateral == self.radial && self.radial == self.vertical
+    }
+
+    /// The covariance (m², base frame) at a position (base frame, for the direction of
+    /// the plane) and tether length.
+    pub fn covariance_m2(&self, position_m: &Vector3<f64>, length_m: f64) -> Matrix3<f64> {
+        if self.is_isotropic() {
+            return Matrix3::identity() * self.lateral.variance_m2(length_m);
+        }
+        let r = plane_axes(position_m);
+        let d =
+            Matrix3::from_diagonal(&Vector3::from(self.axes().map(|e| e.variance_m2(length_m))));
+        r.transpose() * d * r
+    }
+}
+
+impl std::fmt::Display for PlaneModelError {
+    /// `0.0050 m + 0.0100 m/m per axis`, or the three axes'.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let line = |e: &ModelError| format!("{:.4} m + {:.4} m/m", e.floor_m, e.per_length);
+        if self.is_isotropic() {
+            write!(f, "{} per axis", line(&self.lateral))
+        } else {
+            write!(
+                f,
+                "lateral {}, radial {}, vertical {}",
+                line(&self.lateral),
+                line(&self.radial),
+                line(&self.vertical)
+            )
+        }
+    }
+}
+
+/// The rows are the unit vectors (base frame, z up) across the base's vertical plane
+/// through the position, along it horizontally, and up: `R·v` gives a base-frame vector's
+/// lateral, radial and vertical parts. Within a millimetre of the vertical through the
+/// base the plane is taken as the x-z plane.
+pub fn plane_axes(position_m: &Vector3<f64>) -> Matrix3<f64> {
+    let h = (position_m.x * position_m.x + position_m.y * position_m.y).sqrt();
+    let (c, s) = if h > 1e-3 && h.is_finite() {
+        (position_m.x / h, position_m.y / h)
+    } else {
+        (1.0, 0.0)
+    };
+    Matrix3::new(-s, c, 0.0, c, s, 0.0, 0.0, 0.0, 1.0)
+}
+
 /// Everything the pipeline needs, validated.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PipelineParams {
@@ -213,7 +301,7 @@ pub struct PipelineParams {
     /// Health limits.
     pub health: HealthLimits,
     /// Model-error term of catenary-only covariances.
-    pub model_error: ModelError,
+    pub model_error: PlaneModelError,
     /// Base frame placement in local NED.
     pub frame: BaseFrame,
     /// The consistency monitor's thresholds (run by `consistency::Monitor`, not here).
@@ -421,7 +509,7 @@ impl Pipeline {
             }
         };
         let catenary_cov_m2 =
-            sol.covariance_m2 + Matrix3::identity() * p.model_error.variance_m2(m.length_m);
+            sol.covariance_m2 + p.model_error.covariance_m2(&sol.position_m, m.length_m);
         let (mut position_m, mut covariance_m2, mut lambda) =
             (sol.position_m, catenary_cov_m2, None);
         // The catenary starts at the exit, which a tilted base has moved (a rover rocking

@@ -190,10 +190,8 @@ pub fn pipeline_and_use(
     // configured `[estimator]` values otherwise).
     if let Some(me) = loaded.model_error() {
         tracing::info!(
-            "{}: catenary model error learnt in training: {:.4} m + {:.4} m/m (replaces [estimator] model_error_m, model_error_per_m)",
+            "{}: catenary model error learnt in training: {me} (replaces [estimator] model_error_m, model_error_per_m)",
             path.display(),
-            me.floor_m,
-            me.per_length
         );
         pipe.params.model_error = me;
     }

@@ -33,9 +33,11 @@ pub const FORMAT: &str = "tetherloc-gp";
 /// coverage region, the GP covariance scale and the learnt catenary model error (all
 /// optional, so version 2 files read as one region, scale 1, configured model error);
 /// version 4 the base estimator whose residuals the model learnt ([`ModelFile::base_estimator`];
-/// older files read as the closed form, the only one `train` used before). Version 1
-/// files still load (gravity taken as Earth's, no calibration: shrinkage 1).
-pub const VERSION: u32 = 4;
+/// older files read as the closed form, the only one `train` used before); version 5 the
+/// catenary model error per axis of the tether's plane ([`ModelErrorFile::plane`]; older
+/// files: their one term on every axis). Version 1 files still load (gravity taken as
+/// Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 5;
 /// The oldest model-file version this build reads.
 pub const MIN_VERSION: u32 = 1;
 /// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
@@ -352,6 +354,35 @@ pub struct CvFlight {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelErrorFile {
+    /// Length-independent part (m, ≥ 0).
+    pub floor_m: f64,
+    /// Part per metre of tether (m/m, ≥ 0).
+    pub per_length: f64,
+    /// The term per axis of the tether's plane (`estimator::pipeline::plane_axes`), each
+    /// putting 95 % of the training residuals on its axis inside ±1.96σ; when present
+    /// it is the one used, and `floor_m`, `per_length` are the isotropic fit (mean NEES
+    /// 3) for comparison. Absent (files before version 5, and `gp_error`): `floor_m`,
+    /// `per_length` on every axis.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plane: Option<PlaneErrorFile>,
+}
+
+/// [`ModelErrorFile::plane`]: the three axes' terms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlaneErrorFile {
+    /// Across the base's vertical plane through the drone.
+    pub lateral: LengthErrorFile,
+    /// Along it, horizontal.
+    pub radial: LengthErrorFile,
+    /// Vertical.
+    pub vertical: LengthErrorFile,
+}
+
+/// One axis's std `floor_m + per_length · L`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LengthErrorFile {
     /// Length-independent part (m, ≥ 0).
     pub floor_m: f64,
     /// Part per metre of tether (m/m, ≥ 0).

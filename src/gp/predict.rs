@@ -7,7 +7,7 @@
 //! module docs). Pure: no clock, no files.
 
 use crate::estimator::fused::Solver;
-use crate::estimator::pipeline::{Correction, ModelError};
+use crate::estimator::pipeline::{Correction, ModelError, PlaneModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
     Check, GpError, InputKind, ModelFile, OutputFile, EARTH_GRAVITY_MPS2, FORMAT, GRAVITY_REL_TOL,
@@ -38,7 +38,7 @@ pub struct GpModel {
     /// Scale of the correction's added covariance (1 when not calibrated).
     cov_scale: f64,
     /// The learnt catenary model-error term, if the model has one.
-    model_error: Option<ModelError>,
+    model_error: Option<PlaneModelError>,
     /// The correction's learnt residual error by tether length, if the model has one.
     gp_error: Option<ModelError>,
     /// The code [`GpModel::predict`] runs ([`PredictPath::Native`] unless set otherwise).
@@ -245,9 +245,9 @@ impl GpModel {
                 if let Some(g) = cal.covariance_scale {
                     cov_scale = c.positive("calibration.covariance_scale", g)?;
                 }
-                let length_error = |field: &str, m: &crate::gp::model::ModelErrorFile| {
-                    let floor_m = c.finite(&format!("{field}.floor_m"), m.floor_m)?;
-                    let per_length = c.finite(&format!("{field}.per_length"), m.per_length)?;
+                let length_error = |field: &str, floor_m: f64, per_length: f64| {
+                    let floor_m = c.finite(&format!("{field}.floor_m"), floor_m)?;
+                    let per_length = c.finite(&format!("{field}.per_length"), per_length)?;
                     if floor_m < 0.0 || per_length < 0.0 || floor_m + per_length <= 0.0 {
                         return Err(c.invalid(
                             field.to_string(),
@@ -260,10 +260,32 @@ impl GpModel {
                     })
                 };
                 if let Some(m) = &cal.model_error {
-                    model_error = Some(length_error("calibration.model_error", m)?);
+                    let field = "calibration.model_error";
+                    let iso = length_error(field, m.floor_m, m.per_length)?;
+                    model_error = Some(match &m.plane {
+                        None => PlaneModelError::isotropic(iso),
+                        Some(p) => {
+                            let axis = |name: &str, a: &crate::gp::model::LengthErrorFile| {
+                                length_error(
+                                    &format!("{field}.plane.{name}"),
+                                    a.floor_m,
+                                    a.per_length,
+                                )
+                            };
+                            PlaneModelError {
+                                lateral: axis("lateral", &p.lateral)?,
+                                radial: axis("radial", &p.radial)?,
+                                vertical: axis("vertical", &p.vertical)?,
+                            }
+                        }
+                    });
                 }
                 if let Some(m) = &cal.gp_error {
-                    gp_error = Some(length_error("calibration.gp_error", m)?);
+                    gp_error = Some(length_error(
+                        "calibration.gp_error",
+                        m.floor_m,
+                        m.per_length,
+                    )?);
                 }
                 k
             }
@@ -306,7 +328,7 @@ impl GpModel {
     }
 
     /// The catenary model-error term learnt in training, if the model has one.
-    pub fn model_error(&self) -> Option<ModelError> {
+    pub fn model_error(&self) -> Option<PlaneModelError> {
         self.model_error
     }
 
@@ -821,12 +843,12 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 5.into();
+        v["version"] = 6.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("version 5 is not supported") && e.contains("versions 1 to 4"),
+            e.contains("version 6 is not supported") && e.contains("versions 1 to 5"),
             "{e}"
         );
 
@@ -864,9 +886,40 @@ mod tests {
         bad.calibration.as_mut().unwrap().model_error = Some(crate::gp::model::ModelErrorFile {
             floor_m: -0.01,
             per_length: 0.01,
+            plane: None,
         });
         let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
         assert!(e.contains("calibration.model_error"), "{e}");
+        // Per axis of the tether's plane: each axis checked and named.
+        let line = |floor_m, per_length| crate::gp::model::LengthErrorFile {
+            floor_m,
+            per_length,
+        };
+        let plane = |vertical| crate::gp::model::ModelErrorFile {
+            floor_m: 0.005,
+            per_length: 0.004,
+            plane: Some(crate::gp::model::PlaneErrorFile {
+                lateral: line(0.0, 0.007),
+                radial: line(0.011, 0.001),
+                vertical,
+            }),
+        };
+        let mut bad = cal.clone();
+        bad.calibration.as_mut().unwrap().model_error = Some(plane(line(f64::NAN, 0.0)));
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(
+            e.contains("calibration.model_error.plane.vertical.floor_m"),
+            "{e}"
+        );
+        let mut ok = cal.clone();
+        ok.calibration.as_mut().unwrap().model_error = Some(plane(line(0.008, 0.0)));
+        let me = GpModel::from_file(ok, "m.json")
+            .unwrap()
+            .model_error()
+            .unwrap();
+        assert_eq!(me.radial.floor_m, 0.011);
+        assert_eq!(me.vertical.floor_m, 0.008);
+        assert!(!me.is_isotropic());
         // A version-2 file (no regions): the one shrinkage everywhere.
         let m = GpModel::from_file(good.clone(), "m.json").unwrap();
         assert_eq!(m.shrinkage_at(0.2), 1.0);

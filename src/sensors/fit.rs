@@ -403,10 +403,14 @@ mod tests {
 
     proptest! {
         /// Points on any line through an angle range (counts up to 10⁹ included) give
-        /// that line back, and the map reads every point's value back.
+        /// that line back, and the map reads every point's value back. Counts are
+        /// integers, as a converter gives them (a fractional count near 10⁹ is already
+        /// rounded by its f64, by up to 1e-8 of a 12-count step).
         #[test]
-        fn any_line_is_recovered(offset in -3.0f64..3.0, slope in 1e-6f64..1e-2, base in -1e9f64..1e9,
-                                 step in 10.0f64..1e4, n in 2usize..5) {
+        fn any_line_is_recovered(offset in -3.0f64..3.0, slope in 1e-6f64..1e-2,
+                                 base in -1_000_000_000i64..1_000_000_000,
+                                 step in 10i64..10_000, n in 2usize..5) {
+            let (base, step) = (base as f64, step as f64);
             let p: Vec<Point> = (0..n).map(|i| Point {
                 raw: base + step * i as f64,
                 value: offset + slope * step * i as f64,

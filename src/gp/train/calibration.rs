@@ -17,10 +17,10 @@
 //! * and, from all training residuals, the catenary's model-error term
 //!   ([`fit_model_error`]).
 
-use crate::estimator::pipeline::ModelError;
+use crate::estimator::pipeline::{plane_axes, ModelError, PlaneModelError};
 use crate::gp::model::{
-    CalibrationFile, CoverageFile, CvFlight, GateFile, ModelErrorFile, ModelFile, INPUT_DIM as D,
-    LENGTH_INPUT, OUTPUT_DIM,
+    CalibrationFile, CoverageFile, CvFlight, GateFile, LengthErrorFile, ModelErrorFile, ModelFile,
+    PlaneErrorFile, INPUT_DIM as D, LENGTH_INPUT, OUTPUT_DIM,
 };
 use crate::gp::predict::{Gate, GpModel};
 use crate::gp::train::data::{max_abs_residual, TrainData};
@@ -138,6 +138,8 @@ pub struct HeldOutSample {
     pub sensor_m2: Matrix3<f64>,
     /// Tether length (m).
     pub length_m: f64,
+    /// The catenary position (m, base frame), for the direction of the tether's plane.
+    pub position_m: Vector3<f64>,
 }
 
 impl HeldOutSample {
@@ -215,6 +217,7 @@ pub fn held_out(
                 excess_var_m2: excess,
                 sensor_m2: sensor,
                 length_m: xi[LENGTH_INPUT],
+                position_m: Vector3::new(xi[0], xi[1], xi[2]),
             }
         })
         .collect()
@@ -350,16 +353,22 @@ pub fn covariance_scale(
 
 /// The `x ∈ [lo, hi]` (log scale) where the decreasing function `f` crosses 3.
 fn bisect_log(f: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
+    bisect_log_to(f, 3.0, lo, hi)
+}
+
+/// The `x ∈ [lo, hi]` at which the falling `f(x)` is `target` (bisection on `ln x`; an
+/// end of the range when `f` is beyond `target` over all of it).
+fn bisect_log_to(f: impl Fn(f64) -> f64, target: f64, lo: f64, hi: f64) -> f64 {
     let (mut a, mut b) = (lo.ln(), hi.ln());
-    if f(lo) <= 3.0 {
+    if f(lo) <= target {
         return lo;
     }
-    if f(hi) >= 3.0 {
+    if f(hi) >= target {
         return hi;
     }
     for _ in 0..50 {
         let m = 0.5 * (a + b);
-        if f(m.exp()) > 3.0 {
+        if f(m.exp()) > target {
             a = m;
         } else {
             b = m;
@@ -380,10 +389,62 @@ fn consistency(nees: impl Iterator<Item = f64>) -> (f64, f64) {
     (inside as f64 / n, sum / n)
 }
 
-/// The catenary's model-error term learnt from training residuals: [`fit_length_error`]
-/// of the residuals with their sensor-noise covariance `JΣJᵀ` (mean NEES
-/// `eᵀ(JΣJᵀ + s²I)⁻¹e = 3`). `None` without samples.
-pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
+/// Share of the training residuals each axis's model-error term puts inside its ±1.96σ
+/// ([`fit_model_error`]).
+const AXIS_COVERAGE: f64 = 0.95;
+/// The two-sided 95 % point of the standard normal.
+const Z_95: f64 = 1.959_964;
+
+/// The catenary's model-error term learnt from training residuals, per axis of the
+/// tether's plane ([`plane_axes`]): for each axis the std `s(L)` ([`fit_line`]) that puts
+/// 95 % of the residuals on that axis inside ±1.96 of their std, `e_a² ≤ 1.96²
+/// ((R JΣJᵀ Rᵀ)_aa + s_a²)`. Per axis rather than one `s` for all: the residual is not
+/// isotropic (on the simulator's training flights one term for all three left the
+/// lateral axis at a mean squared normalised error of 1.4 and the vertical at 0.6), and
+/// EKF2 weighs each axis by its own variance. A share rather than a mean square: the
+/// residuals are heavy-tailed (a whipping tether, a clamped sample), and a mean square
+/// sized on them over-covers the rest (mean NEES 3 put 97–98 % inside the 95 % ellipsoid).
+/// `None` without samples.
+pub fn fit_model_error(data: &TrainData) -> Option<PlaneModelError> {
+    let rotated: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = (0..data.x.len())
+        .map(|i| {
+            let x = &data.x[i];
+            let r = plane_axes(&Vector3::new(x[0], x[1], x[2]));
+            (
+                r * Vector3::from(data.y[i]),
+                r * data.sensor_cov(i) * r.transpose(),
+                x[LENGTH_INPUT],
+            )
+        })
+        .collect();
+    let axis = |a: usize| {
+        let mut samples: Vec<(f64, f64, f64)> = rotated
+            .iter()
+            .map(|(e, p, l)| (e[a] * e[a], p[(a, a)], *l))
+            .collect();
+        fit_line(&mut samples, 1.0 - AXIS_COVERAGE, &|set, s_of| {
+            let (mut outside, mut k) = (0usize, 0usize);
+            for (e2, v, l) in set {
+                let s = s_of(*l);
+                let q = e2 / (v + s * s);
+                if q.is_finite() {
+                    outside += usize::from(q > Z_95 * Z_95);
+                    k += 1;
+                }
+            }
+            outside as f64 / k.max(1) as f64
+        })
+    };
+    Some(PlaneModelError {
+        lateral: axis(0)?,
+        radial: axis(1)?,
+        vertical: axis(2)?,
+    })
+}
+
+/// The isotropic model-error term of the same residuals ([`fit_length_error`], mean NEES
+/// 3): what a model file also records for comparison with the per-axis term.
+pub fn fit_isotropic_model_error(data: &TrainData) -> Option<ModelError> {
     let samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = (0..data.x.len())
         .map(|i| {
             (
@@ -397,17 +458,10 @@ pub fn fit_model_error(data: &TrainData) -> Option<ModelError> {
 }
 
 /// The per-axis std `s(L) = floor + per_length·L` that, added as `s²I` to each sample's
-/// known covariance, makes the mean NEES 3: per band of tether length (8 quantile bands)
-/// the `s` with mean NEES 3, a weighted least-squares line through the bands (both terms
-/// ≥ 0), scaled so the pooled mean NEES is 3. Samples are `(error, known covariance,
-/// tether length)`; `None` without samples.
+/// known covariance, makes the mean NEES 3 ([`fit_line`]). Samples are `(error, known
+/// covariance, tether length)`; `None` without samples.
 pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> Option<ModelError> {
-    let n = samples.len();
-    if n == 0 {
-        return None;
-    }
-    samples.sort_by(|a, b| a.2.total_cmp(&b.2));
-    let mean_nees = |set: &[(Vector3<f64>, Matrix3<f64>, f64)], s_of: &dyn Fn(f64) -> f64| {
+    fit_line(&mut samples, 3.0, &|set, s_of| {
         let (mut sum, mut k) = (0.0, 0usize);
         for (e, p, l) in set {
             let s = s_of(*l);
@@ -417,7 +471,26 @@ pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> 
             }
         }
         sum / k.max(1) as f64
-    };
+    })
+}
+
+/// A std `s(L) = floor + per_length·L` (both ≥ 0) that brings a mean statistic of the
+/// samples to `target`: per band of tether length (8 quantile bands) the `s` at which
+/// `stat(band, s)` is `target`, a weighted least-squares line through the bands, scaled
+/// so the pooled statistic is `target`. `stat(set, s_of)` must fall as `s` grows; each
+/// sample's last field is its tether length. `None` without samples.
+type LineStat<S> = dyn Fn(&[S], &dyn Fn(f64) -> f64) -> f64;
+
+fn fit_line<A, B>(
+    samples: &mut [(A, B, f64)],
+    target: f64,
+    stat: &LineStat<(A, B, f64)>,
+) -> Option<ModelError> {
+    let n = samples.len();
+    if n == 0 {
+        return None;
+    }
+    samples.sort_by(|a, b| a.2.total_cmp(&b.2));
     let bands = 8.min(n);
     let mut pts = Vec::with_capacity(bands);
     for b in 0..bands {
@@ -426,7 +499,7 @@ pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> 
             continue;
         }
         let l_mean = set.iter().map(|s| s.2).sum::<f64>() / set.len() as f64;
-        let s = bisect_log(|s| mean_nees(set, &|_| s), 1e-4, 1.0);
+        let s = bisect_log_to(|s| stat(set, &|_| s), target, 1e-4, 1.0);
         pts.push((l_mean, s, set.len() as f64));
     }
     let w: f64 = pts.iter().map(|p| p.2).sum();
@@ -450,8 +523,9 @@ pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> 
     if floor_m + per_length <= 0.0 {
         return None;
     }
-    let scale = bisect_log(
-        |m| mean_nees(&samples, &|l| m * (floor_m + per_length * l)),
+    let scale = bisect_log_to(
+        |m| stat(samples, &|l| m * (floor_m + per_length * l)),
+        target,
         1e-2,
         1e2,
     );
@@ -591,7 +665,7 @@ pub fn calibrate(
             let lambda: f64 = (0..REGIONS).map(|r| kappa[r] * s[r].lambda).sum();
             let cat_cov = |x: &HeldOutSample| {
                 let me = model_error.unwrap_or_default();
-                x.sensor_m2 + Matrix3::identity() * me.variance_m2(x.length_m)
+                x.sensor_m2 + me.covariance_m2(&x.position_m, x.length_m)
             };
             let (cat_in95, cat_nees) =
                 consistency(h.iter().filter_map(|x| nees(&x.e, &cat_cov(x))));
@@ -622,13 +696,27 @@ pub fn calibrate(
         coverage_edges: COVERAGE_EDGES.to_vec(),
         region_shrinkage: kappa.to_vec(),
         covariance_scale: scale,
-        model_error: model_error.map(|m| ModelErrorFile {
-            floor_m: m.floor_m,
-            per_length: m.per_length,
-        }),
+        model_error: model_error
+            .zip(fit_isotropic_model_error(data))
+            .map(|(m, iso)| {
+                let line = |e: ModelError| LengthErrorFile {
+                    floor_m: e.floor_m,
+                    per_length: e.per_length,
+                };
+                ModelErrorFile {
+                    floor_m: iso.floor_m,
+                    per_length: iso.per_length,
+                    plane: Some(PlaneErrorFile {
+                        lateral: line(m.lateral),
+                        radial: line(m.radial),
+                        vertical: line(m.vertical),
+                    }),
+                }
+            }),
         gp_error: gp_error.map(|m| ModelErrorFile {
             floor_m: m.floor_m,
             per_length: m.per_length,
+            plane: None,
         }),
         flights,
     })
@@ -702,6 +790,7 @@ mod tests {
             excess_var_m2: Vector3::zeros(),
             sensor_m2: Matrix3::identity() * 1e-6,
             length_m: 3.0,
+            position_m: Vector3::new(2.0, 0.0, 2.0),
         }
     }
 
@@ -729,26 +818,73 @@ mod tests {
     }
 
     #[test]
-    fn model_error_is_recovered_from_residuals() {
+    fn model_error_is_recovered_per_axis_of_the_tethers_plane() {
         use rand::Rng;
         use rand_distr::StandardNormal;
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let mut d = TrainData::default();
         d.start_flight("a");
-        for _ in 0..40_000 {
+        // Residuals drawn per axis of the plane through the drone, the drone all around
+        // the base: lateral 0.008 L, radial 0.010 + 0.002 L, vertical 0.006 + 0.004 L.
+        let truth = [(0.0, 0.008), (0.010, 0.002), (0.006, 0.004)];
+        for _ in 0..60_000 {
             let l: f64 = rng.random_range(1.5..5.0);
-            let s = 0.004 + 0.008 * l;
+            let az: f64 = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+            let p = Vector3::new(0.7 * l * az.cos(), 0.7 * l * az.sin(), 0.7 * l);
             let mut x = [0.0; D];
+            x[..3].copy_from_slice(p.as_slice());
             x[LENGTH_INPUT] = l;
+            let e_plane = Vector3::from_fn(|a, _| {
+                (truth[a].0 + truth[a].1 * l) * rng.sample::<f64, _>(StandardNormal)
+            });
+            let e = plane_axes(&p).transpose() * e_plane;
             d.x.push(x);
-            d.y.push(std::array::from_fn(|_| {
-                s * rng.sample::<f64, _>(StandardNormal)
-            }));
+            d.y.push([e.x, e.y, e.z]);
             d.sensor_cov_m2.push([1e-8, 0.0, 0.0, 1e-8, 0.0, 1e-8]);
         }
         let m = fit_model_error(&d).unwrap();
-        assert!((m.floor_m - 0.004).abs() < 0.0025, "{m:?}");
-        assert!((m.per_length - 0.008).abs() < 0.001, "{m:?}");
+        for (got, want) in m.axes().iter().zip(truth) {
+            let at = |e: (f64, f64), l: f64| e.0 + e.1 * l;
+            for l in [2.0, 4.5] {
+                let (g, w) = (at((got.floor_m, got.per_length), l), at(want, l));
+                assert!((g / w - 1.0).abs() < 0.05, "{m:?} at L = {l}: {g} for {w}");
+            }
+        }
+        assert!(!m.is_isotropic());
+        // The isotropic fit of the same residuals: one term, the three axes' RMS.
+        let iso = fit_isotropic_model_error(&d).unwrap();
+        let s3 = iso.floor_m + iso.per_length * 3.0;
+        assert!(s3 > 0.018 && s3 < 0.0215, "{iso:?}"); // the RMS of the three: 0.0196
         assert_eq!(fit_model_error(&TrainData::default()), None);
+        assert_eq!(fit_isotropic_model_error(&TrainData::default()), None);
+    }
+
+    #[test]
+    fn the_planes_axes_turn_with_the_drone_and_an_isotropic_term_does_not() {
+        let r = plane_axes(&Vector3::new(0.0, 2.0, 1.0));
+        // Drone on +y: across the plane is −x, along it +y.
+        assert!((r.row(0) - Vector3::new(-1.0, 0.0, 0.0).transpose()).norm() < 1e-12);
+        assert!((r.row(1) - Vector3::new(0.0, 1.0, 0.0).transpose()).norm() < 1e-12);
+        assert_eq!(
+            plane_axes(&Vector3::new(0.0, 0.0, 3.0)),
+            plane_axes(&Vector3::new(1.0, 0.0, 0.0))
+        );
+        let line = |floor_m, per_length| ModelError {
+            floor_m,
+            per_length,
+        };
+        let me = PlaneModelError {
+            lateral: line(0.01, 0.0),
+            radial: line(0.02, 0.0),
+            vertical: line(0.03, 0.0),
+        };
+        let c = me.covariance_m2(&Vector3::new(0.0, 2.0, 1.0), 3.0);
+        assert!((c[(0, 0)] - 1e-4).abs() < 1e-12 && (c[(1, 1)] - 4e-4).abs() < 1e-12);
+        assert!((c[(2, 2)] - 9e-4).abs() < 1e-12 && c[(0, 1)].abs() < 1e-12);
+        let iso = PlaneModelError::isotropic(line(0.005, 0.01));
+        assert_eq!(
+            iso.covariance_m2(&Vector3::new(1.0, 1.0, 1.0), 3.0),
+            Matrix3::identity() * iso.lateral.variance_m2(3.0)
+        );
     }
 }
