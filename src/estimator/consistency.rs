@@ -30,7 +30,9 @@
 //!   drone about `o·L/2` off the plane, added as a variance across the plane.
 //! * **motion**: a jump from the previous estimate (5 ms to 1 s before) faster than
 //!   `max_speed_mps` (after 3σ of both estimates' sensor noise): the covariance gains the
-//!   jump's outer product.
+//!   jump's outer product; or the last second of estimates scattered about a smooth path
+//!   by more than the sensor noise explains (a whipping tether, `scatter.rs`): the
+//!   covariance gains the excess scatter.
 //!
 //! A check that fired keeps its inflation (or hold) for `latch_s`, so an estimate that is
 //! wrong for more than a moment stays covered between firings. The inflation is added
@@ -46,6 +48,7 @@ use crate::estimator::fused::tension_angle;
 use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use crate::estimator::plausibility::{self, Track};
+use crate::estimator::scatter::Scatter;
 use crate::estimator::weight::TetherWeight;
 use nalgebra::{Matrix3, Vector3};
 
@@ -98,6 +101,8 @@ pub struct Monitor {
     /// The tether's weight learnt so far (`weight.rs`); set up from the pipeline's
     /// parameters at the first sample.
     weight: Option<TetherWeight>,
+    /// The last second of estimates, for the motion check's scatter (`scatter.rs`).
+    scatter: Scatter,
 }
 
 /// The pipeline's estimate of `s` as every estimate of tetherloc starts, before the checks:
@@ -190,6 +195,7 @@ impl Monitor {
             track: Track::new(),
             motion: MotionTracker::new(),
             weight: None,
+            scatter: Scatter::new(),
         }
     }
 
@@ -268,13 +274,20 @@ impl Monitor {
         if !self.params.enabled {
             return v;
         }
+        // The motion check: a jump faster than the drone flies, or a scatter about a smooth
+        // path beyond the sensor noise (a whipping tether); it adds both.
+        let scatter = self.scatter.push(e.t_s, &e.position_m, &e.sensor_cov_m2);
+        let motion = match (self.motion(e).map(|d| d * d.transpose()), scatter) {
+            (None, None) => None,
+            (jump, scatter) => Some(jump.unwrap_or_default() + scatter.unwrap_or_default()),
+        };
         let fired: [Option<Matrix3<f64>>; 5] = [
             self.tension(s, e, pipeline).map(|d| d * d.transpose()),
             s.tension_n
                 .filter(|t| *t > self.params.max_tension_n)
                 .map(|_| Matrix3::zeros()),
             self.plane(s, e),
-            self.motion(e).map(|d| d * d.transpose()),
+            motion,
             s.tension_n
                 .filter(|t| *t < self.params.low_tension_n)
                 .map(|_| Matrix3::zeros()),

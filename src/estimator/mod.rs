@@ -20,5 +20,6 @@ pub mod fused;
 pub mod motion;
 pub mod pipeline;
 pub mod plausibility;
+pub mod scatter;
 pub mod velocity;
 pub mod weight;
