@@ -286,7 +286,7 @@ fn kernel_groups_portable<const N: usize>(
 /// same values, bit for bit (tested).
 pub(super) fn kernel_vector_portable(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
     let m_pad = k.len();
-    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    assert!(m_pad.is_multiple_of(4) && o.z_t.len() == INPUT_DIM * m_pad);
     let m8 = m_pad / 8 * 8;
     let (by8, rest) = k.split_at_mut(m8);
     kernel_groups_portable::<8>(o, xs, m_pad, 0, by8);
@@ -300,7 +300,7 @@ pub(super) fn kernel_vector_portable(o: &KernelPoints, xs: &[f64; INPUT_DIM], k:
 /// previous version, kept as `bench gp`'s baseline for [`kernel_vector_portable`].
 pub(super) fn kernel_vector_portable_by4(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
     let m_pad = k.len();
-    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    assert!(m_pad.is_multiple_of(4) && o.z_t.len() == INPUT_DIM * m_pad);
     kernel_groups_portable::<4>(o, xs, m_pad, 0, k);
     for kv in &mut k[o.m..] {
         *kv = 0.0;
@@ -464,7 +464,7 @@ unsafe fn broadcast_inputs(xs: &[f64; INPUT_DIM]) -> [std::arch::x86_64::__m256d
 unsafe fn kernel_vector_avx2(o: &KernelPoints, xs: &[f64; INPUT_DIM], k: &mut [f64]) {
     use std::arch::x86_64::*;
     let m_pad = k.len();
-    assert!(m_pad % 4 == 0 && o.z_t.len() == INPUT_DIM * m_pad);
+    assert!(m_pad.is_multiple_of(4) && o.z_t.len() == INPUT_DIM * m_pad);
     let xv = broadcast_inputs(xs);
     for (c, out) in (0..m_pad).step_by(4).zip(k.chunks_exact_mut(4)) {
         // SAFETY: c + 4 ≤ m_pad (asserted layout); `out` has four entries.
@@ -553,7 +553,7 @@ unsafe fn hsum4_avx2(v: &[std::arch::x86_64::__m256d; 4]) -> f64 {
 unsafe fn packed_quad_avx2(q: &[f64], k: &[f64]) -> f64 {
     use std::arch::x86_64::*;
     let m_pad = k.len();
-    assert!(m_pad % 4 == 0 && q.len() == packed_len(m_pad));
+    assert!(m_pad.is_multiple_of(4) && q.len() == packed_len(m_pad));
     let mut qp = q.as_ptr();
     let mut tot = [_mm256_setzero_pd(); 4];
     for b in 0..m_pad / 4 {
@@ -618,7 +618,7 @@ fn mul2(a: V2, b: V2) -> V2 {
 /// vector registers (NEON has 32).
 pub(super) fn packed_quad_portable(q: &[f64], k: &[f64]) -> f64 {
     let nb = k.len() / 4;
-    assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
+    assert!(k.len().is_multiple_of(4) && q.len() == packed_len(k.len()));
     let mut tot = [[0.0f64; 2]; 4];
     let mut weigh = |a: &[V2; 4], b: usize| {
         for r in 0..4 {
@@ -664,7 +664,7 @@ pub(super) fn packed_quad_portable(q: &[f64], k: &[f64]) -> f64 {
 pub(super) fn packed_quad_scalar(q: &[f64], k: &[f64]) -> f64 {
     let dot4 = |a: &[f64], b: &[f64]| (a[0] * b[0] + a[1] * b[1]) + (a[2] * b[2] + a[3] * b[3]);
     let nb = k.len() / 4;
-    assert!(k.len() % 4 == 0 && q.len() == packed_len(k.len()));
+    assert!(k.len().is_multiple_of(4) && q.len() == packed_len(k.len()));
     let mut tiles = q.chunks_exact(16);
     let mut acc = 0.0;
     for b in 0..nb {
