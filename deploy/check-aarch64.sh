@@ -25,11 +25,12 @@
 # JOBS     (environment) cargo's jobs, default 2.
 #
 # The chroot gets the host's local CA certificates (/usr/local/share/ca-certificates),
-# for a host behind a TLS-inspecting proxy; crates come from cargo's default registry, pymavlink (for
-# tests/daemon_cli.rs's cross-check) from PyPI. The binfmt_misc entry qemu-aarch64 is
-# registered for the run when the host has none (tests spawn the aarch64 binary) and
-# removed at the end. Exit status 0 when every check passed; each check prints PASS or
-# FAIL. Results: docs/results/deploy-aarch64.md.
+# for a host behind a TLS-inspecting proxy; crates come from cargo's default registry,
+# pymavlink (for tests/daemon_cli.rs's cross-check) from PyPI. The binfmt_misc entry
+# qemu-aarch64 is registered for the run when the host has none (tests spawn the aarch64
+# binary) and removed at the end. Exit status 0 when every check passed; each check
+# prints PASS or FAIL. Under emulation three tests of the daemon in real time fail (too
+# slow for 50 Hz: see the results). Results: docs/results/deploy-aarch64.md.
 set -euo pipefail
 
 die() { echo "check-aarch64: $*" >&2; exit 2; }
