@@ -51,14 +51,8 @@ rust_pkgs="rustc-web cargo-web libstd-rust-web-dev:arm64"
 case "$tests" in all|lib|none) ;; *) die "TESTS must be all, lib or none, not $tests" ;; esac
 root="$work/chroot"
 log="$work/check.log"
-: > "$log"
-failed=0
-
-say() { echo "$*" | tee -a "$log"; }
-check() { # check NAME COMMAND...: PASS when the command succeeds
-    local name="$1"; shift
-    if "$@" >>"$log" 2>&1; then say "PASS $name"; else say "FAIL $name"; failed=1; fi
-}
+# shellcheck source=deploy/check-common.sh
+. "$here/check-common.sh"
 
 if [ ! -x "$root/usr/bin/apt-get" ]; then
     say "== debootstrap $suite"

@@ -42,14 +42,8 @@ fi
 suite="${SUITE:-bookworm}"
 root="$work/root"
 log="$work/check.log"
-: > "$log"
-failed=0
-
-say() { echo "$*" | tee -a "$log"; }
-check() { # check NAME COMMAND...: PASS when the command succeeds
-    local name="$1"; shift
-    if "$@" >>"$log" 2>&1; then say "PASS $name"; else say "FAIL $name"; failed=1; fi
-}
+# shellcheck source=deploy/check-common.sh
+. "$here/check-common.sh"
 
 stock="$work/stock"
 if [ ! -x "$stock/sbin/init" ]; then
