@@ -165,7 +165,7 @@ fn floods_leave_memory_bounded_and_steer_nothing() {
                             q1: 1.0,
                             ..Default::default()
                         })];
-                    if k % 50 == 0 {
+                    if k.is_multiple_of(50) {
                         msgs.push(px4_heartbeat(MavState::MAV_STATE_ACTIVE));
                         msgs.push(timesync_request(t0.elapsed().as_nanos() as i64));
                     }
