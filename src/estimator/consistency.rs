@@ -275,8 +275,11 @@ impl Monitor {
             return v;
         }
         // The motion check: a jump faster than the drone flies, or a scatter about a smooth
-        // path beyond the sensor noise (a whipping tether); it adds both.
-        let scatter = self.scatter.push(e.t_s, &e.position_m, &e.sensor_cov_m2);
+        // path beyond what the estimate's covariance allows (a whipping tether); it adds both.
+        let allowed = e.covariance_m2 - e.sensor_cov_m2;
+        let scatter = self
+            .scatter
+            .push(e.t_s, &e.position_m, &e.sensor_cov_m2, &allowed);
         let motion = match (self.motion(e).map(|d| d * d.transpose()), scatter) {
             (None, None) => None,
             (jump, scatter) => Some(jump.unwrap_or_default() + scatter.unwrap_or_default()),
