@@ -474,13 +474,14 @@ pub fn fit_length_error(mut samples: Vec<(Vector3<f64>, Matrix3<f64>, f64)>) -> 
     })
 }
 
+/// A statistic of a set of samples under a std `s(L)` ([`fit_line`]).
+type LineStat<S> = dyn Fn(&[S], &dyn Fn(f64) -> f64) -> f64;
+
 /// A std `s(L) = floor + per_length·L` (both ≥ 0) that brings a mean statistic of the
 /// samples to `target`: per band of tether length (8 quantile bands) the `s` at which
 /// `stat(band, s)` is `target`, a weighted least-squares line through the bands, scaled
 /// so the pooled statistic is `target`. `stat(set, s_of)` must fall as `s` grows; each
 /// sample's last field is its tether length. `None` without samples.
-type LineStat<S> = dyn Fn(&[S], &dyn Fn(f64) -> f64) -> f64;
-
 fn fit_line<A, B>(
     samples: &mut [(A, B, f64)],
     target: f64,
