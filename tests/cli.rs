@@ -729,13 +729,20 @@ fn train_records_its_base_estimator_and_a_run_of_another_refuses_it() {
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join(model)).unwrap()).unwrap();
         assert_eq!(v["base_estimator"], base, "{model}");
-        assert_eq!(v["version"], 5);
-        // The catenary model error per axis of the tether's plane, and the isotropic fit.
-        let me = &v["calibration"]["model_error"];
-        for axis in ["lateral", "radial", "vertical"] {
-            assert!(me["plane"][axis]["per_length"].is_number(), "{model}: {me}");
+        assert_eq!(v["version"], 6);
+        // The catenary model error and the correction's error per axis of the tether's
+        // plane, each with the isotropic fit; the correction's share, no scale.
+        let cal = &v["calibration"];
+        for term in ["model_error", "gp_error"] {
+            let me = &cal[term];
+            for axis in ["lateral", "radial", "vertical"] {
+                assert!(me["plane"][axis]["per_length"].is_number(), "{model}: {me}");
+            }
+            assert!(me["floor_m"].is_number(), "{model}: {me}");
         }
-        assert!(me["floor_m"].is_number(), "{model}: {me}");
+        let share = cal["gp_error_share_of_correction"].as_f64().unwrap();
+        assert!((0.0..=1.5).contains(&share), "{model}: {share}");
+        assert!(cal.get("covariance_scale").is_none(), "{model}: {cal}");
     }
     let (a, fused, cf) = (p("a.csv"), p("fused.json"), p("cf.json"));
     // Each model with its own estimator: corrected columns.

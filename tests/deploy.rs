@@ -71,7 +71,35 @@ fn the_package_holds_the_binary_unit_conffile_udev_rule_and_scripts() {
     assert_eq!(field("Package").trim(), "tetherloc");
     assert_eq!(field("Version").trim(), version);
     assert_eq!(field("Architecture").trim(), arch.trim());
-    assert!(field("Depends").contains("adduser"));
+    let depends = field("Depends");
+    assert!(depends.contains("adduser"), "{depends}");
+    // The C library the binary was linked against, at least the newest symbol version
+    // it references (dpkg then refuses the package on an older glibc instead of a
+    // binary that does not start), and Rust's unwinder.
+    let binary = std::fs::read(env!("CARGO_BIN_EXE_tetherloc")).unwrap();
+    let newest_glibc = binary
+        .windows(8)
+        .enumerate()
+        .filter(|(_, w)| w == b"GLIBC_2.")
+        .filter_map(|(i, _)| {
+            let tail = &binary[i + 8..];
+            let n = tail.iter().take_while(|b| b.is_ascii_digit()).count();
+            std::str::from_utf8(&tail[..n]).ok()?.parse::<u32>().ok()
+        })
+        .max();
+    match newest_glibc {
+        Some(minor) => assert!(
+            depends.contains(&format!("libc6 (>= 2.{minor})")),
+            "needs GLIBC_2.{minor}: {depends}"
+        ),
+        None => assert!(!depends.contains("libc6"), "{depends}"),
+    }
+    let needs_libgcc = binary.windows(12).any(|w| w == b"libgcc_s.so.");
+    assert_eq!(
+        depends.contains("libgcc-s1 | libgcc1"),
+        needs_libgcc,
+        "{depends}"
+    );
     assert!(field("Installed-Size").trim().parse::<u64>().unwrap() > 100);
 
     // Files: path → (mode, owner).

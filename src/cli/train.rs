@@ -307,25 +307,37 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         if let Some(g) = cal.covariance_scale {
             writeln!(out, "  GP covariance scale (held-out mean NEES 3): {g:.3}")?;
         }
-        if let Some(m) = cal.model_error {
-            if let Some(p) = m.plane {
-                let line = |e: crate::gp::model::LengthErrorFile| {
-                    format!("{:.4} m + {:.4} m/m", e.floor_m, e.per_length)
-                };
+        let line = |e: &crate::gp::model::LengthErrorFile| {
+            format!("{:.4} m + {:.4} m/m", e.floor_m, e.per_length)
+        };
+        let mut error_term = |what: &str, m: &crate::gp::model::ModelErrorFile| {
+            if let Some(p) = &m.plane {
                 writeln!(
                     out,
-                    "  catenary model error (training residuals, per axis of the tether's plane, 95 % of each axis inside ±1.96σ): lateral {}, radial {}, vertical {}",
-                    line(p.lateral),
-                    line(p.radial),
-                    line(p.vertical)
+                    "  {what} (per axis of the tether's plane, 95 % of each axis inside ±1.96σ): lateral {}, radial {}, vertical {}",
+                    line(&p.lateral),
+                    line(&p.radial),
+                    line(&p.vertical)
                 )?;
             }
             writeln!(
                 out,
-                "  catenary model error, isotropic (training residuals, mean NEES 3{}): {:.4} m + {:.4} m/m per axis",
+                "  {what}, isotropic (mean NEES 3{}): {:.4} m + {:.4} m/m per axis",
                 if m.plane.is_some() { ", not used" } else { "" },
                 m.floor_m,
                 m.per_length
+            )
+        };
+        if let Some(m) = &cal.model_error {
+            error_term("catenary model error, training residuals", m)?;
+        }
+        if let Some(m) = &cal.gp_error {
+            error_term("GP residual error, held-out corrected samples", m)?;
+        }
+        if let Some(a) = cal.gp_error_share_of_correction {
+            writeln!(
+                out,
+                "  GP error as a share of the applied correction (held-out likelihood): {a:.1}"
             )?;
         }
         writeln!(

@@ -7,7 +7,7 @@
 use crate::estimator::pipeline::{Correction, CorrectionInput, ResidualCorrector};
 use crate::gp::model::{input_vector, INPUT_DIM};
 use crate::gp::predict::{Gate, GpModel};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 /// The GP input vector of a catenary estimate: the paper's seven and the tether's rates
 /// at the sample (a paper model ignores the rates).
@@ -58,10 +58,16 @@ impl ResidualCorrector for GpCorrector {
         // The GP's noise variance is all the scatter of the training residuals it does not
         // explain, sensor noise included; the pipeline adds the sensor part itself.
         let noise = self.model.noise_var_m2();
-        let excess = match self.model.gp_error().filter(|_| self.calibrated) {
-            // Calibrated: what the correction leaves, learnt by tether length.
-            Some(me) => Vector3::repeat(me.variance_m2(input.measurement.length_m)),
-            None => Vector3::from_fn(|j, _| (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0)),
+        let learnt = self.model.gp_error().filter(|_| self.calibrated);
+        let excess = match &learnt {
+            // Calibrated: what the correction leaves, learnt per axis of the tether's
+            // plane by tether length.
+            Some(ce) => ce
+                .residual
+                .covariance_m2(&input.position_m, input.measurement.length_m),
+            None => Matrix3::from_diagonal(&Vector3::from_fn(|j, _| {
+                (noise[j] - input.sensor_cov_m2[(j, j)]).max(0.0)
+            })),
         };
         // The shrinkage of the coverage region the input falls in (calibrated per region).
         let (gate, scale) = if self.calibrated {
@@ -73,7 +79,11 @@ impl ResidualCorrector for GpCorrector {
         } else {
             (self.gate, 1.0)
         };
-        let c = gate.apply_scaled(&p, &self.model.max_abs_residual_m(), &excess, scale);
+        let mut c = gate.apply_scaled(&p, &self.model.max_abs_residual_m(), &excess, scale);
+        // And the applied correction's own error, a learnt share of it.
+        if let Some(ce) = &learnt {
+            c.added_cov_m2 += ce.of_correction_m2(&c.delta_m) * scale;
+        }
         // Fully withheld: the catenary-only estimate with its own covariance (sensor noise
         // plus the model-error term) is the honest answer.
         (c.lambda > 0.0).then_some(c)

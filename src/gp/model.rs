@@ -35,9 +35,12 @@ pub const FORMAT: &str = "tetherloc-gp";
 /// version 4 the base estimator whose residuals the model learnt ([`ModelFile::base_estimator`];
 /// older files read as the closed form, the only one `train` used before); version 5 the
 /// catenary model error per axis of the tether's plane ([`ModelErrorFile::plane`]; older
-/// files: their one term on every axis). Version 1 files still load (gravity taken as
+/// files: their one term on every axis); version 6 the correction's residual error per
+/// axis of the tether's plane and as a share of the correction
+/// ([`CalibrationFile::gp_error_share_of_correction`]; older files: their one term on
+/// every axis, share 0, and their covariance scale). Version 1 files still load (gravity taken as
 /// Earth's, no calibration: shrinkage 1).
-pub const VERSION: u32 = 5;
+pub const VERSION: u32 = 6;
 /// The oldest model-file version this build reads.
 pub const MIN_VERSION: u32 = 1;
 /// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
@@ -361,7 +364,7 @@ pub struct ModelErrorFile {
     /// The term per axis of the tether's plane (`estimator::pipeline::plane_axes`), each
     /// putting 95 % of the training residuals on its axis inside ±1.96σ; when present
     /// it is the one used, and `floor_m`, `per_length` are the isotropic fit (mean NEES
-    /// 3) for comparison. Absent (files before version 5, and `gp_error`): `floor_m`,
+    /// 3) for comparison. Absent (files before version 5; `gp_error` before 6): `floor_m`,
     /// `per_length` on every axis.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plane: Option<PlaneErrorFile>,
@@ -418,10 +421,16 @@ pub struct CalibrationFile {
     /// configured `[estimator]` values.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_error: Option<ModelErrorFile>,
-    /// What the correction leaves unexplained, per axis by tether length, learnt on the
-    /// held-out flights; it replaces the GP noise `n` in the added covariance. Absent: `n`.
+    /// What the correction leaves unexplained by tether length, learnt on the held-out
+    /// flights (from version 6 per axis of the tether's plane, `plane`); it replaces the
+    /// GP noise `n` in the added covariance. Absent: `n`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gp_error: Option<ModelErrorFile>,
+    /// With `gp_error`: the std of the applied correction's own error as a share of the
+    /// correction (`predict::CorrectionError`), learnt on the held-out flights with the
+    /// plane term (version 6). Absent: 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gp_error_share_of_correction: Option<f64>,
     /// Every training flight, held out in turn.
     pub flights: Vec<CvFlight>,
 }
@@ -752,6 +761,7 @@ pub fn synthetic_model_with(m: usize, seed: u64, kind: KernelKind, inputs: Input
             covariance_scale: None,
             model_error: None,
             gp_error: None,
+            gp_error_share_of_correction: None,
             flights: Vec::new(),
         }),
         training: TrainingMeta::default(),

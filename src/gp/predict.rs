@@ -39,12 +39,36 @@ pub struct GpModel {
     cov_scale: f64,
     /// The learnt catenary model-error term, if the model has one.
     model_error: Option<PlaneModelError>,
-    /// The correction's learnt residual error by tether length, if the model has one.
-    gp_error: Option<ModelError>,
+    /// The correction's learnt residual error, if the model has one.
+    gp_error: Option<CorrectionError>,
     /// The code [`GpModel::predict`] runs ([`PredictPath::Native`] unless set otherwise).
     path: PredictPath,
     /// The file it came from (metadata kept for status reports).
     pub file: ModelFile,
+}
+
+/// What a calibrated correction leaves unexplained, learnt on the held-out flights: a
+/// std per axis of the tether's plane by tether length, and a share of the applied
+/// correction itself. The second is the correction's own error: on a flight the model
+/// has not seen, a large correction is wrong by a part of its size (a held-out flight
+/// whose residual has another sign or shape), which neither the GP's latent variance nor
+/// a term by tether length knows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CorrectionError {
+    /// Per axis of the tether's plane, by tether length.
+    pub residual: PlaneModelError,
+    /// Std of the applied correction's error as a share of it (≥ 0).
+    pub share_of_correction: f64,
+}
+
+impl CorrectionError {
+    /// The covariance (m², base frame) of the applied correction's own error,
+    /// `(share·δ)(share·δ)ᵀ` for an applied correction `delta_m` (the plane term is
+    /// `residual.covariance_m2`).
+    pub fn of_correction_m2(&self, delta_m: &Vector3<f64>) -> Matrix3<f64> {
+        let d = delta_m * self.share_of_correction;
+        d * d.transpose()
+    }
 }
 
 /// One prediction in metres.
@@ -259,10 +283,10 @@ impl GpModel {
                         per_length,
                     })
                 };
-                if let Some(m) = &cal.model_error {
-                    let field = "calibration.model_error";
+                // A term per axis of the tether's plane, or one for all (no `plane`).
+                let plane_error = |field: &str, m: &crate::gp::model::ModelErrorFile| {
                     let iso = length_error(field, m.floor_m, m.per_length)?;
-                    model_error = Some(match &m.plane {
+                    Ok::<_, GpError>(match &m.plane {
                         None => PlaneModelError::isotropic(iso),
                         Some(p) => {
                             let axis = |name: &str, a: &crate::gp::model::LengthErrorFile| {
@@ -278,14 +302,29 @@ impl GpModel {
                                 vertical: axis("vertical", &p.vertical)?,
                             }
                         }
-                    });
+                    })
+                };
+                if let Some(m) = &cal.model_error {
+                    model_error = Some(plane_error("calibration.model_error", m)?);
                 }
                 if let Some(m) = &cal.gp_error {
-                    gp_error = Some(length_error(
-                        "calibration.gp_error",
-                        m.floor_m,
-                        m.per_length,
-                    )?);
+                    let share = match cal.gp_error_share_of_correction {
+                        None => 0.0,
+                        Some(a) => {
+                            let a = c.finite("calibration.gp_error_share_of_correction", a)?;
+                            if !(0.0..=10.0).contains(&a) {
+                                return Err(c.invalid(
+                                    "calibration.gp_error_share_of_correction",
+                                    format!("must be within [0, 10], got {a}"),
+                                ));
+                            }
+                            a
+                        }
+                    };
+                    gp_error = Some(CorrectionError {
+                        residual: plane_error("calibration.gp_error", m)?,
+                        share_of_correction: share,
+                    });
                 }
                 k
             }
@@ -332,9 +371,9 @@ impl GpModel {
         self.model_error
     }
 
-    /// The correction's residual error by tether length learnt on the held-out flights,
-    /// if the model has one (it replaces the GP noise in the added covariance).
-    pub fn gp_error(&self) -> Option<ModelError> {
+    /// The correction's residual error learnt on the held-out flights, if the model has
+    /// one (it replaces the GP noise in the added covariance).
+    pub fn gp_error(&self) -> Option<CorrectionError> {
         self.gp_error
     }
 
@@ -620,16 +659,17 @@ impl Gate {
         max_abs_m: &Vector3<f64>,
         noise_var_m2: &Vector3<f64>,
     ) -> Correction {
-        self.apply_scaled(p, max_abs_m, noise_var_m2, 1.0)
+        self.apply_scaled(p, max_abs_m, &Matrix3::from_diagonal(noise_var_m2), 1.0)
     }
 
-    /// [`Gate::apply`] with the added covariance multiplied by `cov_scale` (the model's
-    /// calibrated [`GpModel::covariance_scale`]).
+    /// [`Gate::apply`] with a full matrix for `n` (a learnt [`CorrectionError`]'s plane
+    /// term) and the added covariance multiplied by `cov_scale` (the model's calibrated
+    /// [`GpModel::covariance_scale`]).
     pub fn apply_scaled(
         &self,
         p: &Prediction,
         max_abs_m: &Vector3<f64>,
-        noise_var_m2: &Vector3<f64>,
+        noise_m2: &Matrix3<f64>,
         cov_scale: f64,
     ) -> Correction {
         let lambda = self.lambda(p);
@@ -637,7 +677,8 @@ impl Gate {
         let w = 1.0 - lambda;
         Correction {
             delta_m: mu * lambda,
-            added_cov_m2: (Matrix3::from_diagonal(&(p.var_m2 + noise_var_m2))
+            added_cov_m2: (Matrix3::from_diagonal(&p.var_m2)
+                + noise_m2
                 + mu * mu.transpose() * (w * w))
                 * cov_scale,
             lambda,
@@ -843,12 +884,12 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 6.into();
+        v["version"] = 7.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("version 6 is not supported") && e.contains("versions 1 to 5"),
+            e.contains("version 7 is not supported") && e.contains("versions 1 to 6"),
             "{e}"
         );
 
@@ -920,6 +961,47 @@ mod tests {
         assert_eq!(me.radial.floor_m, 0.011);
         assert_eq!(me.vertical.floor_m, 0.008);
         assert!(!me.is_isotropic());
+        // The correction's error: per axis and a share of the correction, both checked.
+        let mut ok = cal.clone();
+        let c = ok.calibration.as_mut().unwrap();
+        c.gp_error = Some(plane(line(0.008, 0.0)));
+        c.gp_error_share_of_correction = Some(0.4);
+        let ce = GpModel::from_file(ok.clone(), "m.json")
+            .unwrap()
+            .gp_error()
+            .unwrap();
+        assert_eq!(
+            (ce.residual.radial.floor_m, ce.share_of_correction),
+            (0.011, 0.4)
+        );
+        let d = Vector3::new(0.1, 0.0, -0.05);
+        assert!((ce.of_correction_m2(&d) - d * d.transpose() * 0.16).norm() < 1e-15);
+        for (share, what) in [(f64::NAN, "finite"), (-0.1, "[0, 10]"), (11.0, "[0, 10]")] {
+            let mut bad = ok.clone();
+            bad.calibration
+                .as_mut()
+                .unwrap()
+                .gp_error_share_of_correction = Some(share);
+            let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+            assert!(
+                e.contains("calibration.gp_error_share_of_correction") && e.contains(what),
+                "{e}"
+            );
+        }
+        let mut bad = ok.clone();
+        bad.calibration.as_mut().unwrap().gp_error = Some(plane(line(0.0, -1.0)));
+        let e = GpModel::from_file(bad, "m.json").unwrap_err().to_string();
+        assert!(e.contains("calibration.gp_error.plane.vertical"), "{e}");
+        // Without the share (version 5): 0.
+        ok.calibration
+            .as_mut()
+            .unwrap()
+            .gp_error_share_of_correction = None;
+        let ce = GpModel::from_file(ok, "m.json")
+            .unwrap()
+            .gp_error()
+            .unwrap();
+        assert_eq!(ce.share_of_correction, 0.0);
         // A version-2 file (no regions): the one shrinkage everywhere.
         let m = GpModel::from_file(good.clone(), "m.json").unwrap();
         assert_eq!(m.shrinkage_at(0.2), 1.0);

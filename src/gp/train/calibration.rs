@@ -10,19 +10,24 @@
 //!   high-`ρ` regions, whose `κ` it pulls down, while the well-covered regions keep theirs
 //!   (before, one global `κ` = the smallest flight optimum switched the correction off
 //!   everywhere);
-//! * the correction's residual error by tether length ([`fit_length_error`] of the
-//!   corrected held-out samples: what the GP leaves beyond its latent variance and the
-//!   withheld part) and a scale of the correction's covariance ([`covariance_scale`]),
-//!   so the held-out corrected samples' mean NEES is 3;
+//! * the correction's residual error ([`fit_correction_error`] of the corrected held-out
+//!   samples: what the GP leaves beyond its latent variance and the withheld part), per
+//!   axis of the tether's plane by tether length and as a share of the applied
+//!   correction;
 //! * and, from all training residuals, the catenary's model-error term
 //!   ([`fit_model_error`]).
+//!
+//! Both error terms are sized so 95 % of each axis's errors fall inside ±1.96σ
+//! ([`fit_plane_error`]). Version-5 models also had a scale of the correction's
+//! covariance for a held-out mean NEES of 3; it over-covered the typical samples to
+//! reach the heavy tail and is no longer fitted (old files keep theirs).
 
 use crate::estimator::pipeline::{plane_axes, ModelError, PlaneModelError};
 use crate::gp::model::{
     CalibrationFile, CoverageFile, CvFlight, GateFile, LengthErrorFile, ModelErrorFile, ModelFile,
     PlaneErrorFile, INPUT_DIM as D, LENGTH_INPUT, OUTPUT_DIM,
 };
-use crate::gp::predict::{Gate, GpModel};
+use crate::gp::predict::{CorrectionError, Gate, GpModel};
 use crate::gp::train::data::{max_abs_residual, TrainData};
 use crate::gp::train::kmeans::coverage_map;
 use crate::gp::train::options::TrainError;
@@ -151,16 +156,20 @@ impl HeldOutSample {
         &self,
         kappa: f64,
         scale: f64,
-        gp_error: Option<&ModelError>,
+        gp_error: Option<&CorrectionError>,
     ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
         let l = kappa * self.lambda;
         (l > 0.0).then(|| {
             let w = 1.0 - l;
             let n = match gp_error {
-                Some(me) => Vector3::repeat(me.variance_m2(self.length_m)),
-                None => self.excess_var_m2,
+                Some(ce) => {
+                    ce.residual.covariance_m2(&self.position_m, self.length_m)
+                        + ce.of_correction_m2(&(self.mu * l))
+                }
+                None => Matrix3::from_diagonal(&self.excess_var_m2),
             };
-            let added = Matrix3::from_diagonal(&(self.latent_var_m2 + n))
+            let added = Matrix3::from_diagonal(&self.latent_var_m2)
+                + n
                 + self.mu * self.mu.transpose() * (w * w);
             (self.e - self.mu * l, self.sensor_m2 + added * scale)
         })
@@ -320,42 +329,6 @@ pub fn regional_shrinkage(flights: &[[CvSums; REGIONS]]) -> [f64; REGIONS] {
     s.best.map(kappa)
 }
 
-/// The covariance scale `γ` of the correction (`S + γ·(diag(v + n) + (1 − λ)² μ μᵀ)`) that
-/// makes the mean NEES of the corrected held-out samples 3 (bisection in `log γ` over
-/// `[10⁻³, 10³]`); `None` when no held-out sample was corrected.
-pub fn covariance_scale(
-    samples: &[HeldOutSample],
-    kappa: &[f64; REGIONS],
-    gp_error: Option<&ModelError>,
-) -> Option<f64> {
-    let corrected: Vec<(Vector3<f64>, Matrix3<f64>, Matrix3<f64>)> = samples
-        .iter()
-        .filter_map(|h| {
-            let (e, p1) = h.corrected(kappa[h.region], 1.0, gp_error)?;
-            Some((e, h.sensor_m2, p1 - h.sensor_m2))
-        })
-        .collect();
-    if corrected.is_empty() {
-        return None;
-    }
-    let mean_nees = |g: f64| {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for (e, s, a) in &corrected {
-            if let Some(v) = nees(e, &(s + a * g)) {
-                sum += v;
-                n += 1;
-            }
-        }
-        sum / n.max(1) as f64
-    };
-    Some(bisect_log(mean_nees, 1e-3, 1e3))
-}
-
-/// The `x ∈ [lo, hi]` (log scale) where the decreasing function `f` crosses 3.
-fn bisect_log(f: impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
-    bisect_log_to(f, 3.0, lo, hi)
-}
-
 /// The `x ∈ [lo, hi]` at which the falling `f(x)` is `target` (bisection on `ln x`; an
 /// end of the range when `f` is beyond `target` over all of it).
 fn bisect_log_to(f: impl Fn(f64) -> f64, target: f64, lo: f64, hi: f64) -> f64 {
@@ -396,25 +369,43 @@ const AXIS_COVERAGE: f64 = 0.95;
 const Z_95: f64 = 1.959_964;
 
 /// The catenary's model-error term learnt from training residuals, per axis of the
-/// tether's plane ([`plane_axes`]): for each axis the std `s(L)` ([`fit_line`]) that puts
-/// 95 % of the residuals on that axis inside ±1.96 of their std, `e_a² ≤ 1.96²
-/// ((R JΣJᵀ Rᵀ)_aa + s_a²)`. Per axis rather than one `s` for all: the residual is not
-/// isotropic (on the simulator's training flights one term for all three left the
-/// lateral axis at a mean squared normalised error of 1.4 and the vertical at 0.6), and
-/// EKF2 weighs each axis by its own variance. A share rather than a mean square: the
-/// residuals are heavy-tailed (a whipping tether, a clamped sample), and a mean square
-/// sized on them over-covers the rest (mean NEES 3 put 97–98 % inside the 95 % ellipsoid).
-/// `None` without samples.
+/// tether's plane ([`fit_plane_error`] with the sensor noise as the known part). Per
+/// axis rather than one `s` for all: the residual is not isotropic (on the simulator's
+/// training flights one term for all three left the lateral axis at a mean squared
+/// normalised error of 1.4 and the vertical at 0.6), and EKF2 weighs each axis by its
+/// own variance. `None` without samples.
 pub fn fit_model_error(data: &TrainData) -> Option<PlaneModelError> {
-    let rotated: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = (0..data.x.len())
+    let samples: Vec<PlaneSample> = (0..data.x.len())
         .map(|i| {
             let x = &data.x[i];
-            let r = plane_axes(&Vector3::new(x[0], x[1], x[2]));
             (
-                r * Vector3::from(data.y[i]),
-                r * data.sensor_cov(i) * r.transpose(),
+                Vector3::from(data.y[i]),
+                data.sensor_cov(i),
                 x[LENGTH_INPUT],
+                Vector3::new(x[0], x[1], x[2]),
             )
+        })
+        .collect();
+    fit_plane_error(&samples)
+}
+
+/// A sample of a per-axis fit: error, the covariance already known for it, tether
+/// length, position (base frame, m).
+type PlaneSample = (Vector3<f64>, Matrix3<f64>, f64, Vector3<f64>);
+
+/// The std per axis of the tether's plane ([`plane_axes`]) by tether length, `s_a(L)`
+/// ([`fit_line`]), that puts 95 % of the samples' errors on each axis inside ±1.96 of
+/// their std, `e_a² ≤ 1.96² ((R P Rᵀ)_aa + s_a²)` with `P` the known covariance. A share
+/// rather than a mean square: the errors are heavy-tailed (a whipping tether, a clamped
+/// sample, a held-out flight the GP mispredicts), and a mean square sized on them
+/// over-covers the rest (mean NEES 3 put 97–98 % of the catenary's residuals inside the
+/// 95 % ellipsoid). `None` without samples.
+fn fit_plane_error(samples: &[PlaneSample]) -> Option<PlaneModelError> {
+    let rotated: Vec<(Vector3<f64>, Matrix3<f64>, f64)> = samples
+        .iter()
+        .map(|(e, p, l, pos)| {
+            let r = plane_axes(pos);
+            (r * e, r * p * r.transpose(), *l)
         })
         .collect();
     let axis = |a: usize| {
@@ -440,6 +431,61 @@ pub fn fit_model_error(data: &TrainData) -> Option<PlaneModelError> {
         radial: axis(1)?,
         vertical: axis(2)?,
     })
+}
+
+/// The shares of the applied correction tried for its own error
+/// ([`fit_correction_error`]): 0, 0.1, …, 1.5.
+const CORRECTION_SHARES: usize = 16;
+
+/// What the correction leaves unexplained, learnt on the corrected held-out samples
+/// (shrinkage `kappa` per region, no covariance scale): for each share `a` of the applied
+/// correction `δ = κλμ` in 0, 0.1, …, 1.5, the per-axis plane term ([`fit_plane_error`])
+/// on top of the sensor noise, the GP's latent variance, the withheld part and
+/// `(aδ)(aδ)ᵀ`; of these the one with the smallest mean Gaussian negative
+/// log-likelihood of the held-out errors. The share is the correction's own error: a
+/// model that never saw a flight can correct it confidently in the wrong direction (on
+/// the simulator's clockwise flights held out), and a term by tether length alone would
+/// have to grow everywhere to cover that. `None` when no held-out sample was corrected.
+pub fn fit_correction_error(
+    samples: &[HeldOutSample],
+    kappa: &[f64; REGIONS],
+) -> Option<CorrectionError> {
+    let none = ModelError {
+        floor_m: 0.0,
+        per_length: 0.0,
+    };
+    let mut best: Option<(f64, CorrectionError)> = None;
+    for k in 0..CORRECTION_SHARES {
+        let known = CorrectionError {
+            residual: PlaneModelError::isotropic(none),
+            share_of_correction: k as f64 / 10.0,
+        };
+        let set: Vec<PlaneSample> = samples
+            .iter()
+            .filter_map(|h| {
+                let (e, p) = h.corrected(kappa[h.region], 1.0, Some(&known))?;
+                Some((e, p, h.length_m, h.position_m))
+            })
+            .collect();
+        let ce = CorrectionError {
+            residual: fit_plane_error(&set)?,
+            ..known
+        };
+        let (mut nll, mut n) = (0.0, 0usize);
+        for (e, p, l, pos) in &set {
+            let c = (p + ce.residual.covariance_m2(pos, *l)).cholesky();
+            if let Some(c) = c {
+                let log_det: f64 = c.l_dirty().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
+                nll += 0.5 * (log_det + e.dot(&c.solve(e)));
+                n += 1;
+            }
+        }
+        let nll = nll / n.max(1) as f64;
+        if best.as_ref().is_none_or(|(b, _)| nll < *b) {
+            best = Some((nll, ce));
+        }
+    }
+    best.map(|(_, ce)| ce)
 }
 
 /// The isotropic model-error term of the same residuals ([`fit_length_error`], mean NEES
@@ -536,11 +582,28 @@ fn fit_line<A, B>(
     })
 }
 
+/// A per-axis term as stored, with the isotropic fit of the same errors beside it.
+fn plane_error_file(plane: &PlaneModelError, iso: &ModelError) -> ModelErrorFile {
+    let line = |e: ModelError| LengthErrorFile {
+        floor_m: e.floor_m,
+        per_length: e.per_length,
+    };
+    ModelErrorFile {
+        floor_m: iso.floor_m,
+        per_length: iso.per_length,
+        plane: Some(PlaneErrorFile {
+            lateral: line(plane.lateral),
+            radial: line(plane.radial),
+            vertical: line(plane.vertical),
+        }),
+    }
+}
+
 /// Leave-one-flight-out calibration: each training flight is predicted by a model with
 /// the final hyper-parameters and inducing inputs but `q(u)`, coverage map and residual
 /// bound built without it, gated by `gate` (shrinkage 1). From the held-out samples: the
-/// shrinkage per coverage region ([`regional_shrinkage`]) and the covariance scale
-/// ([`covariance_scale`]); from all training residuals the catenary model error
+/// shrinkage per coverage region ([`regional_shrinkage`]) and the correction's residual
+/// error ([`fit_correction_error`]); from all training residuals the catenary model error
 /// ([`fit_model_error`]). `progress` gets a [`Phase::HeldOut`] unit per finished flight,
 /// then the begin of [`Phase::Covariance`].
 pub fn calibrate(
@@ -587,6 +650,7 @@ pub fn calibrate(
             covariance_scale: None,
             model_error: None,
             gp_error: None,
+            gp_error_share_of_correction: None,
             flights: Vec::new(),
         });
         ff.coverage = Some(CoverageFile {
@@ -637,23 +701,19 @@ pub fn calibrate(
     let all: Vec<HeldOutSample> = held.iter().flatten().copied().collect();
     let model_error = fit_model_error(data);
     // What the correction leaves, beyond the sensor noise, the GP's latent variance and
-    // the withheld part, by tether length: fitted on the corrected held-out samples.
-    let gp_error = fit_length_error(
+    // the withheld part: fitted on the corrected held-out samples.
+    let gp_error = fit_correction_error(&all, &kappa);
+    // The version-5 rule, recorded for comparison: one term for all axes by tether
+    // length, mean NEES 3, no share of the correction.
+    let gp_error_isotropic = fit_length_error(
         all.iter()
             .filter_map(|h| {
-                let (e, p) = h.corrected(
-                    kappa[h.region],
-                    1.0,
-                    Some(&ModelError {
-                        floor_m: 0.0,
-                        per_length: 0.0,
-                    }),
-                )?;
-                Some((e, p, h.length_m))
+                let (e, p) = h.corrected(kappa[h.region], 1.0, None)?;
+                let n = Matrix3::from_diagonal(&h.excess_var_m2);
+                Some((e, p - n, h.length_m))
             })
             .collect(),
     );
-    let scale = covariance_scale(&all, &kappa, gp_error.as_ref());
     let rmse = |sse: f64, n: usize| (sse / n.max(1) as f64).sqrt();
     let flights = folds
         .flights
@@ -671,7 +731,7 @@ pub fn calibrate(
             let (cat_in95, cat_nees) =
                 consistency(h.iter().filter_map(|x| nees(&x.e, &cat_cov(x))));
             let (gp_in95, gp_nees) = consistency(h.iter().filter_map(|x| {
-                match x.corrected(kappa[x.region], scale.unwrap_or(1.0), gp_error.as_ref()) {
+                match x.corrected(kappa[x.region], 1.0, gp_error.as_ref()) {
                     Some((e, p)) => nees(&e, &p),
                     None => nees(&x.e, &cat_cov(x)),
                 }
@@ -691,34 +751,17 @@ pub fn calibrate(
         })
         .collect();
     Ok(CalibrationFile {
-        method: "leave-one-flight-out: final hyper-parameters and inducing inputs; q(u), coverage map and residual bound without the flight; shrinkage per coverage region (non-increasing, pooled held-out error minimised with every held-out flight no worse); covariance scale for mean held-out NEES 3; catenary model error fitted to the training residuals (mean NEES 3)".into(),
+        method: "leave-one-flight-out: final hyper-parameters and inducing inputs; q(u), coverage map and residual bound without the flight; shrinkage per coverage region (non-increasing, pooled held-out error minimised with every held-out flight no worse); the correction's residual error per axis of the tether's plane by tether length (95 % of each axis's held-out corrected errors inside ±1.96σ) and as a share of the applied correction (held-out likelihood), no covariance scale; catenary model error per axis of the tether's plane from the training residuals (95 % of each axis inside ±1.96σ)".into(),
         gate: gate_file(&gate),
         shrinkage: kappa[0],
         coverage_edges: COVERAGE_EDGES.to_vec(),
         region_shrinkage: kappa.to_vec(),
-        covariance_scale: scale,
+        covariance_scale: None,
         model_error: model_error
             .zip(fit_isotropic_model_error(data))
-            .map(|(m, iso)| {
-                let line = |e: ModelError| LengthErrorFile {
-                    floor_m: e.floor_m,
-                    per_length: e.per_length,
-                };
-                ModelErrorFile {
-                    floor_m: iso.floor_m,
-                    per_length: iso.per_length,
-                    plane: Some(PlaneErrorFile {
-                        lateral: line(m.lateral),
-                        radial: line(m.radial),
-                        vertical: line(m.vertical),
-                    }),
-                }
-            }),
-        gp_error: gp_error.map(|m| ModelErrorFile {
-            floor_m: m.floor_m,
-            per_length: m.per_length,
-            plane: None,
-        }),
+            .map(|(m, iso)| plane_error_file(&m, &iso)),
+        gp_error: gp_error.zip(gp_error_isotropic).map(|(ce, iso)| plane_error_file(&ce.residual, &iso)),
+        gp_error_share_of_correction: gp_error.map(|ce| ce.share_of_correction),
         flights,
     })
 }
@@ -796,26 +839,51 @@ mod tests {
     }
 
     #[test]
-    fn covariance_scale_makes_the_mean_nees_3() {
+    fn the_corrections_own_error_is_learnt_as_a_share_of_it() {
         use rand::Rng;
         use rand_distr::StandardNormal;
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        // True scatter 2 cm per axis around the prediction, the GP claims 1 cm: γ ≈ 4.
-        let samples: Vec<HeldOutSample> = (0..20_000)
+        let mut z = || rng.sample::<f64, _>(StandardNormal);
+        // Corrections of 0–10 cm, applied fully, wrong by half of themselves along their
+        // direction, plus 1 cm per axis that has nothing to do with them.
+        let samples: Vec<HeldOutSample> = (0..40_000)
             .map(|_| {
-                let e: [f64; 3] =
-                    std::array::from_fn(|_| 0.02 * rng.sample::<f64, _>(StandardNormal));
-                sample(e, [0.0; 3], 1.0, 1e-4)
+                let size = 0.1 * z().abs().min(3.0) / 3.0;
+                let mu = Vector3::new(z(), z(), z()).normalize() * size;
+                let left = mu * (0.5 * z()) + Vector3::new(z(), z(), z()) * 0.01;
+                sample((mu + left).into(), mu.into(), 1.0, 1e-10)
             })
             .collect();
-        let g = covariance_scale(&samples, &[1.0; REGIONS], None).unwrap();
-        assert!((g - 3.99).abs() < 0.2, "{g}");
-        // Nothing corrected: no scale.
+        let ce = fit_correction_error(&samples, &[1.0; REGIONS]).unwrap();
+        assert!((ce.share_of_correction - 0.5).abs() <= 0.1, "{ce:?}");
+        for a in ce.residual.axes() {
+            assert!((a.floor_m / 0.01 - 1.0).abs() < 0.15, "{ce:?}");
+        }
+        // The corrected samples' errors, with it: about 95 % inside the 95 % ellipsoid;
+        // with the plane term alone (no share) the large corrections fall outside.
+        let share = |ce: &CorrectionError| {
+            let inside = samples
+                .iter()
+                .filter(|h| {
+                    let (e, p) = h.corrected(1.0, 1.0, Some(ce)).unwrap();
+                    nees(&e, &p).unwrap() <= CHI2_3_95
+                })
+                .count();
+            inside as f64 / samples.len() as f64
+        };
+        let with = share(&ce);
+        assert!((0.93..0.975).contains(&with), "{with}");
+        let without = share(&CorrectionError {
+            share_of_correction: 0.0,
+            ..ce
+        });
+        assert!(without < with - 0.03, "{without} vs {with}");
+        // Nothing corrected: nothing learnt.
         let none: Vec<HeldOutSample> = samples
             .iter()
             .map(|s| HeldOutSample { lambda: 0.0, ..*s })
             .collect();
-        assert_eq!(covariance_scale(&none, &[1.0; REGIONS], None), None);
+        assert_eq!(fit_correction_error(&none, &[1.0; REGIONS]), None);
     }
 
     #[test]
