@@ -64,8 +64,19 @@ for s in postinst prerm postrm; do
 done
 echo /etc/tetherloc/config.toml > "$root/DEBIAN/conffiles"
 installed_kib="$(du -k -s --exclude=DEBIAN "$root" | cut -f 1)"
+# The shared libraries the binary needs, from its own version references: the newest
+# GLIBC_2.x symbol version (it does not start on an older glibc) and libgcc_s (Rust's
+# unwinder). A static binary needs neither.
+glibc="$(LC_ALL=C grep -ao 'GLIBC_2\.[0-9][0-9.]*' "$binary" | sed 's/^GLIBC_//' | sort -uV | tail -n 1 || true)"
+depends=""
+if [ -n "$glibc" ]; then
+    depends="libc6 (>= $glibc), "
+fi
+if LC_ALL=C grep -aq 'libgcc_s\.so\.1' "$binary"; then
+    depends="${depends}libgcc-s1 | libgcc1, "
+fi
 sed -e "s/@VERSION@/$version/" -e "s/@ARCH@/$arch/" -e "s/@SIZE@/$installed_kib/" \
-    "$here/control.in" > "$root/DEBIAN/control"
+    -e "s/@DEPENDS@/$depends/" "$here/control.in" > "$root/DEBIAN/control"
 
 deb="$out/tetherloc_${version}_${arch}.deb"
 dpkg-deb --root-owner-group -Zxz --build "$root" "$deb" >/dev/null
