@@ -108,3 +108,71 @@ fn the_chord_azimuth_cuts_the_swing_and_costs_nothing_without_it() {
     assert!(b < 1.02 * o, "smooth vehicle: blended {b}, base alone {o}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The share of estimates beyond 3σ of their own covariance and the RMSE of `evaluate
+/// --json` on `log` with `config` (TOML text).
+fn beyond_3sigma(dir: &Path, log: &Path, config: &str) -> (f64, f64) {
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, config).unwrap();
+    let out = Command::new(BIN)
+        .args(["evaluate", "--json", "--config"])
+        .arg(&cfg)
+        .arg(log)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let o = &v["overall"];
+    (
+        o["nees_beyond3s"].as_f64().unwrap(),
+        o["rmse_m"].as_f64().unwrap(),
+    )
+}
+
+/// Issue 16's 2.5 m circle at 3.5 m whipped the simulated tether (the spread of the
+/// estimate about its path grew from ±4 to ±13.5 cm) and, with a model-error term learnt
+/// on the simulator (smaller than the default), PX4 followed estimates far beyond their
+/// own 3σ. The motion check's scatter (`estimator::scatter`) must grow the covariance:
+/// at most 1 % beyond 3σ with that term, none with the default. Measured without the
+/// scatter check: 8.4 % and 4.5 % beyond 3σ at the two larger jitters with the learnt
+/// term; with it 0.15 % and 0.04 %.
+#[test]
+fn a_whipping_tether_comes_with_a_grown_covariance() {
+    let dir = std::env::temp_dir().join(format!("tetherloc-whip-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // The fused estimate's isotropic term `train` learnt on the simulator's 32 training
+    // flights (mean NEES 3).
+    let learnt = "[estimator]\nmodel_error_m = 0.0052\nmodel_error_per_m = 0.0038\n";
+    for (pos_m, att_deg) in [(0.006, 1.0), (0.01, 2.0)] {
+        let truth = dir.join("whip.truth.csv");
+        let log = dir.join("whip.log.csv");
+        truth_csv(&truth, pos_m, f64::to_radians(att_deg));
+        let st = Command::new(BIN)
+            .args(["sitl", "--truth"])
+            .arg(&truth)
+            .arg("-o")
+            .arg(&log)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let (beyond, rmse) = beyond_3sigma(&dir, &log, learnt);
+        eprintln!("jitter {pos_m} m, {att_deg}°: RMSE {rmse:.4} m, beyond 3σ {beyond:.4}");
+        // The jitter does whip it: the error is well above the smooth flight's 5–6 cm.
+        assert!(rmse > 0.08, "jitter {pos_m} m, {att_deg}°: RMSE {rmse}");
+        assert!(
+            beyond <= 0.01,
+            "jitter {pos_m} m, {att_deg}°: {beyond} beyond 3σ"
+        );
+        let (beyond, _) = beyond_3sigma(&dir, &log, "");
+        assert!(beyond <= 0.001, "default term: {beyond} beyond 3σ");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
