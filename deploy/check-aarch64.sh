@@ -17,8 +17,12 @@
 #          directory (kept: later runs are incremental), the outputs compared and the
 #          package; WORKDIR/check.log the transcript. The repository is bind-mounted
 #          read-only at /src in the chroot.
-# SUITE    (environment) the Debian release, default trixie; MIRROR (environment) the
-#          archive debootstrap fetches from, default debootstrap's own.
+# SUITE    (environment) the Debian release, default trixie (a binary that needs glibc
+#          2.39); bookworm builds one for glibc 2.35 and later (Raspberry Pi OS 12,
+#          Ubuntu 22.04). MIRROR (environment) the archive debootstrap fetches from,
+#          default debootstrap's own; the chroot also gets the release's -updates suite
+#          from it and its -security suite from SECURITY_MIRROR (environment; default the
+#          mirror's path with debian replaced by debian-security).
 # TESTS    (environment) all (default: cargo test --release for the target, every test
 #          under emulation: over an hour on 2 cores), lib (the library's unit tests, a
 #          few minutes) or none.
@@ -60,6 +64,17 @@ if [ ! -x "$root/usr/bin/apt-get" ]; then
     debootstrap --variant=minbase --include=ca-certificates "$suite" "$root.part" \
         ${MIRROR:+"$MIRROR"} >>"$log" 2>&1 || die "debootstrap failed; see $log"
     mv "$root.part" "$root"
+fi
+
+# The release's updates and security suites beside its main one: bookworm's rustc-web
+# 1.96 is only in bookworm-security (its bookworm one is 1.85). The security archive is
+# taken at the main archive's path with debian-security for debian, or SECURITY_MIRROR.
+sources="$root/etc/apt/sources.list"
+main_url="$(sed -n "s|^deb \([^ ]*\) $suite main.*|\1|p" "$sources" | head -n 1)"
+if [ -n "$main_url" ]; then
+    grep -q " $suite-updates " "$sources" || echo "deb $main_url $suite-updates main" >>"$sources"
+    grep -q " $suite-security " "$sources" \
+        || echo "deb ${SECURITY_MIRROR:-${main_url%/debian}/debian-security} $suite-security main" >>"$sources"
 fi
 
 mounted=()
