@@ -56,8 +56,9 @@ fn truth_csv(path: &Path, pos_m: f64, att_rad: f64) {
     std::fs::write(path, out).unwrap();
 }
 
-/// Pooled RMSE (m) of `evaluate --json` on `log`, with `config` (TOML text).
-fn rmse(dir: &Path, log: &Path, config: &str) -> f64 {
+/// The pooled results (`overall`) of `evaluate --json` on `log`, with `config` (TOML
+/// text).
+fn overall(dir: &Path, log: &Path, config: &str) -> serde_json::Value {
     let cfg = dir.join("c.toml");
     std::fs::write(&cfg, config).unwrap();
     let out = Command::new(BIN)
@@ -72,10 +73,16 @@ fn rmse(dir: &Path, log: &Path, config: &str) -> f64 {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    v["overall"]["rmse_m"].as_f64().unwrap()
+    v["overall"].clone()
 }
 
-fn run(dir: &Path, name: &str, pos_m: f64, att_rad: f64) -> (f64, f64) {
+/// Pooled RMSE (m) of `evaluate --json` on `log`, with `config`.
+fn rmse(dir: &Path, log: &Path, config: &str) -> f64 {
+    overall(dir, log, config)["rmse_m"].as_f64().unwrap()
+}
+
+/// The log of `tetherloc sitl --truth` on a vehicle truth with jitter `pos_m`, `att_rad`.
+fn fly(dir: &Path, name: &str, pos_m: f64, att_rad: f64) -> std::path::PathBuf {
     let truth = dir.join(format!("{name}.truth.csv"));
     let log = dir.join(format!("{name}.log.csv"));
     truth_csv(&truth, pos_m, att_rad);
@@ -91,6 +98,11 @@ fn run(dir: &Path, name: &str, pos_m: f64, att_rad: f64) -> (f64, f64) {
         "{}",
         String::from_utf8_lossy(&st.stderr)
     );
+    log
+}
+
+fn run(dir: &Path, name: &str, pos_m: f64, att_rad: f64) -> (f64, f64) {
+    let log = fly(dir, name, pos_m, att_rad);
     let blended = rmse(dir, &log, "");
     let base_only = rmse(dir, &log, "[estimator]\nazimuth_blend = 0.0\n");
     eprintln!("{name}: RMSE blended {blended:.4} m, base azimuth alone {base_only:.4} m");
@@ -109,30 +121,6 @@ fn the_chord_azimuth_cuts_the_swing_and_costs_nothing_without_it() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The share of estimates beyond 3σ of their own covariance and the RMSE of `evaluate
-/// --json` on `log` with `config` (TOML text).
-fn beyond_3sigma(dir: &Path, log: &Path, config: &str) -> (f64, f64) {
-    let cfg = dir.join("c.toml");
-    std::fs::write(&cfg, config).unwrap();
-    let out = Command::new(BIN)
-        .args(["evaluate", "--json", "--config"])
-        .arg(&cfg)
-        .arg(log)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let o = &v["overall"];
-    (
-        o["nees_beyond3s"].as_f64().unwrap(),
-        o["rmse_m"].as_f64().unwrap(),
-    )
-}
-
 /// Issue 16's 2.5 m circle at 3.5 m whipped the simulated tether (the spread of the
 /// estimate about its path grew from ±4 to ±13.5 cm) and, with a model-error term learnt
 /// on the simulator (smaller than the default), PX4 followed estimates far beyond their
@@ -148,22 +136,12 @@ fn a_whipping_tether_comes_with_a_grown_covariance() {
     // flights (mean NEES 3).
     let learnt = "[estimator]\nmodel_error_m = 0.0052\nmodel_error_per_m = 0.0038\n";
     for (pos_m, att_deg) in [(0.006, 1.0), (0.01, 2.0)] {
-        let truth = dir.join("whip.truth.csv");
-        let log = dir.join("whip.log.csv");
-        truth_csv(&truth, pos_m, f64::to_radians(att_deg));
-        let st = Command::new(BIN)
-            .args(["sitl", "--truth"])
-            .arg(&truth)
-            .arg("-o")
-            .arg(&log)
-            .output()
-            .unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
+        let log = fly(&dir, "whip", pos_m, f64::to_radians(att_deg));
+        let o = overall(&dir, &log, learnt);
+        let (beyond, rmse) = (
+            o["nees_beyond3s"].as_f64().unwrap(),
+            o["rmse_m"].as_f64().unwrap(),
         );
-        let (beyond, rmse) = beyond_3sigma(&dir, &log, learnt);
         eprintln!("jitter {pos_m} m, {att_deg}°: RMSE {rmse:.4} m, beyond 3σ {beyond:.4}");
         // The jitter does whip it: the error is well above the smooth flight's 5–6 cm.
         assert!(rmse > 0.08, "jitter {pos_m} m, {att_deg}°: RMSE {rmse}");
@@ -171,7 +149,7 @@ fn a_whipping_tether_comes_with_a_grown_covariance() {
             beyond <= 0.01,
             "jitter {pos_m} m, {att_deg}°: {beyond} beyond 3σ"
         );
-        let (beyond, _) = beyond_3sigma(&dir, &log, "");
+        let beyond = overall(&dir, &log, "")["nees_beyond3s"].as_f64().unwrap();
         assert!(beyond <= 0.001, "default term: {beyond} beyond 3σ");
     }
     std::fs::remove_dir_all(&dir).ok();
