@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""How old the external vision is when EKF2 gets it, read from a SITL flight's ULog.
+
+EKF2 places each vehicle_visual_odometry sample at its timestamp_sample minus
+EKF2_EV_DELAY. This finds the delay d for which the sample matches where the vehicle
+was, vehicle_local_position_groundtruth at timestamp_sample - d: the d (0-200 ms, 1 ms
+steps) with the smallest horizontal RMS difference while airborne (vehicle_land_detected),
+their constant offset removed (EV is in the tether's frame about the base, the truth in
+PX4's own). It is everything between the vehicle being somewhere and the estimate of
+that place reaching PX4: the tether's and the sensors' response, tetherloc's pipeline,
+the link. The truth is the centre of gravity, EV the tether's attachment point: their
+lever arm turns with the attitude, a few millimetres here.
+
+    python3 sitl/ulog_ev_delay.py FLIGHT.ulg [FLIGHT.ulg ...]
+
+One line per log, then the median over them: the value for EKF2_EV_DELAY. Needs pyulog
+and numpy.
+"""
+
+import sys
+
+import numpy as np
+from pyulog import ULog
+
+TOPICS = ["vehicle_visual_odometry", "vehicle_local_position_groundtruth",
+          "vehicle_land_detected"]
+
+
+def delay(path):
+    """(best delay s, RMS m at 0, RMS m at the best delay, samples) of one log."""
+    u = ULog(path, TOPICS)
+    d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
+    missing = [t for t in TOPICS if t not in d]
+    if missing:
+        sys.exit(f"{path}: no {', '.join(missing)} in the log")
+    ev, gt, land = d["vehicle_visual_odometry"], d["vehicle_local_position_groundtruth"], d["vehicle_land_detected"]
+    te = ev["timestamp_sample"].astype(float) * 1e-6
+    pe = np.stack([ev["position[0]"], ev["position[1]"]], 1)
+    airborne = np.interp(te, land["timestamp"] * 1e-6, 1.0 - land["landed"].astype(float)) > 0.5
+    ok = airborne & np.isfinite(pe).all(1)
+    te, pe = te[ok], pe[ok]
+    if len(te) < 100:
+        sys.exit(f"{path}: {len(te)} airborne EV samples, too few")
+    tg = gt["timestamp"].astype(float) * 1e-6
+    pg = np.stack([gt["x"], gt["y"]], 1)
+
+    def rms(lag):
+        g = np.stack([np.interp(te - lag, tg, pg[:, k]) for k in range(2)], 1)
+        r = pe - g
+        r -= r.mean(0)
+        return float(np.sqrt((r ** 2).sum(1).mean()))
+
+    lags = np.arange(0.0, 0.2005, 0.001)
+    errs = np.array([rms(x) for x in lags])
+    i = int(errs.argmin())
+    return float(lags[i]), errs[0], float(errs[i]), len(te)
+
+
+def main():
+    if len(sys.argv) < 2 or sys.argv[1] in ("-h", "--help"):
+        print(__doc__.strip())
+        return 0 if len(sys.argv) > 1 else 2
+    found = []
+    for path in sys.argv[1:]:
+        lag, e0, e1, n = delay(path)
+        found.append(lag)
+        print(f"{path}: EV {lag * 1e3:.0f} ms behind the truth "
+              f"(horizontal RMS {e0 * 100:.2f} cm at 0 ms, {e1 * 100:.2f} cm at it; {n} samples)")
+    if len(found) > 1:
+        print(f"median over {len(found)} logs: {np.median(found) * 1e3:.0f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
