@@ -760,7 +760,9 @@ pub fn calibrate(
         model_error: model_error
             .zip(fit_isotropic_model_error(data))
             .map(|(m, iso)| plane_error_file(&m, &iso)),
-        gp_error: gp_error.zip(gp_error_isotropic).map(|(ce, iso)| plane_error_file(&ce.residual, &iso)),
+        gp_error: gp_error
+            .zip(gp_error_isotropic)
+            .map(|(ce, iso)| plane_error_file(&ce.residual, &iso)),
         gp_error_share_of_correction: gp_error.map(|ce| ce.share_of_correction),
         flights,
     })
