@@ -467,10 +467,11 @@ pub fn fit_correction_error(
                 Some((e, p, h.length_m, h.position_m))
             })
             .collect();
-        let ce = CorrectionError {
-            residual: fit_plane_error(&set)?,
-            ..known
+        // (None only without corrected samples, the same for every share.)
+        let Some(residual) = fit_plane_error(&set) else {
+            continue;
         };
+        let ce = CorrectionError { residual, ..known };
         let (mut nll, mut n) = (0.0, 0usize);
         for (e, p, l, pos) in &set {
             let c = (p + ce.residual.covariance_m2(pos, *l)).cholesky();
