@@ -22,7 +22,9 @@
 #          Ubuntu 22.04). MIRROR (environment) the archive debootstrap fetches from,
 #          default debootstrap's own; the chroot also gets the release's -updates suite
 #          from it and its -security suite from SECURITY_MIRROR (environment; default the
-#          mirror's path with debian replaced by debian-security).
+#          mirror's path with debian replaced by debian-security). bookworm's own
+#          qemu-user (7.2) hangs on the threaded commands (a GP replay, the daemon):
+#          there use TESTS=none and run the emulated checks under a newer qemu.
 # TESTS    (environment) all (default: cargo test --release for the target, every test
 #          under emulation: over an hour on 2 cores), lib (the library's unit tests, a
 #          few minutes) or none.
