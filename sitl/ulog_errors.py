@@ -41,12 +41,19 @@ def euler(q):
     return np.array([roll, pitch, yaw])
 
 
-def errors(path, t_from=None, t_to=None):
-    u = ULog(path, TOPICS)
+def read_topics(path, topics):
+    """The first instance of each of `topics` in the ULog at `path`, by name; exits
+    naming the ones the log lacks."""
+    u = ULog(path, topics)
     d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
-    missing = [t for t in TOPICS if t not in d]
+    missing = [t for t in topics if t not in d]
     if missing:
         sys.exit(f"{path}: no {', '.join(missing)} in the log")
+    return d
+
+
+def errors(path, t_from=None, t_to=None):
+    d = read_topics(path, TOPICS)
     lp, gt, sp = d["vehicle_local_position"], d["vehicle_local_position_groundtruth"], d["trajectory_setpoint"]
     land, att, gatt = d["vehicle_land_detected"], d["vehicle_attitude"], d["vehicle_attitude_groundtruth"]
     t = lp["timestamp"].astype(float)

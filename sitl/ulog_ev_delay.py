@@ -20,7 +20,8 @@ and numpy.
 import sys
 
 import numpy as np
-from pyulog import ULog
+
+from ulog_errors import read_topics
 
 TOPICS = ["vehicle_visual_odometry", "vehicle_local_position_groundtruth",
           "vehicle_land_detected"]
@@ -28,11 +29,7 @@ TOPICS = ["vehicle_visual_odometry", "vehicle_local_position_groundtruth",
 
 def delay(path):
     """(best delay s, RMS m at 0, RMS m at the best delay, samples) of one log."""
-    u = ULog(path, TOPICS)
-    d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
-    missing = [t for t in TOPICS if t not in d]
-    if missing:
-        sys.exit(f"{path}: no {', '.join(missing)} in the log")
+    d = read_topics(path, TOPICS)
     ev, gt, land = d["vehicle_visual_odometry"], d["vehicle_local_position_groundtruth"], d["vehicle_land_detected"]
     te = ev["timestamp_sample"].astype(float) * 1e-6
     pe = np.stack([ev["position[0]"], ev["position[1]"]], 1)
