@@ -15,8 +15,14 @@ lever arm turns with the attitude, a few millimetres here.
 
 One line per log, then the median over them: the value for EKF2_EV_DELAY. Needs pyulog
 and numpy.
+
+Given tetherloc's own trace instead (`tetherloc sitl --trace FILE.jsonl`), the same match
+of its estimates (`ned_m` at `t_s`) against the truth it was given with each sample
+(`truth_ned_m`, airborne: more than 1 m up): how late the simulated tether and sensors
+follow the vehicle, before any link or clock.
 """
 
+import json
 import sys
 
 import numpy as np
@@ -41,6 +47,31 @@ def delay(path):
     tg = gt["timestamp"].astype(float) * 1e-6
     pg = np.stack([gt["x"], gt["y"]], 1)
 
+    return best_lag(te, pe, tg, pg)
+
+
+def trace_delay(path):
+    """The same as `delay` for a tetherloc trace: its estimates against its truth."""
+    t, p, g = [], [], []
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            if r.get("ned_m") is None or r.get("truth_ned_m") is None:
+                continue
+            if r["truth_ned_m"][2] < -1.0:
+                t.append(r["t_s"])
+                p.append(r["ned_m"][:2])
+                g.append(r["truth_ned_m"][:2])
+    if len(t) < 100:
+        sys.exit(f"{path}: {len(t)} airborne estimates with a truth, too few")
+    t, p, g = np.array(t), np.array(p), np.array(g)
+    return best_lag(t, p, t, g)
+
+
+def best_lag(te, pe, tg, pg):
+    """(delay s, RMS m at 0, RMS m at it, samples): the delay d in 0-200 ms at which the
+    horizontal positions pe at te best match the truth pg interpolated at te - d, their
+    mean offset removed."""
     def rms(lag):
         g = np.stack([np.interp(te - lag, tg, pg[:, k]) for k in range(2)], 1)
         r = pe - g
@@ -59,7 +90,7 @@ def main():
         return 0 if len(sys.argv) > 1 else 2
     found = []
     for path in sys.argv[1:]:
-        lag, e0, e1, n = delay(path)
+        lag, e0, e1, n = (trace_delay if path.endswith(".jsonl") else delay)(path)
         found.append(lag)
         print(f"{path}: EV {lag * 1e3:.0f} ms behind the truth "
               f"(horizontal RMS {e0 * 100:.2f} cm at 0 ms, {e1 * 100:.2f} cm at it; {n} samples)")
