@@ -611,6 +611,17 @@ def main():
     log(f"campaign of {len(flights)} flight(s) into {out}")
     recs = []
     interrupted = False
+
+    def save():
+        # After every flight, so a campaign stopped by a signal keeps the table of the
+        # flights it flew (and --retable can read them).
+        md = table(args, recs, t0, state)
+        with open(os.path.join(out, "campaign.md"), "w") as f:
+            f.write(md)
+        with open(os.path.join(out, "campaign.json"), "w") as f:
+            json.dump(recs, f, indent=1, default=float)
+        return md
+
     for k, fl in enumerate(flights, 1):
         try:
             recs.append(fly_one(args, k, fl, out, log))
@@ -618,13 +629,10 @@ def main():
             log("interrupted")
             interrupted = True
             break
+        save()
     if not recs:
         sys.exit(1)
-    md = table(args, recs, t0, state)
-    with open(os.path.join(out, "campaign.md"), "w") as f:
-        f.write(md)
-    with open(os.path.join(out, "campaign.json"), "w") as f:
-        json.dump(recs, f, indent=1, default=float)
+    md = save()
     if args.markdown:
         with open(args.markdown, "w") as f:
             f.write(md)
