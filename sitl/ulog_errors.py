@@ -3,7 +3,8 @@
 
 Splits the vehicle's distance from its setpoint into EKF2's error (vehicle_local_position
 against vehicle_local_position_groundtruth) and the controller's (vehicle_local_position
-against trajectory_setpoint), and prints EKF2's velocity error and its roll / pitch / yaw
+against trajectory_setpoint, also along and across the path: a mean along it is a lag),
+and prints EKF2's velocity error and its roll / pitch / yaw
 error (vehicle_attitude against vehicle_attitude_groundtruth), all while airborne
 (vehicle_land_detected) and, with --from/--to, only in that window of seconds after the
 log's start. Every figure is an RMS over the log's 100-125 Hz vehicle_local_position
@@ -76,6 +77,7 @@ def errors(path, t_from=None, t_to=None):
         sys.exit(f"{path}: no samples on the pad before take-off")
     g += np.median(p[rest] - g[rest], 0)
     s = at(sp, ["position[0]", "position[1]", "position[2]"], t)
+    sv = at(sp, ["velocity[0]", "velocity[1]"], t)
     v = np.stack([lp["vx"], lp["vy"], lp["vz"]], 1)
     gv = at(gt, ["vx", "vy", "vz"], t)
     keep = air & np.all(np.isfinite(s), 1)
@@ -89,6 +91,20 @@ def errors(path, t_from=None, t_to=None):
 
     def rms(e, axes=slice(0, 3)):
         return float(np.sqrt(np.mean(np.sum(e[keep][:, axes] ** 2, 1))))
+
+    # EKF2 vs its setpoint along and across the path (horizontal, by the setpoint's velocity;
+    # where it moves at 5 cm/s or more): a mean along the path is a lag, a mean across it
+    # an offset towards the inside or outside of a turn.
+    speed = np.hypot(sv[:, 0], sv[:, 1])
+    moving = keep & np.isfinite(speed) & (speed >= 0.05)
+    u = sv / np.where(moving, speed, 1.0)[:, None]
+    d = (p - s)[:, :2]
+    along = d[:, 0] * u[:, 0] + d[:, 1] * u[:, 1]
+    across = -d[:, 0] * u[:, 1] + d[:, 1] * u[:, 0]
+
+    def mean_rms(x):
+        x = x[moving]
+        return [float(x.mean()), float(np.sqrt(np.mean(x ** 2)))] if x.size else [None, None]
 
     ta = att["timestamp"].astype(float)
     ka = airborne(ta)
@@ -105,6 +121,8 @@ def errors(path, t_from=None, t_to=None):
         "ekf_vs_truth_m": rms(p - g), "ekf_vs_truth_horizontal_m": rms(p - g, slice(0, 2)),
         "ekf_vs_setpoint_m": rms(p - s), "ekf_vs_setpoint_horizontal_m": rms(p - s, slice(0, 2)),
         "truth_vs_setpoint_m": rms(g - s), "truth_vs_setpoint_horizontal_m": rms(g - s, slice(0, 2)),
+        "ekf_vs_setpoint_along_mean_rms_m": mean_rms(along),
+        "ekf_vs_setpoint_across_mean_rms_m": mean_rms(across),
         "ekf_velocity_error_mps": rms(v - gv),
         "ekf_velocity_error_per_axis_mps": [float(x) for x in np.sqrt(np.mean((v - gv)[keep] ** 2, 0))],
         "roll_error_deg": float(np.sqrt(np.mean(de[0] ** 2))),
@@ -128,6 +146,10 @@ def main():
     for label, key in (("EKF2 vs truth", "ekf_vs_truth"), ("EKF2 vs its setpoint", "ekf_vs_setpoint"),
                        ("truth vs setpoint", "truth_vs_setpoint")):
         print(f"  {label:22s} {100 * r[key + '_m']:6.1f} cm ({100 * r[key + '_horizontal_m']:.1f} cm)")
+    al, ac = r["ekf_vs_setpoint_along_mean_rms_m"], r["ekf_vs_setpoint_across_mean_rms_m"]
+    if al[0] is not None:
+        print(f"  EKF2 vs its setpoint   along the path mean {100 * al[0]:+.1f} cm (RMS {100 * al[1]:.1f}), "
+              f"across it (+ left) mean {100 * ac[0]:+.1f} cm (RMS {100 * ac[1]:.1f})")
     va = ", ".join(f"{x:.3f}" for x in r["ekf_velocity_error_per_axis_mps"])
     print(f"  EKF2 velocity error    {r['ekf_velocity_error_mps']:.3f} m/s (N, E, D: {va})")
     print(f"  EKF2 attitude error    roll {r['roll_error_deg']:.2f} deg, pitch "
