@@ -622,6 +622,7 @@ def main():
             json.dump(recs, f, indent=1, default=float)
         return md
 
+    md = None
     for k, fl in enumerate(flights, 1):
         try:
             recs.append(fly_one(args, k, fl, out, log))
@@ -629,10 +630,9 @@ def main():
             log("interrupted")
             interrupted = True
             break
-        save()
+        md = save()
     if not recs:
         sys.exit(1)
-    md = save()
     if args.markdown:
         with open(args.markdown, "w") as f:
             f.write(md)

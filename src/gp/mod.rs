@@ -77,9 +77,9 @@
 //! atypical flight at the edge of the training set lowers the shrinkage where it is
 //! extrapolation, not everywhere. It is stored in the file with the per-flight table, the
 //! correction's learnt error ([`predict::CorrectionError`]) and the catenary's learnt
-//! model-error term, and
-//! multiplies the gate: `λ = κ(ρ)·λ_σ·λ_cov`. A model also records the gravity it was trained at; a run
-//! at another gravity refuses it ([`predict::GpModel::check_gravity`]).
+//! model-error term, and multiplies the gate: `λ = κ(ρ)·λ_σ·λ_cov`. A model also records
+//! the gravity it was trained at; a run at another gravity refuses it
+//! ([`predict::GpModel::check_gravity`]).
 
 pub mod corrector;
 mod factors;
