@@ -388,3 +388,50 @@ fn an_external_vehicle_can_drive_the_drone_end() {
         row.length_m
     );
 }
+
+/// `[sim.drone] wander_m`: the vehicle flies on a position error of that RMS, so it
+/// leaves the smooth flight by a few centimetres at the error's slow frequencies; the
+/// same error with a zero RMS changes nothing (the random stream is untouched).
+#[test]
+fn a_wandering_vehicle_leaves_the_smooth_path_by_about_its_rms() {
+    let spec = FlightSpec {
+        shape: Shape::Circle,
+        size_m: 1.5,
+        height_m: 2.0,
+        laps: 1.0,
+        seed: 5,
+        ..FlightSpec::default()
+    };
+    let cfg = SimConfig::default();
+    let smooth = simulate(&spec, &cfg, &mut |_| {});
+    let mut zero = cfg.clone();
+    zero.drone.wander_time_constant_s = 3.0;
+    assert_eq!(simulate(&spec, &zero, &mut |_| {}), smooth);
+
+    let mut wander = cfg.clone();
+    wander.drone.wander_m = [0.04, 0.02];
+    let rows = simulate(&spec, &wander, &mut |_| {});
+    assert_eq!(rows.len(), smooth.len());
+    let (mut sq, mut n) = ([0.0f64; 3], 0usize);
+    for (a, b) in smooth.iter().zip(&rows) {
+        let (ga, gb) = (a.gt_m.unwrap(), b.gt_m.unwrap());
+        if ga[2] < 1.9 {
+            continue; // the shape at 2 m, not the climb and the descent
+        }
+        for i in 0..3 {
+            sq[i] += (gb[i] - ga[i]).powi(2);
+        }
+        n += 1;
+    }
+    assert!(n > 1000, "{n} samples at height");
+    let rms: Vec<f64> = sq.iter().map(|s| (s / n as f64).sqrt()).collect();
+    // The controller passes the slow part of the error: between a third of the RMS and
+    // the RMS itself, on each axis.
+    for (i, want) in [0.04, 0.04, 0.02].into_iter().enumerate() {
+        assert!(
+            rms[i] > want / 3.0 && rms[i] < want * 1.2,
+            "axis {i}: {} m off the smooth flight, wander {want} m",
+            rms[i]
+        );
+    }
+}

@@ -126,6 +126,11 @@ pub struct RawDrone {
     pub thrust_lag_s: f64,
     /// Tilt limit (deg).
     pub max_tilt_deg: f64,
+    /// RMS of the position error the controller acts on (m): horizontal per axis,
+    /// vertical; 0 = none.
+    pub wander_m: [f64; 2],
+    /// Correlation time of that error (s).
+    pub wander_time_constant_s: f64,
 }
 
 /// `[sim.sensors]`: error sources, each with a switch.
@@ -257,6 +262,8 @@ impl Default for RawDrone {
             mass_kg: d.mass_kg,
             thrust_lag_s: d.thrust_lag_s,
             max_tilt_deg: d.max_tilt_rad.to_degrees(),
+            wander_m: d.wander_m,
+            wander_time_constant_s: d.wander_time_constant_s,
         }
     }
 }
@@ -417,6 +424,15 @@ impl RawSim {
                 mass_kg: v.positive_max("drone.mass_kg", d.mass_kg, 100.0)?,
                 thrust_lag_s: v.positive_max("drone.thrust_lag_s", d.thrust_lag_s, 2.0)?,
                 max_tilt_rad: rad(v.positive_max("drone.max_tilt_deg", d.max_tilt_deg, 80.0)?),
+                wander_m: [
+                    v.range("drone.wander_m[0]", d.wander_m[0], 0.0, 0.5)?,
+                    v.range("drone.wander_m[1]", d.wander_m[1], 0.0, 0.5)?,
+                ],
+                wander_time_constant_s: v.positive_max(
+                    "drone.wander_time_constant_s",
+                    d.wander_time_constant_s,
+                    60.0,
+                )?,
                 ..DroneParams::default()
             },
             sensors: SensorParams {
@@ -694,5 +710,14 @@ mod tests {
             e.to_string(),
             "t.toml: key `sim.winch.lowpass_hz`: must be > 0 and <= 1000, got 0"
         );
+        let mut r = RawSim::default();
+        r.drone.wander_m = [0.04, 0.9];
+        assert!(matches!(r.validate(&v()).unwrap_err(),
+            ConfigError::Invalid { key, .. } if key == "sim.drone.wander_m[1]"));
+        let mut r = RawSim::default();
+        r.drone.wander_m = [0.04, 0.02];
+        r.drone.wander_time_constant_s = 2.0;
+        let d = r.validate(&v()).unwrap().drone;
+        assert_eq!((d.wander_m, d.wander_time_constant_s), ([0.04, 0.02], 2.0));
     }
 }

@@ -34,6 +34,14 @@ pub struct DroneParams {
     pub max_tilt_rad: f64,
     /// Linear body drag (N per m/s).
     pub drag_n_per_mps: f64,
+    /// RMS of the position error the controller acts on (m): per horizontal axis, and
+    /// vertical. A real vehicle flies on its own position estimate, whose error it follows
+    /// (and its wind and IMU noise push it about); PX4 SIH flights wander 2.5–7.6 cm about
+    /// their setpoint at 0.2–1 Hz. 0 (the default): the controller knows the true position
+    /// and the vehicle flies the reference smoothly.
+    pub wander_m: [f64; 2],
+    /// Correlation time of that error (s), a first-order (Ornstein–Uhlenbeck) process.
+    pub wander_time_constant_s: f64,
 }
 
 impl Default for DroneParams {
@@ -46,6 +54,8 @@ impl Default for DroneParams {
             thrust_lag_s: 0.05,
             max_tilt_rad: 35f64.to_radians(),
             drag_n_per_mps: 0.3,
+            wander_m: [0.0, 0.0],
+            wander_time_constant_s: 1.0,
         }
     }
 }

@@ -35,6 +35,7 @@ use drone::{Drone, DroneParams};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use sensors::{SensorParams, Sensors, Truth};
 use tether::{Tether, TetherParams};
 pub use trajectory::Shape;
@@ -239,6 +240,8 @@ pub struct FlightSim {
     seizing: [bool; 2],
     /// The base's attitude and exit position over time.
     base: BasePose,
+    /// Position error the drone's controller acts on now (m, `[sim.drone] wander_m`).
+    wander_m: Vector3<f64>,
 }
 
 impl FlightSim {
@@ -311,6 +314,7 @@ impl FlightSim {
             faults: Vec::new(),
             stuck_gimbal_rad: [None; 2],
             seizing: [false; 2],
+            wander_m: Vector3::zeros(),
         };
         let pre = sim.cfg.preroll_s;
         sim.t_s = -pre;
@@ -440,6 +444,24 @@ impl FlightSim {
                 * (std::f64::consts::TAU * t_s / self.cfg.yaw_period_s + self.yaw.1).sin()
     }
 
+    /// Advances the controller's position error over `span_s` (exact first-order
+    /// Gauss–Markov step) and returns it; draws nothing when `[sim.drone] wander_m` is 0,
+    /// so a flight without wander has the random stream it always had.
+    fn next_wander(&mut self, span_s: f64) -> Vector3<f64> {
+        let d = self.cfg.drone;
+        if d.wander_m == [0.0, 0.0] {
+            return self.wander_m;
+        }
+        let phi = (-span_s / d.wander_time_constant_s).exp();
+        let k = (1.0 - phi * phi).sqrt();
+        let sigma = [d.wander_m[0], d.wander_m[0], d.wander_m[1]];
+        for (i, s) in sigma.into_iter().enumerate() {
+            let w: f64 = self.rng.sample(StandardNormal);
+            self.wander_m[i] = phi * self.wander_m[i] + s * k * w;
+        }
+        self.wander_m
+    }
+
     /// Runs the physics for `span_s`, in equal sub-steps no longer than the stable step.
     fn advance(&mut self, span_s: f64, drive: DroneDrive) {
         let n = (span_s / self.tether.stable_dt_s()).ceil().max(1.0) as usize;
@@ -448,6 +470,10 @@ impl FlightSim {
         let control_dt = 1.0 / self.cfg.control_rate_hz;
         let start = self.drone.pos_m;
         let moving = self.base.motion().is_moving();
+        let (wander0, wander1) = match drive {
+            DroneDrive::Model => (self.wander_m, self.next_wander(span_s)),
+            DroneDrive::External { .. } => (Vector3::zeros(), Vector3::zeros()),
+        };
         for k in 0..n {
             let t_next = self.t_s + dt;
             if moving {
@@ -458,7 +484,9 @@ impl FlightSim {
             }
             match drive {
                 DroneDrive::Model => {
-                    let r = self.traj.at(t_next - self.cfg.pad_time_s);
+                    let mut r = self.traj.at(t_next - self.cfg.pad_time_s);
+                    let u = (k + 1) as f64 / n as f64;
+                    r.pos_m -= wander0 + (wander1 - wander0) * u;
                     self.drone.step(dt, &r, self.tether_force_n);
                 }
                 DroneDrive::External { pos_m, .. } => {

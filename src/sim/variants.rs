@@ -128,6 +128,14 @@ pub const VARIANTS: &[Variant] = &[
         },
     },
     Variant {
+        name: "wander",
+        description: "the vehicle flies on an estimate 4 cm off per horizontal axis and 2 cm vertically (1 s correlation), as a real controller does, instead of the true position",
+        apply: |c| {
+            c.drone.wander_m = [0.04, 0.02];
+            c.drone.wander_time_constant_s = 1.0;
+        },
+    },
+    Variant {
         name: "shifted",
         description: "one change of every physical kind (the mounting kept): EA ÷ 2, mass × 1.3, friction × 1.5 with kinetic 0.6, attitude-lag, arm stiffness ÷ 1.5",
         apply: |c| {
