@@ -36,9 +36,9 @@ pub struct DroneParams {
     pub drag_n_per_mps: f64,
     /// RMS of the position error the controller acts on (m): per horizontal axis, and
     /// vertical. A real vehicle flies on its own position estimate, whose error it follows
-    /// (and its wind and IMU noise push it about); PX4 SIH flights wander 2.5–7.6 cm about
-    /// their setpoint at 0.2–1 Hz. 0 (the default): the controller knows the true position
-    /// and the vehicle flies the reference smoothly.
+    /// (and its wind and IMU noise push it about); a PX4 SIH vehicle flies 14–19 cm from
+    /// its path (`docs/results/sitl-campaign.md`). 0 (the default): the controller knows
+    /// the true position and the vehicle flies the reference smoothly.
     pub wander_m: [f64; 2],
     /// Correlation time of that error (s), a first-order (Ornstein–Uhlenbeck) process.
     pub wander_time_constant_s: f64,
