@@ -567,12 +567,53 @@ fn evaluate_compares_the_solvers_and_refuses_what_it_cannot_do() {
             stderr(&o)
         );
     }
+    // `both` with a model: the estimator it corrects runs with it, the other without, and
+    // the corrected estimate gets its own side-by-side row against the closed form.
     let o = run(&["evaluate", l, "--solver", "both", "--model", model]);
-    assert!(!o.status.success());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    let side = text
+        .split("== side by side (pooled) ==")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no side by side in:\n{text}"));
+    let rows: Vec<&str> = side
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    assert_eq!(rows.len(), 4, "header and three rows:\n{side}");
     assert!(
-        stderr(&o).contains("--solver both compares the estimators without a GP"),
-        "{}",
-        stderr(&o)
+        rows[1].starts_with("closed_form ") && rows[1].ends_with("+0.0%"),
+        "{side}"
+    );
+    assert!(rows[2].starts_with("closed_form+gp "), "{side}");
+    assert!(rows[3].starts_with("fused "), "{side}");
+    let fused_part = text.split("== solver: fused ==").nth(1).unwrap();
+    let fused_table = fused_part.split("== side by side").next().unwrap();
+    assert!(
+        !fused_table.contains("rmse_gp_m"),
+        "the fused run took the model:\n{text}"
+    );
+    let o = run(&[
+        "evaluate", l, "--solver", "both", "--model", model, "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("one JSON object");
+    assert!(v["closed_form"]["overall"]["rmse_gp_m"].is_f64(), "{v}");
+    assert!(v["fused"]["overall"].get("rmse_gp_m").is_none(), "{v}");
+    let broken = dir.join("broken.json");
+    std::fs::write(&broken, "{ not a model").unwrap();
+    let o = run(&[
+        "evaluate",
+        l,
+        "--solver",
+        "both",
+        "--model",
+        broken.to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success(),
+        "a broken model named on the command line must fail"
     );
     let o = run(&["evaluate", l, "--solver", "closed_form", "--model", model]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -9,7 +9,7 @@ use crate::estimator::fused::{Outcome, Solver};
 use crate::estimator::pipeline::Pipeline;
 use crate::eval::metrics::{ErrorStats, FlightEval};
 use crate::flightlog::open_log;
-use crate::gp::load::pipeline_with_model;
+use crate::gp::load::{load_model, pipeline_with_model};
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 use std::fmt::Write as _;
@@ -42,7 +42,7 @@ pub struct EvaluateArgs {
     pub markdown: Option<PathBuf>,
     /// Estimator (overrides `[estimator] solver`): `closed_form`, `fused`, or `both`
     /// (each in turn over the same logs, then the pooled RMSE and coverage side by side;
-    /// not with a GP model, which corrects the one estimator it was trained on).
+    /// a GP model corrects the one estimator it was trained on, the other runs without).
     #[arg(long, value_parser = ["closed_form", "fused", "both"])]
     pub solver: Option<String>,
 }
@@ -172,30 +172,43 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
         Some("both") => vec![Solver::ClosedForm, Solver::Fused],
         Some(name) => vec![Solver::parse(name).context("unknown --solver")?],
     };
-    let both = "--solver both compares the estimators without a GP: a model corrects the one estimator it was trained on (give --solver closed_form or fused with --model)";
-    if solvers.len() > 1 && args.model.is_some() {
-        anyhow::bail!("{both}");
-    }
-    // `--solver` is the configured estimator of this run: the model must have been
-    // trained on it (`gp::load` refuses it otherwise).
-    let mut run_cfg = cfg.clone();
-    if let [solver] = solvers[..] {
-        run_cfg.pipeline.fusion.solver = solver;
-    }
-    let mut pipe = pipeline_with_model(&run_cfg, args.model.as_deref(), args.gravity)?;
     if solvers.len() <= 1 {
+        // `--solver` is the configured estimator of this run: the model must have been
+        // trained on it (`gp::load` refuses it otherwise).
+        let mut run_cfg = cfg.clone();
+        if let [solver] = solvers[..] {
+            run_cfg.pipeline.fusion.solver = solver;
+        }
+        let pipe = pipeline_with_model(&run_cfg, args.model.as_deref(), args.gravity)?;
         return evaluate(args, &pipe, out).map(|_| ());
-    }
-    if pipe.corrector.is_some() {
-        anyhow::bail!("{both}");
     }
     if args.markdown.is_some() || args.plot.is_some() {
         anyhow::bail!("--solver both compares in text or JSON: run --markdown/--plot per solver");
     }
+    // A model corrects the estimator it was trained on: that one runs with it, the other
+    // without (and with the configured model-error term). A model that cannot be read is
+    // left to `pipeline_with_model`, which refuses it or falls back as configured.
+    let model_path = args.model.as_deref().or(cfg.gp.model.as_deref());
+    let model_base = model_path
+        .and_then(|p| load_model(p, cfg.gp.max_model_bytes).ok())
+        .map(|m| m.base_estimator());
+    let pipeline_for = |solver: Solver| -> Result<Pipeline> {
+        let mut c = cfg.clone();
+        c.pipeline.fusion.solver = solver;
+        if model_base.is_some_and(|b| b != solver) {
+            c.gp.model = None;
+            return Ok(pipeline_with_model(&c, None, args.gravity)?);
+        }
+        Ok(pipeline_with_model(
+            &c,
+            args.model.as_deref(),
+            args.gravity,
+        )?)
+    };
     let mut summary = Vec::new();
     let mut objects = serde_json::Map::new();
     for solver in solvers {
-        pipe.params.fusion.solver = solver;
+        let pipe = pipeline_for(solver)?;
         if args.json {
             let mut buf = Vec::new();
             let o = evaluate(args, &pipe, &mut buf)?;
@@ -215,23 +228,29 @@ pub fn run(args: &EvaluateArgs, cfg: &Config, out: &mut dyn Write) -> Result<()>
     writeln!(out, "== side by side (pooled) ==")?;
     writeln!(
         out,
-        "{:<12} {:>8} {:>8} {:>6} {:>6} {:>7} {:>8}",
+        "{:<16} {:>8} {:>8} {:>6} {:>6} {:>7} {:>8}",
         "solver", "rmse_m", "p95_m", "nees", "in95", "gt3sig", "vs_first"
     )?;
     let base = summary[0].1.catenary.stats().rmse_m;
     for (solver, o) in &summary {
-        let st = o.catenary.stats();
-        writeln!(
-            out,
-            "{:<12} {:>8.4} {:>8.4} {:>6.2} {:>6.3} {:>7.4} {:>+7.1}%",
-            solver.as_str(),
-            st.rmse_m,
-            st.p95_m,
-            st.nees_mean,
-            st.nees_in95,
-            st.nees_beyond3s,
-            100.0 * (st.rmse_m / base - 1.0)
-        )?;
+        let rows = std::iter::once((solver.as_str().to_string(), o.catenary.stats())).chain(
+            o.corrected
+                .as_ref()
+                .map(|c| (format!("{}+gp", solver.as_str()), c.stats())),
+        );
+        for (name, st) in rows {
+            writeln!(
+                out,
+                "{:<16} {:>8.4} {:>8.4} {:>6.2} {:>6.3} {:>7.4} {:>+7.1}%",
+                name,
+                st.rmse_m,
+                st.p95_m,
+                st.nees_mean,
+                st.nees_in95,
+                st.nees_beyond3s,
+                100.0 * (st.rmse_m / base - 1.0)
+            )?;
+        }
     }
     Ok(())
 }
