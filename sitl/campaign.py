@@ -207,8 +207,11 @@ def inv3(c):
 def trace_stats(path):
     """tetherloc's error against the truth while airborne (truth more than 0.2 m above
     its first value): RMSE, share beyond 3 sigma (Mahalanobis), share inside the 95 %
-    ellipsoid (chi-square, 3 dof: 7.815)."""
+    ellipsoid (chi-square, 3 dof: 7.815), and the longest time its estimates stayed
+    beyond 3 sigma in a row (from the first beyond to the next one within; issue 16's
+    "for more than a moment")."""
     errs, d2s, n_all, z0 = [], [], 0, None
+    run_start, longest, t_last = None, 0.0, None
     try:
         f = open(path)
     except OSError:
@@ -231,13 +234,25 @@ def trace_stats(path):
             errs.append(math.sqrt(sum(x * x for x in e)))
             ci = inv3(o["cov_ned_m2"])
             if ci:
-                d2s.append(sum(e[r] * ci[r][c] * e[c] for r in range(3) for c in range(3)))
+                d2 = sum(e[r] * ci[r][c] * e[c] for r in range(3) for c in range(3))
+                d2s.append(d2)
+                t_s = o.get("t_s")
+                if isinstance(t_s, (int, float)):
+                    t_last = t_s
+                    if d2 > 9.0 and run_start is None:
+                        run_start = t_s
+                    elif d2 <= 9.0 and run_start is not None:
+                        longest = max(longest, t_s - run_start)
+                        run_start = None
+    if run_start is not None and t_last is not None:
+        longest = max(longest, t_last - run_start)
     if not errs:
         return {"estimates": n_all, "airborne": 0}
     return {"estimates": n_all, "airborne": len(errs),
             "rmse_m": math.sqrt(sum(x * x for x in errs) / len(errs)),
             "beyond_3sigma": sum(d > 9.0 for d in d2s) / len(d2s) if d2s else float("nan"),
-            "in_95": sum(d <= 7.815 for d in d2s) / len(d2s) if d2s else float("nan")}
+            "in_95": sum(d <= 7.815 for d in d2s) / len(d2s) if d2s else float("nan"),
+            "longest_beyond_3sigma_s": longest}
 
 
 def ulog_stats(rootfs):
@@ -503,6 +518,12 @@ def git_state():
     return commit, bool(dirty)
 
 
+def longest(tr):
+    """` (0.23 s)`: the longest stretch beyond 3 sigma, when the trace has it."""
+    v = tr.get("longest_beyond_3sigma_s")
+    return "" if v is None else f" ({v:.2f} s)"
+
+
 def table(args, recs, t0, state, head=None):
     if head is None:
         commit, dirty = state
@@ -514,7 +535,7 @@ def table(args, recs, t0, state, head=None):
     if args.note:
         lines += [args.note, ""]
     lines += ["| # | flight | laps | load avg (1 min) | result | landed | EKF2 vs truth | "
-              "truth vs setpoint | tetherloc vs truth | beyond 3σ / in 95 % | "
+              "truth vs setpoint | tetherloc vs truth | beyond 3σ (longest) / in 95 % | "
               "EV pos fused / rejected (in air) | range hgt fused (in air) | EV rate | EV in take-off | PX4 clock | path held |",
               "|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for k, r in enumerate(recs, 1):
@@ -538,7 +559,7 @@ def table(args, recs, t0, state, head=None):
             f"| {k} | {r['shape']} {r['size_m']:g} m, h {r['height_m']:g} m | {r['laps']:g} | "
             f"{r['load_avg'][0]:.1f} | {res} | {'yes' if fl.get('landed') else 'no'} | "
             f"{cm(sh.get('ekf_vs_truth_m'))} | {cm(sh.get('truth_vs_setpoint_m'))} | "
-            f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))} / {pct(tr.get('in_95'))} | "
+            f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))}{longest(tr)} / {pct(tr.get('in_95'))} | "
             f"{ev} | {pct(ul.get('rng_hgt_fused', 0.0 if ul.get('ev_pos_samples') else None))} | "
             f"{'–' if rate is None else f'{rate:.1f} Hz'}"
             f"{'' if ul.get('ev_max_gap_air_s') is None else ', gap %.2f s' % ul['ev_max_gap_air_s']} | "
@@ -550,7 +571,8 @@ def table(args, recs, t0, state, head=None):
               "EKF2 vs truth and truth vs setpoint: 3-D RMSE over the shape (fly.py; truth = "
               "HIL_STATE_QUATERNION). tetherloc vs truth: 3-D RMSE of its estimates while "
               "airborne (its trace), beyond 3σ = Mahalanobis distance with its covariance > 3 "
-              "(2.9 % expected for a Gaussian), in 95 % = inside the 95 % ellipsoid. EV pos "
+              "(2.9 % expected for a Gaussian; longest: the longest time its estimates stayed "
+              "beyond it in a row), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "
               "while airborne; range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: the EV samples EKF2 took in (ekf2_timestamps in PX4's ULog; the logged "
               "vehicle_visual_odometry topic stops at 33.3 Hz, the SITL logger's 30 ms interval); EV in take-off: the fewest of them "
