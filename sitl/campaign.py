@@ -518,6 +518,13 @@ def git_state():
     return commit, bool(dirty)
 
 
+def params_name(path):
+    """The parameter file as a table names it: its path in the repository, or only its
+    name when it lies outside (a table is for others to read, not this machine's paths)."""
+    rel = os.path.relpath(os.path.abspath(path), REPO)
+    return os.path.basename(path) if rel.startswith("..") else rel
+
+
 def longest(tr):
     """` (0.23 s)`: the longest stretch beyond 3 sigma, when the trace has it."""
     v = tr.get("longest_beyond_3sigma_s")
@@ -529,7 +536,7 @@ def table(args, recs, t0, state, head=None):
         commit, dirty = state
         head = (f"Measured {t0:%Y-%m-%d} · commit `{commit}` (at the start){' with uncommitted changes' if dirty else ''}"
              f" · {machine()} · PX4 SIH in lockstep, fresh parameters per flight"
-             f" (`{os.path.relpath(os.path.abspath(args.params), REPO)}`) · "
+             f" (`{params_name(args.params)}`) · "
              f"command: `{command_line()}`")
     lines = [head, ""]
     if args.note:
