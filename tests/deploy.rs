@@ -456,6 +456,7 @@ fn the_vehicle_parameters_are_commented_and_agree_with_sitl_where_they_should() 
         "EKF2_GYR_NOISE",
         "EKF2_ACC_NOISE",
         "EKF2_MAG_TYPE",
+        "EKF2_IMU_CTRL",
     ];
     let mut compared = 0;
     for line in sitl.lines() {
