@@ -5,7 +5,14 @@ Splits the vehicle's distance from its setpoint into EKF2's error (vehicle_local
 against vehicle_local_position_groundtruth) and the controller's (vehicle_local_position
 against trajectory_setpoint, also along and across the path: a mean along it is a lag),
 and prints EKF2's velocity error and its roll / pitch / yaw
-error (vehicle_attitude against vehicle_attitude_groundtruth), all while airborne
+error (vehicle_attitude against vehicle_attitude_groundtruth), and EKF2 against its own
+input: the external vision samples (vehicle_visual_odometry, each taken as describing the
+vehicle EKF2_EV_DELAY before its timestamp_sample, as EKF2 does) against the truth, and
+EKF2 against the truth, both horizontal with their means over the window removed (the
+vision frame's origin is the tether base, not PX4's), and the mean normalised innovation
+of the samples EKF2 fused (estimator_aid_src_ev_pos: innovation² / innovation variance, 1
+when EKF2's expectation is right, below 1 when the samples are better than it expected),
+all while airborne
 (vehicle_land_detected) and, with --from/--to, only in that window of seconds after the
 log's start. Every figure is an RMS over the log's 100-125 Hz vehicle_local_position
 samples, paired in PX4 time (no arrival-time pairing as in fly.py).
@@ -31,6 +38,7 @@ from pyulog import ULog
 TOPICS = ["vehicle_local_position", "vehicle_local_position_groundtruth",
           "trajectory_setpoint", "vehicle_land_detected", "vehicle_attitude",
           "vehicle_attitude_groundtruth"]
+EV_TOPICS = ["vehicle_visual_odometry", "estimator_aid_src_ev_pos"]
 
 
 def euler(q):
@@ -42,19 +50,20 @@ def euler(q):
     return np.array([roll, pitch, yaw])
 
 
-def read_topics(path, topics):
-    """The first instance of each of `topics` in the ULog at `path`, by name; exits
-    naming the ones the log lacks."""
-    u = ULog(path, topics)
+def read_topics(path, topics, optional=()):
+    """The first instance of each of `topics` (and of `optional` where present) in the ULog
+    at `path`, by name, and the log's parameters; exits naming the topics the log lacks."""
+    u = ULog(path, list(topics) + list(optional))
     d = {x.name: x.data for x in u.data_list if x.multi_id == 0}
     missing = [t for t in topics if t not in d]
     if missing:
         sys.exit(f"{path}: no {', '.join(missing)} in the log")
-    return d
+    return d, u.initial_parameters
 
 
 def errors(path, t_from=None, t_to=None):
-    d = read_topics(path, TOPICS)
+    d, params = read_topics(path, TOPICS, EV_TOPICS)
+    ev, aid = d.get("vehicle_visual_odometry"), d.get("estimator_aid_src_ev_pos")
     lp, gt, sp = d["vehicle_local_position"], d["vehicle_local_position_groundtruth"], d["trajectory_setpoint"]
     land, att, gatt = d["vehicle_land_detected"], d["vehicle_attitude"], d["vehicle_attitude_groundtruth"]
     t = lp["timestamp"].astype(float)
@@ -116,9 +125,36 @@ def errors(path, t_from=None, t_to=None):
     e_att = euler(np.array([att[f"q[{i}]"] for i in range(4)]))
     g_att = euler(np.array([np.interp(ta, gatt["timestamp"], gatt[f"q[{i}]"]) for i in range(4)]))
     de = np.degrees(np.angle(np.exp(1j * (e_att - g_att))))[:, ka]
+
+    def in_window(ts):
+        k = airborne(ts)
+        rel_ts = (ts - t0) / 1e6
+        if t_from is not None:
+            k &= rel_ts >= t_from
+        if t_to is not None:
+            k &= rel_ts <= t_to
+        return k
+
+    def demeaned_rms(e):
+        return float(np.sqrt(np.mean(np.sum((e - e.mean(0)) ** 2, 1)))) if len(e) else None
+
+    ev_fig = {"ev_vs_truth_horizontal_demeaned_m": None, "ev_innovation_nis_mean": None}
+    if ev is not None:
+        delay_us = 1e3 * float(params.get("EKF2_EV_DELAY", 0.0))
+        ts = ev["timestamp_sample"].astype(float)
+        k = in_window(ts)
+        pe = np.stack([ev["position[0]"], ev["position[1]"]], 1)[k]
+        ge = at(gt, ["x", "y"], ts[k] - delay_us)
+        ev_fig["ev_vs_truth_horizontal_demeaned_m"] = demeaned_rms(pe - ge)
+    if aid is not None:
+        k = in_window(aid["timestamp"].astype(float)) & aid["fused"].astype(bool)
+        nis = [aid[f"innovation[{i}]"][k] ** 2 / aid[f"innovation_variance[{i}]"][k] for i in (0, 1)]
+        ev_fig["ev_innovation_nis_mean"] = float(np.mean(nis)) if k.any() else None
     return {
         "samples": int(keep.sum()),
         "ekf_vs_truth_m": rms(p - g), "ekf_vs_truth_horizontal_m": rms(p - g, slice(0, 2)),
+        "ekf_vs_truth_horizontal_demeaned_m": demeaned_rms((p - g)[keep][:, :2]),
+        **ev_fig,
         "ekf_vs_setpoint_m": rms(p - s), "ekf_vs_setpoint_horizontal_m": rms(p - s, slice(0, 2)),
         "truth_vs_setpoint_m": rms(g - s), "truth_vs_setpoint_horizontal_m": rms(g - s, slice(0, 2)),
         "ekf_vs_setpoint_along_mean_rms_m": mean_rms(along),
@@ -154,6 +190,12 @@ def main():
     print(f"  EKF2 velocity error    {r['ekf_velocity_error_mps']:.3f} m/s (N, E, D: {va})")
     print(f"  EKF2 attitude error    roll {r['roll_error_deg']:.2f} deg, pitch "
           f"{r['pitch_error_deg']:.2f} deg, yaw {r['yaw_error_deg']:.2f} deg")
+    evh, nis = r["ev_vs_truth_horizontal_demeaned_m"], r["ev_innovation_nis_mean"]
+    if evh is not None:
+        print(f"  horizontal, means removed: EKF2 vs truth "
+              f"{100 * r['ekf_vs_truth_horizontal_demeaned_m']:.1f} cm, its EV input vs truth {100 * evh:.1f} cm")
+    if nis is not None:
+        print(f"  EV innovations fused   mean innovation^2 / innovation variance {nis:.2f}")
 
 
 if __name__ == "__main__":

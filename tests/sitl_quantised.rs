@@ -18,10 +18,12 @@ use tetherloc::sim::{FlightSpec, SimConfig};
 
 /// The recorded states: (arrival time s, the message PX4 sent).
 fn recorded() -> Vec<(f64, HIL_STATE_QUATERNION_DATA)> {
-    let path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/px4_circle_truth_hil.csv"
-    );
+    read_fixture("px4_circle_truth_hil.csv")
+}
+
+/// The states of the fixture `name` (see tests/fixtures/make_px4_quantised_truth.py).
+fn read_fixture(name: &str) -> Vec<(f64, HIL_STATE_QUATERNION_DATA)> {
+    let path = format!("{}/tests/fixtures/{name}", env!("CARGO_MANIFEST_DIR"));
     let text = std::fs::read_to_string(path).unwrap();
     text.lines()
         .skip(1)
@@ -85,4 +87,50 @@ fn px4s_quantised_truth_does_not_set_the_simulated_tether_whipping_at_the_defaul
         smoothed, 0,
         "at {DEFAULT_SMOOTHING_S} s: {smoothed} steps up to {worst:.1} N"
     );
+}
+
+/// Five-second windows of the flight in which the tension at the base swings by more than
+/// 0.8 N (standard deviation; the recorded flights hold 0.2-0.4 N), through the coupling at
+/// the default smoothing with PX4's truth as `states`, and the first such window's start (s).
+fn whipping_windows(states: &[(f64, HIL_STATE_QUATERNION_DATA)]) -> (usize, Option<f64>) {
+    let opts = SitlOptions {
+        spec: FlightSpec::default(),
+        attach_frd_m: nalgebra::Vector3::new(0.0, 0.0, 0.10),
+        smoothing_s: DEFAULT_SMOOTHING_S,
+    };
+    let mut tether = SitlTether::new(&opts, &SimConfig::default(), BaseFrame::default(), None);
+    let mut windows: Vec<Vec<f64>> = Vec::new();
+    for (t, m) in states {
+        let g = GroundTruth::from_mavlink(m, *t).expect("a valid recorded state");
+        if let Ok(row) = tether.step(&g) {
+            let k = (row.t_s / 5.0) as usize;
+            if windows.len() <= k {
+                windows.resize(k + 1, Vec::new());
+            }
+            if let Some(tension) = row.tension_n.filter(|x| x.is_finite()) {
+                windows[k].push(tension);
+            }
+        }
+    }
+    let std = |w: &[f64]| {
+        let m = w.iter().sum::<f64>() / w.len() as f64;
+        (w.iter().map(|x| (x - m).powi(2)).sum::<f64>() / w.len() as f64).sqrt()
+    };
+    let swinging: Vec<usize> = (0..windows.len())
+        .filter(|&k| windows[k].len() > 100 && std(&windows[k]) > 0.8)
+        .collect();
+    (swinging.len(), swinging.first().map(|&k| k as f64 * 5.0))
+}
+
+/// Finding 10 of sitl/README.md: the first 160 s of a recorded PX4 v1.16.0 SIH flight of
+/// the 2.5 m circle at 3.5 m (4.3 m of tether), whose simulated tether began to whip
+/// after 120 s in flight and took the vehicle off its path. Replayed as PX4 sent it with
+/// the truth smoothing's first stage alone (the filter before finding 10), four of its 32
+/// windows whip, from 140 s; with the second stage none does.
+#[test]
+fn the_recorded_long_tether_circle_does_not_whip_with_the_two_stage_smoothing() {
+    let states = read_fixture("px4_circle_whip_hil.csv");
+    assert!(states.len() > 7900, "{} states", states.len());
+    let (n, first) = whipping_windows(&states);
+    assert_eq!(n, 0, "{n} windows whipping, the first from {first:?} s");
 }

@@ -3,7 +3,7 @@
 //!
 //! Per true state from PX4 ([`GroundTruth`], from HIL_STATE_QUATERNION, see below):
 //! 1. [`TruthFilter`] smooths PX4's quantised position (1e-7° ≈ 1.1 cm steps) with its
-//!    velocity;
+//!    velocity, in two stages so that the tether's end moves with a continuous velocity;
 //! 2. [`Placement`] turns the vehicle's centre of gravity and attitude into the tether
 //!    attachment point and body attitude in the base frame (the drone starts on the pad,
 //!    `[sim] pad_m`, and every later position is the pad plus PX4's displacement);
@@ -132,15 +132,34 @@ pub fn geo_to_ned(origin: (f64, f64, f64), p: (f64, f64, f64)) -> Vector3<f64> {
     )
 }
 
-/// Smooths PX4's quantised position with its velocity: `p̂ ← p̂ + v·dt`, then
-/// `p̂ ← p̂ + (dt/τ)(p − p̂)`. With the velocity fed forward a constant-velocity path has
-/// no lag; the 1.1 cm position steps are averaged over about `τ`. Pure.
+/// Time constant of the low-pass on PX4's velocity that the second stage of
+/// [`TruthFilter`] feeds forward (s).
+pub const TRUTH_VELOCITY_SMOOTHING_S: f64 = 0.1;
+/// Time constant of the second stage of [`TruthFilter`] (s).
+pub const TRUTH_SECOND_STAGE_S: f64 = 0.3;
+
+/// Smooths PX4's quantised position with its velocity, in two stages (`τ` > 0; 0 passes
+/// the position through).
+///
+/// 1. `p̂₁ ← p̂₁ + v·dt`, then `p̂₁ ← p̂₁ + (dt/τ)(p − p̂₁)`: with the velocity fed forward a
+///    constant-velocity path has no lag, and the 1.1 cm position steps are averaged over
+///    about `τ`.
+/// 2. The same on `p̂₁`, with time constant [`TRUTH_SECOND_STAGE_S`] and the velocity
+///    low-passed over [`TRUTH_VELOCITY_SMOOTHING_S`]: `p̂₂ ← p̂₂ + v̄·dt + (dt/τ₂)(p̂₁ − p̂₂)`.
+///
+/// Stage 1 alone leaves the tether's end with a velocity that jumps at every sample: PX4's
+/// velocity is truncated to 1 cm/s and fed forward as it comes, and `(p − p̂₁)/τ` is a
+/// sawtooth of ±0.55 cm/s (at τ = 1 s) at the rate the vehicle crosses the 1.1 cm steps (up
+/// to 27 Hz at 0.3 m/s). On a 4 m tether those velocity jumps against a vehicle that does
+/// not give way pumped the simulated TMS into its slack-to-6 N whip within two minutes of a
+/// recorded 2.5 m circle (sitl/README.md, finding 10; tests/sitl_quantised.rs). Stage 2 makes
+/// the end's velocity continuous. Pure.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TruthFilter {
-    /// Time constant τ (s); 0 = no smoothing.
+    /// Time constant τ of stage 1 (s); 0 = no smoothing.
     tau_s: f64,
-    /// Estimate and its time (s).
-    state: Option<(f64, Vector3<f64>)>,
+    /// Time (s), stage 1 and stage 2 estimates and the low-passed velocity.
+    state: Option<(f64, Vector3<f64>, Vector3<f64>, Vector3<f64>)>,
 }
 
 impl TruthFilter {
@@ -155,16 +174,21 @@ impl TruthFilter {
     /// Feeds a measured position `p` with velocity `v` at `t_s`; returns the estimate.
     /// A time that does not advance, or a jump of more than 1 s, restarts the filter.
     pub fn update(&mut self, t_s: f64, p: Vector3<f64>, v: Vector3<f64>) -> Vector3<f64> {
-        let next = match self.state {
-            Some((t0, q)) if t_s > t0 && t_s - t0 <= 1.0 && self.tau_s > 0.0 => {
-                let dt = t_s - t0;
-                let pred = q + v * dt;
-                pred + (p - pred) * (dt / self.tau_s).min(1.0)
-            }
-            _ => p,
+        let track = |q: Vector3<f64>, v: Vector3<f64>, target: Vector3<f64>, dt: f64, tau: f64| {
+            let pred = q + v * dt;
+            pred + (target - pred) * (dt / tau).min(1.0)
         };
-        self.state = Some((t_s, next));
-        next
+        let (p1, p2, vbar) = match self.state {
+            Some((t0, p1, p2, vbar)) if t_s > t0 && t_s - t0 <= 1.0 && self.tau_s > 0.0 => {
+                let dt = t_s - t0;
+                let p1 = track(p1, v, p, dt, self.tau_s);
+                let vbar = vbar + (v - vbar) * (dt / TRUTH_VELOCITY_SMOOTHING_S).min(1.0);
+                (p1, track(p2, vbar, p1, dt, TRUTH_SECOND_STAGE_S), vbar)
+            }
+            _ => (p, p, v),
+        };
+        self.state = Some((t_s, p1, p2, vbar));
+        p2
     }
 }
 
@@ -299,7 +323,9 @@ pub struct SitlTether {
 /// them is tests/sitl_quantised.rs). At 0.5 s one of the three still whipped, at 1.0 s
 /// none. With the velocity fed forward the smoothed path lags PX4's unquantised truth by
 /// the velocity's truncation (at most 1 cm/s · τ): 8.8 mm RMS at 1.0 s against 7.4 mm at
-/// 0.5 s and 6.7 mm at 0.2 s, most of it the first state's own quantisation.
+/// 0.5 s and 6.7 mm at 0.2 s, most of it the first state's own quantisation. The second
+/// stage of [`TruthFilter`] adds about a millimetre (10.1 against 8.9 mm on the recorded
+/// flight of tests/sitl_quantised.rs's whip test).
 pub const DEFAULT_SMOOTHING_S: f64 = 1.0;
 
 /// What `tetherloc sitl` simulates around PX4's vehicle.
@@ -466,6 +492,67 @@ mod tests {
         assert_eq!(f.update(99.0, p * 2.0, v), p * 2.0);
     }
 
+    /// The root cause of the whip of finding 10: fed PX4's truncated position and velocity,
+    /// stage 1 alone moves the tether's end with a velocity that jumps at every sample.
+    #[test]
+    fn the_second_stage_makes_the_ends_velocity_continuous_without_lag() {
+        let (qn, qv, dt, tau) = (0.0111, 0.01, 0.02, 1.0);
+        let trunc = |x: f64, q: f64| (x / q).trunc() * q;
+        // A 2.5 m circle at 0.3 m/s, as PX4 sends it.
+        let (r, w) = (2.5, 0.3 / 2.5);
+        let mut f = TruthFilter::new(tau);
+        let mut one: Option<Vector3<f64>> = None;
+        let (mut prev, mut prev_one) = (None, None);
+        let (mut jump2, mut jump1, mut err2, mut err1, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut v2_last, mut v1_last) = (None::<Vector3<f64>>, None::<Vector3<f64>>);
+        for k in 0..3000 {
+            let t = k as f64 * dt;
+            let truth = Vector3::new(r * (w * t).cos(), r * (w * t).sin(), -3.0);
+            let vel = Vector3::new(-r * w * (w * t).sin(), r * w * (w * t).cos(), 0.0);
+            let p = truth.map(|x| trunc(x, qn));
+            let v = vel.map(|x| trunc(x, qv));
+            let out = f.update(t, p, v);
+            // Stage 1 alone, as the filter was.
+            let o1 = match one {
+                Some(q) => {
+                    let pred = q + v * dt;
+                    pred + (p - pred) * (dt / tau)
+                }
+                None => p,
+            };
+            one = Some(o1);
+            if let (Some(a), Some(b)) = (prev, prev_one) {
+                let (v2, v1): (Vector3<f64>, Vector3<f64>) = ((out - a) / dt, (o1 - b) / dt);
+                if let (Some(l2), Some(l1)) = (v2_last, v1_last) {
+                    if k > 500 {
+                        jump2 += (v2 - l2).norm_squared();
+                        jump1 += (v1 - l1).norm_squared();
+                        err2 += (out - truth).norm_squared();
+                        err1 += (o1 - truth).norm_squared();
+                        n += 1.0;
+                    }
+                }
+                (v2_last, v1_last) = (Some(v2), Some(v1));
+            }
+            (prev, prev_one) = (Some(out), Some(o1));
+        }
+        let rms = |x: f64| (x / n).sqrt();
+        let (jump2, jump1, err2, err1) = (rms(jump2), rms(jump1), rms(err2), rms(err1));
+        eprintln!("velocity jump per sample {jump1} / {jump2} m/s, error {err1} / {err2} m");
+        // Measured: 0.76 cm/s of velocity jump per sample with stage 1 alone, 0.12 with both.
+        assert!(jump1 > 0.003, "stage 1 alone: {jump1} m/s per sample");
+        assert!(
+            jump2 < 0.25 * jump1,
+            "two stages {jump2} against {jump1} m/s per sample"
+        );
+        // The truncation's bias is both filters' (about 8 mm); the second stage's lag on the
+        // circle adds about a millimetre.
+        assert!(
+            err2 < err1 + 0.002,
+            "two stages {err2} against {err1} m from the truth"
+        );
+    }
+
     #[test]
     fn placement_starts_on_the_pad_and_adds_the_lever_arm() {
         let frame = BaseFrame {
@@ -562,7 +649,8 @@ mod tests {
             up.t_s,
             first.t_s
         );
-        assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2] + 0.09);
+        // 0.5 s after a 10 cm step up (truth smoothing 0.2 s, then the second stage).
+        assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2] + 0.05);
         assert_eq!(s.step(&a(5.0, 500_100)), Err(Skip::Done));
     }
 }
