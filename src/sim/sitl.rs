@@ -158,8 +158,21 @@ pub const TRUTH_SECOND_STAGE_S: f64 = 0.3;
 pub struct TruthFilter {
     /// Time constant τ of stage 1 (s); 0 = no smoothing.
     tau_s: f64,
-    /// Time (s), stage 1 and stage 2 estimates and the low-passed velocity.
-    state: Option<(f64, Vector3<f64>, Vector3<f64>, Vector3<f64>)>,
+    /// The estimates, `None` before the first update.
+    state: Option<Stages>,
+}
+
+/// The state of [`TruthFilter`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stages {
+    /// Time of the last update (s).
+    t_s: f64,
+    /// Stage 1 estimate (m).
+    p1: Vector3<f64>,
+    /// Stage 2 estimate (m), the output.
+    p2: Vector3<f64>,
+    /// Low-passed velocity (m/s).
+    vbar: Vector3<f64>,
 }
 
 impl TruthFilter {
@@ -178,17 +191,23 @@ impl TruthFilter {
             let pred = q + v * dt;
             pred + (target - pred) * (dt / tau).min(1.0)
         };
-        let (p1, p2, vbar) = match self.state {
-            Some((t0, p1, p2, vbar)) if t_s > t0 && t_s - t0 <= 1.0 && self.tau_s > 0.0 => {
-                let dt = t_s - t0;
-                let p1 = track(p1, v, p, dt, self.tau_s);
-                let vbar = vbar + (v - vbar) * (dt / TRUTH_VELOCITY_SMOOTHING_S).min(1.0);
-                (p1, track(p2, vbar, p1, dt, TRUTH_SECOND_STAGE_S), vbar)
+        let next = match self.state {
+            Some(s) if t_s > s.t_s && t_s - s.t_s <= 1.0 && self.tau_s > 0.0 => {
+                let dt = t_s - s.t_s;
+                let p1 = track(s.p1, v, p, dt, self.tau_s);
+                let vbar = s.vbar + (v - s.vbar) * (dt / TRUTH_VELOCITY_SMOOTHING_S).min(1.0);
+                let p2 = track(s.p2, vbar, p1, dt, TRUTH_SECOND_STAGE_S);
+                Stages { t_s, p1, p2, vbar }
             }
-            _ => (p, p, v),
+            _ => Stages {
+                t_s,
+                p1: p,
+                p2: p,
+                vbar: v,
+            },
         };
-        self.state = Some((t_s, p1, p2, vbar));
-        p2
+        self.state = Some(next);
+        next.p2
     }
 }
 
