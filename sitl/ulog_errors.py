@@ -11,8 +11,8 @@ vehicle EKF2_EV_DELAY before its timestamp_sample, as EKF2 does) against the tru
 EKF2 against the truth, both horizontal with their means over the window removed (the
 vision frame's origin is the tether base, not PX4's), and the mean normalised innovation
 of the samples EKF2 fused (estimator_aid_src_ev_pos: innovation² / innovation variance, 1
-when EKF2's expectation is right, below 1 when the samples are better than it expected),
-all while airborne
+when EKF2's expectation is right, below 1 when the innovations are smaller than it
+expected), all while airborne
 (vehicle_land_detected) and, with --from/--to, only in that window of seconds after the
 log's start. Every figure is an RMS over the log's 100-125 Hz vehicle_local_position
 samples, paired in PX4 time (no arrival-time pairing as in fly.py).
@@ -148,8 +148,9 @@ def errors(path, t_from=None, t_to=None):
         ev_fig["ev_vs_truth_horizontal_demeaned_m"] = demeaned_rms(pe - ge)
     if aid is not None:
         k = in_window(aid["timestamp"].astype(float)) & aid["fused"].astype(bool)
-        nis = [aid[f"innovation[{i}]"][k] ** 2 / aid[f"innovation_variance[{i}]"][k] for i in (0, 1)]
-        ev_fig["ev_innovation_nis_mean"] = float(np.mean(nis)) if k.any() else None
+        if k.any():
+            nis = [aid[f"innovation[{i}]"][k] ** 2 / aid[f"innovation_variance[{i}]"][k] for i in (0, 1)]
+            ev_fig["ev_innovation_nis_mean"] = float(np.mean(nis))
     return {
         "samples": int(keep.sum()),
         "ekf_vs_truth_m": rms(p - g), "ekf_vs_truth_horizontal_m": rms(p - g, slice(0, 2)),

@@ -35,7 +35,7 @@ TOPICS = ["vehicle_visual_odometry", "vehicle_local_position_groundtruth",
 
 def delay(path):
     """(best delay s, RMS m at 0, RMS m at the best delay, samples) of one log."""
-    d = read_topics(path, TOPICS)
+    d, _ = read_topics(path, TOPICS)
     ev, gt, land = d["vehicle_visual_odometry"], d["vehicle_local_position_groundtruth"], d["vehicle_land_detected"]
     te = ev["timestamp_sample"].astype(float) * 1e-6
     pe = np.stack([ev["position[0]"], ev["position[1]"]], 1)
