@@ -115,17 +115,6 @@ def errors(path, t_from=None, t_to=None):
         x = x[moving]
         return [float(x.mean()), float(np.sqrt(np.mean(x ** 2)))] if x.size else [None, None]
 
-    ta = att["timestamp"].astype(float)
-    ka = airborne(ta)
-    rel_a = (ta - t0) / 1e6
-    if t_from is not None:
-        ka &= rel_a >= t_from
-    if t_to is not None:
-        ka &= rel_a <= t_to
-    e_att = euler(np.array([att[f"q[{i}]"] for i in range(4)]))
-    g_att = euler(np.array([np.interp(ta, gatt["timestamp"], gatt[f"q[{i}]"]) for i in range(4)]))
-    de = np.degrees(np.angle(np.exp(1j * (e_att - g_att))))[:, ka]
-
     def in_window(ts):
         k = airborne(ts)
         rel_ts = (ts - t0) / 1e6
@@ -134,6 +123,12 @@ def errors(path, t_from=None, t_to=None):
         if t_to is not None:
             k &= rel_ts <= t_to
         return k
+
+    ta = att["timestamp"].astype(float)
+    ka = in_window(ta)
+    e_att = euler(np.array([att[f"q[{i}]"] for i in range(4)]))
+    g_att = euler(np.array([np.interp(ta, gatt["timestamp"], gatt[f"q[{i}]"]) for i in range(4)]))
+    de = np.degrees(np.angle(np.exp(1j * (e_att - g_att))))[:, ka]
 
     def demeaned_rms(e):
         return float(np.sqrt(np.mean(np.sum((e - e.mean(0)) ** 2, 1)))) if len(e) else None

@@ -153,7 +153,8 @@ pub const TRUTH_SECOND_STAGE_S: f64 = 0.3;
 /// to 27 Hz at 0.3 m/s). On a 4 m tether those velocity jumps against a vehicle that does
 /// not give way pumped the simulated TMS into its slack-to-6 N whip within two minutes of a
 /// recorded 2.5 m circle (sitl/README.md, finding 10; tests/sitl_quantised.rs). Stage 2 makes
-/// the end's velocity continuous. Pure.
+/// the end's velocity continuous; under an acceleration `a` it lags stage 1 by
+/// `τ₂·τ_v·a` (3 mm at 0.1 m/s²). Pure.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TruthFilter {
     /// Time constant τ of stage 1 (s); 0 = no smoothing.
