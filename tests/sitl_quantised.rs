@@ -46,26 +46,38 @@ fn read_fixture(name: &str) -> Vec<(f64, HIL_STATE_QUATERNION_DATA)> {
         .collect()
 }
 
-/// Steps of the flight with the tether pulling harder than the vehicle could resist, and
-/// the largest tension at the drone in them (N), through the coupling at `smoothing_s`.
-fn overpull(states: &[(f64, HIL_STATE_QUATERNION_DATA)], smoothing_s: f64) -> (usize, f64) {
+/// Replays `states` through the coupling at `smoothing_s`, calling `each` with the
+/// tether after every state it stepped and the row it measured.
+fn replay(
+    states: &[(f64, HIL_STATE_QUATERNION_DATA)],
+    smoothing_s: f64,
+    mut each: impl FnMut(&SitlTether, &tetherloc::flightlog::LogRow),
+) {
     let opts = SitlOptions {
         spec: FlightSpec::default(),
         attach_frd_m: nalgebra::Vector3::new(0.0, 0.0, 0.10),
         smoothing_s,
     };
     let mut tether = SitlTether::new(&opts, &SimConfig::default(), BaseFrame::default(), None);
-    let (mut steps, mut worst, mut rows) = (0, 0.0f64, 0);
     for (t, m) in states {
         let g = GroundTruth::from_mavlink(m, *t).expect("a valid recorded state");
-        if tether.step(&g).is_ok() {
-            rows += 1;
-            if let Some(o) = tether.overpull() {
-                steps += 1;
-                worst = worst.max(o.tension_n);
-            }
+        if let Ok(row) = tether.step(&g) {
+            each(&tether, &row);
         }
     }
+}
+
+/// Steps of the flight with the tether pulling harder than the vehicle could resist, and
+/// the largest tension at the drone in them (N), through the coupling at `smoothing_s`.
+fn overpull(states: &[(f64, HIL_STATE_QUATERNION_DATA)], smoothing_s: f64) -> (usize, f64) {
+    let (mut steps, mut worst, mut rows) = (0, 0.0f64, 0);
+    replay(states, smoothing_s, |tether, _| {
+        rows += 1;
+        if let Some(o) = tether.overpull() {
+            steps += 1;
+            worst = worst.max(o.tension_n);
+        }
+    });
     assert!(rows > 3700, "{rows} states stepped");
     (steps, worst)
 }
@@ -93,25 +105,16 @@ fn px4s_quantised_truth_does_not_set_the_simulated_tether_whipping_at_the_defaul
 /// 0.8 N (standard deviation; the recorded flights hold 0.2-0.4 N), through the coupling at
 /// the default smoothing with PX4's truth as `states`, and the first such window's start (s).
 fn whipping_windows(states: &[(f64, HIL_STATE_QUATERNION_DATA)]) -> (usize, Option<f64>) {
-    let opts = SitlOptions {
-        spec: FlightSpec::default(),
-        attach_frd_m: nalgebra::Vector3::new(0.0, 0.0, 0.10),
-        smoothing_s: DEFAULT_SMOOTHING_S,
-    };
-    let mut tether = SitlTether::new(&opts, &SimConfig::default(), BaseFrame::default(), None);
     let mut windows: Vec<Vec<f64>> = Vec::new();
-    for (t, m) in states {
-        let g = GroundTruth::from_mavlink(m, *t).expect("a valid recorded state");
-        if let Ok(row) = tether.step(&g) {
-            let k = (row.t_s / 5.0) as usize;
-            if windows.len() <= k {
-                windows.resize(k + 1, Vec::new());
-            }
-            if let Some(tension) = row.tension_n.filter(|x| x.is_finite()) {
-                windows[k].push(tension);
-            }
+    replay(states, DEFAULT_SMOOTHING_S, |_, row| {
+        let k = (row.t_s / 5.0) as usize;
+        if windows.len() <= k {
+            windows.resize(k + 1, Vec::new());
         }
-    }
+        if let Some(tension) = row.tension_n.filter(|x| x.is_finite()) {
+            windows[k].push(tension);
+        }
+    });
     let std = |w: &[f64]| {
         let m = w.iter().sum::<f64>() / w.len() as f64;
         (w.iter().map(|x| (x - m).powi(2)).sum::<f64>() / w.len() as f64).sqrt()

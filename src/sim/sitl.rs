@@ -521,40 +521,32 @@ mod tests {
         // A 2.5 m circle at 0.3 m/s, as PX4 sends it.
         let (r, w) = (2.5, 0.3 / 2.5);
         let mut f = TruthFilter::new(tau);
-        let mut one: Option<Vector3<f64>> = None;
-        let (mut prev, mut prev_one) = (None, None);
-        let (mut jump2, mut jump1, mut err2, mut err1, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        let (mut v2_last, mut v1_last) = (None::<Vector3<f64>>, None::<Vector3<f64>>);
+        // (truth, two stages, stage 1 alone as the filter was) per sample.
+        let mut rows: Vec<[Vector3<f64>; 3]> = Vec::new();
         for k in 0..3000 {
             let t = k as f64 * dt;
             let truth = Vector3::new(r * (w * t).cos(), r * (w * t).sin(), -3.0);
             let vel = Vector3::new(-r * w * (w * t).sin(), r * w * (w * t).cos(), 0.0);
             let p = truth.map(|x| trunc(x, qn));
             let v = vel.map(|x| trunc(x, qv));
-            let out = f.update(t, p, v);
-            // Stage 1 alone, as the filter was.
-            let o1 = match one {
-                Some(q) => {
-                    let pred = q + v * dt;
+            let o1 = match rows.last() {
+                Some(last) => {
+                    let pred = last[2] + v * dt;
                     pred + (p - pred) * (dt / tau)
                 }
                 None => p,
             };
-            one = Some(o1);
-            if let (Some(a), Some(b)) = (prev, prev_one) {
-                let (v2, v1): (Vector3<f64>, Vector3<f64>) = ((out - a) / dt, (o1 - b) / dt);
-                if let (Some(l2), Some(l1)) = (v2_last, v1_last) {
-                    if k > 500 {
-                        jump2 += (v2 - l2).norm_squared();
-                        jump1 += (v1 - l1).norm_squared();
-                        err2 += (out - truth).norm_squared();
-                        err1 += (o1 - truth).norm_squared();
-                        n += 1.0;
-                    }
-                }
-                (v2_last, v1_last) = (Some(v2), Some(v1));
-            }
-            (prev, prev_one) = (Some(out), Some(o1));
+            rows.push([truth, f.update(t, p, v), o1]);
+        }
+        // Change of the finite-difference velocity from one sample to the next, after 10 s.
+        let (mut jump2, mut jump1, mut err2, mut err1, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for x in rows[500..].windows(3) {
+            let jump = |i: usize| ((x[2][i] - x[1][i]) - (x[1][i] - x[0][i])) / dt;
+            jump2 += jump(1).norm_squared();
+            jump1 += jump(2).norm_squared();
+            err2 += (x[2][1] - x[2][0]).norm_squared();
+            err1 += (x[2][2] - x[2][0]).norm_squared();
+            n += 1.0;
         }
         let rms = |x: f64| (x / n).sqrt();
         let (jump2, jump1, err2, err1) = (rms(jump2), rms(jump1), rms(err2), rms(err1));
