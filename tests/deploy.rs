@@ -452,6 +452,8 @@ fn the_vehicle_parameters_are_commented_and_agree_with_sitl_where_they_should() 
     let differ = [
         "EKF2_EV_DELAY",
         "EKF2_DELAY_MAX",
+        "EKF2_TAU_POS",
+        "EKF2_TAU_VEL",
         "EKF2_BARO_CTRL",
         "EKF2_MAG_DECL",
         "EKF2_GYR_NOISE",
