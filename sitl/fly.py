@@ -18,12 +18,14 @@ the disc of radius SIZE and a height band around h: the same ChaCha8 sequence as
 MANUAL_CONTROL at 20 Hz instead of OFFBOARD: arm, climb with the throttle stick to
 --height, pitch stick forward until --size m from the base (0: stay above the take-off
 point), hover --hover s with centred sticks, move every stick in turn (STICKS below),
-hover 10 s, Land mode. Its "setpoint" is where Position mode holds the vehicle: EKF2's
+hover 10 s, Land mode (ended early, it centres the sticks for 2 s first: a stick moved
+in Land mode is PX4's pilot override, back to Position mode). Its "setpoint" is where Position mode holds the vehicle: EKF2's
 position when the sticks were centred, in the hover phases only.
 
 A flight ends early, with Land mode and a non-zero exit status, when the truth is more
 than --abort-distance from the setpoint for --abort-time ("diverged", 2), when the path
-clock was held for the vehicle's lag longer than --max-hold ("stuck", 3), when the flight
+clock was held for the vehicle's lag longer than --max-hold or a pilot's climb or flight
+out took longer than --climb-limit s of PX4 time ("stuck", 3), when the flight
 takes longer than --timeout ("timeout", 3) or when PX4 leaves OFFBOARD ("left-offboard",
 5); a vehicle still armed 60 s after the Land command is disarmed ("not-landed", 4).
 Setup failures exit with 1. --json FILE writes the outcome and the summary.
@@ -60,6 +62,11 @@ TYPE_MASK_POS_VEL_YAW = (
     | m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 )
 EARTH_RADIUS_M = 6371000.0
+# --shape pilot: the default of --climb-limit. The climb stick (750) asks Position mode for
+# 0.12 m/s (PX4's stick expo on MPC_Z_VEL_MAX_UP 0.5); PX4's take-off ramp leaves the
+# vertical velocity integral near zero thrust, and that small error takes about 27 s to
+# wind it back before lift-off. 3.5 m then take 30 s more.
+CLIMB_LIMIT_S = 120.0
 SHAPES = ["circle", "triangle", "eight", "sine", "waypoints", "pilot"]
 PX4_MAIN_POSCTL = 3
 # --shape pilot: a pilot with a joystick in Position mode (MANUAL_CONTROL at 20 Hz; x
@@ -96,6 +103,10 @@ def parse_args():
                    help="base bearing psi, degrees clockwise from North (default 0)")
     p.add_argument("--speed", type=float, default=0.2, help="speed along the path, m/s (0.2)")
     p.add_argument("--vspeed", type=float, default=0.3, help="climb/descent speed, m/s (0.3)")
+    p.add_argument("--climb-limit", type=float, default=CLIMB_LIMIT_S,
+                   help="--shape pilot: end the flight ('stuck') when the climb to --height "
+                        "or the flight out to --size takes longer than this, s of PX4 time "
+                        f"({CLIMB_LIMIT_S:g})")
     p.add_argument("--laps", type=float, default=2.0, help="laps of the shape (default 2)")
     p.add_argument("--max-lag", type=float, default=0.3,
                    help="hold the path while EKF2's position is farther than this from the "
@@ -406,6 +417,10 @@ class Px4:
             return None
         return (self.lpos.x, self.lpos.y, self.lpos.z)
 
+    def boot_s(self):
+        """PX4's own time (s since boot) of the newest LOCAL_POSITION_NED, or None."""
+        return self.lpos.time_boot_ms / 1e3 if self.lpos is not None else None
+
     def clock_rate(self):
         """PX4's clock rate against the wall clock since the first LOCAL_POSITION_NED."""
         if self.clock0 is None or self.lpos_t - self.clock0[1] < 1.0:
@@ -674,6 +689,7 @@ def main():
         try:
             for step, dur, st in prog:
                 t_step = time.time()
+                boot_step = px4.boot_s()
                 path.hold = None
                 path.phase = "takeoff" if step == "climb" else "shape"
                 cur["phase"] = path.phase
@@ -682,17 +698,24 @@ def main():
                     now = time.time()
                     t = now - t0
                     sticks(*st)
+                    # limits in PX4's time: lockstep PX4 runs slower than the wall clock
+                    # on a busy machine
+                    if boot_step is None:
+                        boot_step = px4.boot_s()
+                    in_step = (px4.boot_s() - boot_step if boot_step is not None
+                               else now - t_step)
                     if step == "climb":
                         if px4.lpos and -px4.lpos.z >= args.height - 0.1:
                             break
-                        if now - t_step > 60:
-                            outcome, reason = "stuck", f"no climb to {args.height:g} m in 60 s"
-                            return outcome, reason, 0.0, max_off
+                        if in_step > args.climb_limit:
+                            return ("stuck", f"no climb to {args.height:g} m in "
+                                    f"{args.climb_limit:g} s", 0.0, max_off)
                     elif step == "out":
                         if px4.lpos and math.hypot(px4.lpos.x, px4.lpos.y) >= args.size:
                             break
-                        if now - t_step > 60:
-                            return ("stuck", f"not {args.size:g} m out in 60 s", 0.0, max_off)
+                        if in_step > args.climb_limit:
+                            return ("stuck", f"not {args.size:g} m out in "
+                                    f"{args.climb_limit:g} s", 0.0, max_off)
                     elif now - t_step >= dur:
                         break
                     if (step in ("hover", "centred") and path.hold is None
@@ -738,6 +761,16 @@ def main():
     # ---- land and wait for the disarm
     px4.on_truth = None
     cur["phase"] = "land"
+    if args.shape == "pilot" and outcome != "completed":
+        # A flight ended mid-manoeuvre: centre the sticks first and let Position mode
+        # brake, as a pilot would. Centring them after the switch to Land moves them, and
+        # PX4 reads a moved stick in an auto mode as the pilot taking over
+        # (COM_RC_OVERRIDE): back to Position mode, hovering until the disarm.
+        t_c = time.time()
+        while time.time() - t_c < 2.0:
+            px4.poll()
+            px4.mav.mav.manual_control_send(px4.mav.target_system, 0, 0, 500, 0, 0)
+            time.sleep(0.05)
     px4.set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
     t_land = time.time()
     while time.time() - t_land < 60:
