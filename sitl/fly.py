@@ -19,8 +19,9 @@ MANUAL_CONTROL at 20 Hz instead of OFFBOARD: arm, climb with the throttle stick 
 --height, pitch stick forward until --size m from the base (0: stay above the take-off
 point), hover --hover s with centred sticks, move every stick in turn (STICKS below),
 hover 10 s, Land mode (ended early, it centres the sticks for 2 s first: a stick moved
-in Land mode is PX4's pilot override, back to Position mode). Its "setpoint" is where Position mode holds the vehicle: EKF2's
-position when the sticks were centred, in the hover phases only.
+in Land mode is PX4's pilot override, back to Position mode). Its "setpoint" is where
+Position mode holds the vehicle: EKF2's position when the sticks were centred, in the
+hover phases only.
 
 A flight ends early, with Land mode and a non-zero exit status, when the truth is more
 than --abort-distance from the setpoint for --abort-time ("diverged", 2), when the path
