@@ -85,7 +85,9 @@ struct MockLog {
 /// `gap` (start, length in s) in it; `stamped = false` leaves `time_usec` at 0 as PX4
 /// v1.16 does. `queued = true` makes the gap a stall of the daemon instead: the vehicle
 /// flies on, and the states of the gap arrive all at once at its end (as a loaded machine
-/// delivered them in issue 16).
+/// delivered them in issue 16). PX4's clock runs at `rate` × real time (lockstep SITL on a
+/// busy machine runs slower): its TIMESYNC requests carry it, the vehicle flies in it and
+/// the states are 20 ms of it apart.
 #[allow(clippy::too_many_arguments)]
 async fn mock_px4(
     sock: UdpSocket,
@@ -95,6 +97,7 @@ async fn mock_px4(
     gap: (f64, f64),
     stamped: bool,
     queued: bool,
+    rate: f64,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     let mut queue: Vec<MavMessage> = Vec::new();
@@ -103,7 +106,7 @@ async fn mock_px4(
     let mut buf = vec![0u8; 4096];
     let mut hb = tokio::time::interval(Duration::from_secs(1));
     let mut ts = tokio::time::interval(Duration::from_millis(100));
-    let mut truth = tokio::time::interval(Duration::from_millis(20));
+    let mut truth = tokio::time::interval(Duration::from_secs_f64(0.02 / rate));
     truth.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut truth_on = false;
     // The vehicle's clock starts with the truth stream (it sits on the ground before).
@@ -133,18 +136,18 @@ async fn mock_px4(
                 None
             }
             _ = hb.tick() => Some(px4_heartbeat(MavState::MAV_STATE_ACTIVE)),
-            _ = ts.tick() => Some(timesync_request(t0.elapsed().as_nanos() as i64)),
+            _ = ts.tick() => Some(timesync_request((t0.elapsed().as_nanos() as f64 * rate) as i64)),
             _ = truth.tick(), if truth_on => {
                 let t = t0.elapsed().as_secs_f64();
                 let in_gap = t >= gap.0 && t < gap.0 + gap.1;
                 if in_gap && !queued {
                     None
                 } else {
-                    let tv = t - *truth_start.get_or_insert(t);
+                    let tv = (t - *truth_start.get_or_insert(t)) * rate;
                     let (p, v, q) = vehicle(tv, base, dir0);
                     let attach = p + q * Vector3::new(0.0, 0.0, ATTACH_Z_M);
                     log.lock().unwrap().truth.push((t, attach - attach0));
-                    let usec = if stamped { 10_000_000 + (t * 1e6) as u64 } else { 0 };
+                    let usec = if stamped { 10_000_000 + (t * rate * 1e6) as u64 } else { 0 };
                     let m = hil(usec, &p, &v, &q);
                     if in_gap {
                         queue.push(m);
@@ -179,7 +182,79 @@ fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
         smoothing: 0.2,
         duration: Some(duration_s),
         trace: None,
+        record_truth: None,
     }
+}
+
+/// PX4's clock at 0.8 × real time, states unstamped as PX4 v1.16 sends them: the tether is
+/// timed by PX4's clock (from its TIMESYNC requests), not by the states' arrival, so it
+/// feels the vehicle's motion at the vehicle's own frequencies (sitl/README.md, finding
+/// 14). The recorded states (`--record-truth`) are 20 ms of PX4 time apart while they
+/// arrive 25 ms apart, and the estimates follow the vehicle.
+#[tokio::test(start_paused = true)]
+async fn sitl_link_times_the_tether_by_px4s_clock() {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let cfg = Config::default();
+    let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
+    let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let addr = sock.local_addr().unwrap();
+    let log = Arc::new(Mutex::new(MockLog::default()));
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mock = tokio::spawn(mock_px4(
+        sock,
+        log.clone(),
+        [base.x, base.y],
+        pad_ned.y.atan2(pad_ned.x),
+        (1e9, 0.0),
+        false,
+        false,
+        0.8,
+        stop_rx,
+    ));
+    let record =
+        std::env::temp_dir().join(format!("tetherloc-px4clock-{}.csv", std::process::id()));
+    let mut args = sitl_args(format!("udpout:{addr}"), 20.0);
+    args.record_truth = Some(record.clone());
+    let plan = args.run_args().unwrap().plan(&cfg).unwrap();
+    let summary = daemon::run(cfg, plan, Box::new(std::io::sink()), std::future::pending())
+        .await
+        .unwrap();
+    let _ = stop_tx.send(true);
+    mock.await.unwrap();
+    let text = std::fs::read_to_string(&record).unwrap();
+    let _ = std::fs::remove_file(&record);
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|c| c.parse().unwrap()).collect())
+        .collect();
+    assert!(rows.len() > 700, "{} states", rows.len());
+    let steps = |col: usize| {
+        let mut d: Vec<f64> = rows.windows(2).map(|w| w[1][col] - w[0][col]).collect();
+        d.sort_by(f64::total_cmp);
+        (d[d.len() / 10], d[d.len() / 2], d[d.len() * 9 / 10])
+    };
+    let (tether, arrival) = (steps(0), steps(11));
+    eprintln!("steps (p10, median, p90) s: tether {tether:?}, arrival {arrival:?}");
+    assert!((arrival.1 - 0.025).abs() < 0.001, "{arrival:?}");
+    assert!(
+        (tether.0 - 0.02).abs() < 0.001 && (tether.2 - 0.02).abs() < 0.001,
+        "{tether:?}"
+    );
+    // The tether waited for PX4's clock for at most the first TIMESYNC period.
+    let waited = summary
+        .counters
+        .get(tetherloc::estimator::assembly::Counter::TruthNoClock);
+    assert!(waited <= 5, "{waited} states before PX4's clock");
+    // And the estimates follow the vehicle (the daemon's own account of the truth).
+    let t = &summary.truth;
+    assert!(
+        t.n > 400 && t.rmse_m() < 0.10,
+        "{} estimates, RMSE {}",
+        t.n,
+        t.rmse_m()
+    );
 }
 
 /// The real-time test below must not share the CPU with the simulated flights of the
@@ -210,6 +285,7 @@ async fn fly_mock(
         gap,
         stamped,
         queued,
+        1.0,
         stop_rx,
     ));
     let plan = sitl_args(format!("udpout:{addr}"), duration_s)
@@ -384,6 +460,7 @@ async fn sitl_binary_runs_against_a_mock_px4() {
         (1e9, 0.0),
         false,
         false,
+        1.0,
         stop_rx,
     ));
     let trace = std::env::temp_dir().join(format!("tetherloc-sitl-{}.jsonl", std::process::id()));

@@ -16,7 +16,7 @@ use tetherloc::estimator::frames::BaseFrame;
 use tetherloc::sim::sitl::{GroundTruth, SitlOptions, SitlTether, DEFAULT_SMOOTHING_S};
 use tetherloc::sim::{FlightSpec, SimConfig};
 
-/// The recorded states: (arrival time s, the message PX4 sent).
+/// The recorded states: (PX4 time s, the message PX4 sent).
 fn recorded() -> Vec<(f64, HIL_STATE_QUATERNION_DATA)> {
     read_fixture("px4_circle_truth_hil.csv")
 }
@@ -60,7 +60,12 @@ fn replay(
     };
     let mut tether = SitlTether::new(&opts, &SimConfig::default(), BaseFrame::default(), None);
     for (t, m) in states {
-        let g = GroundTruth::from_mavlink(m, *t).expect("a valid recorded state");
+        // Recorded in PX4's time, which times the tether live as well (from PX4's
+        // TIMESYNC requests, `Px4Clock`).
+        let g = GroundTruth {
+            px4_s: Some(*t),
+            ..GroundTruth::from_mavlink(m, *t).expect("a valid recorded state")
+        };
         if let Ok(row) = tether.step(&g) {
             each(&tether, &row);
         }

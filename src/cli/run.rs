@@ -80,6 +80,10 @@ pub struct RunArgs {
     /// The SITL link's tether simulator (set by `tetherloc sitl`, not a `run` option).
     #[arg(skip)]
     pub sitl: Option<SitlOptions>,
+    /// Where the SITL link writes the true states its tether used (`tetherloc sitl
+    /// --record-truth`).
+    #[arg(skip)]
+    pub sitl_record_truth: Option<PathBuf>,
 }
 
 impl RunArgs {
@@ -116,6 +120,7 @@ impl RunArgs {
             Source::Sitl {
                 options: options.clone(),
                 duration_s: self.duration,
+                record_truth: self.sitl_record_truth.clone(),
             }
         } else if self.sim {
             let spec = self

@@ -9,9 +9,8 @@ use crate::cli::run::RunArgs;
 use crate::cli::sim::FlightArgs;
 use crate::config::Config;
 use crate::daemon::runtime::DaemonError;
-use crate::estimator::frames::quaternion_wxyz;
 use crate::flightlog::LogWriter;
-use crate::sim::sitl::{GroundTruth, SitlOptions, SitlTether, Skip};
+use crate::sim::sitl::{GroundTruth, SitlOptions, SitlTether, Skip, UsedTruth};
 use anyhow::Context;
 use nalgebra::Vector3;
 use std::io::{BufRead, BufReader};
@@ -24,8 +23,9 @@ pub struct SitlArgs {
     #[arg(long, value_name = "ADDR", required_unless_present = "truth")]
     pub px4: Option<String>,
     /// Offline instead: PX4's recorded true states, a CSV of `t_s,n_m,e_m,d_m,vn_mps,
-    /// ve_mps,vd_mps,qw,qx,qy,qz` (local NED, attitude body FRD → NED; `sitl/ulog_truth.py`
-    /// writes it from a ULog), through the same coupling into a flight log (`-o`).
+    /// ve_mps,vd_mps,qw,qx,qy,qz[,arrival_s]` (local NED, attitude body FRD → NED;
+    /// `sitl/ulog_truth.py` writes it from a ULog, `--record-truth` from a live flight),
+    /// through the same coupling into a flight log (`-o`).
     #[arg(long, value_name = "CSV", conflicts_with_all = ["px4", "trace"], requires = "output")]
     pub truth: Option<std::path::PathBuf>,
     /// The flight log written from `--truth` (format v1, with the truth in `gt_*`).
@@ -51,6 +51,10 @@ pub struct SitlArgs {
     /// Also write every estimate, with the truth, as one JSON line to FILE.
     #[arg(long, value_name = "FILE")]
     pub trace: Option<std::path::PathBuf>,
+    /// Also write every true state the tether used, on the clock it used, as a CSV that
+    /// `--truth` reads: the live coupling replayed offline, input for input.
+    #[arg(long, value_name = "CSV", conflicts_with = "truth")]
+    pub record_truth: Option<std::path::PathBuf>,
 }
 
 impl SitlArgs {
@@ -97,6 +101,7 @@ impl SitlArgs {
             duration: self.duration,
             trace: self.trace.clone(),
             sitl: Some(self.options()?),
+            sitl_record_truth: self.record_truth.clone(),
             ..Default::default()
         })
     }
@@ -116,14 +121,7 @@ pub fn run(args: &SitlArgs, cfg: Config) -> anyhow::Result<()> {
 
 /// Parses one line of a `--truth` CSV.
 fn truth_row(line: &str) -> Option<GroundTruth> {
-    let v: Vec<f64> = line
-        .split(',')
-        .map(|c| c.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .ok()?;
-    let [t, n, e, d, vn, ve, vd, qw, qx, qy, qz] = v.as_slice().try_into().ok()?;
-    let q = quaternion_wxyz(qw, qx, qy, qz)?;
-    GroundTruth::from_local_ned(t, Vector3::new(n, e, d), Vector3::new(vn, ve, vd), q)
+    UsedTruth::parse_csv(line)?.ground_truth()
 }
 
 /// Drives the SITL coupling with a recorded truth and writes the tether's readings.
@@ -148,7 +146,7 @@ fn offline(
                 continue; // a header, or a blank line
             }
             anyhow::bail!(
-                "{}:{}: expected 11 numbers t_s,n,e,d,vn,ve,vd,qw,qx,qy,qz with a unit quaternion",
+                "{}:{}: expected 11 numbers t_s,n,e,d,vn,ve,vd,qw,qx,qy,qz (and an optional arrival_s) with a unit quaternion",
                 truth.display(),
                 k + 1
             );
@@ -160,7 +158,8 @@ fn offline(
                 overpull += usize::from(tether.overpull().is_some());
             }
             Err(Skip::Done) => break,
-            Err(Skip::NotNewer) => skipped += 1,
+            // Recorded states are stamped: never NoClock.
+            Err(Skip::NotNewer | Skip::NoClock) => skipped += 1,
         }
     }
     w.finish()?;
@@ -188,6 +187,7 @@ mod tests {
             smoothing: 0.2,
             duration: None,
             trace: None,
+            record_truth: None,
         };
         assert!(a.options().unwrap_err().contains("--attach"));
         a.px4 = Some("bogus:1".into());

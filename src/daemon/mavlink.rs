@@ -33,7 +33,7 @@ use crate::estimator::assembly::{Counter, Counters, RateLimiter, Reading};
 use crate::estimator::frames::{quaternion_wxyz, BaseFrame};
 use crate::gp::load::GpUse;
 use crate::sensors::mocap::{pose_from_mavlink, BodyFrame, MocapFrame, WorldFrame};
-use crate::sim::sitl::{GroundTruth, HIL_STATE_QUATERNION_ID};
+use crate::sim::sitl::{GroundTruth, Px4Clock, HIL_STATE_QUATERNION_ID};
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavEstimatorType, MavFrame, MavMessage, MavModeFlag, MavSeverity,
     MavState, MavType, ATTITUDE_QUATERNION_DATA, ATT_POS_MOCAP_DATA, COMMAND_LONG_DATA,
@@ -652,6 +652,8 @@ pub struct AutopilotLink {
     attitude: Option<Wanted>,
     /// HIL_STATE_QUATERNION, only when there is a SITL source to forward it to.
     truth: Option<Wanted>,
+    /// PX4's clock from its TIMESYNC requests, which times the true states (SITL).
+    px4_clock: Px4Clock,
     /// `[mocap] source` on this link.
     mocap: Option<MocapFilter>,
 }
@@ -678,6 +680,7 @@ impl AutopilotLink {
                     Counter::TruthRequested,
                 )
             }),
+            px4_clock: Px4Clock::default(),
             mocap: None,
         }
     }
@@ -710,6 +713,9 @@ impl OnMessage for AutopilotLink {
         let mut actions: Vec<Action> = first.then_some(Action::LockPeer).into_iter().collect();
         match msg {
             MavMessage::TIMESYNC(t) => {
+                if t.tc1 == 0 && t.ts1 > 0 && self.truth.is_some() {
+                    self.px4_clock.observe(now_s, t.ts1 as f64 * 1e-9);
+                }
                 actions.extend(timesync_reply(t, &rx.header, now_ns).map(Action::Reply));
             }
             MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
@@ -733,7 +739,10 @@ impl OnMessage for AutopilotLink {
                     actions.push(match GroundTruth::from_mavlink(h, now_s) {
                         Some(g) => {
                             w.last_seen_s = now_s;
-                            Action::Truth(g)
+                            Action::Truth(GroundTruth {
+                                px4_s: self.px4_clock.at(now_s),
+                                ..g
+                            })
                         }
                         None => Action::Count(Counter::BadTruthMessage),
                     });

@@ -86,8 +86,8 @@ impl Running {
 enum Opened {
     /// Simulator or log rows.
     Rows(Box<dyn Iterator<Item = LogRow> + Send>, RowPacing),
-    /// The SITL tether, fed by the link's true states.
-    Sitl(SitlTether),
+    /// The SITL tether, fed by the link's true states, and where it records them.
+    Sitl(SitlTether, Option<sources::TruthRecorder>),
     /// The real sensors; `udp` is the bound TMS socket of the UDP transport.
     Hardware {
         tms: crate::config::daemon::TmsConfig,
@@ -117,12 +117,20 @@ async fn open(source: Source, cfg: &Config) -> Result<Opened, DaemonError> {
         Source::Sitl {
             options,
             duration_s,
-        } => Opened::Sitl(SitlTether::new(
-            &options,
-            &cfg.sim,
-            cfg.pipeline.frame,
-            duration_s,
-        )),
+            record_truth,
+        } => {
+            let record = match &record_truth {
+                Some(path) => Some(sources::TruthRecorder::create(path).map_err(|source| {
+                    DaemonError::Io {
+                        context: format!("--record-truth {}", path.display()),
+                        source,
+                    }
+                })?),
+                None => None,
+            };
+            let tether = SitlTether::new(&options, &cfg.sim, cfg.pipeline.frame, duration_s);
+            Opened::Sitl(tether, record)
+        }
         Source::Hardware { tms, adc } => {
             let udp = match &tms.transport {
                 crate::config::daemon::TmsTransport::Udp(addr) => Some(
@@ -171,11 +179,11 @@ fn spawn_source(
             })),
             ..SourceTasks::default()
         },
-        Opened::Sitl(tether) => {
+        Opened::Sitl(tether, record) => {
             let (truth_tx, truth_rx) = mpsc::channel::<GroundTruth>(256);
             SourceTasks {
                 finite: Some(tokio::spawn(async move {
-                    sources::run_sitl(tether, truth_rx, clock, tx, sd).await;
+                    sources::run_sitl(tether, record, truth_rx, clock, tx, sd).await;
                 })),
                 truth: Some(truth_tx),
                 ..SourceTasks::default()

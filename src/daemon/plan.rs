@@ -68,6 +68,8 @@ pub enum Source {
         options: SitlOptions,
         /// Stop after this much PX4 time (s).
         duration_s: Option<f64>,
+        /// `--record-truth`: write every true state the tether used here (CSV).
+        record_truth: Option<PathBuf>,
     },
     /// The real sensors: the TMS stream and the ADS1115 (and PX4's attitude over MAVLink).
     Hardware {

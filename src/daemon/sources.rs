@@ -17,7 +17,8 @@ use crate::estimator::frames::Gimbal;
 use crate::flightlog::LogRow;
 use crate::sensors::adc::{read_channel, I2cBus};
 use crate::sensors::tms::{self, TmsErrorKind, TmsFrame};
-use crate::sim::sitl::{GroundTruth, SitlTether, Skip};
+use crate::sim::sitl::{GroundTruth, SitlTether, Skip, UsedTruth, TRUTH_CSV_HEADER};
+use std::io::Write;
 use std::net::SocketAddr;
 use std::time::Duration;
 use tokio::io::AsyncReadExt;
@@ -80,11 +81,39 @@ async fn send_row(row: &LogRow, clock: Clock, tx: &mpsc::Sender<Input>) -> Optio
     tx.send(Input::Reading(r)).await.ok().map(|_| true)
 }
 
+/// `tetherloc sitl --record-truth`: the true states the tether used, one CSV line each
+/// ([`UsedTruth::csv_line`]), which `tetherloc sitl --truth` replays through the same
+/// coupling.
+pub struct TruthRecorder {
+    /// The file, buffered.
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl TruthRecorder {
+    /// Creates the file and writes the header.
+    pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+        writeln!(out, "{TRUTH_CSV_HEADER}")?;
+        Ok(Self { out })
+    }
+
+    /// Appends one state.
+    pub fn write(&mut self, used: &UsedTruth) -> std::io::Result<()> {
+        writeln!(self.out, "{}", used.csv_line())
+    }
+
+    /// Flushes what is buffered.
+    pub fn finish(mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}
+
 /// The SITL source: each true state from PX4 moves the simulated tether and becomes one
 /// complete sample (with the truth), stamped on the daemon clock. Returns on shutdown,
 /// when the link is gone, or when the configured PX4 time is over.
 pub async fn run_sitl(
     mut tether: SitlTether,
+    mut record: Option<TruthRecorder>,
     mut truth: mpsc::Receiver<GroundTruth>,
     clock: Clock,
     tx: mpsc::Sender<Input>,
@@ -107,9 +136,19 @@ pub async fn run_sitl(
                 let _ = tx.send(Input::Bad(Counter::TruthNotNewer)).await;
                 continue;
             }
+            Err(Skip::NoClock) => {
+                let _ = tx.send(Input::Bad(Counter::TruthNoClock)).await;
+                continue;
+            }
         };
         if sent == 0 {
             tracing::info!("sitl: first true state from PX4; the tether follows the vehicle");
+        }
+        if let (Some(r), Some(used)) = (&mut record, tether.used()) {
+            if let Err(e) = r.write(used) {
+                tracing::warn!("sitl: --record-truth stopped, the flight goes on: {e}");
+                record = None;
+            }
         }
         if let Some(o) = tether.overpull() {
             let detail = format!(
@@ -128,6 +167,11 @@ pub async fn run_sitl(
             Some(true) => sent += 1,
             Some(false) => {}
             None => break,
+        }
+    }
+    if let Some(r) = record {
+        if let Err(e) = r.finish() {
+            tracing::warn!("sitl: --record-truth: the last states were not written: {e}");
         }
     }
     sent

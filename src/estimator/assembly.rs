@@ -340,6 +340,9 @@ counters! {
     NoDroneAngle = "no_drone_angle",
     /// SITL: a true state from PX4 not newer than the previous one.
     TruthNotNewer = "truth_not_newer",
+    /// SITL: an unstamped true state before PX4's clock was known (its TIMESYNC
+    /// requests), in the first seconds of the stream.
+    TruthNoClock = "truth_no_clock",
     /// TMS: a value outside its calibrated range.
     TmsOutOfRange = "tms_out_of_range",
     /// TMS: a line whose checksum does not match.

@@ -43,6 +43,9 @@ pub struct GroundTruth {
     pub time_usec: u64,
     /// Arrival on the daemon clock (s).
     pub arrival_s: f64,
+    /// PX4's clock at the arrival (s), estimated by the link from PX4's TIMESYNC requests
+    /// ([`Px4Clock`]); `None` when it has none.
+    pub px4_s: Option<f64>,
     /// Latitude, longitude (rad) and altitude (m, up).
     pub geo: (f64, f64, f64),
     /// Velocity in NED (m/s).
@@ -65,6 +68,7 @@ impl GroundTruth {
         Some(Self {
             time_usec: m.time_usec,
             arrival_s,
+            px4_s: None,
             geo: (lat.to_radians(), lon.to_radians(), f64::from(m.alt) * 1e-3),
             vel_ned_mps: Vector3::new(
                 f64::from(m.vx) * 0.01,
@@ -98,6 +102,7 @@ impl GroundTruth {
         Some(Self {
             time_usec: (t_s * 1e6).round() as u64,
             arrival_s: t_s,
+            px4_s: None,
             geo: (
                 lat0 + pos_ned_m.x / EARTH_RADIUS_M,
                 lon0 + pos_ned_m.y / (EARTH_RADIUS_M * lat0.cos()),
@@ -254,10 +259,23 @@ impl Placement {
 pub const TRUTH_RATE_HZ: f64 = 50.0;
 
 /// Which clock times the simulated tether: PX4's `time_usec` when it carries one, else
-/// the arrival of the states. PX4 v1.16's HIL_STATE_QUATERNION stream fills every field
-/// but the time (always 0), and SIH runs in real time, so arrival is then the best clock.
-/// Its jitter of a few ms only makes the cable's end move in unequal steps, but a stall
-/// does more: on a loaded machine (issue 16, a campaign beside five cargo builds) the
+/// PX4's clock estimated from its TIMESYNC requests ([`Px4Clock`]), else (a link without
+/// TIMESYNC) the arrival of the states. PX4 v1.16's HIL_STATE_QUATERNION stream fills
+/// every field but the time (always 0).
+///
+/// Why not the arrival: the vehicle moves in PX4's time, which in lockstep SITL runs at
+/// 0.6–1.0 × the wall clock, varying with the machine's load. Timed by arrival, the
+/// simulated tether saw every frequency of the vehicle's motion lowered by that ratio. On
+/// a 3 m tether (the 2.5 m triangle at 3 m) the vehicle's 1.5–2.3 Hz position-control
+/// wobble then sat on the tether's first transverse mode (≈ 2.1 Hz): replayed offline,
+/// the same recorded states timed by arrival (PX4 at 0.98 × real time) gave 11.1 cm RMSE
+/// and 1,169 estimates held back (`held_tension`), timed by PX4's clock 6.1 cm and 266;
+/// PX4's own recorded truth stretched by a uniform 1.5 % gave 11.7 cm, by 3 % 5.5 cm
+/// (sitl/README.md, finding 14). The tether must feel the vehicle's motion at the
+/// vehicle's own frequencies.
+///
+/// The times are de-bursted on any clock but `time_usec` ([`ArrivalClock`]). A stall
+/// does more than jitter: on a loaded machine (issue 16, a campaign beside five cargo builds) the
 /// daemon was off the CPU for 0.64 s and then read 32 queued states within a millisecond,
 /// so the cable's end jumped 0.2 m in no time, the simulated tether whipped, and the
 /// estimates after the gap were decimetres off. So arrival times are de-bursted
@@ -270,8 +288,90 @@ pub const TRUTH_RATE_HZ: f64 = 50.0;
 pub enum TimeBase {
     /// PX4's `time_usec`.
     Px4,
+    /// PX4's clock at the arrival, from its TIMESYNC requests ([`GroundTruth::px4_s`]).
+    Timesync,
     /// Arrival on the daemon clock.
     Arrival,
+}
+
+/// How long the tether waits for PX4's clock ([`Px4Clock`]) after the first unstamped
+/// state before it times the states by their arrival instead (s of arrival).
+pub const CLOCK_WAIT_S: f64 = 2.0;
+
+/// How far back [`Px4Clock`] looks for its rate (s).
+pub const PX4_CLOCK_WINDOW_S: f64 = 2.0;
+/// A PX4 clock whose last TIMESYNC request is older than this is lost (s).
+pub const PX4_CLOCK_STALE_S: f64 = 3.0;
+
+/// PX4's clock at a time on the daemon clock, from PX4's TIMESYNC requests: each carries
+/// PX4's time when sent (`ts1`, ns), PX4 sends them at 10 Hz on an onboard link, and
+/// each is timed by its arrival. A true state arriving at `a` was sent at about
+/// `ts1 + r·(a − a_last)`, from the last request (`a_last`) and PX4's rate `r` against the
+/// daemon clock: the median slope between the requests of the last
+/// [`PX4_CLOCK_WINDOW_S`] at least half of it apart (1 before they span that), bounded to
+/// 0.2–2, so that one late request does not bend it. States and requests that waited
+/// together (a daemon off the CPU) keep PX4's spacing: the request's `ts1` is when they
+/// were sent, not when they were read. Pure.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Px4Clock {
+    /// (arrival s, PX4 s) of the recent requests, oldest first.
+    pairs: std::collections::VecDeque<(f64, f64)>,
+    /// PX4's rate against the daemon clock, from `pairs`.
+    rate: Option<f64>,
+}
+
+impl Px4Clock {
+    /// A TIMESYNC request with PX4's time `px4_s` arrived at `arrival_s`. PX4's time
+    /// going backwards (a reboot) starts over.
+    pub fn observe(&mut self, arrival_s: f64, px4_s: f64) {
+        if !(arrival_s.is_finite() && px4_s.is_finite()) {
+            return;
+        }
+        if self
+            .pairs
+            .back()
+            .is_some_and(|&(a, p)| px4_s < p || arrival_s < a)
+        {
+            self.pairs.clear();
+            self.rate = None;
+        }
+        self.pairs.push_back((arrival_s, px4_s));
+        while self
+            .pairs
+            .front()
+            .is_some_and(|&(a, _)| a < arrival_s - PX4_CLOCK_WINDOW_S)
+        {
+            self.pairs.pop_front();
+        }
+        let mut slopes: Vec<f64> = Vec::new();
+        for (i, &(a0, p0)) in self.pairs.iter().enumerate() {
+            for &(a1, p1) in self.pairs.iter().skip(i + 1) {
+                if a1 - a0 >= 0.5 * PX4_CLOCK_WINDOW_S {
+                    slopes.push((p1 - p0) / (a1 - a0));
+                }
+            }
+        }
+        slopes.sort_by(f64::total_cmp);
+        self.rate = slopes
+            .get(slopes.len() / 2)
+            .map(|r| r.clamp(0.2, 2.0))
+            .or(self.rate);
+    }
+
+    /// PX4's rate against the daemon clock (1 until known).
+    fn rate(&self) -> f64 {
+        self.rate.unwrap_or(1.0)
+    }
+
+    /// PX4's time at `arrival_s` (s); `None` before the first request or when the last
+    /// one is older than [`PX4_CLOCK_STALE_S`].
+    pub fn at(&self, arrival_s: f64) -> Option<f64> {
+        let &(a, p) = self.pairs.back()?;
+        if arrival_s - a > PX4_CLOCK_STALE_S {
+            return None;
+        }
+        Some(p + self.rate() * (arrival_s - a))
+    }
 }
 
 /// Longest step of the de-bursted arrival clock, in truth periods (1/[`TRUTH_RATE_HZ`]).
@@ -279,7 +379,8 @@ pub const MAX_STEP_PERIODS: f64 = 2.0;
 /// Shortest step, in truth periods.
 pub const MIN_STEP_PERIODS: f64 = 0.5;
 
-/// Arrival times with bursts spread out (see [`TimeBase`]).
+/// Times with bursts spread out (see [`TimeBase`]): of arrival, or of PX4's clock
+/// estimated at the arrival.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ArrivalClock {
     /// The last time given (s).
@@ -306,10 +407,13 @@ impl ArrivalClock {
 /// Why a true state was not used.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skip {
-    /// Its time stamp is not after the previous one (counter `sitl_truth_not_newer`).
+    /// Its time stamp is not after the previous one (counter `truth_not_newer`).
     NotNewer,
     /// The configured duration of PX4 time is over.
     Done,
+    /// Unstamped, and no PX4 clock yet: waiting up to [`CLOCK_WAIT_S`] for PX4's
+    /// TIMESYNC requests (counter `truth_no_clock`).
+    NoClock,
 }
 
 /// The SITL source's state: PX4 truth in, a simulated sensor row out. Pure apart from
@@ -327,12 +431,97 @@ pub struct SitlTether {
     start: Option<(f64, (f64, f64, f64), f64)>,
     /// Chosen at the first state.
     time_base: Option<TimeBase>,
-    /// De-bursts arrival times ([`TimeBase::Arrival`]).
+    /// De-bursts the times of [`TimeBase::Arrival`] and [`TimeBase::Timesync`].
     arrival: ArrivalClock,
+    /// Arrival of the first unstamped state (s), while waiting for PX4's clock.
+    waiting_since_s: Option<f64>,
+    /// [`TimeBase::Timesync`]: the last state's (arrival, PX4 time), to carry the clock on
+    /// from the arrival if PX4's clock is lost.
+    last_px4: Option<(f64, f64)>,
     /// Simulator time of the last row (s).
     last_t_s: Option<f64>,
     /// Stop after this much PX4 time (s).
     duration_s: Option<f64>,
+    /// The last state used, as the coupling saw it.
+    used: Option<UsedTruth>,
+}
+
+/// Header of the truth CSV that `tetherloc sitl --truth` reads and `--record-truth`
+/// writes; the last column is optional on reading.
+pub const TRUTH_CSV_HEADER: &str = "t_s,n_m,e_m,d_m,vn_mps,ve_mps,vd_mps,qw,qx,qy,qz,arrival_s";
+
+/// One true state as [`SitlTether::step`] used it: the time on the coupling's clock
+/// ([`TimeBase`], de-bursted arrival for PX4 v1.16), PX4's position as sent (unsmoothed,
+/// NED from the first state), velocity and attitude, and the state's raw arrival. Its
+/// [`UsedTruth::csv_line`] read back by `tetherloc sitl --truth` drives the coupling with
+/// exactly these inputs, so a live flight's tether can be replayed offline (finding 14).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UsedTruth {
+    /// The coupling's time (s).
+    pub t_s: f64,
+    /// Position, NED from the first state (m).
+    pub ned_m: Vector3<f64>,
+    /// Velocity, NED (m/s).
+    pub vel_ned_mps: Vector3<f64>,
+    /// Attitude, body FRD → NED.
+    pub q_frd_to_ned: UnitQuaternion<f64>,
+    /// Arrival on the daemon clock (s), before de-bursting.
+    pub arrival_s: f64,
+}
+
+impl UsedTruth {
+    /// One line of [`TRUTH_CSV_HEADER`], without the newline; every number round-trips.
+    pub fn csv_line(&self) -> String {
+        let q = self.q_frd_to_ned.quaternion();
+        let v = [
+            self.t_s,
+            self.ned_m.x,
+            self.ned_m.y,
+            self.ned_m.z,
+            self.vel_ned_mps.x,
+            self.vel_ned_mps.y,
+            self.vel_ned_mps.z,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            self.arrival_s,
+        ];
+        v.map(|x| x.to_string()).join(",")
+    }
+
+    /// Parses a line of [`TRUTH_CSV_HEADER`] (11 or 12 numbers; a missing `arrival_s` is
+    /// `t_s`). `None` for anything else, a non-unit quaternion or a non-finite state.
+    pub fn parse_csv(line: &str) -> Option<Self> {
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|c| c.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .ok()?;
+        let (head, arrival) = match v.len() {
+            11 => (&v[..], v[0]),
+            12 => (&v[..11], v[11]),
+            _ => return None,
+        };
+        let [t, n, e, d, vn, ve, vd, qw, qx, qy, qz]: [f64; 11] = head.try_into().ok()?;
+        let q_frd_to_ned = quaternion_wxyz(qw, qx, qy, qz)?;
+        let s = Self {
+            t_s: t,
+            ned_m: Vector3::new(n, e, d),
+            vel_ned_mps: Vector3::new(vn, ve, vd),
+            q_frd_to_ned,
+            arrival_s: arrival,
+        };
+        let finite = [t, n, e, d, vn, ve, vd, arrival]
+            .iter()
+            .all(|x| x.is_finite());
+        (finite && t >= 0.0).then_some(s)
+    }
+
+    /// The state for [`SitlTether::step`] (see [`GroundTruth::from_local_ned`]).
+    pub fn ground_truth(&self) -> Option<GroundTruth> {
+        GroundTruth::from_local_ned(self.t_s, self.ned_m, self.vel_ned_mps, self.q_frd_to_ned)
+    }
 }
 
 /// Default time constant of the truth smoothing (s). PX4 v1.16 sends the vehicle's
@@ -374,24 +563,49 @@ impl SitlTether {
             start: None,
             time_base: None,
             arrival: ArrivalClock::default(),
+            waiting_since_s: None,
+            last_px4: None,
             last_t_s: None,
             duration_s,
+            used: None,
         }
     }
 
     /// Moves the tether's drone end to PX4's state and measures; the row's `gt_m` is the
     /// attachment point in the base frame.
     pub fn step(&mut self, g: &GroundTruth) -> Result<LogRow, Skip> {
-        let base = *self.time_base.get_or_insert_with(|| {
-            if g.time_usec == 0 {
-                tracing::warn!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec; timing the tether by arrival");
-                TimeBase::Arrival
-            } else {
-                TimeBase::Px4
+        let base = match self.time_base {
+            Some(b) => b,
+            None => {
+                let b = if g.time_usec != 0 {
+                    TimeBase::Px4
+                } else if g.px4_s.is_some() {
+                    tracing::info!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec; timing the tether by PX4's clock from its TIMESYNC requests");
+                    TimeBase::Timesync
+                } else if g.arrival_s - *self.waiting_since_s.get_or_insert(g.arrival_s)
+                    < CLOCK_WAIT_S
+                {
+                    return Err(Skip::NoClock);
+                } else {
+                    tracing::warn!("sitl: PX4 sends HIL_STATE_QUATERNION without time_usec, and no TIMESYNC requests; timing the tether by arrival (the tether then feels the vehicle's motion at the wrong frequencies when PX4's clock is not real time)");
+                    TimeBase::Arrival
+                };
+                self.time_base = Some(b);
+                b
             }
-        });
+        };
         let t_g = match base {
             TimeBase::Px4 => g.time_usec as f64 * 1e-6,
+            TimeBase::Timesync => {
+                let raw = match (g.px4_s, self.last_px4) {
+                    (Some(p), _) => p,
+                    // PX4's clock lost: carry it on by the arrivals.
+                    (None, Some((a, p))) => p + (g.arrival_s - a),
+                    (None, None) => g.arrival_s,
+                };
+                self.last_px4 = Some((g.arrival_s, raw));
+                self.arrival.time(raw)
+            }
             TimeBase::Arrival => self.arrival.time(g.arrival_s),
         };
         let (u0, geo0, t0) = *self.start.get_or_insert((t_g, g.geo, self.sim.time_s()));
@@ -406,12 +620,23 @@ impl SitlTether {
         if self.last_t_s.is_some_and(|l| t_s <= l) {
             return Err(Skip::NotNewer);
         }
-        let cg = self
-            .filter
-            .update(t_s, geo_to_ned(geo0, g.geo), g.vel_ned_mps);
+        let ned_m = geo_to_ned(geo0, g.geo);
+        self.used = Some(UsedTruth {
+            t_s: t_g,
+            ned_m,
+            vel_ned_mps: g.vel_ned_mps,
+            q_frd_to_ned: g.q_frd_to_ned,
+            arrival_s: g.arrival_s,
+        });
+        let cg = self.filter.update(t_s, ned_m, g.vel_ned_mps);
         let (p_base, q_base) = self.placement.place(&cg, &g.q_frd_to_ned);
         self.last_t_s = Some(t_s);
         Ok(self.sim.step_to(t_s, p_base, q_base))
+    }
+
+    /// The state the last successful [`SitlTether::step`] used (`None` before one).
+    pub fn used(&self) -> Option<&UsedTruth> {
+        self.used.as_ref()
     }
 
     /// `Some` when, after the last step, the simulated tether pulls on the vehicle harder
@@ -610,6 +835,67 @@ mod tests {
     }
 
     #[test]
+    fn a_recorded_live_coupling_replays_input_for_input() {
+        // A live run timed by arrival (time_usec 0), with jitter and a burst: its recorded
+        // states, read back as `--truth` lines, must drive a fresh tether to the same rows.
+        let opts = SitlOptions {
+            spec: FlightSpec {
+                seed: 3,
+                ..FlightSpec::default()
+            },
+            attach_frd_m: Vector3::new(0.0, 0.0, 0.1),
+            smoothing_s: 1.0,
+        };
+        let cfg = SimConfig::default();
+        let mut live = SitlTether::new(&opts, &cfg, BaseFrame::default(), None);
+        let (mut rows, mut lines) = (Vec::new(), Vec::new());
+        for k in 0..400u32 {
+            let burst = (200..210).contains(&k);
+            let arrival = 7.0
+                + 0.02 * f64::from(k)
+                + if burst { -0.1 } else { 0.0 }
+                + 0.003 * f64::from(k % 3);
+            let mut m = truth(0, 473_000_000 + (k as i32) * 2, 500_000 + (k as i32) * 6);
+            m.vx = 22;
+            m.vz = -30;
+            m.attitude_quaternion = [0.999, 0.02, -0.03, 0.01];
+            // PX4's clock at 0.9 × the daemon's (lockstep on a busy machine).
+            let g = GroundTruth {
+                px4_s: Some(0.9 * (arrival - 7.0) + 100.0),
+                ..GroundTruth::from_mavlink(&m, arrival).unwrap()
+            };
+            if let Ok(row) = live.step(&g) {
+                rows.push(row);
+                lines.push(live.used().unwrap().csv_line());
+            }
+        }
+        assert!(rows.len() > 390, "{}", rows.len());
+        let header: Vec<&str> = TRUTH_CSV_HEADER.split(',').collect();
+        assert_eq!(lines[0].split(',').count(), header.len());
+        let mut again = SitlTether::new(&opts, &cfg, BaseFrame::default(), None);
+        for (line, row) in lines.iter().zip(&rows) {
+            let used = UsedTruth::parse_csv(line).unwrap();
+            let replayed = again.step(&used.ground_truth().unwrap()).unwrap();
+            near_v(
+                Vector3::from(replayed.gt_m.unwrap()),
+                Vector3::from(row.gt_m.unwrap()),
+                1e-6,
+            );
+            near(replayed.t_s, row.t_s, 2e-6);
+            near(replayed.length_m, row.length_m, 1e-6);
+            near(replayed.tension_n.unwrap(), row.tension_n.unwrap(), 1e-3);
+        }
+        // The ULog's 11 columns still read; anything else does not.
+        let eleven: Vec<&str> = lines[5].split(',').take(11).collect();
+        let u = UsedTruth::parse_csv(&eleven.join(",")).unwrap();
+        assert_eq!(u.arrival_s, u.t_s);
+        assert!(UsedTruth::parse_csv(&eleven[..10].join(",")).is_none());
+        assert!(UsedTruth::parse_csv(&lines[5].replacen(',', ",NaN,", 1)).is_none());
+        let nan_t = format!("NaN{}", &lines[5][lines[5].find(',').unwrap()..]);
+        assert!(UsedTruth::parse_csv(&nan_t).is_none());
+    }
+
+    #[test]
     fn bad_states_are_refused_and_time_must_advance() {
         assert!(GroundTruth::from_mavlink(&HIL_STATE_QUATERNION_DATA::default(), 0.0).is_none());
         let mut t = truth(1, 473_000_000, 500_000);
@@ -642,10 +928,13 @@ mod tests {
         assert!(up.length_m.is_finite() && up.alpha_o_rad.is_finite());
         assert_eq!(s.step(&g(6_100_000, 500_004)), Err(Skip::Done));
 
-        // PX4 v1.16: time_usec always 0, so the arrival times the tether.
+        // PX4 v1.16: time_usec always 0. Without PX4's clock (no TIMESYNC requests) the
+        // tether waits CLOCK_WAIT_S for it, then the arrival times it.
         let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), Some(1.0));
         let a =
             |arrival, alt| GroundTruth::from_mavlink(&truth(0, 473_000_000, alt), arrival).unwrap();
+        assert_eq!(s.step(&a(1.0, 500_000)), Err(Skip::NoClock));
+        assert_eq!(s.step(&a(2.9, 500_000)), Err(Skip::NoClock));
         let t0 = s.step(&a(3.0, 500_000)).unwrap().t_s;
         // Two states arriving together are a burst: the second is timed half a truth
         // period later (ArrivalClock).
@@ -664,5 +953,65 @@ mod tests {
         // 0.5 s after a 10 cm step up (truth smoothing 0.2 s, then the second stage).
         assert!(up.gt_m.unwrap()[2] > cfg.pad_m[2] + 0.05);
         assert_eq!(s.step(&a(5.0, 500_100)), Err(Skip::Done));
+    }
+
+    #[test]
+    fn px4s_clock_follows_its_rate_and_a_late_request_does_not_bend_it() {
+        let mut c = Px4Clock::default();
+        assert_eq!(c.at(1.0), None);
+        // PX4 at 0.8 × the daemon clock, a request every 0.1 s, 0.5 ms in transit.
+        for k in 0..30 {
+            let a = 10.0 + 0.1 * f64::from(k);
+            c.observe(a + 0.0005, 50.0 + 0.8 * (a - 10.0));
+        }
+        let truth = |a: f64| 50.0 + 0.8 * (a - 10.0);
+        for a in [12.95, 13.0, 13.05] {
+            near(c.at(a).unwrap(), truth(a), 1e-3);
+        }
+        // A request that waited 0.3 s (the daemon off the CPU): the states read with it
+        // were sent about when it was, and the rate does not bend.
+        c.observe(13.3, truth(13.0));
+        near(c.at(13.3).unwrap(), truth(13.0), 1e-3);
+        near(c.rate(), 0.8, 1e-3);
+        c.observe(13.4 + 0.0005, truth(13.4));
+        near(c.at(13.45).unwrap(), truth(13.45), 1e-3);
+        // Lost after PX4_CLOCK_STALE_S without a request.
+        assert!(c.at(13.4 + PX4_CLOCK_STALE_S + 0.1).is_none());
+        // PX4's clock going back (a reboot) starts over: rate 1 until it has a span.
+        c.observe(14.0, 0.5);
+        near(c.at(14.2).unwrap(), 0.7, 1e-9);
+        // Rejects non-finite input.
+        c.observe(f64::NAN, 1.0);
+        near(c.at(14.2).unwrap(), 0.7, 1e-9);
+    }
+
+    #[test]
+    fn unstamped_states_are_timed_by_px4s_clock_not_their_arrival() {
+        let opts = SitlOptions {
+            spec: FlightSpec::default(),
+            attach_frd_m: Vector3::new(0.0, 0.0, 0.1),
+            smoothing_s: 1.0,
+        };
+        let cfg = SimConfig::default();
+        let mut s = SitlTether::new(&opts, &cfg, BaseFrame::default(), None);
+        // A state every 20 ms of PX4 time, arriving every 25 ms (PX4 at 0.8 × real time).
+        let mut times = Vec::new();
+        for k in 0..100u32 {
+            let arrival = 5.0 + 0.025 * f64::from(k);
+            let g = GroundTruth {
+                px4_s: Some(40.0 + 0.02 * f64::from(k)),
+                ..GroundTruth::from_mavlink(&truth(0, 473_000_000, 500_000), arrival).unwrap()
+            };
+            times.push(s.step(&g).unwrap().t_s);
+        }
+        for w in times.windows(2) {
+            near(w[1] - w[0], 0.02, 1e-6);
+        }
+        // PX4's clock lost: carried on by the arrivals.
+        let g = GroundTruth {
+            px4_s: None,
+            ..GroundTruth::from_mavlink(&truth(0, 473_000_000, 500_000), 5.0 + 2.5).unwrap()
+        };
+        near(s.step(&g).unwrap().t_s - times[99], 0.025, 1e-6);
     }
 }
