@@ -265,14 +265,13 @@ pub const TRUTH_RATE_HZ: f64 = 50.0;
 ///
 /// Why not the arrival: the vehicle moves in PX4's time, which in lockstep SITL runs at
 /// 0.6–1.0 × the wall clock, varying with the machine's load. Timed by arrival, the
-/// simulated tether saw every frequency of the vehicle's motion lowered by that ratio. On
-/// a 3 m tether (the 2.5 m triangle at 3 m) the vehicle's 1.5–2.3 Hz position-control
-/// wobble then sat on the tether's first transverse mode (≈ 2.1 Hz): replayed offline,
-/// the same recorded states timed by arrival (PX4 at 0.98 × real time) gave 11.1 cm RMSE
-/// and 1,169 estimates held back (`held_tension`), timed by PX4's clock 6.1 cm and 266;
-/// PX4's own recorded truth stretched by a uniform 1.5 % gave 11.7 cm, by 3 % 5.5 cm
-/// (sitl/README.md, finding 14). The tether must feel the vehicle's motion at the
-/// vehicle's own frequencies.
+/// simulated tether felt every frequency of the vehicle's motion lowered by that ratio,
+/// and on a 3 m tether that decides how hard the vehicle excites the tether's first
+/// transverse mode (≈ 2.1 Hz): one recorded flight of the 2.5 m triangle at 3 m, replayed
+/// offline with its states timed by arrival (PX4 at 0.98 × real time), gave 11.1 cm RMSE
+/// and 1,169 estimates held back (`held_tension`); the same states timed by PX4's clock
+/// 6.2 cm and 359 (sitl/README.md, finding 14). The tether must feel the vehicle's motion
+/// at the vehicle's own frequencies, whatever the machine's load.
 ///
 /// The times are de-bursted on any clock but `time_usec` ([`ArrivalClock`]). A stall
 /// does more than jitter: on a loaded machine (issue 16, a campaign beside five cargo builds) the
