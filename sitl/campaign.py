@@ -88,6 +88,9 @@ def parse_args():
                    help="extra argument for fly.py (repeatable, e.g. --fly-arg=--max-lag=0.4)")
     p.add_argument("--tetherloc-arg", action="append", default=[],
                    help="extra argument for `tetherloc sitl` (repeatable)")
+    p.add_argument("--tetherloc-config", default=os.path.join(HERE, "tetherloc.toml"),
+                   help="tetherloc's configuration for the flights (default sitl/tetherloc.toml: "
+                        "the defaults with the tether-mode notch on; '' for the built-in defaults)")
     p.add_argument("--ev-source", choices=["tetherloc", "oracle", "none"], default="tetherloc",
                    help="what sends the external vision: tetherloc sitl (default); the "
                         "control experiment sitl/oracle_ev.py (PX4's truth plus noise); or "
@@ -387,8 +390,10 @@ def fly_one(args, k, flight, out_dir, log):
         elif args.ev_source == "none":
             ev_cmd = ["sleep", "infinity"]
         else:
+            config = (["--config", os.path.abspath(args.tetherloc_config)]
+                      if args.tetherloc_config else [])
             ev_cmd = [os.path.abspath(args.tetherloc), "sitl", "--px4", "udpin:0.0.0.0:14540",
-                      "--trace", os.path.join(d, "trace.jsonl"), *args.tetherloc_arg]
+                      "--trace", os.path.join(d, "trace.jsonl"), *config, *args.tetherloc_arg]
         rec["ev_cmd"] = " ".join(shlex.quote(c) for c in ev_cmd)
         tl, f = start(ev_cmd, os.path.join(d, "tetherloc.log"), cwd=d)
         files.append(f)

@@ -410,6 +410,25 @@ fn config_typo_names_key_and_file() {
 }
 
 #[test]
+fn sitl_refuses_a_truth_record_it_cannot_write_before_it_links() {
+    let o = run(&[
+        "sitl",
+        "--px4",
+        "udpin:127.0.0.1:0",
+        "--duration",
+        "1",
+        "--record-truth",
+        "/nonexistent/truth-live.csv",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("--record-truth") && e.contains("/nonexistent/truth-live.csv"),
+        "{e}"
+    );
+}
+
+#[test]
 fn a_missing_config_file_is_one_error_naming_it_once() {
     let o = run(&[
         "--config",

@@ -102,6 +102,8 @@ pub struct RawEstimator {
     pub monitor_max_hold_s: f64,
     /// Std-dev of the whip envelope per metre of free tether (m/m).
     pub monitor_whip_sigma_per_m: f64,
+    /// Quality factor of the notch on the tether's first transverse mode (0 = off).
+    pub monitor_mode_notch_q: f64,
     /// Weight of the drone-side azimuth's fast offset in the chord azimuth (0..1).
     pub azimuth_blend: f64,
     /// High-pass time constant of that offset (s).
@@ -154,6 +156,7 @@ impl Default for RawEstimator {
             monitor_latch_s: m.latch_s,
             monitor_max_hold_s: m.max_hold_s,
             monitor_whip_sigma_per_m: m.whip_sigma_per_m,
+            monitor_mode_notch_q: m.mode_notch_q,
             azimuth_blend: AzimuthParams::default().weight,
             azimuth_blend_tau_s: AzimuthParams::default().tau_s,
             solver: Fusion::default().solver.as_str().to_string(),
@@ -367,6 +370,12 @@ impl Config {
                 "estimator.monitor_whip_sigma_per_m",
                 e.monitor_whip_sigma_per_m,
                 10.0,
+            )?,
+            mode_notch_q: v.range(
+                "estimator.monitor_mode_notch_q",
+                e.monitor_mode_notch_q,
+                0.0,
+                20.0,
             )?,
         };
         let azimuth = AzimuthParams {

@@ -129,6 +129,9 @@ pub struct MonitorParams {
     /// variance `(whip_sigma_per_m · L)²` an estimate carries once a hold has lasted
     /// `max_hold_s`.
     pub whip_sigma_per_m: f64,
+    /// Quality factor of the notch that keeps the tether's first transverse mode out of
+    /// the position (`estimator::mode`); 0 = off.
+    pub mode_notch_q: f64,
 }
 
 impl Default for MonitorParams {
@@ -146,6 +149,7 @@ impl Default for MonitorParams {
             latch_s: 0.5,
             max_hold_s: 0.5,
             whip_sigma_per_m: 0.25,
+            mode_notch_q: 0.0,
         }
     }
 }

@@ -45,6 +45,7 @@ use crate::estimator::azimuth::{wrap_pi, AzimuthBlend};
 use crate::estimator::catenary::{self, TetherMeasurement};
 use crate::estimator::checks::{Check, Checks, MonitorParams};
 use crate::estimator::fused::tension_angle;
+use crate::estimator::mode::{first_mode_hz, ModeNotch};
 use crate::estimator::motion::MotionTracker;
 use crate::estimator::pipeline::{Estimate, Pipeline, PipelineParams, Rejection, Sample};
 use crate::estimator::plausibility::{self, Track};
@@ -103,6 +104,9 @@ pub struct Monitor {
     weight: Option<TetherWeight>,
     /// The last second of estimates, for the motion check's scatter (`scatter.rs`).
     scatter: Scatter,
+    /// The tether's first mode kept out of the position and of the catenary position
+    /// (`mode.rs`; the catenary's is what `evaluate` reports without a model).
+    notch: [ModeNotch; 2],
 }
 
 /// The pipeline's estimate of `s` as every estimate of tetherloc starts, before the checks:
@@ -196,6 +200,10 @@ impl Monitor {
             motion: MotionTracker::new(),
             weight: None,
             scatter: Scatter::new(),
+            notch: [
+                ModeNotch::new(params.mode_notch_q),
+                ModeNotch::new(params.mode_notch_q),
+            ],
         }
     }
 
@@ -396,6 +404,14 @@ impl Monitor {
         let limits = &pipe.params.plausibility;
         plausibility::check_static(s, &e, limits)?;
         self.track.gate(&e, limits)?;
+        // The notch runs on every plausible estimate (held ones too), so that it sees the
+        // tether's motion without gaps; the checks see the unfiltered position.
+        let scale = self.weight.map_or(1.0, |w| w.scale());
+        let mode_hz = s
+            .tension_n
+            .and_then(|t| first_mode_hz(t, s.length_m, self.params.linear_density_kg_m * scale));
+        let smooth = self.notch[0].filter(e.t_s, e.position_m, mode_hz);
+        let smooth_catenary = self.notch[1].filter(e.t_s, e.catenary_m, mode_hz);
         let mut v = self.check(s, &e, &pipe.params);
         if let Some(check) = v.hold {
             return Err(Rejection::Held { check });
@@ -417,6 +433,11 @@ impl Monitor {
         self.track.accept(&e);
         self.last_sent_s = Some(e.t_s);
         self.starving &= beyond;
+        if self.params.mode_notch_q > 0.0 {
+            e.catenary_m = smooth_catenary;
+            e.position_m = smooth;
+            e.position_ned_m = pipe.params.frame.point_to_ned(&smooth);
+        }
         Ok(e)
     }
 }
@@ -478,6 +499,46 @@ mod tests {
         // Leaning back over the base (βo > π/2): the drone end is steeper, still > π/2.
         let (bd, _, _) = predicted_beta_d(2.0, 3.5, MU_G * l);
         assert!(bd > std::f64::consts::FRAC_PI_2 && bd < 2.0, "{bd}");
+    }
+
+    #[test]
+    fn the_mode_notch_takes_the_tethers_vibration_out_of_the_position() {
+        // A drone-side angle swinging at the tether's first mode, ±0.03 rad: with the
+        // notch (`monitor_mode_notch_q` 2) the estimate's position barely moves, without
+        // it the swing passes; a steady tether gives the same position both ways.
+        let (bo, l, t) = (0.7, 3.0, 3.5);
+        let f1 = crate::estimator::mode::first_mode_hz(t, l, 0.022).unwrap();
+        let swing = |q: f64, amp: f64| {
+            let mut pp = PipelineParams::default();
+            pp.monitor.mode_notch_q = q;
+            pp.fusion.learn_weight = false;
+            let mut est = Estimator::new(Pipeline::new(pp));
+            let (bd, _, _) = predicted_beta_d(bo, t, MU_G * l);
+            let mut late = Vec::new();
+            for k in 0..500 {
+                let ts = 0.02 * f64::from(k);
+                let b = bd + amp * (std::f64::consts::TAU * f1 * ts).sin();
+                if let Ok(e) = est.estimate(&sample(ts, bo, b, l, t)) {
+                    if ts > 6.0 {
+                        late.push(e.position_m);
+                    }
+                }
+            }
+            let mean = late.iter().sum::<Vector3<f64>>() / late.len() as f64;
+            let sd = (late.iter().map(|p| (p - mean).norm_squared()).sum::<f64>()
+                / late.len() as f64)
+                .sqrt();
+            (mean, sd, late.len())
+        };
+        let (m_off, sd_off, n_off) = swing(0.0, 0.03);
+        let (m_on, sd_on, n_on) = swing(2.0, 0.03);
+        assert!(n_off > 150 && n_on > 150, "{n_off} {n_on}");
+        assert!(sd_off > 0.005, "{sd_off}");
+        assert!(sd_on < 0.25 * sd_off, "{sd_on} against {sd_off}");
+        assert!((m_on - m_off).norm() < 0.01, "{m_on:?} {m_off:?}");
+        let (still_off, _, _) = swing(0.0, 0.0);
+        let (still_on, sd_still, _) = swing(2.0, 0.0);
+        assert!((still_on - still_off).norm() < 1e-9 && sd_still < 1e-9);
     }
 
     #[test]

@@ -17,6 +17,7 @@ pub mod checks;
 pub mod consistency;
 pub mod frames;
 pub mod fused;
+pub mod mode;
 pub mod motion;
 pub mod pipeline;
 pub mod plausibility;
