@@ -186,15 +186,17 @@ fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
     }
 }
 
-/// PX4's clock at 0.8 × real time, states unstamped as PX4 v1.16 sends them: the tether is
-/// timed by PX4's clock (from its TIMESYNC requests), not by the states' arrival, so it
-/// feels the vehicle's motion at the vehicle's own frequencies (sitl/README.md, finding
-/// 14). The recorded states (`--record-truth`) are 20 ms of PX4 time apart while they
-/// arrive 25 ms apart, and the estimates follow the vehicle.
-#[tokio::test(start_paused = true)]
-async fn sitl_link_times_the_tether_by_px4s_clock() {
-    let _turn = ONE_AT_A_TIME.lock().await;
-    let cfg = Config::default();
+/// A mock PX4 for `cfg`'s pad, sending unstamped states (as PX4 v1.16) without a gap,
+/// its clock at `rate` × real time: its address, log, stop switch and task.
+async fn unstamped_mock(
+    cfg: &Config,
+    rate: f64,
+) -> (
+    SocketAddr,
+    Arc<Mutex<MockLog>>,
+    tokio::sync::watch::Sender<bool>,
+    tokio::task::JoinHandle<()>,
+) {
     let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
     let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
@@ -209,9 +211,22 @@ async fn sitl_link_times_the_tether_by_px4s_clock() {
         (1e9, 0.0),
         false,
         false,
-        0.8,
+        rate,
         stop_rx,
     ));
+    (addr, log, stop_tx, mock)
+}
+
+/// PX4's clock at 0.8 × real time, states unstamped as PX4 v1.16 sends them: the tether is
+/// timed by PX4's clock (from its TIMESYNC requests), not by the states' arrival, so it
+/// feels the vehicle's motion at the vehicle's own frequencies (sitl/README.md, finding
+/// 14). The recorded states (`--record-truth`) are 20 ms of PX4 time apart while they
+/// arrive 25 ms apart, and the estimates follow the vehicle.
+#[tokio::test(start_paused = true)]
+async fn sitl_link_times_the_tether_by_px4s_clock() {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let cfg = Config::default();
+    let (addr, _log, stop_tx, mock) = unstamped_mock(&cfg, 0.8).await;
     let record =
         std::env::temp_dir().join(format!("tetherloc-px4clock-{}.csv", std::process::id()));
     let mut args = sitl_args(format!("udpout:{addr}"), 20.0);
@@ -445,24 +460,7 @@ fn sitl_refuses_other_sources() {
 #[tokio::test]
 async fn sitl_binary_runs_against_a_mock_px4() {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let cfg = Config::default();
-    let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
-    let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
-    let mock = tokio::spawn(mock_px4(
-        sock,
-        log.clone(),
-        [base.x, base.y],
-        pad_ned.y.atan2(pad_ned.x),
-        (1e9, 0.0),
-        false,
-        false,
-        1.0,
-        stop_rx,
-    ));
+    let (addr, log, stop_tx, mock) = unstamped_mock(&Config::default(), 1.0).await;
     let trace = std::env::temp_dir().join(format!("tetherloc-sitl-{}.jsonl", std::process::id()));
     let cmd = {
         let trace = trace.clone();
