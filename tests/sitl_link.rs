@@ -186,19 +186,23 @@ fn sitl_args(address: String, duration_s: f64) -> SitlArgs {
     }
 }
 
-/// A mock PX4 for `cfg`'s pad, sending unstamped states (as PX4 v1.16) without a gap,
-/// its clock at `rate` × real time: its address, log, stop switch and task.
-async fn unstamped_mock(
-    cfg: &Config,
-    rate: f64,
-) -> (
+/// The running mock PX4 ([`mock_px4`]): its address, log, stop switch and task.
+type Mock = (
     SocketAddr,
     Arc<Mutex<MockLog>>,
     tokio::sync::watch::Sender<bool>,
     tokio::task::JoinHandle<()>,
-) {
-    let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
-    let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
+);
+
+/// Starts [`mock_px4`] on a loopback socket.
+async fn spawn_mock(
+    base: [f64; 2],
+    dir0: f64,
+    gap: (f64, f64),
+    stamped: bool,
+    queued: bool,
+    rate: f64,
+) -> Mock {
     let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let addr = sock.local_addr().unwrap();
     let log = Arc::new(Mutex::new(MockLog::default()));
@@ -206,15 +210,24 @@ async fn unstamped_mock(
     let mock = tokio::spawn(mock_px4(
         sock,
         log.clone(),
-        [base.x, base.y],
-        pad_ned.y.atan2(pad_ned.x),
-        (1e9, 0.0),
-        false,
-        false,
+        base,
+        dir0,
+        gap,
+        stamped,
+        queued,
         rate,
         stop_rx,
     ));
     (addr, log, stop_tx, mock)
+}
+
+/// A mock PX4 for `cfg`'s pad, sending unstamped states (as PX4 v1.16) without a gap,
+/// its clock at `rate` × real time.
+async fn unstamped_mock(cfg: &Config, rate: f64) -> Mock {
+    let pad_ned = Vector3::new(cfg.sim.pad_m[0], -cfg.sim.pad_m[1], -cfg.sim.pad_m[2]);
+    let base = Vector3::new(0.0, 0.0, ATTACH_Z_M) - pad_ned;
+    let dir0 = pad_ned.y.atan2(pad_ned.x);
+    spawn_mock([base.x, base.y], dir0, (1e9, 0.0), false, false, rate).await
 }
 
 /// PX4's clock at 0.8 × real time, states unstamped as PX4 v1.16 sends them: the tether is
@@ -288,21 +301,7 @@ async fn fly_mock(
     duration_s: f64,
 ) -> (MockLog, daemon::RunSummary) {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let addr = sock.local_addr().unwrap();
-    let log = Arc::new(Mutex::new(MockLog::default()));
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mock = tokio::spawn(mock_px4(
-        sock,
-        log.clone(),
-        base,
-        dir0,
-        gap,
-        stamped,
-        queued,
-        1.0,
-        stop_rx,
-    ));
+    let (addr, log, stop_tx, mock) = spawn_mock(base, dir0, gap, stamped, queued, 1.0).await;
     let plan = sitl_args(format!("udpout:{addr}"), duration_s)
         .run_args()
         .unwrap()
