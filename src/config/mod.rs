@@ -104,6 +104,8 @@ pub struct RawEstimator {
     pub monitor_whip_sigma_per_m: f64,
     /// Quality factor of the notch on the tether's first transverse mode (0 = off).
     pub monitor_mode_notch_q: f64,
+    /// RMS of the mode's content that engages the notch (m; 0 = always engaged).
+    pub monitor_mode_notch_engage_m: f64,
     /// Weight of the drone-side azimuth's fast offset in the chord azimuth (0..1).
     pub azimuth_blend: f64,
     /// High-pass time constant of that offset (s).
@@ -157,6 +159,7 @@ impl Default for RawEstimator {
             monitor_max_hold_s: m.max_hold_s,
             monitor_whip_sigma_per_m: m.whip_sigma_per_m,
             monitor_mode_notch_q: m.mode_notch_q,
+            monitor_mode_notch_engage_m: m.mode_notch_engage_m,
             azimuth_blend: AzimuthParams::default().weight,
             azimuth_blend_tau_s: AzimuthParams::default().tau_s,
             solver: Fusion::default().solver.as_str().to_string(),
@@ -376,6 +379,12 @@ impl Config {
                 e.monitor_mode_notch_q,
                 0.0,
                 20.0,
+            )?,
+            mode_notch_engage_m: v.range(
+                "estimator.monitor_mode_notch_engage_m",
+                e.monitor_mode_notch_engage_m,
+                0.0,
+                10.0,
             )?,
         };
         let azimuth = AzimuthParams {

@@ -132,6 +132,9 @@ pub struct MonitorParams {
     /// Quality factor of the notch that keeps the tether's first transverse mode out of
     /// the position (`estimator::mode`); 0 = off.
     pub mode_notch_q: f64,
+    /// RMS of the mode's content (m) that engages the notch (`estimator::mode`); 0 =
+    /// always engaged.
+    pub mode_notch_engage_m: f64,
 }
 
 impl Default for MonitorParams {
@@ -149,7 +152,8 @@ impl Default for MonitorParams {
             latch_s: 0.5,
             max_hold_s: 0.5,
             whip_sigma_per_m: 0.25,
-            mode_notch_q: 0.0,
+            mode_notch_q: 2.0,
+            mode_notch_engage_m: 0.02,
         }
     }
 }

@@ -201,8 +201,8 @@ impl Monitor {
             weight: None,
             scatter: Scatter::new(),
             notch: [
-                ModeNotch::new(params.mode_notch_q),
-                ModeNotch::new(params.mode_notch_q),
+                ModeNotch::new(params.mode_notch_q, params.mode_notch_engage_m),
+                ModeNotch::new(params.mode_notch_q, params.mode_notch_engage_m),
             ],
         }
     }
@@ -430,15 +430,22 @@ impl Monitor {
             e.checks = v.reasons;
             plausibility::check_estimate(&e, limits)?;
         }
+        let mut out = e;
+        if self.params.mode_notch_q > 0.0 {
+            // The notch's output owes the covariance what it took out (mode.rs).
+            out.catenary_m = smooth_catenary;
+            out.catenary_cov_m2 += Matrix3::from_diagonal(&self.notch[1].spread_m2());
+            out.position_m = smooth;
+            out.position_ned_m = pipe.params.frame.point_to_ned(&smooth);
+            out.covariance_m2 += Matrix3::from_diagonal(&self.notch[0].spread_m2());
+            out.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&out.covariance_m2);
+            plausibility::check_estimate(&out, limits)?;
+        }
+        // The track follows the unfiltered positions the checks saw.
         self.track.accept(&e);
         self.last_sent_s = Some(e.t_s);
         self.starving &= beyond;
-        if self.params.mode_notch_q > 0.0 {
-            e.catenary_m = smooth_catenary;
-            e.position_m = smooth;
-            e.position_ned_m = pipe.params.frame.point_to_ned(&smooth);
-        }
-        Ok(e)
+        Ok(out)
     }
 }
 
@@ -503,14 +510,17 @@ mod tests {
 
     #[test]
     fn the_mode_notch_takes_the_tethers_vibration_out_of_the_position() {
-        // A drone-side angle swinging at the tether's first mode, ±0.03 rad: with the
-        // notch (`monitor_mode_notch_q` 2) the estimate's position barely moves, without
-        // it the swing passes; a steady tether gives the same position both ways.
+        // A drone-side angle swinging at the tether's first mode: with the notch
+        // (`monitor_mode_notch_q` 2) engaged the estimate's position barely moves, without
+        // it the swing passes; a steady tether gives the same position both ways. Engaged
+        // by the mode's content (`monitor_mode_notch_engage_m`, the default 2 cm): a swing
+        // of ±0.03 rad (8 mm of position) passes, one of ±0.08 rad (2 cm) is taken out.
         let (bo, l, t) = (0.7, 3.0, 3.5);
         let f1 = crate::estimator::mode::first_mode_hz(t, l, 0.022).unwrap();
-        let swing = |q: f64, amp: f64| {
+        let swing = |q: f64, engage_m: f64, amp: f64| {
             let mut pp = PipelineParams::default();
             pp.monitor.mode_notch_q = q;
+            pp.monitor.mode_notch_engage_m = engage_m;
             pp.fusion.learn_weight = false;
             let mut est = Estimator::new(Pipeline::new(pp));
             let (bd, _, _) = predicted_beta_d(bo, t, MU_G * l);
@@ -520,24 +530,45 @@ mod tests {
                 let b = bd + amp * (std::f64::consts::TAU * f1 * ts).sin();
                 if let Ok(e) = est.estimate(&sample(ts, bo, b, l, t)) {
                     if ts > 6.0 {
-                        late.push(e.position_m);
+                        late.push((e.position_m, e.covariance_m2));
                     }
                 }
             }
-            let mean = late.iter().sum::<Vector3<f64>>() / late.len() as f64;
-            let sd = (late.iter().map(|p| (p - mean).norm_squared()).sum::<f64>()
-                / late.len() as f64)
+            let n = late.len() as f64;
+            let mean = late.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
+            let sd = (late
+                .iter()
+                .map(|p| (p.0 - mean).norm_squared())
+                .sum::<f64>()
+                / n)
                 .sqrt();
-            (mean, sd, late.len())
+            let var = late.iter().map(|p| p.1.trace()).sum::<f64>() / n;
+            (mean, sd, late.len(), var)
         };
-        let (m_off, sd_off, n_off) = swing(0.0, 0.03);
-        let (m_on, sd_on, n_on) = swing(2.0, 0.03);
+        let (m_off, sd_off, n_off, var_off) = swing(0.0, 0.0, 0.03);
+        let (m_on, sd_on, n_on, var_on) = swing(2.0, 0.0, 0.03);
         assert!(n_off > 150 && n_on > 150, "{n_off} {n_on}");
         assert!(sd_off > 0.005, "{sd_off}");
         assert!(sd_on < 0.25 * sd_off, "{sd_on} against {sd_off}");
         assert!((m_on - m_off).norm() < 0.01, "{m_on:?} {m_off:?}");
-        let (still_off, _, _) = swing(0.0, 0.0);
-        let (still_on, sd_still, _) = swing(2.0, 0.0);
+        // What the notch took out is in the covariance.
+        assert!(
+            var_on > var_off + 0.5 * sd_off * sd_off,
+            "{var_on} {var_off}"
+        );
+        let (_, sd_small, _, _) = swing(2.0, 0.02, 0.03);
+        assert_eq!(sd_small, sd_off);
+        let (_, sd_big_off, _, _) = swing(0.0, 0.0, 0.08);
+        let (_, sd_big, _, _) = swing(2.0, 0.02, 0.08);
+        let (_, sd_big_always, _, _) = swing(2.0, 0.0, 0.08);
+        assert!(sd_big_off > 0.015, "{sd_big_off}");
+        assert!(sd_big < 0.25 * sd_big_off, "{sd_big} against {sd_big_off}");
+        assert!(
+            (sd_big - sd_big_always).abs() < 1e-3,
+            "{sd_big} {sd_big_always}"
+        );
+        let (still_off, _, _, _) = swing(0.0, 0.0, 0.0);
+        let (still_on, sd_still, _, _) = swing(2.0, 0.0, 0.0);
         assert!((still_on - still_off).norm() < 1e-9 && sd_still < 1e-9);
     }
 
