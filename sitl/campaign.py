@@ -213,7 +213,7 @@ def trace_stats(path):
     ellipsoid (chi-square, 3 dof: 7.815), and the longest time its estimates stayed
     beyond 3 sigma in a row (from the first beyond to the next one within; issue 16's
     "for more than a moment")."""
-    errs, d2s, n_all, z0 = [], [], 0, None
+    errs, d2s, n_all, z0, notched = [], [], 0, None, None
     run_start, longest, t_last = None, 0.0, None
     try:
         f = open(path)
@@ -234,6 +234,8 @@ def trace_stats(path):
             if t[2] > z0 - 0.2:   # NED down: on or near the pad
                 continue
             e = [o["ned_m"][k] - t[k] for k in range(3)]
+            if isinstance(o.get("notch"), (int, float)):
+                notched = (notched or 0) + (o["notch"] > 0)
             errs.append(math.sqrt(sum(x * x for x in e)))
             ci = inv3(o["cov_ned_m2"])
             if ci:
@@ -255,7 +257,8 @@ def trace_stats(path):
             "rmse_m": math.sqrt(sum(x * x for x in errs) / len(errs)),
             "beyond_3sigma": sum(d > 9.0 for d in d2s) / len(d2s) if d2s else float("nan"),
             "in_95": sum(d <= 7.815 for d in d2s) / len(d2s) if d2s else float("nan"),
-            "longest_beyond_3sigma_s": longest}
+            "longest_beyond_3sigma_s": longest,
+            "notch_share": None if notched is None else notched / len(errs)}
 
 
 def ulog_stats(rootfs):
@@ -530,6 +533,13 @@ def params_name(path):
     return os.path.basename(path) if rel.startswith("..") else rel
 
 
+def notch(tr):
+    """`, notch 12 %`: the share of airborne estimates the tether-mode notch was engaged on,
+    when the trace has it."""
+    v = tr.get("notch_share")
+    return "" if v is None else f", notch {pct(v)}"
+
+
 def longest(tr):
     """` (0.23 s)`: the longest stretch beyond 3 sigma, when the trace has it."""
     v = tr.get("longest_beyond_3sigma_s")
@@ -571,7 +581,7 @@ def table(args, recs, t0, state, head=None):
             f"| {k} | {r['shape']} {r['size_m']:g} m, h {r['height_m']:g} m | {r['laps']:g} | "
             f"{r['load_avg'][0]:.1f} | {res} | {'yes' if fl.get('landed') else 'no'} | "
             f"{cm(sh.get('ekf_vs_truth_m'))} | {cm(sh.get('truth_vs_setpoint_m'))} | "
-            f"{cm(tr.get('rmse_m'))} | {pct(tr.get('beyond_3sigma'))}{longest(tr)} / {pct(tr.get('in_95'))} | "
+            f"{cm(tr.get('rmse_m'))}{notch(tr)} | {pct(tr.get('beyond_3sigma'))}{longest(tr)} / {pct(tr.get('in_95'))} | "
             f"{ev} | {pct(ul.get('rng_hgt_fused', 0.0 if ul.get('ev_pos_samples') else None))} | "
             f"{'–' if rate is None else f'{rate:.1f} Hz'}"
             f"{'' if ul.get('ev_max_gap_air_s') is None else ', gap %.2f s' % ul['ev_max_gap_air_s']} | "
@@ -582,7 +592,7 @@ def table(args, recs, t0, state, head=None):
     lines += ["", f"{n_ok} of {len(recs)} flights completed and landed. "
               "EKF2 vs truth and truth vs setpoint: 3-D RMSE over the shape (fly.py; truth = "
               "HIL_STATE_QUATERNION). tetherloc vs truth: 3-D RMSE of its estimates while "
-              "airborne (its trace), beyond 3σ = Mahalanobis distance with its covariance > 3 "
+              "airborne (its trace; notch: the share of them the tether-mode notch was engaged on), beyond 3σ = Mahalanobis distance with its covariance > 3 "
               "(2.9 % expected for a Gaussian; longest: the longest time its estimates stayed "
               "beyond it in a row), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "

@@ -20,7 +20,8 @@ pub enum Format {
 }
 
 /// Text line for one estimate; `chk=` names the consistency monitor's checks that grew
-/// its covariance (`-` for none); with the fused solver `fit=` is its normalised residual.
+/// its covariance (`-` for none); with the fused solver `fit=` is its normalised residual;
+/// `notch=` how much of the tether-mode notch it had, when any.
 pub fn format_text(o: &Output) -> String {
     let e = &o.estimate;
     let p = e.position_ned_m;
@@ -45,6 +46,9 @@ pub fn format_text(o: &Output) -> String {
     if let Some(f) = e.fusion {
         // The fused estimate's normalised residual (`!`: beyond the gate, closed form).
         s.push_str(&format!("  fit={}", f.short()));
+    }
+    if e.mode_notch > 0.0 {
+        s.push_str(&format!("  notch={:.2}", e.mode_notch));
     }
     if let Some(t) = o.truth_ned_m {
         s.push_str(&format!(
@@ -73,6 +77,7 @@ pub fn format_json(o: &Output) -> String {
         "gp": o.gp.as_str(),
         "status": e.status.as_str(),
         "checks": e.checks.iter().map(|c| c.as_str()).collect::<Vec<_>>(),
+        "notch": e.mode_notch,
     });
     if let Some(f) = e.fusion {
         v["fit"] = serde_json::json!({"outcome": f.as_str(), "residual_sigma": f.residual_sigma()});
@@ -181,5 +186,21 @@ mod tests {
         assert!(!format_text(&o).contains("fit="));
         let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
         assert!(v.get("fit").is_none());
+    }
+
+    #[test]
+    fn the_tether_mode_notch_shows_when_engaged() {
+        let mut o = output(Solver::ClosedForm, 0.82);
+        assert!(!format_text(&o).contains("notch="));
+        let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
+        assert_eq!(v["notch"], 0.0);
+        o.estimate.mode_notch = 0.5;
+        assert!(
+            format_text(&o).contains("  notch=0.50"),
+            "{}",
+            format_text(&o)
+        );
+        let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
+        assert_eq!(v["notch"], 0.5);
     }
 }

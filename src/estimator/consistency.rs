@@ -439,6 +439,7 @@ impl Monitor {
             out.position_ned_m = pipe.params.frame.point_to_ned(&smooth);
             out.covariance_m2 += Matrix3::from_diagonal(&self.notch[0].spread_m2());
             out.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&out.covariance_m2);
+            out.mode_notch = self.notch[0].engaged();
             plausibility::check_estimate(&out, limits)?;
         }
         // The track follows the unfiltered positions the checks saw.
@@ -530,6 +531,13 @@ mod tests {
                 let b = bd + amp * (std::f64::consts::TAU * f1 * ts).sin();
                 if let Ok(e) = est.estimate(&sample(ts, bo, b, l, t)) {
                     if ts > 6.0 {
+                        // The estimate says how much of the notch it had.
+                        let engaged = if q > 0.0 && (engage_m == 0.0 || amp > 0.05) {
+                            1.0
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(e.mode_notch, engaged, "{q} {engage_m} {amp}");
                         late.push((e.position_m, e.covariance_m2));
                     }
                 }

@@ -376,6 +376,9 @@ pub struct Estimate {
     pub fusion: Option<Outcome>,
     /// With a fused estimate: what it says of the tether's weight (`estimator::weight`).
     pub weight_observation: Option<WeightObservation>,
+    /// How much of the consistency monitor's notch on the tether's first mode the
+    /// position had (0: none, 1: all; `estimator::mode`); 0 straight out of the pipeline.
+    pub mode_notch: f64,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
@@ -551,6 +554,7 @@ impl Pipeline {
             checks: Checks::NONE,
             fusion,
             weight_observation,
+            mode_notch: 0.0,
         })
     }
 }
