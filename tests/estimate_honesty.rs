@@ -132,8 +132,10 @@ fn wandering_long_tether(kick_m: f64) -> (Vec<LogRow>, usize) {
 /// the monitor held estimates on which the tension and the plane checks fire together,
 /// 6.7 % of them were beyond 3σ and their RMSE was 0.76 m; with it 0.5 % and 0.16 m; since
 /// the over-tension hold and the planarity refusal are bounded to `monitor_max_hold_s`
-/// and then sent with the whip envelope, 3963 of 9012 go out, RMSE 1.19 m, 0.05 % beyond
-/// 3σ: wide, honest, and PX4 is not left without any position).
+/// and then sent with the whip envelope, 3963 of 9012 went out, RMSE 1.19 m, 0.05 % beyond
+/// 3σ: wide, honest, and PX4 is not left without any position; with the tether-mode notch,
+/// which engages on this oscillation, 3984, RMSE 1.97 m, none beyond 3σ, what it takes
+/// out being in the covariance: 2.9 % were beyond 3σ before it was).
 #[test]
 fn a_wandering_vehicle_on_a_long_tether_stays_covered() {
     let pipe = Pipeline::new(Config::default().pipeline);
