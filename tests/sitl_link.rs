@@ -79,6 +79,8 @@ struct MockLog {
     /// Truth sent: (s since mock start, attachment point NED from its start).
     truth: Vec<(f64, Vector3<f64>)>,
     heartbeats: usize,
+    /// TIMESYNC answers (`tc1` ≠ 0) received.
+    timesync_replies: usize,
 }
 
 /// Mock PX4 SIH: streams the truth at the requested rate once asked, with a gap of
@@ -126,6 +128,7 @@ async fn mock_px4(
                     match msg {
                         MavMessage::VISION_POSITION_ESTIMATE(v) => l.vpe.push((t, v)),
                         MavMessage::HEARTBEAT(_) => l.heartbeats += 1,
+                        MavMessage::TIMESYNC(t) if t.tc1 != 0 => l.timesync_replies += 1,
                         MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
                             l.intervals.push((c.param1, c.param2));
                             truth_on |= c.param1 == 115.0;
@@ -239,7 +242,7 @@ async fn unstamped_mock(cfg: &Config, rate: f64) -> Mock {
 async fn sitl_link_times_the_tether_by_px4s_clock() {
     let _turn = ONE_AT_A_TIME.lock().await;
     let cfg = Config::default();
-    let (addr, _log, stop_tx, mock) = unstamped_mock(&cfg, 0.8).await;
+    let (addr, log, stop_tx, mock) = unstamped_mock(&cfg, 0.8).await;
     let record =
         std::env::temp_dir().join(format!("tetherloc-px4clock-{}.csv", std::process::id()));
     let mut args = sitl_args(format!("udpout:{addr}"), 20.0);
@@ -270,6 +273,11 @@ async fn sitl_link_times_the_tether_by_px4s_clock() {
         (tether.0 - 0.02).abs() < 0.001 && (tether.2 - 0.02).abs() < 0.001,
         "{tether:?}"
     );
+    // PX4's TIMESYNC requests timed the tether and went unanswered: answered, PX4 in
+    // lockstep converged on a drifting offset and stamped the estimates up to 1.4 s in the
+    // future (finding 15).
+    assert_eq!(log.lock().unwrap().timesync_replies, 0);
+    assert!(!log.lock().unwrap().vpe.is_empty());
     // The tether waited for PX4's clock for at most the first TIMESYNC period.
     let waited = summary
         .counters

@@ -641,7 +641,8 @@ impl Wanted {
 
 /// The receiver of the full link: only the configured autopilot is heard ([`Trust`]);
 /// its heartbeat requests the streams that do not flow, its TIMESYNC requests are
-/// answered, its attitudes (and, in SITL, true states) are forwarded.
+/// answered (in SITL they time the tether instead), its attitudes (and, in SITL, true
+/// states) are forwarded.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AutopilotLink {
     /// Base frame, for converting PX4 attitudes.
@@ -713,10 +714,18 @@ impl OnMessage for AutopilotLink {
         let mut actions: Vec<Action> = first.then_some(Action::LockPeer).into_iter().collect();
         match msg {
             MavMessage::TIMESYNC(t) => {
-                if t.tc1 == 0 && t.ts1 > 0 && self.truth.is_some() {
+                if self.truth.is_none() {
+                    actions.extend(timesync_reply(t, &rx.header, now_ns).map(Action::Reply));
+                } else if t.tc1 == 0 && t.ts1 > 0 {
+                    // SITL: PX4's requests time the tether, and go unanswered. PX4 in
+                    // lockstep runs slower than our clock; answered, its synchroniser
+                    // converged after 500 requests (50 s) on an offset that had drifted
+                    // away, stamped our estimates up to 1.4 s in the future until it reset
+                    // itself, and EKF2 dropped every estimate stamped by arrival after
+                    // those for up to 2 s (sitl/README.md, finding 15). Unanswered, PX4
+                    // stamps them by arrival throughout.
                     self.px4_clock.observe(now_s, t.ts1 as f64 * 1e-9);
                 }
-                actions.extend(timesync_reply(t, &rx.header, now_ns).map(Action::Reply));
             }
             MavMessage::HEARTBEAT(h) if h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
                 let Some(target) = self.trust.autopilot() else {
@@ -1516,6 +1525,18 @@ mod tests {
         // A reply from the other side is not a request.
         let reply = timesync(5, 77);
         assert!(s.on_message(&from(1, 1), &reply, 2.0, 1).is_empty());
+        // In SITL (true states forwarded) PX4's requests time the tether, unanswered.
+        let mut s = link(0.0, true);
+        s.on_message(&from(1, 1), &px4_heartbeat(), 1.5, 1);
+        for k in 0..30 {
+            let t = 2.0 + 0.1 * f64::from(k);
+            let req = timesync(0, (0.9e9 * t) as i64);
+            assert!(s.on_message(&from(1, 1), &req, t, 1).is_empty());
+        }
+        assert!(s
+            .px4_clock
+            .at(4.9)
+            .is_some_and(|p| (p - 0.9 * 4.9).abs() < 1e-6));
     }
 
     #[test]
