@@ -327,8 +327,9 @@ def ulog_stats(rootfs):
         x = d["vehicle_visual_odometry"]
         # Samples PX4 stamped more than 10 ms after it received them (a converged
         # timesync on a wrong offset; finding 15).
-        out["ev_future_stamped"] = int(sum(1 for a, b in zip(x["timestamp"], x["timestamp_sample"])
-                                           if b > a + 10_000))
+        ahead = [(b - a) / 1e6 for a, b in zip(x["timestamp"], x["timestamp_sample"]) if b > a + 10_000]
+        out["ev_future_stamped"] = len(ahead)
+        out["ev_future_max_s"] = max(ahead, default=0.0)
     # EV samples EKF2 took in: ekf2_timestamps is logged at EKF2's full rate and carries,
     # on the update that consumed a new vehicle_visual_odometry sample, that sample's time
     # relative to its own (0.1 ms units; 32767 = none). vehicle_visual_odometry itself is
@@ -590,6 +591,8 @@ def table(args, recs, t0, state, head=None):
             ev = f"{pct(ul.get('ev_pos_fused'))} / {pct(ul.get('ev_pos_rejected'))}"
             if ul.get("ev_lost_n"):
                 ev += f", lost {ul['ev_lost_n']}× {ul['ev_lost_s']:.1f} s"
+            if ul.get("ev_future_stamped"):
+                ev += f", {ul['ev_future_stamped']} stamped ≤ {ul['ev_future_max_s']:.2f} s ahead"
         elif fl.get("flight", {}).get("aid_polls"):
             ev = (f"{pct(fl['flight'].get('aid_fused_share'))} / "
                   f"{pct(fl['flight'].get('aid_rejected_share'))} (polls)")
@@ -617,7 +620,7 @@ def table(args, recs, t0, state, head=None):
               "(2.9 % expected for a Gaussian; longest: the longest time its estimates stayed "
               "beyond it in a row), in 95 % = inside the 95 % ellipsoid. EV pos "
               "fused / rejected: shares of estimator_aid_src_ev_pos samples in PX4's ULog "
-              "while airborne (lost: the times and seconds cs_ev_pos was false in the air); range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: the EV samples EKF2 took in (ekf2_timestamps in PX4's ULog; the logged "
+              "while airborne (lost: the times and seconds cs_ev_pos was false in the air; stamped ahead: vehicle_visual_odometry samples PX4 stamped more than 10 ms after it received them); range hgt fused: the same for estimator_aid_src_rng_hgt (SIH's simulated rangefinder). EV rate: the EV samples EKF2 took in (ekf2_timestamps in PX4's ULog; the logged "
               "vehicle_visual_odometry topic stops at 33.3 Hz, the SITL logger's 30 ms interval); EV in take-off: the fewest of them "
               "in any second from 5 s before to 20 s after the take-off. PX4 clock: "
               "PX4 time / wall time. Path held: time fly.py held the setpoint while EKF2 lagged "

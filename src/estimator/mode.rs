@@ -88,6 +88,27 @@ struct Biquad {
     y: [Vector3<f64>; 2],
 }
 
+/// A notch's coefficients for one sample interval (`b2 = b0`, `a1 = b1`).
+#[derive(Debug, Clone, Copy)]
+struct Coeffs {
+    b0: f64,
+    b1: f64,
+    a2: f64,
+}
+
+impl Coeffs {
+    /// The notch at `f0_hz` of quality `q` for a sample interval `dt_s`.
+    fn notch(q: f64, f0_hz: f64, dt_s: f64) -> Self {
+        let k = (std::f64::consts::PI * f0_hz * dt_s).tan();
+        let norm = 1.0 / (1.0 + k / q + k * k);
+        Self {
+            b0: (1.0 + k * k) * norm,
+            b1: 2.0 * (k * k - 1.0) * norm,
+            a2: (1.0 - k / q + k * k) * norm,
+        }
+    }
+}
+
 impl Biquad {
     fn at(p: Vector3<f64>) -> Self {
         Self {
@@ -96,14 +117,10 @@ impl Biquad {
         }
     }
 
-    /// One step of the notch at `f0_hz` for a sample interval `dt_s`, quality `q`.
-    fn step(&mut self, q: f64, f0_hz: f64, dt_s: f64, p: Vector3<f64>) -> Vector3<f64> {
-        let k = (std::f64::consts::PI * f0_hz * dt_s).tan();
-        let norm = 1.0 / (1.0 + k / q + k * k);
-        let b0 = (1.0 + k * k) * norm;
-        let b1 = 2.0 * (k * k - 1.0) * norm;
-        let a2 = (1.0 - k / q + k * k) * norm;
-        let y = p * b0 + self.x[0] * b1 + self.x[1] * b0 - self.y[0] * b1 - self.y[1] * a2;
+    /// One step with the coefficients `c`.
+    fn step(&mut self, c: &Coeffs, p: Vector3<f64>) -> Vector3<f64> {
+        let y =
+            p * c.b0 + self.x[0] * c.b1 + self.x[1] * c.b0 - self.y[0] * c.b1 - self.y[1] * c.a2;
         *self = Self {
             x: [p, self.x[0]],
             y: [y, self.y[0]],
@@ -168,8 +185,9 @@ impl ModeNotch {
             self.state = Some(rest);
             return p;
         };
-        let d = s.notch.step(self.q, f0, dt, p) - p;
-        let content = d - s.detect.step(self.q, f0, dt, d);
+        let c = Coeffs::notch(self.q, f0, dt);
+        let d = s.notch.step(&c, p) - p;
+        let content = d - s.detect.step(&c, d);
         let wc = (-dt / CONTENT_TAU_S).exp();
         s.content_m2 = s.content_m2 * wc + content.norm_squared() * (1.0 - wc);
         if self.engage_m == 0.0 || s.content_m2 > self.engage_m * self.engage_m {
