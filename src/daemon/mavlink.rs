@@ -140,7 +140,7 @@ pub fn covariance_upper_triangle(cov_ned_m2: &Matrix3<f64>) -> [f32; 21] {
 pub fn vision_position_estimate(out: &Output, reset_counter: u8) -> MavMessage {
     let p = out.estimate.position_ned_m;
     MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
-        usec: usec(out.estimate.t_s),
+        usec: usec(stamp_s(out)),
         x: p.x as f32,
         y: p.y as f32,
         z: p.z as f32,
@@ -184,7 +184,7 @@ pub fn odometry(out: &Output, reset_counter: u8) -> MavMessage {
         ),
     };
     MavMessage::ODOMETRY(ODOMETRY_DATA {
-        time_usec: usec(out.estimate.t_s),
+        time_usec: usec(stamp_s(out)),
         x: p.x as f32,
         y: p.y as f32,
         z: p.z as f32,
@@ -257,6 +257,13 @@ pub fn set_message_interval(target: (u8, u8), message_id: u32, rate_hz: f64) -> 
         target_component: target.1,
         confirmation: 0,
     })
+}
+
+/// When the position an estimate gives was where the drone was, on the daemon clock (s):
+/// its sample's time less the tether-mode notch's lag (`estimator::mode`), so that
+/// `EKF2_EV_DELAY` holds only the sensors' and the link's delay, whatever the notch does.
+pub fn stamp_s(out: &Output) -> f64 {
+    out.estimate.t_s - out.estimate.mode_lag_s
 }
 
 /// Seconds on the daemon clock → MAVLink `usec`.
@@ -1331,6 +1338,16 @@ mod tests {
             m.estimator_type,
             MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION
         );
+        // Through the tether-mode notch the position is late by its lag: stamped earlier.
+        let mut late = o;
+        late.estimate.mode_lag_s = 0.05;
+        let MavMessage::VISION_POSITION_ESTIMATE(v) = vision_position_estimate(&late, 3) else {
+            panic!()
+        };
+        let MavMessage::ODOMETRY(m) = odometry(&late, 3) else {
+            panic!()
+        };
+        assert_eq!((v.usec, m.time_usec), (1_200_000, 1_200_000));
         assert_eq!((m.x, m.pose_covariance[11]), (v.x, v.covariance[11]));
         assert!(m.q[0].is_nan() && m.vx.is_nan() && m.velocity_covariance[0].is_nan());
         assert_eq!(m.child_frame_id, MavFrame::MAV_FRAME_BODY_FRD);

@@ -48,7 +48,11 @@ pub fn format_text(o: &Output) -> String {
         s.push_str(&format!("  fit={}", f.short()));
     }
     if e.mode_notch > 0.0 {
-        s.push_str(&format!("  notch={:.2}", e.mode_notch));
+        s.push_str(&format!(
+            "  notch={:.2} lag={:.0}ms",
+            e.mode_notch,
+            e.mode_lag_s * 1e3
+        ));
     }
     if let Some(t) = o.truth_ned_m {
         s.push_str(&format!(
@@ -78,6 +82,7 @@ pub fn format_json(o: &Output) -> String {
         "status": e.status.as_str(),
         "checks": e.checks.iter().map(|c| c.as_str()).collect::<Vec<_>>(),
         "notch": e.mode_notch,
+        "notch_lag_s": e.mode_lag_s,
     });
     if let Some(f) = e.fusion {
         v["fit"] = serde_json::json!({"outcome": f.as_str(), "residual_sigma": f.residual_sigma()});
@@ -195,12 +200,16 @@ mod tests {
         let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
         assert_eq!(v["notch"], 0.0);
         o.estimate.mode_notch = 0.5;
+        o.estimate.mode_lag_s = 0.027;
         assert!(
-            format_text(&o).contains("  notch=0.50"),
+            format_text(&o).contains("  notch=0.50 lag=27ms"),
             "{}",
             format_text(&o)
         );
         let v: serde_json::Value = serde_json::from_str(&format_json(&o)).unwrap();
-        assert_eq!(v["notch"], 0.5);
+        assert_eq!(
+            (v["notch"].as_f64(), v["notch_lag_s"].as_f64()),
+            (Some(0.5), Some(0.027))
+        );
     }
 }

@@ -440,6 +440,7 @@ impl Monitor {
             out.covariance_m2 += Matrix3::from_diagonal(&self.notch[0].spread_m2());
             out.covariance_ned_m2 = pipe.params.frame.covariance_to_ned(&out.covariance_m2);
             out.mode_notch = self.notch[0].engaged();
+            out.mode_lag_s = self.notch[0].lag_s();
             plausibility::check_estimate(&out, limits)?;
         }
         // The track follows the unfiltered positions the checks saw.

@@ -156,6 +156,20 @@ impl ModeNotch {
         self.gain
     }
 
+    /// How late the last position is through the notch (s): a drone moving slowly
+    /// compared with the mode (a ramp) comes out `1/(Q ω₀)` behind, times how much of the
+    /// notch was applied; 0 when off or passing through. The autopilot's link stamps the
+    /// estimate that much earlier, so that the estimate's delay the autopilot is told of
+    /// (`EKF2_EV_DELAY`) need not depend on the tether's length and tension.
+    pub fn lag_s(&self) -> f64 {
+        match self.state.and_then(|s| s.f0_hz) {
+            Some(f0) if self.q > 0.0 && self.gain > 0.0 => {
+                self.gain / (self.q * std::f64::consts::TAU * f0)
+            }
+            _ => 0.0,
+        }
+    }
+
     /// Filters the position `p` of the sample at `t_s` with the notch at `f0_hz` (`None`:
     /// no tension to know it by, `p` passes). Time going backwards (a new flight: the
     /// notch disengages too) or a gap of more than 0.2 s starts over at `p`; a mode at or
@@ -329,6 +343,15 @@ mod tests {
             (lagged - 0.5 / (2.0 * std::f64::consts::TAU)).abs() < 0.003,
             "{lagged}"
         );
+        // The lag it reports is the ramp's: the output is the input that much earlier.
+        let lag = n.lag_s();
+        assert!(
+            (lag - 1.0 / (2.0 * std::f64::consts::TAU)).abs() < 1e-9,
+            "{lag}"
+        );
+        let t = 0.02 * 2000.0;
+        let y = n.filter(t, Vector3::new(0.5 * t, 0.0, 2.0), Some(1.0));
+        assert!((y.x - 0.5 * (t - n.lag_s())).abs() < 1e-3, "{y:?}");
         // Time going back (a new flight) disengages it.
         let mut n = ModeNotch::new(2.0, 0.02);
         for k in 0..500 {
@@ -340,8 +363,9 @@ mod tests {
             );
         }
         assert_eq!(n.engaged(), 1.0);
+        assert!(n.lag_s() > 0.03, "{}", n.lag_s());
         let p = Vector3::new(1.0, 1.0, 1.0);
         assert_eq!(n.filter(0.0, p, Some(1.0)), p);
-        assert_eq!(n.engaged(), 0.0);
+        assert_eq!((n.engaged(), n.lag_s()), (0.0, 0.0));
     }
 }

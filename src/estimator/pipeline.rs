@@ -379,6 +379,9 @@ pub struct Estimate {
     /// How much of the consistency monitor's notch on the tether's first mode the
     /// position had (0: none, 1: all; `estimator::mode`); 0 straight out of the pipeline.
     pub mode_notch: f64,
+    /// How late the position is through that notch (s, [`crate::estimator::mode::ModeNotch::lag_s`]):
+    /// the autopilot link stamps the estimate `t_s` minus it; 0 straight out of the pipeline.
+    pub mode_lag_s: f64,
 }
 
 /// The pipeline: parameters plus an optional corrector. Stateless per sample.
@@ -555,6 +558,7 @@ impl Pipeline {
             fusion,
             weight_observation,
             mode_notch: 0.0,
+            mode_lag_s: 0.0,
         })
     }
 }
