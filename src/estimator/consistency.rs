@@ -539,6 +539,9 @@ mod tests {
                             0.0
                         };
                         assert_eq!(e.mode_notch, engaged, "{q} {engage_m} {amp}");
+                        // And how late that leaves it: 1/(Q ω₁) engaged, 0 passing.
+                        let lag = engaged / (2.0 * std::f64::consts::TAU * f1);
+                        assert!((e.mode_lag_s - lag).abs() < 0.002, "{} {lag}", e.mode_lag_s);
                         late.push((e.position_m, e.covariance_m2));
                     }
                 }

@@ -66,6 +66,8 @@ pub struct ModeNotch {
     /// How much of the notch is applied (0..1) and until when it stays engaged.
     gain: f64,
     engaged_until_s: f64,
+    /// The last position's lag through the notch (s; [`ModeNotch::lag_s`]).
+    lag_s: f64,
 }
 
 /// The filter's memory.
@@ -141,6 +143,7 @@ impl ModeNotch {
             spread: (Vector3::zeros(), Vector3::zeros()),
             gain: 0.0,
             engaged_until_s: f64::NEG_INFINITY,
+            lag_s: 0.0,
         }
     }
 
@@ -162,12 +165,7 @@ impl ModeNotch {
     /// estimate that much earlier, so that the estimate's delay the autopilot is told of
     /// (`EKF2_EV_DELAY`) need not depend on the tether's length and tension.
     pub fn lag_s(&self) -> f64 {
-        match self.state.and_then(|s| s.f0_hz) {
-            Some(f0) if self.q > 0.0 && self.gain > 0.0 => {
-                self.gain / (self.q * std::f64::consts::TAU * f0)
-            }
-            _ => 0.0,
-        }
+        self.lag_s
     }
 
     /// Filters the position `p` of the sample at `t_s` with the notch at `f0_hz` (`None`:
@@ -183,6 +181,7 @@ impl ModeNotch {
             content_m2: 0.0,
         };
         let spread = std::mem::replace(&mut self.spread, (Vector3::zeros(), Vector3::zeros()));
+        self.lag_s = 0.0;
         let Some(mut s) = self.state.filter(|_| self.q > 0.0) else {
             self.state = Some(rest);
             return p;
@@ -217,6 +216,7 @@ impl ModeNotch {
         let d2 = applied.component_mul(&applied);
         let w = (-dt / SPREAD_TAU_S).exp();
         self.spread = (spread.0 * w + d2 * (1.0 - w), d2);
+        self.lag_s = self.gain / (self.q * std::f64::consts::TAU * f0);
         self.state = Some(NotchState { t_s, f0_hz, ..s });
         p + applied
     }
@@ -352,6 +352,9 @@ mod tests {
         let t = 0.02 * 2000.0;
         let y = n.filter(t, Vector3::new(0.5 * t, 0.0, 2.0), Some(1.0));
         assert!((y.x - 0.5 * (t - n.lag_s())).abs() < 1e-3, "{y:?}");
+        // A position that passes unfiltered (after a gap) has none.
+        let p = Vector3::new(0.5 * (t + 1.0), 0.0, 2.0);
+        assert_eq!((n.filter(t + 1.0, p, Some(1.0)), n.lag_s()), (p, 0.0));
         // Time going back (a new flight) disengages it.
         let mut n = ModeNotch::new(2.0, 0.02);
         for k in 0..500 {
