@@ -4,7 +4,9 @@
 Connects to PX4 on its own MAVLink link (default: the SITL GCS link, PX4 sends to
 UDP 14550), waits until EKF2 has a local position from external vision, arms, switches
 to OFFBOARD and streams SET_POSITION_TARGET_LOCAL_NED: vertical take-off to --height,
---laps of the shape at --speed, back above the start, descent, Land mode, disarm.
+--laps of the shape at --speed, back above the start, descent, Land mode, disarm. The
+path runs on PX4's clock (LOCAL_POSITION_NED.time_boot_ms), which in lockstep runs slower
+than the wall clock on a busy machine.
 
 The shapes are those of tetherloc's simulator (src/sim/trajectory.rs), drawn in the base
 frame and turned into PX4's local NED with the base bearing --bearing (config key
@@ -127,7 +129,7 @@ def parse_args():
                    help="seconds beyond --abort-distance before the flight ends (default 2)")
     p.add_argument("--max-hold", type=float, default=30.0,
                    help="end the flight (Land, exit 3, 'stuck') when the path clock has been "
-                        "held for the lag this many seconds in a row (default 30)")
+                        "held for the lag this many seconds of PX4 time in a row (default 30)")
     p.add_argument("--timeout", type=float, default=0.0,
                    help="end the flight (Land, exit 3, 'timeout') after this many wall-clock "
                         "seconds in OFFBOARD (default 0: twice the path's duration + 60 s)")
@@ -596,6 +598,7 @@ def main():
         # ---- fly the path
         t0 = time.time()
         last_print = t_last = 0.0
+        boot_last = px4.boot_s()  # the path runs on PX4's clock (see the loop)
         held = 0.0           # total time the path clock was held
         held_run = 0.0       # ... in a row, now
         off_since = None     # wall time since which the truth is beyond --abort-distance
@@ -611,12 +614,20 @@ def main():
                 # at most --max-hold s in a row, and the whole flight at most --timeout s.
                 lag = (math.dist((px4.lpos.x, px4.lpos.y, px4.lpos.z), path.at(t_path)[0])
                        if px4.lpos else 0.0)
+                # PX4's time since the last step: lockstep PX4 runs slower than the wall
+                # clock on a busy machine (0.83 seen), and a path timed by the wall clock
+                # then runs faster than its speed for PX4's controller. The wall clock
+                # until PX4's is known.
+                boot = px4.boot_s()
+                dt = (max(0.0, boot - boot_last) if boot is not None and boot_last is not None
+                      else t - t_last)
+                boot_last = boot if boot is not None else boot_last
                 if lag <= args.max_lag:
-                    t_path += t - t_last
+                    t_path += dt
                     held_run = 0.0
                 else:
-                    held += t - t_last
-                    held_run += t - t_last
+                    held += dt
+                    held_run += dt
                 t_last = t
                 sp, vel, phase = path.at(t_path)
                 cur["phase"] = phase
