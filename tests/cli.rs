@@ -789,12 +789,13 @@ fn train_records_its_base_estimator_and_a_run_of_another_refuses_it() {
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join(model)).unwrap()).unwrap();
         assert_eq!(v["base_estimator"], base, "{model}");
-        assert_eq!(v["version"], 6);
-        // Without --inputs or [gp] inputs: the paper's seven (docs/results/gp-shifted.md,
-        // "Which is the default").
+        assert_eq!(v["version"], 7);
+        // Without --inputs or [gp] inputs: the seven and the rates, averaged over 2 s
+        // (docs/results/gp-shifted.md, "Which is the default").
         let names = v["input_names"].as_array().unwrap();
-        assert_eq!(names.len(), 7, "{model}: {names:?}");
-        assert_eq!(names[6], "length_m", "{model}");
+        assert_eq!(names.len(), 11, "{model}: {names:?}");
+        assert_eq!(names[10], "length_rate_m_s", "{model}");
+        assert_eq!(v["motion_rate_time_constant_s"], 2.0, "{model}");
         // The catenary model error and the correction's error per axis of the tether's
         // plane, each with the isotropic fit; the correction's share, no scale.
         let cal = &v["calibration"];

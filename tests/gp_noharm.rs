@@ -4,7 +4,9 @@
 //! flight at another gravity. The same flights with the no-harm mechanism switched off
 //! (shrinkage 1, coverage gate opened, no gravity check) are printed for comparison
 //! (`--nocapture`); the test also requires that this unprotected GP does make at least
-//! one of them worse, so the held-out set keeps exercising the mechanism.
+//! one of them worse, so the held-out set keeps exercising the mechanism. That is for the
+//! paper's seven inputs; a model of the default motion inputs trained on the same flights
+//! must keep every held-out flight within the issue's 1.02 × the catenary.
 
 use tetherloc::cli::replay::estimate_rows;
 use tetherloc::estimator::fused::Solver;
@@ -19,6 +21,7 @@ fn closed_form() -> PipelineParams {
 }
 use tetherloc::eval::metrics::FlightEval;
 use tetherloc::flightlog::LogRow;
+use tetherloc::gp::model::InputKind;
 use tetherloc::gp::train::{train, TrainData, TrainOptions};
 use tetherloc::gp::{Gate, GpCorrector, GpError, GpModel};
 use tetherloc::sim::{simulate, FlightSpec, Shape, SimConfig};
@@ -128,6 +131,7 @@ fn gp_does_no_harm_out_of_the_training_regime() {
         batch: 2000,
         seed: 1,
         learning_rate: 0.05,
+        inputs: InputKind::Paper,
         ..TrainOptions::default()
     };
     let file = train(&data, &opts, "", vec![], &|_| {}).expect("trains");
@@ -217,5 +221,36 @@ fn gp_does_no_harm_out_of_the_training_regime() {
         worse_off >= 1,
         "without shrinkage, coverage gate and gravity check no held-out flight got worse: \
          the held-out flights no longer test the mechanism"
+    );
+
+    // The default inputs, the seven and the rates, on the same flights.
+    let motion = TrainOptions {
+        inputs: InputKind::Motion,
+        ..opts
+    };
+    let file = train(&data, &motion, "", vec![], &|_| {}).expect("trains");
+    for f in &file.calibration.as_ref().expect("calibrated").flights {
+        assert!(f.gp_rmse_m <= f.catenary_rmse_m, "motion inputs: {f:?}");
+    }
+    let model = GpModel::from_file(file, "motion model").expect("loads");
+    let mut on = Pipeline::new(closed_form());
+    on.corrector = Some(Box::new(GpCorrector::new(model, gate)));
+    let mut beyond = Vec::new();
+    for ((name, sp), (_, rows)) in held.iter().zip(held_rows) {
+        if sp.gravity_mps2 != 9.81 {
+            continue;
+        }
+        let (cat, gp, lambda) = rmse(&on, rows);
+        println!(
+            "motion inputs: {name:<34} {cat:>9.4} {gp:>9.4} {:>+6.1}% {lambda:>7.3}",
+            100.0 * (gp / cat - 1.0)
+        );
+        if gp > 1.02 * cat {
+            beyond.push(format!("{name}: {cat:.4} → {gp:.4} m"));
+        }
+    }
+    assert!(
+        beyond.is_empty(),
+        "motion inputs beyond 1.02 × catenary: {beyond:?}"
     );
 }

@@ -114,13 +114,13 @@ fn missing_or_refused_model_falls_back_or_fails_as_configured() {
 
     // A model of another version is refused with a clear message.
     let mut v = serde_json::to_value(gp::synthetic_model(3, 1, KernelKind::Se)).unwrap();
-    v["version"] = 7.into();
-    let path = tmp("v7.json");
+    v["version"] = 8.into();
+    let path = tmp("v8.json");
     std::fs::write(&path, v.to_string()).unwrap();
     let e = gp::load_model(&path, 1 << 20).unwrap_err().to_string();
-    assert!(e.contains("version 7 is not supported"), "{e}");
+    assert!(e.contains("version 8 is not supported"), "{e}");
     let e = pipeline_error(&Config::default(), Some(&path), None);
-    assert!(e.contains("version 7"), "{e}");
+    assert!(e.contains("version 8"), "{e}");
     let e = config_error("[gp]\ns_min_m = 0.1\ns_max_m = 0.05\n");
     assert!(e.contains("gp.s_max_m"), "{e}");
     let e = config_error("[gp]\nmodle = \"x\"\n");

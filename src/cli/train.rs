@@ -4,6 +4,7 @@
 use crate::cli::progress::ProgressLine;
 use crate::config::Config;
 use crate::estimator::fused::Solver;
+use crate::estimator::motion::RATE_TIME_CONSTANT_S;
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
@@ -66,9 +67,13 @@ pub struct TrainArgs {
     #[arg(long)]
     pub gravity: Option<f64>,
     /// The GP's inputs: `paper` (the paper's seven) or `motion` (with the tether's rates);
-    /// default `[gp] inputs`, else `paper`. Recorded in the model file.
+    /// default `[gp] inputs`, else `motion`. Recorded in the model file.
     #[arg(long, value_parser = ["paper", "motion"])]
     pub inputs: Option<String>,
+    /// Time constant of the moving average the motion inputs' rates are made with (s,
+    /// 0.05–60); recorded in the model, which is then always given rates made so.
+    #[arg(long, default_value_t = RATE_TIME_CONSTANT_S, value_name = "S")]
+    pub rate_time_constant: f64,
     /// Most training samples held in memory (160 bytes each; the default is about 320 MB):
     /// more is refused before training, naming the log where the cap was passed.
     #[arg(long, default_value_t = 2_000_000)]
@@ -171,7 +176,12 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     if let Some(name) = &args.solver {
         params.fusion.solver = Solver::parse(name).context("unknown --solver")?;
     }
-    let pipe = Pipeline::new(params);
+    let mut pipe = Pipeline::new(params);
+    let tau = args.rate_time_constant;
+    if !(0.05..=60.0).contains(&tau) {
+        anyhow::bail!("--rate-time-constant must be within 0.05–60 s, got {tau}");
+    }
+    pipe.rate_time_constant_s = tau;
     let mut data = TrainData::default();
     let mut sources = Vec::new();
     let gravity_mps2 = args.gravity.unwrap_or(cfg.gp.gravity_mps2);
@@ -261,6 +271,9 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
         opts.inputs.as_str(),
         opts.inputs.names().join(", ")
     )?;
+    if let Some(tau) = file.motion_rate_time_constant_s {
+        writeln!(out, "  rates averaged over a time constant of {tau} s")?;
+    }
     writeln!(
         out,
         "final ELBO (all data, sum of 3 outputs): {:.1}  data hash {}",

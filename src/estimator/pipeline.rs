@@ -12,7 +12,7 @@ use crate::estimator::checks::{
 };
 use crate::estimator::frames::{self, BaseAttitude, BaseFrame, Gimbal};
 use crate::estimator::fused::{self, FusedParams, Fusion, Outcome, Solver, WeightObservation};
-use crate::estimator::motion::{MotionRates, MotionTracker};
+use crate::estimator::motion::{MotionRates, MotionTracker, RATE_TIME_CONSTANT_S};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// How the drone-side elevation was measured.
@@ -152,6 +152,12 @@ pub trait ResidualCorrector: Send + Sync {
     /// The correction for one sample; `None` when the corrector declines (then the
     /// catenary estimate is used unchanged).
     fn correct(&self, input: &CorrectionInput) -> Option<Correction>;
+
+    /// Time constant of the tether's rates it takes (s, `estimator::motion`), when it was
+    /// trained on rates made with one; `None`: the pipeline's own.
+    fn rate_time_constant_s(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// Health thresholds of the pipeline.
@@ -393,6 +399,10 @@ pub struct Pipeline {
     /// records the configured solver in the model, and `gp::load` refuses a model of
     /// another one.
     pub corrector: Option<Box<dyn ResidualCorrector>>,
+    /// Time constant of the tether's rates (s, `estimator::motion`) when the corrector
+    /// names none ([`ResidualCorrector::rate_time_constant_s`]): in `train`, the one the
+    /// new model learns with.
+    pub rate_time_constant_s: f64,
 }
 
 impl Pipeline {
@@ -401,6 +411,7 @@ impl Pipeline {
         Self {
             params,
             corrector: None,
+            rate_time_constant_s: RATE_TIME_CONSTANT_S,
         }
     }
 
@@ -506,7 +517,13 @@ impl Pipeline {
             beta_d_rad,
             length_m: s.length_m,
         };
-        let rates = motion.update(s.t_s, &m);
+        // The rates the corrector was trained on.
+        let tau_s = self
+            .corrector
+            .as_ref()
+            .and_then(|c| c.rate_time_constant_s())
+            .unwrap_or(self.rate_time_constant_s);
+        let rates = motion.update(s.t_s, &m, tau_s);
         let (sol, fusion, weight_observation) = match p.fusion.solver {
             Solver::ClosedForm => (catenary::solve(&m, &p.sigmas, &p.solve)?, None, None),
             Solver::Fused => {

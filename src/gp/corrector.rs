@@ -46,6 +46,10 @@ impl GpCorrector {
 }
 
 impl ResidualCorrector for GpCorrector {
+    fn rate_time_constant_s(&self) -> Option<f64> {
+        Some(self.model.rate_time_constant_s())
+    }
+
     fn correct(&self, input: &CorrectionInput) -> Option<Correction> {
         let x = gp_input(input);
         if x.iter().any(|v| !v.is_finite()) {

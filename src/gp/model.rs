@@ -38,9 +38,10 @@ pub const FORMAT: &str = "tetherloc-gp";
 /// files: their one term on every axis); version 6 the correction's residual error per
 /// axis of the tether's plane and as a share of the correction
 /// ([`CalibrationFile::gp_error_share_of_correction`]; older files: their one term on
-/// every axis, share 0, and their covariance scale). Version 1 files still load (gravity taken as
-/// Earth's, no calibration: shrinkage 1).
-pub const VERSION: u32 = 6;
+/// every axis, share 0, and their covariance scale); version 7 the time constant of the
+/// motion inputs' rates ([`ModelFile::motion_rate_time_constant_s`]; older files: 0.5 s).
+/// Version 1 files still load (gravity taken as Earth's, no calibration: shrinkage 1).
+pub const VERSION: u32 = 7;
 /// The oldest model-file version this build reads.
 pub const MIN_VERSION: u32 = 1;
 /// Gravity a version-1 model was trained at (m/s²): `train` had no `--gravity` then.
@@ -76,14 +77,14 @@ pub const INPUT_NAMES: [&str; INPUT_DIM] = [
 #[serde(rename_all = "snake_case")]
 pub enum InputKind {
     /// The paper's seven: `[x, y, z, alpha_o, beta_o, beta_d, L]` (every file before
-    /// this option). The default: the motion model is more accurate, but its covariance
-    /// is overconfident on physics it was not trained on (`docs/results/gp-shifted.md`,
-    /// "Which is the default").
-    #[default]
+    /// this option).
     Paper,
     /// The seven and the rates of `alpha_o`, `beta_o`, `beta_d` and `L`
     /// (`estimator::motion`): the direction of motion and the tether's recent history.
-    /// On held-out, test and shifted-physics flights it beats the paper's seven.
+    /// The default: with the rates averaged over 2 s it beats the paper's seven on
+    /// held-out, test, out-of-regime and shifted-physics flights and on PX4 SITL flights
+    /// (`docs/results/gp-shifted.md`, "Which is the default").
+    #[default]
     Motion,
 }
 
@@ -497,6 +498,11 @@ pub struct ModelFile {
     /// shrinkage 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub calibration: Option<CalibrationFile>,
+    /// Time constant of the moving average the motion inputs' rates were made with (s,
+    /// `estimator::motion`); written from version 7 on for a motion model. Absent: 0.5 s,
+    /// the only one before ([`crate::estimator::motion::LEGACY_RATE_TIME_CONSTANT_S`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion_rate_time_constant_s: Option<f64>,
     /// Training metadata.
     pub training: TrainingMeta,
 }
@@ -764,6 +770,8 @@ pub fn synthetic_model_with(m: usize, seed: u64, kind: KernelKind, inputs: Input
             gp_error_share_of_correction: None,
             flights: Vec::new(),
         }),
+        motion_rate_time_constant_s: (inputs == InputKind::Motion)
+            .then_some(crate::estimator::motion::RATE_TIME_CONSTANT_S),
         training: TrainingMeta::default(),
     }
 }

@@ -7,6 +7,7 @@
 //! module docs). Pure: no clock, no files.
 
 use crate::estimator::fused::Solver;
+use crate::estimator::motion::LEGACY_RATE_TIME_CONSTANT_S;
 use crate::estimator::pipeline::{Correction, ModelError, PlaneModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
@@ -28,6 +29,8 @@ pub struct GpModel {
     coverage: Option<(Vec<f64>, Vec<f64>)>,
     /// Gravity the model was trained at (m/s²).
     gravity_mps2: f64,
+    /// Time constant of the rates the model takes (s; `estimator::motion`).
+    rate_time_constant_s: f64,
     /// Calibrated shrinkage `κ` (1 for an uncalibrated version-1 model): that of the
     /// best-covered region.
     shrinkage: f64,
@@ -220,6 +223,21 @@ impl GpModel {
                 return Err(c.invalid("gravity_mps2", "missing (required from version 2 on)"))
             }
         };
+        // The rates' time constant a motion model learnt with; files before version 7
+        // made them with 0.5 s. At most a minute: a longer average is no rate.
+        let rate_time_constant_s = match file.motion_rate_time_constant_s {
+            Some(t) => {
+                let t = c.positive("motion_rate_time_constant_s", t)?;
+                if t > 60.0 {
+                    return Err(c.invalid(
+                        "motion_rate_time_constant_s",
+                        format!("must be at most 60 s, got {t}"),
+                    ));
+                }
+                t
+            }
+            None => LEGACY_RATE_TIME_CONSTANT_S,
+        };
         let unit = |field: String, k: f64| -> Result<f64, GpError> {
             let k = c.finite(&field, k)?;
             if !(0.0..=1.0).contains(&k) {
@@ -343,6 +361,7 @@ impl GpModel {
             outputs,
             coverage,
             gravity_mps2,
+            rate_time_constant_s,
             shrinkage,
             region_edges,
             region_kappa,
@@ -380,6 +399,12 @@ impl GpModel {
     /// The inputs the model takes.
     pub fn inputs(&self) -> InputKind {
         self.inputs
+    }
+
+    /// Time constant of the tether's rates the model was trained on (s): the pipeline
+    /// makes its rates with it (`estimator::motion`).
+    pub fn rate_time_constant_s(&self) -> f64 {
+        self.rate_time_constant_s
     }
 
     /// Refuses the model when it takes other inputs than `requested` (`[gp] inputs`).
@@ -884,12 +909,12 @@ mod tests {
         assert!(GpModel::from_json(&text, "m.json").is_ok());
 
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["version"] = 7.into();
+        v["version"] = 8.into();
         let e = GpModel::from_json(&v.to_string(), "m.json")
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("version 7 is not supported") && e.contains("versions 1 to 6"),
+            e.contains("version 8 is not supported") && e.contains("versions 1 to 7"),
             "{e}"
         );
 

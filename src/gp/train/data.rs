@@ -38,6 +38,10 @@ pub struct TrainData {
     /// Whether rows were pushed through pipelines of different estimators (training
     /// refuses such data: one model learns one estimate's error).
     pub mixed_base_estimators: bool,
+    /// Time constant the rates were made with (s): that of the pipeline of the first
+    /// pushed row (`None` before any; training then records
+    /// [`crate::estimator::motion::RATE_TIME_CONSTANT_S`]).
+    pub rate_time_constant_s: Option<f64>,
     /// The current flight's motion history (`estimator::motion`): fed every row with a
     /// sample, with ground truth or not, as `consistency::Monitor` is in `evaluate`.
     pub motion: MotionTracker,
@@ -64,6 +68,8 @@ impl TrainData {
     /// [`TrainData::extend_from_log`]).
     pub fn push_row(&mut self, row: &LogRow, pipe: &Pipeline) {
         let solver = pipe.params.fusion.solver;
+        self.rate_time_constant_s
+            .get_or_insert(pipe.rate_time_constant_s);
         match self.base_estimator {
             None => self.base_estimator = Some(solver),
             Some(b) if b != solver => self.mixed_base_estimators = true,

@@ -38,8 +38,10 @@ pub use options::{TrainError, TrainOptions};
 pub use progress::{Event, Phase};
 
 use crate::estimator::fused::Solver;
+use crate::estimator::motion::RATE_TIME_CONSTANT_S;
 use crate::gp::model::{
-    CoverageFile, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D, OUTPUT_DIM, VERSION,
+    CoverageFile, InputKind, ModelFile, OutputFile, TrainingMeta, FORMAT, INPUT_DIM as D,
+    OUTPUT_DIM, VERSION,
 };
 use bound::{fit_output, q_from_stats, DataStats, Hyper};
 use calibration::{calibrate, FoldQ, Folds};
@@ -236,6 +238,9 @@ pub fn train(
         // Data assembled without a pipeline (tests) is taken as the closed form's.
         base_estimator: Some(data.base_estimator.unwrap_or(Solver::ClosedForm)),
         calibration: None,
+        // The rates a motion model learnt from; a paper model takes none.
+        motion_rate_time_constant_s: (opts.inputs == InputKind::Motion)
+            .then(|| data.rate_time_constant_s.unwrap_or(RATE_TIME_CONSTANT_S)),
         training: TrainingMeta {
             data_hash: data.hash(),
             samples: n,
