@@ -18,8 +18,8 @@
 //! model's, so a model is always given the rates it learnt from. 2 s, not the 0.5 s of
 //! model files before version 7 ([`LEGACY_RATE_TIME_CONSTANT_S`]): a 0.5 s average still
 //! carries a vehicle's jitter about its path, which the training flights may not have. A
-//! simulator-trained model was worse than no model on 6–7 of 12 PX4 SITL flights with
-//! 0.5 s (up to 1.25 ×) and on 1 of 12 with 2 s (1.01 ×), and no out-of-regime flight was
+//! simulator-trained model was worse than no model on 6–7 of 11 PX4 SITL flights with
+//! 0.5 s (up to 1.25 ×) and on 1 of 11 with 2 s (1.01 ×), and no out-of-regime flight was
 //! made worse (docs/results/gp-shifted.md, "The rates' time constant").
 //!
 //! Edge cases, so that `train`, `evaluate`, `replay` and the daemon agree:

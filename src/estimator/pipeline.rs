@@ -753,6 +753,45 @@ mod tests {
     }
 
     #[test]
+    fn the_rates_are_made_with_the_correctors_time_constant() {
+        // A drone circling: the base azimuth turns at 0.1 rad/s. After 1 s the rates the
+        // corrector is given have come 1 − e^(−1/τ) of the way: with its own 0.5 s most
+        // of it, with the pipeline's 2 s (no time constant named) less.
+        type Log = std::sync::Arc<std::sync::Mutex<Vec<f64>>>;
+        struct Rates(Log, Option<f64>);
+        impl ResidualCorrector for Rates {
+            fn correct(&self, input: &CorrectionInput) -> Option<Correction> {
+                self.0.lock().unwrap().push(input.rates.alpha_o_rad_s);
+                None
+            }
+            fn rate_time_constant_s(&self) -> Option<f64> {
+                self.1
+            }
+        }
+        let after_1s = |tau: Option<f64>| {
+            let log = Log::default();
+            let mut pipe = Pipeline::new(PipelineParams::default());
+            pipe.corrector = Some(Box::new(Rates(log.clone(), tau)));
+            let mut motion = MotionTracker::new();
+            for k in 0..=50 {
+                let t = 0.02 * k as f64;
+                let s = Sample {
+                    t_s: t,
+                    alpha_o_rad: 1.774 + 0.1 * t,
+                    ..sample(DroneSide::Elevation { beta_d_rad: 1.117 })
+                };
+                pipe.estimate_tracked(&s, &mut motion).unwrap();
+            }
+            let r = *log.lock().unwrap().last().unwrap();
+            r
+        };
+        let (own, default) = (after_1s(Some(0.5)), after_1s(None));
+        assert!((own - 0.1 * (1.0 - (-2.0f64).exp())).abs() < 2e-3, "{own}");
+        let want = 0.1 * (1.0 - (-1.0 / RATE_TIME_CONSTANT_S).exp());
+        assert!((default - want).abs() < 2e-3, "{default} vs {want}");
+    }
+
+    #[test]
     fn ned_output_uses_the_frame() {
         let mut params = PipelineParams::default();
         params.frame.psi_rad = std::f64::consts::FRAC_PI_2;

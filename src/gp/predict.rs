@@ -1121,6 +1121,26 @@ mod tests {
     /// A model of the motion inputs survives JSON; it predicts from the rates, a paper
     /// model does not look at them; a file of neither count, or other names, is refused.
     #[test]
+    fn the_rates_time_constant_is_read_checked_and_old_files_keep_theirs() {
+        use crate::estimator::motion::RATE_TIME_CONSTANT_S;
+        let f = synthetic_model_with(30, 4, KernelKind::Matern52, InputKind::Motion);
+        assert_eq!(f.motion_rate_time_constant_s, Some(RATE_TIME_CONSTANT_S));
+        let m = GpModel::from_file(f.clone(), "m.json").unwrap();
+        assert_eq!(m.rate_time_constant_s(), RATE_TIME_CONSTANT_S);
+        // A motion file before version 7 made its rates with 0.5 s.
+        let mut old = f.clone();
+        (old.version, old.motion_rate_time_constant_s) = (6, None);
+        let m = GpModel::from_file(old, "old.json").unwrap();
+        assert_eq!(m.rate_time_constant_s(), LEGACY_RATE_TIME_CONSTANT_S);
+        for bad in [0.0, -2.0, f64::NAN, f64::INFINITY, 61.0] {
+            let mut b = f.clone();
+            b.motion_rate_time_constant_s = Some(bad);
+            let e = GpModel::from_file(b, "m.json").unwrap_err().to_string();
+            assert!(e.contains("motion_rate_time_constant_s"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
     fn input_kinds_round_trip_and_are_told_apart() {
         let f = synthetic_model_with(30, 4, KernelKind::Matern52, InputKind::Motion);
         let text = serde_json::to_string(&f).unwrap();
