@@ -4,7 +4,7 @@
 use crate::cli::progress::ProgressLine;
 use crate::config::Config;
 use crate::estimator::fused::Solver;
-use crate::estimator::motion::RATE_TIME_CONSTANT_S;
+use crate::estimator::motion::{MAX_RATE_TIME_CONSTANT_S, RATE_TIME_CONSTANT_S};
 use crate::estimator::pipeline::Pipeline;
 use crate::flightlog::open_log;
 use crate::gp::load::check_gravity_arg;
@@ -178,8 +178,10 @@ pub fn run(args: &TrainArgs, cfg: &Config, out: &mut dyn Write) -> Result<()> {
     }
     let mut pipe = Pipeline::new(params);
     let tau = args.rate_time_constant;
-    if !(0.05..=60.0).contains(&tau) {
-        anyhow::bail!("--rate-time-constant must be within 0.05–60 s, got {tau}");
+    if !(0.05..=MAX_RATE_TIME_CONSTANT_S).contains(&tau) {
+        anyhow::bail!(
+            "--rate-time-constant must be within 0.05–{MAX_RATE_TIME_CONSTANT_S} s, got {tau}"
+        );
     }
     pipe.rate_time_constant_s = tau;
     let mut data = TrainData::default();

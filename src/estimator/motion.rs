@@ -42,6 +42,8 @@ pub const RATE_TIME_CONSTANT_S: f64 = 2.0;
 /// The time constant of the motion models written before it was recorded (model-file
 /// versions up to 6, s).
 pub const LEGACY_RATE_TIME_CONSTANT_S: f64 = 0.5;
+/// Longest time constant a model may name (s): a longer average is no rate.
+pub const MAX_RATE_TIME_CONSTANT_S: f64 = 60.0;
 /// Longest gap between two samples that still continues a history (s); longer: reset.
 pub const MAX_GAP_S: f64 = 1.0;
 

@@ -7,7 +7,7 @@
 //! module docs). Pure: no clock, no files.
 
 use crate::estimator::fused::Solver;
-use crate::estimator::motion::LEGACY_RATE_TIME_CONSTANT_S;
+use crate::estimator::motion::{LEGACY_RATE_TIME_CONSTANT_S, MAX_RATE_TIME_CONSTANT_S};
 use crate::estimator::pipeline::{Correction, ModelError, PlaneModelError};
 use crate::gp::factors::OutputModel;
 use crate::gp::model::{
@@ -224,14 +224,14 @@ impl GpModel {
             }
         };
         // The rates' time constant a motion model learnt with; files before version 7
-        // made them with 0.5 s. At most a minute: a longer average is no rate.
+        // made them with 0.5 s.
         let rate_time_constant_s = match file.motion_rate_time_constant_s {
             Some(t) => {
                 let t = c.positive("motion_rate_time_constant_s", t)?;
-                if t > 60.0 {
+                if t > MAX_RATE_TIME_CONSTANT_S {
                     return Err(c.invalid(
                         "motion_rate_time_constant_s",
-                        format!("must be at most 60 s, got {t}"),
+                        format!("must be at most {MAX_RATE_TIME_CONSTANT_S} s, got {t}"),
                     ));
                 }
                 t
